@@ -1,0 +1,56 @@
+"""edge-buffet: per-frame choice of detector from a modality buffet, in real time.
+
+Implements Dorka, Meyer and Burgard, *Modality-Buffet for Real-Time Object Detection*.
+The runtime path needs only numpy, onnxruntime, opencv, pyyaml and psutil (no torch).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ANY_CLASS",
+    "ClassList",
+    "Dataset",
+    "Detections",
+    "Frame",
+    "GroundTruth",
+    "InputError",
+    "PredictionSet",
+    "PredictionTable",
+    "Sequence",
+    "__version__",
+]
+
+_LAZY = {
+    "ANY_CLASS": "edge_buffet.detections",
+    "Detections": "edge_buffet.detections",
+    "GroundTruth": "edge_buffet.detections",
+    "ClassList": "edge_buffet.classes",
+    "InputError": "edge_buffet.errors",
+    "Dataset": "edge_buffet.data.types",
+    "Frame": "edge_buffet.data.types",
+    "PredictionSet": "edge_buffet.data.types",
+    "Sequence": "edge_buffet.data.types",
+    "PredictionTable": "edge_buffet.table",
+}
+
+if TYPE_CHECKING:
+    from edge_buffet.classes import ClassList
+    from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
+    from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
+    from edge_buffet.errors import InputError
+    from edge_buffet.table import PredictionTable
+
+
+def __getattr__(name: str) -> Any:
+    # import on first use: `import edge_buffet` stays cheap for the CLI and the runtime
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'edge_buffet' has no attribute {name!r}")

@@ -1,0 +1,27 @@
+"""Errors that reach the user as one line.
+
+Library code raises :class:`InputError` (a ``ValueError``) for anything wrong with
+what the user handed in: a file, a value, a flag. The CLI prints it as
+``edge-buffet: error: <message>`` and exits 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+from pathlib import Path
+
+
+class InputError(ValueError):
+    """Bad input from the user: the message names the file or value at fault."""
+
+
+def suggest(word: str, choices: Iterable[str]) -> str:
+    """A ``" (did you mean 'x'?)"`` suffix for the closest choice, or ``""``."""
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def where(path: str | Path, line: int | None = None) -> str:
+    """``"path"`` or ``"path:line"`` for error messages."""
+    return f"{path}:{line}" if line is not None else str(path)
