@@ -1,0 +1,329 @@
+"""KITTI tracking: ground truth from ``label_02`` and recorded detector outputs.
+
+Layout under a root (the shipped subset or the full KITTI tracking training set)::
+
+    seqmap.txt                      SEQ empty START NFRAMES   (frames 0..NFRAMES-1)
+    label_02/SEQ.txt                frame track type trunc occ alpha x1 y1 x2 y2 h w l x y z ry
+    image_02/SEQ/FRAME.png          camera images (optional; used when present)
+    detections/NAME/CLASS/SEQ.txt   recorded outputs of detector NAME for CLASS (Car, Pedestrian)
+
+Classes as KITTI's own evaluation treats them: ``car`` (Car; Van is an ignore box of
+class car) and ``pedestrian`` (Pedestrian; Person_sitting is an ignore box of class
+pedestrian). DontCare is an ignore region for every class. Truck, Cyclist, Tram and Misc
+are not evaluated and are dropped.
+
+Detection files, one line per box, in any of these formats (detected per file):
+
+* 6 comma-separated fields, ``frame,x1,y1,x2,y2,score`` (e.g. RRC, a camera detector);
+* 15 comma-separated fields,
+  ``frame,type,x1,y1,x2,y2,score,h,w,l,x,y,z,ry,alpha`` (e.g. PointRCNN, a lidar detector
+  projected to the image; type 1 pedestrian, 2 car, 3 cyclist);
+* 18 space-separated fields, KITTI tracking results
+  ``frame track type trunc occ alpha x1 y1 x2 y2 h w l x y z ry score``.
+
+Scores are kept as recorded (PointRCNN's are unbounded logits): AP only uses their order.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from edge_buffet.classes import ClassList
+from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
+from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.errors import InputError, suggest, where
+
+KITTI_CLASSES = ClassList(("car", "pedestrian"))
+KITTI_FPS = 10.0
+#: KITTI object type -> (class name or None for every class, is ignore); absent = dropped
+_GT_TYPES: dict[str, tuple[str | None, bool]] = {
+    "Car": ("car", False),
+    "Van": ("car", True),
+    "Pedestrian": ("pedestrian", False),
+    "Person_sitting": ("pedestrian", True),
+    "DontCare": (None, True),
+}
+_ALL_TYPES = (*_GT_TYPES, "Truck", "Cyclist", "Tram", "Misc")
+#: detection class folder -> class name
+_DET_DIRS = {"Car": "car", "Pedestrian": "pedestrian"}
+#: PointRCNN-style type ids
+_POINTRCNN_TYPES = {1: "pedestrian", 2: "car", 3: "cyclist"}
+_KITTI_RESULT_TYPES = {"Car": "car", "Pedestrian": "pedestrian"}
+#: modality of the detectors published with the data; others are guessed from the format
+KNOWN_MODALITIES = {"rrc": "rgb", "pointrcnn": "lidar"}
+
+
+def read_seqmap(root: Path) -> dict[str, int]:
+    """Sequence name -> number of frames from ``seqmap.txt``."""
+    path = root / "seqmap.txt"
+    out: dict[str, int] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 4:
+            raise InputError(
+                f"{where(path, lineno)}: expected 'SEQ empty START NFRAMES', got {line!r}"
+            )
+        try:
+            n = int(fields[3])
+        except ValueError:
+            raise InputError(
+                f"{where(path, lineno)}: frame count {fields[3]!r} is not an integer"
+            ) from None
+        if n < 0:
+            raise InputError(f"{where(path, lineno)}: negative frame count {n}")
+        if fields[0] in out:
+            raise InputError(f"{where(path, lineno)}: sequence {fields[0]} listed twice")
+        out[fields[0]] = n
+    return out
+
+
+def _sequence_names(root: Path, sequences: Iterable[str] | None) -> dict[str, int | None]:
+    labels = root / "label_02"
+    if not labels.is_dir():
+        raise InputError(f"{root} is not a KITTI tracking root: no label_02/ folder")
+    available = sorted(p.stem for p in labels.glob("*.txt"))
+    counts: dict[str, int | None] = dict.fromkeys(available)
+    if (root / "seqmap.txt").is_file():
+        counts = dict(read_seqmap(root))
+        for name in counts:
+            if name not in available:
+                raise InputError(
+                    f"{root / 'seqmap.txt'} lists sequence {name} but label_02/{name}.txt is missing"
+                )
+    if sequences is None:
+        return counts
+    chosen: dict[str, int | None] = {}
+    for name in sequences:
+        name = str(name).strip()
+        if name.isdigit():
+            name = f"{int(name):04d}"
+        if name not in counts:
+            raise InputError(f"no KITTI sequence {name!r} under {root}{suggest(name, counts)}")
+        chosen[name] = counts[name]
+    return chosen
+
+
+def _parse_labels(path: Path) -> list[tuple[int, int, str, list[float]]]:
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) not in (17, 18):
+            raise InputError(
+                f"{where(path, lineno)}: expected 17 fields of a KITTI tracking label, got {len(fields)}"
+            )
+        kind = fields[2]
+        if kind not in _ALL_TYPES:
+            raise InputError(
+                f"{where(path, lineno)}: unknown object type {kind!r}{suggest(kind, _ALL_TYPES)}"
+            )
+        try:
+            frame, track = int(fields[0]), int(fields[1])
+            box = [float(v) for v in fields[6:10]]
+        except ValueError:
+            raise InputError(
+                f"{where(path, lineno)}: frame, track id or box is not a number"
+            ) from None
+        if frame < 0:
+            raise InputError(f"{where(path, lineno)}: negative frame index {frame}")
+        if not np.all(np.isfinite(box)) or box[2] < box[0] or box[3] < box[1]:
+            raise InputError(
+                f"{where(path, lineno)}: invalid box {box} (need finite x1<=x2, y1<=y2)"
+            )
+        rows.append((frame, track, kind, box))
+    return rows
+
+
+def read_kitti_tracking(
+    root: str | Path, sequences: Iterable[str] | None = None, fps: float = KITTI_FPS
+) -> Dataset:
+    """Read KITTI tracking ground truth (and camera image paths where present)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"KITTI root not found: {root}")
+    seqs = []
+    for name, n_frames in _sequence_names(root, sequences).items():
+        path = root / "label_02" / f"{name}.txt"
+        rows = _parse_labels(path)
+        last = max((r[0] for r in rows), default=-1)
+        images_dir = root / "image_02" / name
+        images = (
+            {int(p.stem): p for p in images_dir.glob("*.png") if p.stem.isdigit()}
+            if images_dir.is_dir()
+            else {}
+        )
+        if n_frames is None:
+            n_frames = max(last + 1, max(images, default=-1) + 1)
+        elif last >= n_frames:
+            raise InputError(
+                f"{path}: frame {last} is beyond the {n_frames} frames seqmap.txt gives for {name}"
+            )
+        per_frame: list[list[tuple[int, int, bool, list[float]]]] = [[] for _ in range(n_frames)]
+        for frame, track, kind, box in rows:
+            if kind not in _GT_TYPES:
+                continue
+            cls, ignore = _GT_TYPES[kind]
+            label = ANY_CLASS if cls is None else KITTI_CLASSES.label(cls)
+            per_frame[frame].append((label, track, ignore, box))
+        frames = []
+        for i, items in enumerate(per_frame):
+            if items:
+                gt = GroundTruth(
+                    np.array([it[3] for it in items], np.float32),
+                    np.array([it[0] for it in items], np.int64),
+                    np.array([it[2] for it in items], bool),
+                    np.array([it[1] for it in items], np.int64),
+                )
+            else:
+                gt = GroundTruth.empty()
+            paths = {"rgb": images[i]} if i in images else {}
+            frames.append(Frame(name, i, i / fps, gt, paths))
+        width = height = None
+        if images:
+            width, height = _image_size(next(iter(images.values())))
+        seqs.append(Sequence(name, fps, tuple(frames), width, height))
+    return Dataset(KITTI_CLASSES, tuple(seqs), source=f"kitti:{root}")
+
+
+def _image_size(path: Path) -> tuple[int | None, int | None]:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return (None, None) if img is None else (int(img.shape[1]), int(img.shape[0]))
+
+
+def kitti_detectors(root: str | Path) -> list[str]:
+    """Names of the recorded detectors under ``root/detections``."""
+    det = Path(root) / "detections"
+    return sorted(p.name for p in det.iterdir() if p.is_dir()) if det.is_dir() else []
+
+
+def _parse_detections(
+    path: Path, cls: str, n_frames: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """(frames, boxes, scores, format) of one detection file for class ``cls``."""
+    frames: list[int] = []
+    boxes: list[list[float]] = []
+    scores: list[float] = []
+    fmt = ""
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line:
+            continue
+        fields = line.split(",") if "," in line else line.split()
+        n = len(fields)
+        line_fmt = {6: "2d", 15: "pointrcnn", 18: "kitti"}.get(n)
+        if line_fmt is None:
+            raise InputError(
+                f"{where(path, lineno)}: {n} fields; expected 6 (frame,x1,y1,x2,y2,score), "
+                "15 (PointRCNN) or 18 (KITTI tracking results)"
+            )
+        if fmt and line_fmt != fmt:
+            raise InputError(f"{where(path, lineno)}: line format changes within the file")
+        fmt = line_fmt
+        try:
+            if fmt == "2d":
+                frame, box, score = (
+                    int(fields[0]),
+                    [float(v) for v in fields[1:5]],
+                    float(fields[5]),
+                )
+            elif fmt == "pointrcnn":
+                frame, box, score = (
+                    int(fields[0]),
+                    [float(v) for v in fields[2:6]],
+                    float(fields[6]),
+                )
+                kind = _POINTRCNN_TYPES.get(int(fields[1]))
+                if kind != cls:
+                    raise InputError(
+                        f"{where(path, lineno)}: type {fields[1]} ({kind}) in the folder for class {cls}"
+                    )
+            else:
+                frame, box, score = (
+                    int(fields[0]),
+                    [float(v) for v in fields[6:10]],
+                    float(fields[17]),
+                )
+                if _KITTI_RESULT_TYPES.get(fields[2]) != cls:
+                    continue
+        except ValueError:
+            raise InputError(
+                f"{where(path, lineno)}: frame, box or score is not a number"
+            ) from None
+        if not 0 <= frame < n_frames:
+            raise InputError(
+                f"{where(path, lineno)}: frame {frame} outside the sequence's 0..{n_frames - 1}"
+            )
+        if (
+            not (np.all(np.isfinite(box)) and np.isfinite(score))
+            or box[2] < box[0]
+            or box[3] < box[1]
+        ):
+            raise InputError(f"{where(path, lineno)}: invalid box {box} or score {score}")
+        frames.append(frame)
+        boxes.append(box)
+        scores.append(score)
+    return (
+        np.array(frames, np.int64),
+        np.array(boxes, np.float32).reshape(-1, 4),
+        np.array(scores, np.float32),
+        fmt,
+    )
+
+
+def read_kitti_detections(
+    root: str | Path, detector: str, dataset: Dataset, modality: str | None = None
+) -> PredictionSet:
+    """Recorded outputs of ``detector`` for every frame of ``dataset`` (empty where none)."""
+    root = Path(root)
+    det_root = root / "detections" / detector
+    if not det_root.is_dir():
+        names = kitti_detectors(root)
+        raise InputError(
+            f"no recorded detector {detector!r} under {root / 'detections'}{suggest(detector, names)}"
+            + (f"; found: {', '.join(names)}" if names else "")
+        )
+    class_dirs = {
+        d: c for d, c in _DET_DIRS.items() if (det_root / d).is_dir() and c in dataset.classes.names
+    }
+    if not class_dirs:
+        raise InputError(f"{det_root} has none of the class folders {', '.join(_DET_DIRS)}")
+    formats: set[str] = set()
+    per_sequence: dict[str, tuple[Detections, ...]] = {}
+    for seq in dataset.sequences:
+        parts = []
+        for folder, cls in class_dirs.items():
+            path = det_root / folder / f"{seq.name}.txt"
+            if not path.is_file():
+                raise InputError(
+                    f"detector {detector!r} has no file for sequence {seq.name}: {path} is missing"
+                )
+            frames, boxes, scores, fmt = _parse_detections(path, cls, len(seq))
+            if fmt:
+                formats.add(fmt)
+            labels = np.full(frames.shape, dataset.classes.label(cls), np.int64)
+            parts.append((frames, boxes, scores, labels))
+        frames = np.concatenate([p[0] for p in parts])
+        boxes = np.concatenate([p[1] for p in parts])
+        scores = np.concatenate([p[2] for p in parts])
+        labels = np.concatenate([p[3] for p in parts])
+        order = np.argsort(frames, kind="stable")
+        frames, boxes, scores, labels = frames[order], boxes[order], scores[order], labels[order]
+        bounds = np.searchsorted(frames, np.arange(len(seq) + 1))
+        per_sequence[seq.name] = tuple(
+            Detections(boxes[a:b], scores[a:b], labels[a:b])
+            for a, b in itertools.pairwise(bounds.tolist())
+        )
+    if modality is None:
+        modality = KNOWN_MODALITIES.get(
+            detector.lower(), "lidar" if formats == {"pointrcnn"} else "rgb"
+        )
+    return PredictionSet(detector, modality, per_sequence)

@@ -1,0 +1,161 @@
+"""Frames, sequences and datasets.
+
+A :class:`Frame` knows its sequence, index, timestamp, ground truth and where its image
+of each modality lives; images are read only when asked for (:meth:`Frame.image`),
+so a 10k-frame dataset costs little memory until it is used.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from edge_buffet.classes import ClassList
+from edge_buffet.detections import Detections, GroundTruth
+from edge_buffet.errors import InputError, suggest
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame of a sequence."""
+
+    sequence: str
+    index: int
+    timestamp: float
+    gt: GroundTruth
+    #: modality name -> image file (``rgb``, ``lidar``, ...); missing modalities are absent
+    image_paths: Mapping[str, Path] = field(default_factory=dict)
+    #: free-form per-frame tags (e.g. ``{"condition": "night"}``)
+    tags: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        return tuple(self.image_paths)
+
+    def has_image(self, modality: str = "rgb") -> bool:
+        path = self.image_paths.get(modality)
+        return path is not None and Path(path).is_file()
+
+    def image(self, modality: str = "rgb") -> npt.NDArray[np.uint8]:
+        """The frame's image of ``modality`` as H x W x 3 uint8, RGB channel order."""
+        if modality not in self.image_paths:
+            raise InputError(
+                f"frame {self.sequence}/{self.index} has no {modality!r} image"
+                f"{suggest(modality, self.image_paths)}"
+            )
+        return read_image(self.image_paths[modality])
+
+
+def read_image(path: str | Path) -> npt.NDArray[np.uint8]:
+    """Read an image file as H x W x 3 uint8 in RGB order (grey images are expanded)."""
+    import cv2  # deferred: importing OpenCV costs ~100 ms and table code rarely needs it
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"image file not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"cannot read image {path} (not an image OpenCV can decode)")
+    if img.dtype != np.uint8:
+        if img.dtype == np.uint16:
+            img = (img.astype(np.uint16) >> 8).astype(np.uint8)
+        else:
+            raise InputError(f"image {path} has unsupported pixel type {img.dtype}")
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    else:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return np.ascontiguousarray(img)
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """An ordered run of frames at a fixed frame rate (one episode for the agent)."""
+
+    name: str
+    fps: float
+    frames: tuple[Frame, ...]
+    width: int | None = None
+    height: int | None = None
+
+    def __post_init__(self) -> None:
+        if not (self.fps > 0 and np.isfinite(self.fps)):
+            raise InputError(
+                f"sequence {self.name}: frame rate must be a positive number, got {self.fps}"
+            )
+        idx = [f.index for f in self.frames]
+        if idx != sorted(idx) or len(set(idx)) != len(idx):
+            raise InputError(f"sequence {self.name}: frame indices must be strictly increasing")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __iter__(self) -> Iterator[Frame]:
+        return iter(self.frames)
+
+    def __getitem__(self, i: int) -> Frame:
+        return self.frames[i]
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Sequences that share one class list."""
+
+    classes: ClassList
+    sequences: tuple[Sequence, ...]
+    #: where it came from (e.g. ``kitti:/path``), for reports
+    source: str = ""
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    def __iter__(self) -> Iterator[Sequence]:
+        return iter(self.sequences)
+
+    @property
+    def num_frames(self) -> int:
+        return sum(len(s) for s in self.sequences)
+
+    def sequence(self, name: str) -> Sequence:
+        for s in self.sequences:
+            if s.name == name:
+                return s
+        names = [s.name for s in self.sequences]
+        raise InputError(
+            f"no sequence {name!r} in {self.source or 'the dataset'}{suggest(name, names)}"
+        )
+
+    def frames(self) -> Iterator[Frame]:
+        for s in self.sequences:
+            yield from s.frames
+
+
+@dataclass(frozen=True)
+class PredictionSet:
+    """One detector's predictions on a dataset, aligned with each sequence's frames."""
+
+    detector: str
+    modality: str
+    #: sequence name -> one Detections per frame, in the sequence's frame order
+    per_sequence: Mapping[str, tuple[Detections, ...]]
+
+    def for_sequence(self, seq: Sequence) -> tuple[Detections, ...]:
+        try:
+            preds = self.per_sequence[seq.name]
+        except KeyError:
+            raise InputError(
+                f"detector {self.detector!r} has no predictions for sequence {seq.name}"
+            ) from None
+        if len(preds) != len(seq):
+            raise InputError(
+                f"detector {self.detector!r}: {len(preds)} predictions for the {len(seq)} frames "
+                f"of sequence {seq.name}"
+            )
+        return preds
