@@ -44,7 +44,9 @@ def _progress(enabled: bool) -> Callable[[Iterable[Any], int, str], Iterable[Any
 
 def _table_build(args: argparse.Namespace) -> int:
     from edge_buffet import table
+    from edge_buffet.fileio import check_writable
 
+    check_writable(args.out)  # before minutes of work, not after
     if args.source == "kitti":
         if args.root is None:
             raise InputError("table build --from kitti needs --root DIR (a KITTI tracking folder)")

@@ -134,6 +134,10 @@ def test_export_then_build_from_coco_gives_same_ap(tmp_path, capsys):
     ("argv", "message"),
     [
         (["table", "show", "missing.npz"], "prediction table not found: missing.npz"),
+        (
+            ["table", "build", "--from", "kitti", "--root", str(KITTI), "--out", "no/x.npz"],
+            "output directory does not exist: no",
+        ),
         (["table", "build", "--from", "kitti", "--out", "x.npz"], "needs --root"),
         (
             ["table", "build", "--from", "kitti", "--root", "nowhere", "--out", "x.npz"],
