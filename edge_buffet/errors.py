@@ -18,7 +18,10 @@ class InputError(ValueError):
 
 def suggest(word: str, choices: Iterable[str]) -> str:
     """A ``" (did you mean 'x'?)"`` suffix for the closest choice, or ``""``."""
-    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    options = list(choices)
+    close = difflib.get_close_matches(word, options, n=1, cutoff=0.6)
+    if not close and word:  # a prefix is a likely abbreviation: 'jetson' -> 'jetson-agx-xavier'
+        close = [c for c in options if c.startswith(word)][:1]
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
