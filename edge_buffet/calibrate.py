@@ -1,0 +1,329 @@
+"""``edge-buffet calibrate``: measure a latency profile on the device at hand.
+
+Each ONNX model is loaded with the providers asked for (the one that really runs is read
+back from the session), warmed up, then timed ``runs`` times with ``perf_counter_ns``:
+
+* **model only**: ``session.run`` on a prepared input;
+* **end to end**: pre-processing of an RGB frame (resize to the model's input, layout,
+  scaling), ``session.run`` and conversion of the outputs to numpy. Real frames are used
+  when ``inputs`` is given, else a random frame of the model's input size. Models whose
+  input is not image-like get model-only timings.
+
+Models are timed in turn in one process (this is how their relative cost is fair on a
+shared machine). A model that fails to load or run is reported by name and the others are
+still calibrated; Ctrl-C returns what was measured so far, marked incomplete.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from edge_buffet.errors import InputError
+from edge_buffet.onnxrt import (
+    Session,
+    create_session,
+    image_feed,
+    image_input_layout,
+    provider_name,
+    synthetic_feed,
+)
+from edge_buffet.profiles import (
+    Device,
+    LatencyProfile,
+    LatencySummary,
+    Provenance,
+    Timing,
+)
+
+Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
+
+
+@dataclass
+class CalibrationResult:
+    profile: LatencyProfile | None
+    failures: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    incomplete: bool = False
+
+
+def device_fingerprint() -> dict[str, Any]:
+    """What machine this is: CPU, cores, RAM, OS, Python, onnxruntime; Jetson board and
+    power mode when readable."""
+    import onnxruntime as ort
+    import psutil
+
+    fp: dict[str, Any] = {
+        "cpu": _cpu_model(),
+        "machine": platform.machine(),
+        "logical_cores": os.cpu_count(),
+        "physical_cores": psutil.cpu_count(logical=False),
+        "ram_gib": round(psutil.virtual_memory().total / 2**30, 1),
+        "os": platform.platform(),
+        "python": platform.python_version(),
+        "onnxruntime": ort.__version__,
+        "onnxruntime_providers": list(ort.get_available_providers()),
+    }
+    model = Path("/proc/device-tree/model")
+    if model.is_file():
+        try:
+            fp["board"] = model.read_bytes().rstrip(b"\0").decode(errors="replace").strip()
+        except OSError:
+            pass
+    if shutil.which("nvpmodel"):
+        try:
+            out = subprocess.run(["nvpmodel", "-q"], capture_output=True, text=True, timeout=5)
+            lines = [ln.strip() for ln in out.stdout.splitlines() if ln.strip()]
+            if out.returncode == 0 and lines:
+                fp["power_mode"] = lines[0]
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return fp
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("model name", "hardware", "cpu model")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _time_runs(
+    fn: Callable[[], Any], runs: int, progress: Progress | None, desc: str
+) -> list[float]:
+    samples: list[float] = []
+    loop: Iterable[Any] = range(runs)
+    if progress is not None:
+        loop = progress(loop, runs, desc)
+    try:
+        for _ in loop:
+            t0 = time.perf_counter_ns()
+            fn()
+            samples.append((time.perf_counter_ns() - t0) / 1e6)
+    except KeyboardInterrupt as exc:
+        exc.args = (samples,)  # hand the partial samples up
+        raise
+    return samples
+
+
+def _end_to_end(session: Session, frame: npt.NDArray[np.uint8]) -> Callable[[], Any]:
+    def run() -> Any:
+        feed = image_feed(session, frame)
+        assert feed is not None
+        return [np.asarray(o) for o in session.run(feed)]
+
+    return run
+
+
+def _input_size(session: Session) -> tuple[int, int] | None:
+    shape = list(session.inputs[0].shape) if session.inputs else []
+    layout = image_input_layout(shape)
+    if layout is None:
+        return None
+    h, w = (shape[2], shape[3]) if layout[0] == "nchw" else (shape[1], shape[2])
+    return (h, w) if isinstance(h, int) and isinstance(w, int) and h > 0 and w > 0 else None
+
+
+def calibrate_model(
+    name: str,
+    path: Path,
+    runs: int,
+    warmup: int,
+    frames: Sequence[npt.NDArray[np.uint8]],
+    providers: Sequence[str],
+    image_size: tuple[int, int] | None,
+    progress: Progress | None,
+) -> tuple[Timing, list[str]]:
+    """Time one model; raises InputError if it cannot be loaded or run."""
+    session = create_session(path, providers)
+    feed = synthetic_feed(session, image_size)
+    try:
+        for _ in range(warmup):
+            session.run(feed)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"running {path} failed: {first}") from None
+    model_only = _time_runs(lambda: session.run(feed), runs, progress, f"{name} model")
+    e2e: list[float] = []
+    size = _input_size(session) or image_size
+    image_like = (
+        len(session.inputs) == 1 and image_input_layout(list(session.inputs[0].shape)) is not None
+    )
+    if image_like:
+        h, w = size or (480, 640)
+        pool = list(frames) or [
+            np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
+        ]
+        pos = [0]
+
+        def one() -> Any:
+            frame = pool[pos[0] % len(pool)]
+            pos[0] += 1
+            return _end_to_end(session, frame)()
+
+        for _ in range(min(warmup, len(pool))):
+            one()
+        try:
+            e2e = _time_runs(one, runs, progress, f"{name} end-to-end")
+        except KeyboardInterrupt as exc:
+            partial = exc.args[0] if exc.args else []
+            exc.args = (
+                Timing(
+                    name,
+                    LatencySummary.of(model_only),
+                    tuple(model_only),
+                    LatencySummary.of(partial) if partial else None,
+                    tuple(partial),
+                    size,
+                    session.provider,
+                ),
+            )
+            raise
+    timing = Timing(
+        name=name,
+        summary=LatencySummary.of(model_only),
+        samples_ms=tuple(model_only),
+        end_to_end=LatencySummary.of(e2e) if e2e else None,
+        end_to_end_samples_ms=tuple(e2e),
+        input_size=size,
+        provider=session.provider,
+    )
+    return timing, [f"{name}: {w}" for w in session.warnings]
+
+
+def calibrate(
+    models: Mapping[str, str | Path],
+    device_name: str,
+    runs: int = 50,
+    warmup: int = 5,
+    inputs: str | Path | None = None,
+    providers: Sequence[str] = ("cpu",),
+    policy: str | Path | None = None,
+    image_size: tuple[int, int] | None = None,
+    description: str = "",
+    progress: Progress | None = None,
+    report: Callable[[str], None] | None = None,
+) -> CalibrationResult:
+    """Measure every model and return a ``measured`` profile (None if nothing was measured)."""
+    if runs < 1:
+        raise InputError(f"--runs must be >= 1, got {runs}")
+    if warmup < 0:
+        raise InputError(f"--warmup must be >= 0, got {warmup}")
+    if not models:
+        raise InputError("nothing to calibrate: give --model NAME=PATH.onnx or --portfolio FILE")
+    providers = [provider_name(p) for p in providers]  # a typo fails before any timing
+    say = report or (lambda msg: None)
+    frames: list[npt.NDArray[np.uint8]] = []
+    if inputs is not None:
+        from edge_buffet.data.images import load_frames
+
+        frames = load_frames(inputs, limit=16)
+    result = CalibrationResult(None)
+    timings: dict[str, Timing] = {}
+    policy_timing: Timing | None = None
+    jobs: list[tuple[str, Path]] = [(n, Path(p)) for n, p in models.items()]
+    if policy is not None:
+        jobs.append(("policy", Path(policy)))
+    for name, path in jobs:
+        try:
+            timing, warnings = calibrate_model(
+                name, path, runs, warmup, frames, providers, image_size, progress
+            )
+        except InputError as exc:
+            result.failures[name] = str(exc)
+            say(f"{name}: FAILED: {exc}")
+            continue
+        except KeyboardInterrupt as exc:
+            result.incomplete = True
+            partial = exc.args[0] if exc.args else None
+            if isinstance(partial, Timing):
+                timing, warnings = partial, []
+            elif partial:
+                timing, warnings = Timing(name, LatencySummary.of(partial), tuple(partial)), []
+            else:
+                break
+            if name == "policy":
+                policy_timing = timing
+            else:
+                timings[name] = timing
+            break
+        result.warnings += warnings
+        for w in warnings:
+            say(f"warning: {w}")
+        if name == "policy":
+            policy_timing = timing
+        else:
+            timings[name] = timing
+    if timings:
+        provenance = Provenance(
+            type="measured",
+            source="edge-buffet calibrate",
+            date=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            fingerprint=device_fingerprint(),
+            assumed=(),
+            incomplete=result.incomplete,
+        )
+        fp = provenance.fingerprint
+        desc = (
+            description
+            or f"{fp.get('cpu', '?')}, {fp.get('logical_cores', '?')} cores, onnxruntime {fp.get('onnxruntime', '?')}"
+        )
+        kind = (
+            "jetson"
+            if "board" in fp and "jetson" in str(fp["board"]).lower()
+            else (
+                "gpu"
+                if any(t.provider and "CPU" not in t.provider for t in timings.values())
+                else "cpu"
+            )
+        )
+        result.profile = LatencyProfile(
+            Device(device_name, kind, desc, provenance), timings, policy_timing
+        )
+    return result
+
+
+def plot_latencies(profile: LatencyProfile, path: str | Path) -> None:
+    """A latency histogram per model (needs matplotlib: pip install 'edge-buffet[plot]')."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise InputError("--plot needs matplotlib: pip install 'edge-buffet[plot]'") from None
+    items = [(n, t) for n, t in profile.detectors.items() if t.samples_ms]
+    if profile.policy is not None and profile.policy.samples_ms:
+        items.append(("policy", profile.policy))
+    if not items:
+        raise InputError(f"profile {profile.name} has no latency samples to plot")
+    fig, axes = plt.subplots(len(items), 1, figsize=(7, 2.2 * len(items)), squeeze=False)
+    for ax, (name, t) in zip(axes[:, 0], items, strict=True):
+        ax.hist(t.samples_ms, bins=30, alpha=0.8, label="model only")
+        if t.end_to_end_samples_ms:
+            ax.hist(t.end_to_end_samples_ms, bins=30, alpha=0.6, label="end to end")
+        ax.axvline(t.summary.p99, color="k", linestyle="--", linewidth=1, label="p99 (model)")
+        ax.set_title(f"{name} ({t.provider or '?'})", fontsize=9)
+        ax.set_xlabel("latency [ms]")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{profile.name}: latency per run", fontsize=10)
+    fig.tight_layout()
+    from edge_buffet.fileio import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=100)
+    plt.close(fig)

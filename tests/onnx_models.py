@@ -1,0 +1,52 @@
+"""Small ONNX models of clearly different cost, built with onnx.helper (no torch)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+
+def _save(graph: onnx.GraphProto, path: Path) -> Path:
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def cheap_image_model(path: Path, size: int = 64) -> Path:
+    """(1, 3, size, size) float -> per-channel mean: microseconds."""
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, size, size])
+    y = helper.make_tensor_value_info("out", TensorProto.FLOAT, [1, 3, 1, 1])
+    node = helper.make_node("ReduceMean", ["images"], ["out"], keepdims=1, axes=[2, 3])
+    return _save(helper.make_graph([node], "cheap", [x], [y]), path)
+
+
+def costly_image_model(path: Path, size: int = 64, layers: int = 4, channels: int = 32) -> Path:
+    """(1, 3, size, size) float through ``layers`` 3x3 convolutions: milliseconds."""
+    rng = np.random.default_rng(0)
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, size, size])
+    nodes, inits, prev, cin = [], [], "images", 3
+    for i in range(layers):
+        w = numpy_helper.from_array(
+            (rng.standard_normal((channels, cin, 3, 3)) * 0.1).astype(np.float32), f"w{i}"
+        )
+        inits.append(w)
+        nodes.append(helper.make_node("Conv", [prev, f"w{i}"], [f"c{i}"], pads=[1, 1, 1, 1]))
+        nodes.append(helper.make_node("Relu", [f"c{i}"], [f"r{i}"]))
+        prev, cin = f"r{i}", channels
+    nodes.append(helper.make_node("ReduceMean", [prev], ["out"], keepdims=0, axes=[2, 3]))
+    y = helper.make_tensor_value_info("out", TensorProto.FLOAT, [1, channels])
+    return _save(helper.make_graph(nodes, "costly", [x], [y], initializer=inits), path)
+
+
+def vector_model(path: Path, n: int = 64) -> Path:
+    """A non-image model: (batch, n) float times a matrix (dynamic batch)."""
+    w = numpy_helper.from_array(np.eye(n, dtype=np.float32), "w")
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["batch", n])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, ["batch", n])
+    node = helper.make_node("MatMul", ["x", "w"], ["y"])
+    return _save(helper.make_graph([node], "vector", [x], [y], initializer=[w]), path)
