@@ -95,6 +95,116 @@ def _dataset_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fps_list(value: str) -> list[float]:
+    try:
+        out = [float(v) for v in _csv(value)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"frame rates must be numbers, got {value!r}") from None
+    if any(not (f > 0) for f in out):
+        raise argparse.ArgumentTypeError(f"frame rates must be > 0, got {value!r}")
+    return out
+
+
+def _profile_show(args: argparse.Namespace) -> int:
+    from edge_buffet.profiles import load_profile, profile_rows
+    from edge_buffet.report import format_profile
+
+    profile = load_profile(args.profile)
+    rows = profile_rows(profile, args.fps, args.mode, args.quantile)
+    if args.json:
+        from edge_buffet.profiles import profile_to_doc
+
+        print(
+            json.dumps(
+                {
+                    "profile": profile_to_doc(profile),
+                    "mode": args.mode,
+                    "quantile": args.quantile,
+                    "rows": rows,
+                },
+                indent=2,
+            )
+        )
+    else:
+        print(format_profile(profile, rows, args.mode, args.quantile))
+    return 0
+
+
+def _profile_list(args: argparse.Namespace) -> int:
+    from edge_buffet.profiles import available_profiles, load_profile
+
+    for name, path in available_profiles().items():
+        p = load_profile(path)
+        print(f"{name:<24} {p.device.provenance.type:<9} {len(p.detectors)} detectors  {path}")
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from edge_buffet.calibrate import calibrate, plot_latencies
+    from edge_buffet.fileio import check_writable
+    from edge_buffet.profiles import profile_rows, save_profile
+    from edge_buffet.report import format_profile
+
+    models: dict[str, str] = {}
+    for spec in args.model:
+        name, sep, path = spec.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise InputError(f"--model {spec!r} must look like NAME=PATH.onnx")
+        if name.strip() in models:
+            raise InputError(f"--model name {name.strip()!r} given twice")
+        models[name.strip()] = path.strip()
+    if args.portfolio is not None:
+        from edge_buffet.portfolio import load_portfolio
+
+        portfolio = load_portfolio(args.portfolio)
+        for spec in portfolio.detectors:
+            if spec.kind == "onnx" and spec.model is not None:
+                models.setdefault(spec.name, str(spec.model))
+            else:
+                print(
+                    f"note: {spec.name} ({spec.kind}) is not an ONNX model; not calibrated",
+                    file=sys.stderr,
+                )
+    check_writable(args.out)
+    if args.plot is not None:
+        check_writable(args.plot)
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise InputError("--plot needs matplotlib: pip install 'edge-buffet[plot]'") from None
+    result = calibrate(
+        models,
+        device_name=args.device_name or args.out.stem,
+        runs=args.runs,
+        warmup=args.warmup,
+        inputs=args.inputs,
+        providers=args.providers,
+        policy=args.policy,
+        progress=_progress(not args.quiet),
+        report=lambda msg: print(msg, file=sys.stderr),
+    )
+    if result.profile is None:
+        raise InputError(
+            "no model could be calibrated: "
+            + "; ".join(f"{k}: {v}" for k, v in result.failures.items())
+        )
+    save_profile(result.profile, args.out)
+    if args.plot is not None:
+        plot_latencies(result.profile, args.plot)
+    print(format_profile(result.profile, profile_rows(result.profile, args.fps), "quantile", 0.99))
+    print(f"wrote {args.out}" + (" (INCOMPLETE: interrupted)" if result.incomplete else ""))
+    if result.incomplete:
+        return 130
+    if result.failures:
+        names = ", ".join(result.failures)
+        print(
+            f"edge-buffet: error: {len(result.failures)} model(s) failed: {names} (the others are in {args.out})",
+            file=sys.stderr,
+        )
+        return 2
+    return 0
+
+
 # ------------------------------------------------------------------------------ parser
 
 
@@ -165,6 +275,88 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-dataset-ap", action="store_true", help="skip the dataset-level COCO AP column"
     )
     p.set_defaults(handler=_table_show)
+
+    # profile
+    p_prof = sub.add_parser(
+        "profile",
+        help="inspect latency profiles",
+        description=(
+            "Latency profiles turn detector inference time into blocked frames at a frame rate."
+        ),
+    )
+    psub = p_prof.add_subparsers(dest="profile_command", metavar="ACTION", required=True)
+    p = psub.add_parser(
+        "show",
+        help="latency summary and blocked frames of each detector",
+        description="Print each detector's latency summary and the frames it blocks.",
+    )
+    p.add_argument("profile", help="profile name (see 'profile list') or YAML file")
+    p.add_argument(
+        "--fps",
+        type=_fps_list,
+        default=[10.0, 15.0, 30.0],
+        help="frame rate(s), comma-separated (default 10,15,30)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=["quantile", "mean"],
+        default="quantile",
+        help="which latency sets the blocked frames (default quantile)",
+    )
+    p.add_argument(
+        "--quantile", type=float, default=0.99, help="quantile for --mode quantile (default 0.99)"
+    )
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(handler=_profile_show)
+    p = psub.add_parser(
+        "list",
+        help="profiles on the search path",
+        description="List the profiles found on $EDGE_BUFFET_PROFILE_PATH, ./profiles and the bundled folder.",
+    )
+    p.set_defaults(handler=_profile_list)
+
+    # calibrate
+    p = sub.add_parser(
+        "calibrate",
+        help="measure a latency profile on this device",
+        description="Time ONNX models on this device and write a measured latency profile.",
+    )
+    p.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="NAME=PATH.onnx",
+        help="a model to time (repeat per model)",
+    )
+    p.add_argument("--portfolio", type=Path, help="time every ONNX detector of a portfolio YAML")
+    p.add_argument("--policy", type=Path, help="the policy network (ONNX) to time as well")
+    p.add_argument(
+        "--out", type=Path, required=True, help="profile to write (e.g. profiles/my-device.yaml)"
+    )
+    p.add_argument(
+        "--device-name", help="device name in the profile (default: the --out file name)"
+    )
+    p.add_argument("--runs", type=int, default=50, help="timed runs per model (default 50)")
+    p.add_argument("--warmup", type=int, default=5, help="untimed warm-up runs (default 5)")
+    p.add_argument(
+        "--inputs",
+        type=Path,
+        help="real frames: image, image folder, video, COCO JSON or KITTI root",
+    )
+    p.add_argument(
+        "--providers",
+        type=_csv,
+        default=["cpu"],
+        help="execution providers in precedence order, e.g. tensorrt,cuda,cpu (default cpu)",
+    )
+    p.add_argument(
+        "--fps", type=_fps_list, default=[10.0], help="frame rate(s) for the blocked-frames table"
+    )
+    p.add_argument(
+        "--plot", type=Path, help="write a latency histogram per model (PNG; needs matplotlib)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(handler=_calibrate)
 
     # dataset
     p_data = sub.add_parser(
