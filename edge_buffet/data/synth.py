@@ -1,0 +1,1069 @@
+"""A synthetic RGB + lidar driving world: the bundled data behind the demo, tests and CI.
+
+Each sequence is a 10 Hz drive along a procedurally generated road (straight parts,
+curves, stops at crosswalks) with cars (ahead in the ego lane, oncoming, parked),
+pedestrians (on the sidewalks and crossing) and cyclists, plus unlabelled scenery
+(buildings, trees, poles, tunnels). Two sensors share one image plane:
+
+* a pinhole **RGB camera** (1.65 m high, 80 degrees horizontal field of view) whose image
+  depends on the light: day, dusk, night (dark, sensor noise, headlights and their
+  glare), tunnels (sudden dark), fog and rain;
+* a **lidar** (32 beams from +3 to -25 degrees, 0.35 degree azimuth steps, 70 m range,
+  dropouts and range noise, shorter range and more dropouts in fog and rain) ray-cast
+  against the same scene, its returns projected onto the image as three channels
+  (depth, height above ground, intensity), zero where there is no return. It is sparse,
+  and sparser with range, as projected lidar is.
+
+Ground truth comes from the rendered visibility: a 2D box per object (its projected 3D
+box clipped to the image), none when no pixel of it is visible, and *ignore* when it is
+mostly hidden (< 30 % visible), mostly outside the image (> 50 % truncated) or tiny
+(< 6 px high). Per-frame tags name the conditions (``lighting``, ``weather``,
+``tunnel``, ``split``).
+
+Output (the project's COCO-style format, :mod:`edge_buffet.data.coco`)::
+
+    DIR/annotations.json            videos, images (tags, lidar path), annotations
+    DIR/rgb/SEQ/000000.png          RGB frames
+    DIR/lidar/SEQ/000000.png        projected lidar (depth, height, intensity)
+
+Everything is drawn from one seed: the same arguments give byte-identical files.
+Known simplification: scenery is drawn before road users (painter's order), so a
+building on the inside of a curve never hides a car in the RGB image, while the lidar,
+which is ray-cast, can be blocked by it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from edge_buffet.classes import ClassList
+from edge_buffet.data.types import Dataset, Frame, Sequence
+from edge_buffet.detections import GroundTruth
+from edge_buffet.errors import InputError
+
+SYNTH_CLASSES = ClassList(("car", "pedestrian", "cyclist"))
+FPS = 10.0
+DT = 1.0 / FPS
+CAM_HEIGHT = 1.65
+LIDAR_HEIGHT = 1.80
+HFOV_DEG = 80.0
+LIDAR_BEAMS = np.deg2rad(np.linspace(3.0, -25.0, 32))
+LIDAR_AZ_STEP = np.deg2rad(0.35)
+LIDAR_RANGE = 70.0
+LANE = 3.5
+MIN_VISIBLE = 0.30
+MAX_TRUNCATION = 0.50
+MIN_HEIGHT_PX = 6.0
+#: lateral road layout, metres left of the ego lane centre
+ROAD_RIGHT, ROAD_LEFT = -LANE / 2 - 2.6, LANE * 1.5  # parking strip on the right
+SIDEWALK = 3.0
+F32 = npt.NDArray[np.float32]
+
+
+# ------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """Light and weather over a sequence, as (start, end) fractions of its length."""
+
+    lighting: tuple[tuple[float, str], ...] = ((0.0, "day"),)  # (from fraction, level)
+    weather: str = "clear"  # clear | fog | rain
+    weather_span: tuple[float, float] = (0.0, 1.0)
+    tunnels: int = 0
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Size and make-up of a generated data set."""
+
+    sequences: int = 4
+    frames: int = 100
+    seed: int = 0
+    width: int = 480
+    height: int = 288
+    #: per-sequence split names (cycled); a preset sets disjoint splits
+    splits: tuple[str, ...] = ("all",)
+    #: per-sequence conditions (cycled); None draws them from the seed
+    conditions: tuple[Conditions, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.sequences < 1 or self.frames < 1:
+            raise InputError(
+                f"need at least 1 sequence and 1 frame, got {self.sequences} x {self.frames}"
+            )
+        if not (64 <= self.width <= 4096 and 48 <= self.height <= 4096):
+            raise InputError(f"image size {self.width}x{self.height} outside 64x48 .. 4096x4096")
+
+
+_NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.42, "night": 0.07}
+
+
+def preset(name: str, seed: int = 0) -> SynthConfig:
+    """``tiny`` (tests), ``demo`` (detector / policy / test splits) or ``stream``."""
+    if name == "tiny":
+        conds = (Conditions(((0.0, "day"), (0.5, "night"))), Conditions(((0.0, "dusk"),), "fog"))
+        return SynthConfig(2, 12, seed, 240, 144, ("train", "test"), conds)
+    if name == "demo":
+        # 16 detector-training, 8 policy-training and 6 test sequences; conditions drawn
+        splits = ("detector-train",) * 16 + ("policy-train",) * 8 + ("test",) * 6
+        return SynthConfig(len(splits), 150, seed, 480, 288, splits, None)
+    if name == "stream":
+        cond = Conditions(
+            ((0.0, "day"), (0.35, "dusk"), (0.6, "night")), "rain", (0.75, 0.9), tunnels=2
+        )
+        return SynthConfig(1, 3000, seed, 480, 288, ("stream",), (cond,))
+    raise InputError(f"unknown preset {name!r}; presets: tiny, demo, stream")
+
+
+# ---------------------------------------------------------------------------------- road
+
+
+@dataclass
+class Road:
+    """Centre line of the ego lane sampled every ``step`` metres: x, y, heading."""
+
+    step: float
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    straight: np.ndarray  # bool per sample: part of a straight stretch (tunnels go there)
+
+    def pose(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        i = np.clip(np.asarray(s) / self.step, 0, self.x.size - 1.001)
+        i0 = i.astype(int)
+        f = i - i0
+        x = self.x[i0] * (1 - f) + self.x[i0 + 1] * f
+        y = self.y[i0] * (1 - f) + self.y[i0 + 1] * f
+        h = self.heading[i0] * (1 - f) + self.heading[i0 + 1] * f
+        return x, y, h
+
+    @property
+    def length(self) -> float:
+        return float((self.x.size - 1) * self.step)
+
+
+def make_road(rng: np.random.Generator, length: float, step: float = 0.5) -> Road:
+    n = int(length / step) + 2
+    kappa = np.zeros(n)
+    straight = np.zeros(n, bool)
+    i = 0
+    while i < n:
+        seg = int(rng.uniform(60, 220) / step)
+        if rng.random() < 0.45:
+            straight[i : i + seg] = True
+        else:
+            k = rng.choice([-1, 1]) / rng.uniform(90, 320)
+            ramp = np.minimum(1, np.minimum(np.arange(seg), seg - np.arange(seg)) / (20 / step))
+            kappa[i : i + seg] = (k * ramp)[: max(0, min(seg, n - i))]
+        i += seg
+    heading = np.cumsum(kappa) * step
+    x = np.concatenate([[0.0], np.cumsum(np.cos(heading[:-1]) * step)])
+    y = np.concatenate([[0.0], np.cumsum(np.sin(heading[:-1]) * step)])
+    return Road(step, x, y, heading, straight)
+
+
+# ------------------------------------------------------------------------------- objects
+
+
+@dataclass
+class Part:
+    """A box in road coordinates relative to its object: offsets and size in metres."""
+
+    ds: float
+    dd: float
+    z0: float
+    length: float
+    width: float
+    height: float
+    color: tuple[float, float, float]
+    reflect: float
+
+
+@dataclass
+class Thing:
+    """A road user (labelled) or a piece of scenery (label -1)."""
+
+    label: int
+    track: int
+    parts: list[Part]
+    s: np.ndarray  # per-frame position along the road
+    d: np.ndarray  # per-frame lateral position
+    yaw: float = 0.0  # heading relative to the road (pi: oncoming)
+    lights: str = ""  # "head" (oncoming), "tail" (ahead) or ""
+
+
+def _car_parts(rng: np.random.Generator) -> list[Part]:
+    palette = [
+        (0.92, 0.92, 0.9),
+        (0.08, 0.08, 0.09),
+        (0.62, 0.63, 0.65),
+        (0.7, 0.08, 0.06),
+        (0.1, 0.2, 0.55),
+        (0.35, 0.36, 0.38),
+        (0.1, 0.3, 0.15),
+        (0.85, 0.7, 0.1),
+    ]
+    c = np.array(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.85, 1.1)
+    color = tuple(np.clip(c, 0, 1).tolist())
+    length, width = rng.uniform(3.7, 5.0), rng.uniform(1.65, 1.95)
+    body_h = rng.uniform(0.7, 0.95)
+    van = rng.random() < 0.15
+    cabin_h = rng.uniform(0.9, 1.2) if van else rng.uniform(0.45, 0.65)
+    cabin_l = length * (0.85 if van else rng.uniform(0.45, 0.6))
+    glass = (0.12, 0.15, 0.2)
+    return [
+        Part(0.0, 0.0, 0.25, length, width, body_h, color, float(rng.uniform(0.4, 0.9))),
+        Part(-length * 0.05, 0.0, 0.25 + body_h, cabin_l, width * 0.9, cabin_h, glass, 0.3),
+    ]
+
+
+def _person_parts(
+    rng: np.random.Generator, z0: float = 0.0, tall: float | None = None
+) -> list[Part]:
+    height = tall or rng.uniform(1.5, 1.95)
+    clothes = tuple(np.clip(rng.uniform(0.05, 0.8, 3), 0, 1).tolist())
+    skin = tuple((np.array([0.85, 0.65, 0.5]) * rng.uniform(0.45, 1.05)).clip(0, 1).tolist())
+    legs = (0.15, 0.15, 0.22) if rng.random() < 0.5 else clothes
+    return [
+        Part(0.0, 0.0, z0, 0.35, 0.45, height * 0.47, legs, 0.3),
+        Part(0.0, 0.0, z0 + height * 0.47, 0.4, 0.55, height * 0.4, clothes, 0.35),
+        Part(0.0, 0.0, z0 + height * 0.87, 0.22, 0.22, height * 0.13, skin, 0.25),
+    ]
+
+
+def _cyclist_parts(rng: np.random.Generator) -> list[Part]:
+    frame = tuple(np.clip(rng.uniform(0.05, 0.9, 3), 0, 1).tolist())
+    rider = _person_parts(rng, z0=0.55, tall=rng.uniform(1.2, 1.35))
+    return [Part(0.0, 0.0, 0.0, 1.75, 0.25, 0.95, frame, 0.5), *rider]
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, scale: float, period: float) -> np.ndarray:
+    t = np.arange(n) * DT
+    out = np.zeros(n)
+    for _ in range(3):
+        w = 2 * math.pi / (period * rng.uniform(0.5, 1.5))
+        out += np.sin(w * t + rng.uniform(0, 2 * math.pi))
+    return out / 3 * scale
+
+
+def ego_motion(rng: np.random.Generator, frames: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Per-frame ego position along the road and speed, and the stop positions."""
+    cruise = rng.uniform(8.0, 13.0)
+    s = np.zeros(frames)
+    v = np.zeros(frames)
+    stops: list[float] = []
+    pos, vel, wait = 0.0, cruise * rng.uniform(0.6, 1.0), 0.0
+    next_stop = rng.uniform(60, 160) if rng.random() < 0.8 else math.inf
+    for i in range(frames):
+        s[i], v[i] = pos, vel
+        if wait > 0:
+            wait -= DT
+            if wait <= 0:
+                next_stop = pos + rng.uniform(120, 300)
+            continue
+        to_stop = next_stop - pos
+        if to_stop < vel * vel / (2 * 2.2) + 0.5:
+            vel = max(0.0, vel - 2.2 * DT)
+            if vel == 0.0 or to_stop < 0.3:
+                vel = 0.0
+                stops.append(next_stop)
+                wait = rng.uniform(2.0, 6.0)
+        else:
+            vel = min(cruise, vel + 1.5 * DT)
+        pos += vel * DT
+    return s, v, stops
+
+
+def populate(
+    rng: np.random.Generator, road: Road, ego_s: np.ndarray, stops: list[float]
+) -> list[Thing]:
+    """Road users and scenery for one sequence (positions per frame)."""
+    n = ego_s.size
+    t = np.arange(n) * DT
+    span = (float(ego_s[0]) - 20, float(ego_s[-1]) + 140)
+    things: list[Thing] = []
+    track = iter(range(1, 1_000_000))
+    car, ped, cyc = (SYNTH_CLASSES.label(c) for c in SYNTH_CLASSES.names)
+
+    # cars ahead in the ego lane keep a varying gap (they stop when the ego stops)
+    for _ in range(int(rng.integers(0, 3))):
+        base = rng.uniform(10, 45)
+        gap = np.maximum(7.0, base + _smooth_noise(rng, n, rng.uniform(2, 10), 25))
+        things.append(
+            Thing(car, next(track), _car_parts(rng), ego_s + gap, np.zeros(n), 0.0, "tail")
+        )
+    # oncoming cars
+    speed_span = span[1] - span[0]
+    for _ in range(int(rng.poisson(speed_span / 45))):
+        sp = rng.uniform(7, 14)
+        s0 = rng.uniform(span[0], span[1] + sp * n * DT)
+        things.append(
+            Thing(car, next(track), _car_parts(rng), s0 - sp * t, np.full(n, LANE), math.pi, "head")
+        )
+    # parked cars on the right, some gaps
+    pos = span[0]
+    while pos < span[1]:
+        pos += rng.uniform(5.5, 30)
+        if rng.random() < 0.55:
+            d = -LANE / 2 - 1.3 + rng.normal(0, 0.1)
+            things.append(
+                Thing(
+                    car,
+                    next(track),
+                    _car_parts(rng),
+                    np.full(n, pos),
+                    np.full(n, d),
+                    float(rng.normal(0, 0.03)),
+                )
+            )
+    # pedestrians on the sidewalks
+    for _ in range(int(rng.poisson(speed_span / 18))):
+        side = rng.choice([-1, 1])
+        d = (
+            (ROAD_RIGHT - rng.uniform(0.5, SIDEWALK - 0.5))
+            if side < 0
+            else (ROAD_LEFT + rng.uniform(0.5, SIDEWALK - 0.5))
+        )
+        sp = rng.choice([-1, 1]) * rng.uniform(0.7, 1.7)
+        s0 = rng.uniform(*span)
+        things.append(
+            Thing(
+                ped,
+                next(track),
+                _person_parts(rng),
+                s0 + sp * t,
+                np.full(n, d),
+                0.0 if sp > 0 else math.pi,
+            )
+        )
+    # pedestrians crossing at crosswalks in front of each stop, and a few elsewhere
+    walks = [s + 6.0 for s in stops] + list(rng.uniform(*span, size=int(rng.integers(0, 3))))
+    for c in walks:
+        for _ in range(int(rng.integers(1, 4))):
+            sp = rng.uniform(1.0, 1.6) * rng.choice([-1, 1])
+            start = rng.uniform(0, max(1.0, n * DT))
+            width = ROAD_LEFT - ROAD_RIGHT + 2.0
+            phase = np.clip((t - start) * abs(sp) / width, 0, 1)
+            d = ROAD_RIGHT - 1.0 + width * (phase if sp > 0 else 1 - phase)
+            things.append(
+                Thing(
+                    ped,
+                    next(track),
+                    _person_parts(rng),
+                    np.full(n, c + rng.uniform(-1.5, 1.5)),
+                    d,
+                    math.pi / 2 if sp > 0 else -math.pi / 2,
+                )
+            )
+    # cyclists at the right edge of the ego lane
+    for _ in range(int(rng.poisson(speed_span / 120))):
+        sp = rng.uniform(3.5, 6.5)
+        things.append(
+            Thing(
+                cyc,
+                next(track),
+                _cyclist_parts(rng),
+                rng.uniform(*span) + sp * t,
+                np.full(n, -LANE / 2 + 0.1),
+                0.0,
+            )
+        )
+    things += scenery(rng, road, span, n)
+    return things
+
+
+def scenery(rng: np.random.Generator, road: Road, span: tuple[float, float], n: int) -> list[Thing]:
+    out: list[Thing] = []
+
+    def static(s: float, d: float, parts: list[Part]) -> None:
+        out.append(Thing(-1, 0, parts, np.full(n, s), np.full(n, d)))
+
+    for side in (-1, 1):
+        edge = ROAD_RIGHT - SIDEWALK if side < 0 else ROAD_LEFT + SIDEWALK
+        pos = span[0] - 20
+        while pos < span[1] + 40:
+            kind = rng.random()
+            if kind < 0.55:  # building
+                length = rng.uniform(10, 30)
+                depth, height = rng.uniform(8, 15), rng.uniform(5, 18)
+                color = tuple(
+                    np.clip(
+                        rng.uniform(0.35, 0.8)
+                        * np.array([1.0, 0.93, 0.85])
+                        * rng.uniform(0.8, 1.1, 3),
+                        0,
+                        1,
+                    ).tolist()
+                )
+                d = edge + side * (rng.uniform(1, 4) + depth / 2)
+                static(pos + length / 2, d, [Part(0, 0, 0, length, depth, height, color, 0.45)])
+                pos += length + rng.uniform(1, 8)
+            elif kind < 0.8:  # tree
+                d = edge + side * rng.uniform(0.5, 2.5)
+                trunk = Part(0, 0, 0, 0.35, 0.35, 2.2, (0.3, 0.2, 0.12), 0.3)
+                crown = Part(
+                    0,
+                    0,
+                    2.0,
+                    3.0,
+                    3.0,
+                    rng.uniform(2, 4),
+                    (0.12, 0.35 * rng.uniform(0.7, 1.2), 0.1),
+                    0.3,
+                )
+                static(pos, d, [trunk, crown])
+                pos += rng.uniform(6, 14)
+            else:
+                pos += rng.uniform(5, 15)
+        pos = span[0]
+        while pos < span[1]:  # poles and signs: thin upright things near the kerb
+            pos += rng.uniform(18, 40)
+            d = (ROAD_RIGHT - 0.4) if side < 0 else (ROAD_LEFT + 0.4)
+            static(
+                pos, d, [Part(0, 0, 0, 0.15, 0.15, rng.uniform(2.5, 6), (0.45, 0.45, 0.47), 0.7)]
+            )
+    return out
+
+
+def place_tunnels(
+    rng: np.random.Generator, road: Road, ego_s: np.ndarray, count: int, n: int
+) -> tuple[list[tuple[float, float]], list[Thing]]:
+    """Tunnels on straight stretches the ego drives through: walls and a ceiling."""
+    spans: list[tuple[float, float]] = []
+    things: list[Thing] = []
+    if count <= 0:
+        return spans, things
+    lo, hi = float(ego_s[0]) + 30, float(ego_s[-1]) - 20
+    for _ in range(count * 6):
+        if len(spans) >= count or hi - lo < 60:
+            break
+        a = rng.uniform(lo, hi - 40)
+        length = rng.uniform(40, 120)
+        i0, i1 = int(a / road.step), int(min(a + length, road.length) / road.step)
+        if not road.straight[i0:i1].all() or any(
+            a < b1 + 30 and a + length > b0 - 30 for b0, b1 in spans
+        ):
+            continue
+        spans.append((a, a + length))
+        mid = a + length / 2
+        grey = (0.32, 0.31, 0.3)
+        for d, w in ((ROAD_RIGHT - 1.5, 1.0), (ROAD_LEFT + 1.5, 1.0)):
+            things.append(
+                Thing(
+                    -1,
+                    0,
+                    [Part(0, 0, 0, length, w, 5.5, grey, 0.4)],
+                    np.full(n, mid),
+                    np.full(n, d),
+                )
+            )
+        roof_d = (ROAD_RIGHT + ROAD_LEFT) / 2
+        things.append(
+            Thing(
+                -1,
+                0,
+                [Part(0, 0, 5.5, length, ROAD_LEFT - ROAD_RIGHT + 5, 1.5, (0.22, 0.21, 0.2), 0.4)],
+                np.full(n, mid),
+                np.full(n, roof_d),
+            )
+        )
+    return spans, things
+
+
+# ------------------------------------------------------------------------------- sensors
+
+
+@dataclass
+class Camera:
+    width: int
+    height: int
+    f: float = field(init=False)
+    cu: float = field(init=False)
+    cv: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.f = self.width / 2 / math.tan(math.radians(HFOV_DEG / 2))
+        self.cu = self.width / 2 - 0.5
+        self.cv = self.height * 0.42
+
+    def project(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ego-frame points (..., 3: forward, left, up) -> pixel u, v and depth."""
+        x = np.maximum(pts[..., 0], 1e-3)
+        u = self.cu - self.f * pts[..., 1] / x
+        v = self.cv - self.f * (pts[..., 2] - CAM_HEIGHT) / x
+        return u, v, pts[..., 0]
+
+
+def _box_corners(cx: float, cy: float, yaw: float, p: Part) -> np.ndarray:
+    """The 8 corners (bottom 4, then top 4) of a part, (8, 3) in ego coordinates."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = p.length / 2, p.width / 2
+    xy = [
+        (cx + c * a - s * b, cy + s * a + c * b)
+        for a, b in ((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw))
+    ]
+    z0, z1 = p.z0, p.z0 + p.height
+    return np.array([(x, y, z0) for x, y in xy] + [(x, y, z1) for x, y in xy])
+
+
+#: corner indices of the front (+x), right (-y), back (-x), left (+y) and top faces
+_FACES = ([0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7], [4, 5, 6, 7])
+_FACE_SHADE = (1.0, 0.82, 0.7, 0.82, 1.12)
+
+
+def _visible_faces(cx: float, cy: float, yaw: float, p: Part) -> list[tuple[list[int], float]]:
+    """Faces of a box that the camera sees: those whose outside it is on."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    rx, ry = -cx, -cy  # camera relative to the box centre, in the box's axes
+    lx, ly = c * rx + s * ry, -s * rx + c * ry
+    hl, hw = p.length / 2, p.width / 2
+    out = []
+    if lx > hl:
+        out.append((_FACES[0], _FACE_SHADE[0]))
+    if ly < -hw:
+        out.append((_FACES[1], _FACE_SHADE[1]))
+    if lx < -hl:
+        out.append((_FACES[2], _FACE_SHADE[2]))
+    if ly > hw:
+        out.append((_FACES[3], _FACE_SHADE[3]))
+    if CAM_HEIGHT > p.z0 + p.height:
+        out.append((_FACES[4], _FACE_SHADE[4]))
+    return out
+
+
+class World:
+    """One generated sequence: road, ego motion, things, conditions; renders frames."""
+
+    def __init__(
+        self, config: SynthConfig, index: int, conditions: Conditions, rng: np.random.Generator
+    ) -> None:
+        self.cfg, self.index, self.cond = config, index, conditions
+        self.rng = rng
+        n = config.frames
+        self.ego_s, self.ego_v, stops = ego_motion(rng, n)
+        self.road = make_road(rng, float(self.ego_s[-1]) + 400)
+        self.things = populate(rng, self.road, self.ego_s, stops)
+        self.tunnels, tunnel_things = place_tunnels(
+            rng, self.road, self.ego_s, conditions.tunnels, n
+        )
+        self.things += tunnel_things
+        self.thing_s = np.stack([th.s for th in self.things])
+        self.thing_d = np.stack([th.d for th in self.things])
+        self.thing_yaw = np.array([th.yaw for th in self.things])
+        self.cam = Camera(config.width, config.height)
+        self._precompute()
+        self.noise = rng.normal(0, 1, (config.height * 2, config.width * 2, 3)).astype(np.float32)
+        glare = np.exp(
+            -((np.arange(-24, 25)[:, None] ** 2 + np.arange(-24, 25)[None, :] ** 2) / (2 * 8.0**2))
+        )
+        self.glare = glare.astype(np.float32)
+
+    def _precompute(self) -> None:
+        cam, h, w = self.cam, self.cfg.height, self.cfg.width
+        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+        below = v > cam.cv + 0.5
+        dist = np.where(below, cam.f * CAM_HEIGHT / np.maximum(v - cam.cv, 1e-6), np.inf)
+        # ground pixels are the rows below the horizon: keep them as a row range
+        self.r0 = int(np.argmax(below[:, 0])) if below[:, 0].any() else h
+        self.ground_x = dist[self.r0 :].astype(np.float32)
+        self.ground_y = ((cam.cu - u) * dist / cam.f)[self.r0 :]
+        sky_t = np.clip(v / max(cam.cv, 1), 0, 1)[..., None]
+        self.sky = (
+            np.array([0.45, 0.62, 0.9]) * (1 - sky_t) + np.array([0.75, 0.82, 0.9]) * sky_t
+        ).astype(np.float32)
+        # lidar ray grid over the camera's field of view
+        half = math.radians(HFOV_DEG / 2) + 0.02
+        self.az = np.arange(-half, half, LIDAR_AZ_STEP)
+        el = LIDAR_BEAMS[:, None]
+        az = self.az[None, :]
+        self.ray = np.stack(
+            np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), -1
+        )
+
+    # ------------------------------------------------------------------ conditions
+
+    def lighting(self, i: int) -> tuple[str, float]:
+        """Light level name and ambient brightness; 3 s smooth transitions between levels."""
+        frac = i / max(1, self.cfg.frames - 1)
+        steps = self.cond.lighting
+        j = max([k for k, (start, _) in enumerate(steps) if start <= frac], default=0)
+        level = steps[j][1]
+        amb = _NIGHT_TO_DAY[level]
+        since = i - steps[j][0] * (self.cfg.frames - 1)
+        if j > 0 and since < 30:
+            a = since / 30
+            amb = _NIGHT_TO_DAY[steps[j - 1][1]] * (1 - a) + amb * a
+        return level, amb
+
+    def weather(self, i: int) -> str:
+        frac = i / max(1, self.cfg.frames - 1)
+        a, b = self.cond.weather_span
+        return self.cond.weather if a <= frac <= b else "clear"
+
+    def in_tunnel(self, s: float) -> bool:
+        return any(a <= s <= b for a, b in self.tunnels)
+
+    # ----------------------------------------------------------------------- frame
+
+    def ego_frame(
+        self, i: int
+    ) -> tuple[Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]], float]:
+        ex, ey, eh = self.road.pose(self.ego_s[i])
+        c, s = math.cos(float(eh)), math.sin(float(eh))
+
+        def to_ego(sv: np.ndarray, dv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            px, py, ph = self.road.pose(sv)
+            wx = px - np.sin(ph) * dv - ex
+            wy = py + np.cos(ph) * dv - ey
+            return c * wx + s * wy, -s * wx + c * wy
+
+        return to_ego, float(eh)
+
+    def render(self, i: int) -> tuple[np.ndarray, np.ndarray, GroundTruth, dict[str, Any]]:
+        cfg, cam = self.cfg, self.cam
+        H, W = cfg.height, cfg.width
+        to_ego, ego_heading = self.ego_frame(i)
+        s_e = float(self.ego_s[i])
+        level, ambient = self.lighting(i)
+        weather = self.weather(i)
+        tunnel = self.in_tunnel(s_e)
+        if tunnel:
+            ambient = min(ambient, 0.22)
+        rng = np.random.default_rng((self.cfg.seed, self.index, i))  # per-frame noise stream
+
+        # ---- background: ground in road coordinates, sky above the horizon
+        img = np.empty((H, W, 3), np.float32)
+        img[:] = self.sky
+        r0 = self.r0
+        gx, gy = self.ground_x.ravel(), self.ground_y.ravel()
+        ahead = np.linspace(0, 160, 161)
+        cx, cy = to_ego(s_e + ahead, np.zeros_like(ahead))
+        order = np.argsort(cx)
+        lat = (gy - np.interp(gx, cx[order], cy[order])).astype(np.float32)
+        lon = (s_e + gx).astype(np.float32)
+        img[r0:] = _ground_colors(lat, lon).reshape(H - r0, W, 3)
+        depth = np.full((H, W), np.inf, np.float32)
+        depth[r0:] = self.ground_x
+        ids = np.zeros((H, W), np.int32)
+
+        # ---- things in view, scenery first, then road users, far to near
+        near = np.flatnonzero(np.abs(self.thing_s[:, i] - s_e - 61) < 69)  # -8 .. 130 m ahead
+        ts, td = self.thing_s[near, i], self.thing_d[near, i]
+        oxs, oys = to_ego(ts, td)
+        yaws = self.road.pose(ts)[2] - ego_heading + self.thing_yaw[near]
+        items = [
+            (self.things[k].label < 0, float(ox), float(oy), float(yaw), int(k), self.things[k])
+            for k, ox, oy, yaw in zip(near, oxs, oys, yaws, strict=True)
+        ]
+        items.sort(key=lambda it: (not it[0], -math.hypot(it[1], it[2])))
+        boxes_world = []  # for lidar: (corner arrays, label, reflect, k)
+        lights = []
+        for _, ox, oy, yaw, k, th in items:
+            c, s = math.cos(yaw), math.sin(yaw)
+            for p in th.parts:
+                px, py = ox + c * p.ds - s * p.dd, oy + s * p.ds + c * p.dd
+                corners = _box_corners(px, py, yaw, p)
+                boxes_world.append((corners, th, p, k))
+                if corners[:, 0].min() < 0.5:
+                    continue
+                u, v, _ = cam.project(corners)
+                pts = np.round(np.stack([u, v], -1) * 4).astype(np.int32)  # 2 fractional bits
+                dist = math.hypot(px, py)
+                for face, shade in _visible_faces(px, py, yaw, p):
+                    poly = pts[face]
+                    _fill(img, poly, (p.color[0] * shade, p.color[1] * shade, p.color[2] * shade))
+                    _fill(depth, poly, dist)
+                    _fill(ids, poly, k + 1)
+            if th.lights and th.label >= 0:
+                lights.append((ox, oy, yaw, th))
+
+        # ---- light, fog, glare, noise
+        head = np.zeros((H, W), np.float32)
+        if ambient < 0.6:  # ego headlights light the near road and what stands on it
+            lat_pix = np.abs((cam.cu - np.arange(W)[None, :]) / cam.f) * np.minimum(depth, 200)
+            head = (
+                (1.0 / (1 + (depth / 22.0) ** 2))
+                * np.exp(-((lat_pix / 4.5) ** 2))
+                * (0.95 - ambient)
+            )
+            head = np.where(np.isfinite(depth), head, 0).astype(np.float32)
+        tint = np.array(
+            [1.0, 0.9, 0.7] if tunnel else ([1.0, 0.85, 0.75] if level == "dusk" else [1, 1, 1]),
+            np.float32,
+        )
+        sky_mask = ~np.isfinite(depth)
+        img *= (ambient + head)[..., None]
+        if tint.min() < 1:
+            img *= tint
+        if tunnel:
+            img[sky_mask] *= 0.3
+        vis = {"fog": 35.0, "rain": 160.0}.get(weather, math.inf)
+        if math.isfinite(vis):
+            trans = np.exp(-np.where(sky_mask, 400.0, depth) / vis)[..., None]
+            fog_col = np.array([0.7, 0.72, 0.74], np.float32) * max(ambient, 0.1)
+            img = img * trans + fog_col * (1 - trans)
+        if ambient < 0.6 or tunnel:
+            for ox, oy, yaw, th in lights:
+                _lamps(img, cam, ox, oy, yaw, th, self.glare, ambient)
+        if weather == "rain":  # 60 short bright streaks
+            xs, ys = rng.integers(0, W, 60), rng.integers(0, H, 60)
+            for dy in range(7):
+                img[np.minimum(ys + dy, H - 1), xs] += 0.12 * max(ambient, 0.3)
+        sigma = 0.012 + 0.05 * (1 - min(1.0, ambient / 0.5)) ** 2
+        oy0, ox0 = int(rng.integers(0, H)), int(rng.integers(0, W))
+        img += self.noise[oy0 : oy0 + H, ox0 : ox0 + W] * sigma
+        img *= 255
+        img += 0.5
+        rgb = np.clip(img, 0, 255, out=img).astype(np.uint8)
+
+        lidar = self.lidar(boxes_world, weather, rng)
+        gt = self.ground_truth(ids, boxes_world)
+        tags = {
+            "lighting": "tunnel" if tunnel else level,
+            "weather": weather,
+            "tunnel": tunnel,
+            "ambient": round(float(ambient), 3),
+            "ego_speed": round(float(self.ego_v[i]), 2),
+        }
+        return rgb, lidar, gt, tags
+
+    def ground_truth(
+        self, ids: np.ndarray, boxes_world: list[tuple[np.ndarray, Thing, Part, int]]
+    ) -> GroundTruth:
+        cam, H, W = self.cam, self.cfg.height, self.cfg.width
+        counts = np.bincount(ids.ravel(), minlength=len(self.things) + 1)
+        corners_by: dict[int, list[np.ndarray]] = {}
+        for corners, th, _, k in boxes_world:
+            if th.label >= 0:
+                corners_by.setdefault(k, []).append(corners)
+        rows = []
+        image = np.array([[0, 0], [W, 0], [W, H], [0, H]], np.float32)
+        import cv2
+
+        for k, parts in corners_by.items():
+            pts = np.concatenate(parts)
+            if pts[:, 0].min() < 0.5 or counts[k + 1] == 0:
+                continue  # behind the camera, or nothing of it visible
+            u, v, _ = cam.project(pts)
+            hull = cv2.convexHull(np.stack([u, v], -1).astype(np.float32))
+            full = float(cv2.contourArea(hull))
+            inside, _ = cv2.intersectConvexConvex(hull, image)
+            if full <= 0 or inside <= 0:
+                continue
+            x1, y1 = max(0.0, float(u.min())), max(0.0, float(v.min()))
+            x2, y2 = min(float(W), float(u.max())), min(float(H), float(v.max()))
+            visible = counts[k + 1] / max(inside, 1.0)
+            truncated = 1 - inside / full
+            ignore = (
+                visible < MIN_VISIBLE or truncated > MAX_TRUNCATION or (y2 - y1) < MIN_HEIGHT_PX
+            )
+            th = self.things[k]
+            rows.append((x1, y1, x2, y2, th.label, ignore, th.track))
+        if not rows:
+            return GroundTruth.empty()
+        a = np.array(rows, np.float64)
+        return GroundTruth(
+            a[:, :4].astype(np.float32),
+            a[:, 4].astype(np.int64),
+            a[:, 5].astype(bool),
+            a[:, 6].astype(np.int64),
+        )
+
+    def lidar(
+        self,
+        boxes_world: list[tuple[np.ndarray, Thing, Part, int]],
+        weather: str,
+        rng: np.random.Generator,
+    ) -> np.ndarray:
+        cam, H, W = self.cam, self.cfg.height, self.cfg.width
+        ray = self.ray  # (B, A, 3)
+        B, A = ray.shape[:2]
+        max_range = {"fog": 38.0, "rain": 55.0}.get(weather, LIDAR_RANGE)
+        t = np.full((B, A), np.inf)
+        refl = np.zeros((B, A))
+        down = ray[..., 2] < -1e-6
+        t = np.where(down, LIDAR_HEIGHT / np.where(down, -ray[..., 2], 1), np.inf)
+        refl[:] = 0.12
+        origin = np.array([0.0, 0.0, LIDAR_HEIGHT])
+        az_of = np.arctan2
+        for corners, _, p, _ in boxes_world:
+            bx, by = corners[:4, 0], corners[:4, 1]
+            centre = (corners[0] + corners[6]) / 2
+            if bx.max() < 0.3 or math.hypot(centre[0], centre[1]) > max_range + 10:
+                continue
+            az = az_of(by, np.maximum(bx, 1e-3))
+            lo, hi = az.min() - 0.01, az.max() + 0.01
+            cols = np.flatnonzero((self.az >= lo) & (self.az <= hi))
+            if cols.size == 0:
+                continue
+            r = ray[:, cols]  # (B, c, 3)
+            ex = corners[0] - corners[3]
+            ex_xy = ex[:2] / max(np.linalg.norm(ex[:2]), 1e-9)
+            axes = np.array(
+                [[ex_xy[0], ex_xy[1], 0.0], [-ex_xy[1], ex_xy[0], 0.0], [0.0, 0.0, 1.0]]
+            )
+            half = np.array([p.length / 2, p.width / 2, p.height / 2])
+            o = axes @ (origin - centre)
+            dloc = r @ axes.T
+            inv = 1.0 / np.where(dloc == 0, 1e-12, dloc)  # slab test; no NaN from 0 * inf
+            t1 = (-half - o) * inv
+            t2 = (half - o) * inv
+            tmin = np.minimum(t1, t2).max(axis=-1)
+            tmax = np.maximum(t1, t2).min(axis=-1)
+            hit = (tmax >= np.maximum(tmin, 0)) & (tmin > 0)
+            sub = t[:, cols]
+            closer = hit & (tmin < sub)
+            sub[closer] = tmin[closer]
+            t[:, cols] = sub
+            rsub = refl[:, cols]
+            rsub[closer] = p.reflect
+            refl[:, cols] = rsub
+        drop = {"fog": 0.25, "rain": 0.15}.get(weather, 0.04)
+        keep = np.isfinite(t) & (t <= max_range) & (rng.random((B, A)) >= drop)
+        rng_noise = rng.normal(0, 0.03, (B, A))
+        tt = np.where(keep, t + rng_noise, 0.0)
+        pts = origin + ray * tt[..., None]
+        if weather == "rain":  # spurious near returns from drops
+            spur = rng.random((B, A)) < 0.004
+            tt = np.where(spur, rng.uniform(1.5, 6, (B, A)), tt)
+            pts = np.where(spur[..., None], origin + ray * tt[..., None], pts)
+            keep |= spur
+            refl = np.where(spur, 0.05, refl)
+        out = np.zeros((H, W, 3), np.uint8)
+        sel = keep & (pts[..., 0] > 0.5)
+        p = pts[sel]
+        u, v, _ = cam.project(np.column_stack([p[:, 0], p[:, 1], p[:, 2]]))
+        ui, vi = np.round(u).astype(int), np.round(v).astype(int)
+        ok = (ui >= 0) & (ui < W - 1) & (vi >= 0) & (vi < H)
+        rng_m = np.linalg.norm(p - origin, axis=1)
+        depth_c = np.clip(255 - rng_m / LIDAR_RANGE * 254, 1, 255)
+        height_c = np.clip((p[:, 2] + 0.5) / 4.5 * 254 + 1, 1, 255)
+        inten = refl[sel] * (1.0 / (1 + rng_m / 60)) * rng.uniform(0.85, 1.15, rng_m.size)
+        inten_c = np.clip(inten * 254 + 1, 1, 255)
+        vals = np.stack([depth_c, height_c, inten_c], -1).astype(np.uint8)[ok]
+        # far points first so near ones win where two land on one pixel
+        order = np.argsort(-rng_m[ok], kind="stable")
+        uo, vo, vals = ui[ok][order], vi[ok][order], vals[order]
+        out[vo, uo] = vals
+        out[vo, uo + 1] = vals
+        return out
+
+
+_ZONE_EDGES = np.array([ROAD_RIGHT - SIDEWALK, ROAD_RIGHT, ROAD_LEFT, ROAD_LEFT + SIDEWALK])
+_ZONE_COLOURS = np.array(
+    [
+        [0.25, 0.42, 0.2],
+        [0.62, 0.61, 0.58],
+        [0.3, 0.3, 0.31],
+        [0.62, 0.61, 0.58],
+        [0.25, 0.42, 0.2],
+    ],
+    np.float32,
+)
+_TEXTURE = np.random.default_rng(12345).normal(0, 0.015, 1024).astype(np.float32)
+
+
+def _ground_colors(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """Colours of ground points at lateral offset ``lat`` and road position ``lon``."""
+    zone = np.searchsorted(_ZONE_EDGES, lat)  # grass | sidewalk | road | sidewalk | grass
+    out = _ZONE_COLOURS[zone]
+    # a world-fixed texture: a hash of the 25 cm cell the point lies in
+    cell = (np.floor(lon * 4).astype(np.int32) * 73856093) ^ (
+        np.floor(lat * 4).astype(np.int32) * 19349663
+    )
+    out += _TEXTURE[cell & 1023][:, None]
+    centre = (np.abs(lat - LANE / 2) < 0.08) & (np.mod(lon, 9.0) < 3.0)
+    edges = (np.abs(lat + LANE / 2) < 0.07) | (np.abs(lat - LANE * 1.5) < 0.07)
+    out[centre | edges] = np.array([0.85, 0.85, 0.8], np.float32)
+    return out
+
+
+def _fill(img: np.ndarray, poly: np.ndarray, value: Any) -> None:
+    import cv2
+
+    cv2.fillConvexPoly(img, poly, value, lineType=cv2.LINE_8, shift=2)
+
+
+def _lamps(
+    img: np.ndarray,
+    cam: Camera,
+    ox: float,
+    oy: float,
+    yaw: float,
+    th: Thing,
+    glare: np.ndarray,
+    ambient: float,
+) -> None:
+    body = th.parts[0]
+    c, s = math.cos(yaw), math.sin(yaw)
+    front = th.lights == "head"
+    sign = 1 if front else -1
+    for side in (-1, 1):
+        lx = ox + c * sign * body.length / 2 - s * side * body.width * 0.35
+        ly = oy + s * sign * body.length / 2 + c * side * body.width * 0.35
+        if lx < 1.0:
+            continue
+        u, v, _ = cam.project(np.array([lx, ly, body.z0 + body.height * 0.6]))
+        ui, vi = round(float(u)), round(float(v))
+        H, W = img.shape[:2]
+        if not (0 <= ui < W and 0 <= vi < H):
+            continue
+        strength = (1.6 if front else 0.5) * (1 - ambient) / (1 + lx / 25)
+        colour = np.array([1.0, 0.97, 0.9] if front else [1.0, 0.1, 0.05], np.float32)
+        r = glare.shape[0] // 2 if front else 6
+        g = glare[
+            glare.shape[0] // 2 - r : glare.shape[0] // 2 + r + 1,
+            glare.shape[1] // 2 - r : glare.shape[1] // 2 + r + 1,
+        ]
+        y0, y1, x0, x1 = max(0, vi - r), min(H, vi + r + 1), max(0, ui - r), min(W, ui + r + 1)
+        gg = g[y0 - (vi - r) : y1 - (vi - r), x0 - (ui - r) : x1 - (ui - r)]
+        img[y0:y1, x0:x1] += gg[..., None] * colour * strength
+
+
+# ------------------------------------------------------------------------------ dataset
+
+
+def draw_conditions(rng: np.random.Generator, frames: int) -> Conditions:
+    start = str(rng.choice(["day", "day", "dusk", "night"]))
+    lighting: list[tuple[float, str]] = [(0.0, start)]
+    if rng.random() < 0.35:
+        nxt = {"day": "dusk", "dusk": "night", "night": "dusk"}[start]
+        lighting.append((float(rng.uniform(0.3, 0.7)), nxt))
+    weather = str(rng.choice(["clear", "clear", "clear", "fog", "rain"]))
+    a = float(rng.uniform(0, 0.5)) if weather != "clear" else 0.0
+    return Conditions(
+        tuple(lighting),
+        weather,
+        (a, min(1.0, a + float(rng.uniform(0.3, 1.0)))),
+        int(rng.random() < 0.25),
+    )
+
+
+@dataclass
+class SynthFrame:
+    sequence: str
+    index: int
+    rgb: np.ndarray
+    lidar: np.ndarray
+    gt: GroundTruth
+    tags: dict[str, Any]
+
+
+def generate(config: SynthConfig) -> Iterator[SynthFrame]:
+    """Every frame of every sequence, in order (deterministic for the config)."""
+    root = np.random.SeedSequence(config.seed)
+    for idx, child in enumerate(root.spawn(config.sequences)):
+        rng = np.random.default_rng(child)
+        cond = (
+            config.conditions[idx % len(config.conditions)]
+            if config.conditions
+            else draw_conditions(rng, config.frames)
+        )
+        split = config.splits[idx % len(config.splits)]
+        world = World(config, idx, cond, rng)
+        name = f"{split}-{idx:03d}" if split != "all" else f"seq-{idx:03d}"
+        for i in range(config.frames):
+            rgb, lidar, gt, tags = world.render(i)
+            yield SynthFrame(name, i, rgb, lidar, gt, {**tags, "split": split})
+
+
+def write_dataset(
+    config: SynthConfig,
+    out: str | Path,
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+) -> Dataset:
+    """Generate and write images and ``annotations.json``; returns the dataset."""
+    import cv2
+
+    from edge_buffet.data.coco import write_coco_dataset
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"output {out} exists and is not a folder")
+    if (out / "annotations.json").exists():
+        raise InputError(
+            f"{out} already holds a data set (annotations.json); choose an empty folder"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    total = config.sequences * config.frames
+    frames_by: dict[str, list[Frame]] = {}
+    it: Iterable[SynthFrame] = generate(config)
+    if progress is not None:
+        it = progress(it, total, "frames")
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    for f in it:
+        rgb_path = out / "rgb" / f.sequence / f"{f.index:06d}.png"
+        lidar_path = out / "lidar" / f.sequence / f"{f.index:06d}.png"
+        rgb_path.parent.mkdir(parents=True, exist_ok=True)
+        lidar_path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(rgb_path), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR), params)
+        cv2.imwrite(str(lidar_path), cv2.cvtColor(f.lidar, cv2.COLOR_RGB2BGR), params)
+        frames_by.setdefault(f.sequence, []).append(
+            Frame(
+                f.sequence,
+                f.index,
+                f.index / FPS,
+                f.gt,
+                {"rgb": rgb_path, "lidar": lidar_path},
+                f.tags,
+            )
+        )
+    seqs = tuple(
+        Sequence(name, FPS, tuple(fr), config.width, config.height)
+        for name, fr in frames_by.items()
+    )
+    dataset = Dataset(SYNTH_CLASSES, seqs, source=f"synth:seed={config.seed}")
+    write_coco_dataset(dataset, out / "annotations.json")
+    return dataset
+
+
+def with_overrides(config: SynthConfig, **kw: Any) -> SynthConfig:
+    return replace(config, **{k: v for k, v in kw.items() if v is not None})
+
+
+def contact_sheet(
+    dataset: Dataset, path: str | Path, sequence: str | None = None, rows: int = 6
+) -> None:
+    """RGB | lidar | ground truth boxes, side by side, for ``rows`` frames of a sequence."""
+    import cv2
+
+    from edge_buffet.data.types import read_image
+    from edge_buffet.fileio import atomic_write
+
+    seq = dataset.sequence(sequence) if sequence else dataset.sequences[0]
+    idx = np.linspace(0, len(seq) - 1, min(rows, len(seq))).round().astype(int)
+    colours = [(255, 80, 80), (80, 255, 80), (80, 160, 255)]
+    tiles = []
+    for i in idx:
+        f = seq[int(i)]
+        rgb = read_image(f.image_paths["rgb"]).copy()
+        lidar = read_image(f.image_paths["lidar"]).copy()
+        lidar_vis = np.maximum(lidar, (lidar > 0) * 60).astype(
+            np.uint8
+        )  # make sparse returns visible
+        for img in (rgb, lidar_vis):
+            for box, label, ign in zip(f.gt.xyxy, f.gt.labels, f.gt.ignore, strict=True):
+                col = (128, 128, 128) if ign else colours[int(label) % 3]
+                x1, y1, x2, y2 = (round(float(b)) for b in box)
+                cv2.rectangle(img, (x1, y1), (x2, y2), col, 1)
+        label = f"{seq.name} #{f.index} {f.tags.get('lighting', '')} {f.tags.get('weather', '')}"
+        cv2.putText(
+            rgb, label, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 0), 1, cv2.LINE_AA
+        )
+        tiles.append(np.concatenate([rgb, np.zeros((rgb.shape[0], 4, 3), np.uint8), lidar_vis], 1))
+    sheet = np.concatenate(
+        [np.concatenate([t, np.zeros((4, t.shape[1], 3), np.uint8)]) for t in tiles]
+    )
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise InputError(f"could not encode the contact sheet for {path}")
+    with atomic_write(path, "wb") as fh:
+        fh.write(buf.tobytes())

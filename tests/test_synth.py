@@ -1,0 +1,231 @@
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge_buffet.cli import main
+from edge_buffet.data.coco import read_coco_dataset
+from edge_buffet.data.difficulty import baseline_report
+from edge_buffet.data.synth import (
+    SYNTH_CLASSES,
+    Conditions,
+    Part,
+    SynthConfig,
+    Thing,
+    World,
+    contact_sheet,
+    generate,
+    preset,
+    write_dataset,
+)
+from edge_buffet.data.types import read_image
+from edge_buffet.detections import box_iou
+from edge_buffet.errors import InputError
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    ds = write_dataset(preset("tiny", seed=4), out)
+    return out, ds
+
+
+def test_byte_identical_for_a_seed(tiny, tmp_path):
+    out, _ = tiny
+    write_dataset(preset("tiny", seed=4), tmp_path / "again")
+    assert _digest(out) == _digest(tmp_path / "again")
+    write_dataset(preset("tiny", seed=5), tmp_path / "other")
+    assert _digest(tmp_path / "other")["annotations.json"] != _digest(out)["annotations.json"]
+
+
+def test_round_trip_through_the_reader(tiny):
+    out, ds = tiny
+    back = read_coco_dataset(out / "annotations.json")
+    assert back.classes.names == SYNTH_CLASSES.names
+    assert [s.name for s in back] == [s.name for s in ds] == ["train-000", "test-001"]
+    for a, b in zip(ds.frames(), back.frames(), strict=True):
+        assert a.gt == b.gt
+        assert {k: v for k, v in b.tags.items() if k != "coco_image_id"} == a.tags
+        assert b.image("rgb").shape == (144, 240, 3) and b.image("lidar").shape == (144, 240, 3)
+    f = back.sequences[0][0]
+    assert set(f.modalities) == {"rgb", "lidar"}
+    assert {"lighting", "weather", "tunnel", "split"} <= set(f.tags)
+
+
+def test_ground_truth_sanity(tiny):
+    _, ds = tiny
+    w, h = 240, 144
+    n_boxes = 0
+    for f in ds.frames():
+        g = f.gt
+        n_boxes += len(g)
+        assert (g.xyxy[:, 0] >= 0).all() and (g.xyxy[:, 1] >= 0).all()
+        assert (g.xyxy[:, 2] <= w).all() and (g.xyxy[:, 3] <= h).all()
+        assert (g.track_ids > 0).all() and len(set(g.track_ids.tolist())) == len(g)
+        assert set(g.labels.tolist()) <= {0, 1, 2}
+    assert n_boxes > 50
+    # a track keeps its class and moves smoothly between consecutive frames
+    ious, jumps = [], []
+    for seq in ds:
+        for a, b in zip(seq.frames, seq.frames[1:], strict=False):
+            common = set(a.gt.track_ids.tolist()) & set(b.gt.track_ids.tolist())
+            for t in common:
+                ia, ib = (
+                    int(np.flatnonzero(a.gt.track_ids == t)[0]),
+                    int(np.flatnonzero(b.gt.track_ids == t)[0]),
+                )
+                assert a.gt.labels[ia] == b.gt.labels[ib]
+                if not (a.gt.ignore[ia] or b.gt.ignore[ib]):
+                    ious.append(box_iou(a.gt.xyxy[ia], b.gt.xyxy[ib])[0, 0])
+                    ca, cb = (
+                        a.gt.xyxy[ia].reshape(2, 2).mean(0),
+                        b.gt.xyxy[ib].reshape(2, 2).mean(0),
+                    )
+                    jumps.append(float(np.abs(ca - cb).max()))
+    assert len(ious) > 30
+    assert np.mean(np.array(ious) > 0.3) > 0.9  # most objects move little in 0.1 s
+    assert max(jumps) < 0.5 * w  # nothing teleports
+
+
+def _world_with(things: list[Thing], frames: int = 1) -> World:
+    cfg = SynthConfig(1, frames, 0, 240, 144, conditions=(Conditions(),))
+    world = World(cfg, 0, Conditions(), np.random.default_rng(0))
+    world.things = things
+    world.thing_s = np.stack([t.s for t in things])
+    world.thing_d = np.stack([t.d for t in things])
+    world.thing_yaw = np.array([t.yaw for t in things])
+    return world
+
+
+def _car(track: int, s: float, d: float = 0.0) -> Thing:
+    return Thing(
+        0,
+        track,
+        [Part(0, 0, 0.25, 4.5, 1.8, 1.4, (0.8, 0.1, 0.1), 0.8)],
+        np.array([s]),
+        np.array([d]),
+    )
+
+
+def test_hidden_objects_have_no_box_and_mostly_hidden_are_ignored():
+    s0 = 0.0
+    bus = Thing(
+        0,
+        9,
+        [Part(0, 0, 0.1, 10.0, 2.5, 3.2, (0.9, 0.8, 0.1), 0.8)],
+        np.array([s0 + 14]),
+        np.array([0.0]),
+    )
+    hidden = _car(1, s0 + 30)  # right behind the bus
+    world = _world_with([bus, hidden])
+    world.ego_s = np.array([s0])
+    _, _, gt, _ = world.render(0)
+    assert gt.track_ids.tolist() == [9]  # the bus; the car behind it has no box
+    # a pedestrian behind a parked car with only the head above it: a box, marked ignore
+    car = _car(2, s0 + 12, -3.0)
+    ped = Thing(
+        1,
+        3,
+        [Part(0, 0, 0, 0.4, 0.5, 1.8, (0.2, 0.6, 0.2), 0.3)],
+        np.array([s0 + 16]),
+        np.array([-3.2]),
+    )
+    visible = _car(4, s0 + 25, 3.5)
+    world = _world_with([car, ped, visible])
+    world.ego_s = np.array([s0])
+    _, _, gt, _ = world.render(0)
+    by_track = {int(t): bool(i) for t, i in zip(gt.track_ids, gt.ignore, strict=True)}
+    assert by_track == {2: False, 3: True, 4: False}
+
+
+def test_lidar_sparser_with_range():
+    counts = {}
+    for dist in (10.0, 40.0):
+        world = _world_with([_car(1, dist, 0.0)])
+        world.ego_s = np.array([0.0])
+        _, lidar, gt, _ = world.render(0)
+        x1, y1, x2, y2 = (round(float(v)) for v in gt.xyxy[0])
+        counts[dist] = int((lidar[y1:y2, x1:x2].sum(axis=2) > 0).sum())
+        assert (lidar.sum(axis=2) > 0).mean() < 0.25  # sparse: most pixels have no return
+    # the same car gets about (40 / 10)^2 = 16 times fewer returns at 4 times the range
+    assert counts[10.0] > 8 * counts[40.0] > 0
+
+
+def test_night_hides_objects_from_rgb_not_from_lidar(tmp_path):
+    reports = {}
+    for level in ("day", "night"):
+        cfg = SynthConfig(1, 25, 21, 240, 144, conditions=(Conditions(((0.0, level),)),))
+        reports[level] = baseline_report(write_dataset(cfg, tmp_path / level))
+    day, night = reports["day"]["detectability"], reports["night"]["detectability"]
+    assert day["objects"] == night["objects"] > 40  # the same scene, only the light differs
+    assert night["rgb_sees"] < 0.5 * day["rgb_sees"]
+    assert night["lidar_sees"] == day["lidar_sees"]
+    assert reports["day"]["lidar_components_ap50"] < 0.6  # a naive detector is far from 1
+    size = reports["day"]["by_size"]
+    assert size["small (< 20 px high)"]["lidar_sees"] < size["large (>= 20 px high)"]["lidar_sees"]
+
+
+def test_conditions_change_within_a_sequence():
+    cfg = SynthConfig(
+        1,
+        45,
+        2,
+        120,
+        72,
+        conditions=(Conditions(((0.0, "day"), (0.25, "night")), "fog", (0.6, 1.0)),),
+    )
+    frames = list(generate(cfg))
+    assert frames[0].tags["lighting"] == "day" and frames[-1].tags["lighting"] == "night"
+    assert frames[0].tags["weather"] == "clear" and frames[-1].tags["weather"] == "fog"
+    assert frames[-1].rgb.mean() < frames[0].rgb.mean() * 0.6
+
+
+def test_contact_sheet_and_cli(tmp_path, capsys):
+    out = tmp_path / "data"
+    assert (
+        main(
+            [
+                "dataset",
+                "synth",
+                "--preset",
+                "tiny",
+                "--frames",
+                "4",
+                "--out",
+                str(out),
+                "--preview",
+                str(tmp_path / "sheet.png"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert "2 sequences, 8 frames of 240x144" in capsys.readouterr().out
+    sheet = read_image(tmp_path / "sheet.png")
+    assert sheet.shape[1] == 2 * 240 + 4 and sheet.shape[0] >= 4 * 144
+    # never writes over an existing data set
+    assert main(["dataset", "synth", "--preset", "tiny", "--out", str(out), "--quiet"]) == 2
+    assert "already holds a data set" in capsys.readouterr().err
+    assert main(["dataset", "check", str(out), "--json"]) == 0
+    contact_sheet(
+        read_coco_dataset(out / "annotations.json"), tmp_path / "s2.png", "test-001", rows=2
+    )
+    assert read_image(tmp_path / "s2.png").shape[0] >= 2 * 144
+
+
+def test_bad_config():
+    with pytest.raises(InputError, match="at least 1 sequence"):
+        SynthConfig(0, 10)
+    with pytest.raises(InputError, match="image size"):
+        SynthConfig(1, 10, width=10)
+    with pytest.raises(InputError, match="unknown preset"):
+        preset("huge")
