@@ -86,6 +86,77 @@ def _table_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_synth(args: argparse.Namespace) -> int:
+    import time
+
+    from edge_buffet.data import synth
+    from edge_buffet.fileio import check_writable
+
+    base = (
+        synth.preset(args.preset, args.seed) if args.preset else synth.SynthConfig(seed=args.seed)
+    )
+    config = synth.with_overrides(
+        base, sequences=args.sequences, frames=args.frames, width=args.width, height=args.height
+    )
+    if args.preview is not None:
+        check_writable(args.preview)
+    start = time.perf_counter()
+    dataset = synth.write_dataset(config, args.out, progress=_progress(not args.quiet))
+    elapsed = time.perf_counter() - start
+    if args.preview is not None:
+        synth.contact_sheet(dataset, args.preview)
+    n = dataset.num_frames
+    print(
+        f"wrote {args.out}: {len(dataset)} sequences, {n} frames of {config.width}x{config.height} "
+        f"(rgb + lidar), {n / elapsed:.1f} frames/s"
+        + (f"; preview {args.preview}" if args.preview else "")
+    )
+    return 0
+
+
+def _dataset_check(args: argparse.Namespace) -> int:
+    from edge_buffet.data.coco import read_coco_dataset
+    from edge_buffet.data.difficulty import baseline_report
+    from edge_buffet.report import format_rows
+
+    path = args.data / "annotations.json" if args.data.is_dir() else args.data
+    report = baseline_report(read_coco_dataset(path), max_frames=args.max_frames)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    d = report["detectability"]
+    print(f"{path}: {report['frames']} frames, {d['objects']} objects that count")
+    rows = [
+        [
+            "all",
+            report["frames"],
+            d["objects"],
+            report["lidar_components_ap50"],
+            d["rgb_sees"],
+            d["lidar_sees"],
+        ]
+    ]
+    for k, v in report["by_lighting"].items():
+        rows.append(
+            [
+                k,
+                v["frames"],
+                v["objects"],
+                v["lidar_components_ap50"],
+                v["rgb_sees"],
+                v["lidar_sees"],
+            ]
+        )
+    for k, v in report["by_size"].items():
+        rows.append([k, "-", v["objects"], "-", v["rgb_sees"], v["lidar_sees"]])
+    print(
+        format_rows(
+            ["subset", "frames", "objects", "lidar-CC AP@0.5", "RGB sees", "lidar sees"], rows
+        )
+    )
+    return 0
+
+
 def _dataset_export(args: argparse.Namespace) -> int:
     from edge_buffet.data.export import export_kitti_as_coco
 
@@ -377,6 +448,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.set_defaults(handler=_dataset_export)
+    p = dsub.add_parser(
+        "synth",
+        help="generate the synthetic RGB + lidar driving world",
+        description="Generate 10 Hz synthetic driving sequences (RGB camera and projected lidar, "
+        "ground truth, condition tags) in the COCO-style layout.",
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, help="output folder (must not hold a data set yet)"
+    )
+    p.add_argument(
+        "--preset",
+        choices=["tiny", "demo", "stream"],
+        help="a named configuration (flags override it)",
+    )
+    p.add_argument("--sequences", type=int, help="number of sequences (default 4, or the preset's)")
+    p.add_argument("--frames", type=int, help="frames per sequence (default 100, or the preset's)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="random seed (default 0): same seed, same bytes"
+    )
+    p.add_argument("--width", type=int, help="image width (default 480)")
+    p.add_argument("--height", type=int, help="image height (default 288)")
+    p.add_argument("--preview", type=Path, help="write a contact sheet PNG of the first sequence")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_dataset_synth)
+    p = dsub.add_parser(
+        "check",
+        help="how hard a data set is: simple lidar baseline and per-sensor detectability",
+        description="Score a lidar connected-components baseline and count the objects the RGB "
+        "camera and the lidar can see, overall, per lighting condition and per size.",
+    )
+    p.add_argument("data", type=Path, help="data folder (with annotations.json) or COCO-style JSON")
+    p.add_argument(
+        "--max-frames", type=int, default=400, help="frames to sample at most (default 400)"
+    )
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(handler=_dataset_check)
     return parser
 
 

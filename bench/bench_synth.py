@@ -1,0 +1,94 @@
+"""Synthetic world: generation speed on one core, and how hard the data is.
+
+    .venv/bin/python bench/bench_synth.py [--frames 150] [--width 480 --height 288]
+
+1. Frames per second of rendering (RGB + lidar + ground truth) per condition, on one
+   core (OpenCV and BLAS limited to one thread), and of the full write path (PNG
+   encoding and annotations). Target: >= 50 frames/s rendering at 480x288.
+2. The same scenes rendered by day, at dusk and by night (same seed: same road, same
+   objects, only the light differs): the lidar connected-components baseline's AP@0.5
+   and the fraction of objects each sensor can see (edge_buffet.data.difficulty).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import platform
+import tempfile
+import time
+
+import cv2
+
+from edge_buffet.data.difficulty import baseline_report
+from edge_buffet.data.synth import Conditions, SynthConfig, generate, write_dataset
+from edge_buffet.report import format_rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--width", type=int, default=480)
+    ap.add_argument("--height", type=int, default=288)
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores (1 used), Python {platform.python_version()}"
+    )
+    conditions = {
+        "day": Conditions(),
+        "night": Conditions(((0.0, "night"),)),
+        "fog": Conditions(((0.0, "day"),), "fog"),
+        "rain, dusk": Conditions(((0.0, "dusk"),), "rain"),
+    }
+    rows = []
+    for name, cond in conditions.items():
+        cfg = SynthConfig(1, args.frames, 1, args.width, args.height, conditions=(cond,))
+        t0 = time.perf_counter()
+        n = sum(1 for _ in generate(cfg))
+        render = n / (time.perf_counter() - t0)
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            write_dataset(cfg, tmp)
+            write = n / (time.perf_counter() - t0)
+        rows.append([name, n, render, write])
+    print(f"\ngeneration at {args.width}x{args.height} (target >= 50 frames/s rendering)")
+    print(format_rows(["condition", "frames", "render fps", "render+write fps"], rows, digits=1))
+    worst = min(r[2] for r in rows)
+    print(
+        f"slowest condition renders at {worst:.1f} frames/s: target {'met' if worst >= 50 else 'NOT met'}"
+    )
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for level in ("day", "dusk", "night"):
+            cfg = SynthConfig(
+                2, 40, 21, args.width, args.height, conditions=(Conditions(((0.0, level),)),)
+            )
+            ds = write_dataset(cfg, os.path.join(tmp, level))
+            r = baseline_report(ds)
+            d = r["detectability"]
+            rows.append(
+                [
+                    level,
+                    r["frames"],
+                    d["objects"],
+                    r["lidar_components_ap50"],
+                    d["rgb_sees"],
+                    d["lidar_sees"],
+                ]
+            )
+    print("\nthe same scenes by day, at dusk and by night")
+    print(
+        format_rows(
+            ["light", "frames", "objects", "lidar-CC AP@0.5", "RGB sees", "lidar sees"], rows
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
