@@ -96,7 +96,12 @@ def _dataset_synth(args: argparse.Namespace) -> int:
         synth.preset(args.preset, args.seed) if args.preset else synth.SynthConfig(seed=args.seed)
     )
     config = synth.with_overrides(
-        base, sequences=args.sequences, frames=args.frames, width=args.width, height=args.height
+        base,
+        sequences=args.sequences,
+        frames=args.frames,
+        width=args.width,
+        height=args.height,
+        rgb_format=args.rgb_format,
     )
     if args.preview is not None:
         check_writable(args.preview)
@@ -469,6 +474,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--width", type=int, help="image width (default 480)")
     p.add_argument("--height", type=int, help="image height (default 288)")
+    p.add_argument(
+        "--rgb-format",
+        choices=["png", "jpg"],
+        help="RGB file format (default png; jpg is ~10x smaller)",
+    )
     p.add_argument("--preview", type=Path, help="write a contact sheet PNG of the first sequence")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=_dataset_synth)

@@ -212,6 +212,27 @@ def test_contact_sheet_and_cli(tmp_path, capsys):
     assert "2 sequences, 8 frames of 240x144" in capsys.readouterr().out
     sheet = read_image(tmp_path / "sheet.png")
     assert sheet.shape[1] == 2 * 240 + 4 and sheet.shape[0] >= 4 * 144
+    assert (
+        main(
+            [
+                "dataset",
+                "synth",
+                "--preset",
+                "tiny",
+                "--frames",
+                "2",
+                "--rgb-format",
+                "jpg",
+                "--out",
+                str(tmp_path / "jpg"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    jpg = read_coco_dataset(tmp_path / "jpg" / "annotations.json")
+    assert jpg.sequences[0][0].image_paths["rgb"].suffix == ".jpg"
+    assert jpg.sequences[0][0].image("rgb").shape == (144, 240, 3)
     # never writes over an existing data set
     assert main(["dataset", "synth", "--preset", "tiny", "--out", str(out), "--quiet"]) == 2
     assert "already holds a data set" in capsys.readouterr().err

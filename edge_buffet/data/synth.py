@@ -93,6 +93,9 @@ class SynthConfig:
     splits: tuple[str, ...] = ("all",)
     #: per-sequence conditions (cycled); None draws them from the seed
     conditions: tuple[Conditions, ...] | None = None
+    #: file format of the RGB frames: png (lossless, ~270 KB a frame at 480x288 since
+    #: sensor noise does not compress) or jpg (quality 92, ~10x smaller); lidar is always png
+    rgb_format: str = "png"
 
     def __post_init__(self) -> None:
         if self.sequences < 1 or self.frames < 1:
@@ -101,6 +104,8 @@ class SynthConfig:
             )
         if not (64 <= self.width <= 4096 and 48 <= self.height <= 4096):
             raise InputError(f"image size {self.width}x{self.height} outside 64x48 .. 4096x4096")
+        if self.rgb_format not in ("png", "jpg"):
+            raise InputError(f"RGB format must be png or jpg, got {self.rgb_format!r}")
 
 
 _NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.42, "night": 0.07}
@@ -112,9 +117,10 @@ def preset(name: str, seed: int = 0) -> SynthConfig:
         conds = (Conditions(((0.0, "day"), (0.5, "night"))), Conditions(((0.0, "dusk"),), "fog"))
         return SynthConfig(2, 12, seed, 240, 144, ("train", "test"), conds)
     if name == "demo":
-        # 16 detector-training, 8 policy-training and 6 test sequences; conditions drawn
-        splits = ("detector-train",) * 16 + ("policy-train",) * 8 + ("test",) * 6
-        return SynthConfig(len(splits), 150, seed, 480, 288, splits, None)
+        # 12 detector-training, 6 policy-training and 6 test sequences of 12 s, conditions
+        # drawn per sequence; RGB as JPEG keeps the 2,880 frames near 200 MB instead of 900
+        splits = ("detector-train",) * 12 + ("policy-train",) * 6 + ("test",) * 6
+        return SynthConfig(len(splits), 120, seed, 480, 288, splits, None, rgb_format="jpg")
     if name == "stream":
         cond = Conditions(
             ((0.0, "day"), (0.35, "dusk"), (0.6, "night")), "rain", (0.75, 0.9), tunnels=2
@@ -999,12 +1005,13 @@ def write_dataset(
     if progress is not None:
         it = progress(it, total, "frames")
     params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    rgb_params = params if config.rgb_format == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92]
     for f in it:
-        rgb_path = out / "rgb" / f.sequence / f"{f.index:06d}.png"
+        rgb_path = out / "rgb" / f.sequence / f"{f.index:06d}.{config.rgb_format}"
         lidar_path = out / "lidar" / f.sequence / f"{f.index:06d}.png"
         rgb_path.parent.mkdir(parents=True, exist_ok=True)
         lidar_path.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(rgb_path), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR), params)
+        cv2.imwrite(str(rgb_path), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR), rgb_params)
         cv2.imwrite(str(lidar_path), cv2.cvtColor(f.lidar, cv2.COLOR_RGB2BGR), params)
         frames_by.setdefault(f.sequence, []).append(
             Frame(
