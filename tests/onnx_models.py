@@ -50,3 +50,59 @@ def vector_model(path: Path, n: int = 64) -> Path:
     y = helper.make_tensor_value_info("y", TensorProto.FLOAT, ["batch", n])
     node = helper.make_node("MatMul", ["x", "w"], ["y"])
     return _save(helper.make_graph([node], "vector", [x], [y], initializer=[w]), path)
+
+
+def fake_detector(
+    path: Path,
+    size: tuple[int, int] = (64, 96),
+    channels: int = 3,
+    meta: bool = True,
+    mean: float = 0.5,
+    std: float = 0.25,
+    input_type: int = TensorProto.FLOAT,
+) -> Path:
+    """A "detector" with fixed boxes whose first score is the mean of its input.
+
+    Outputs, in input pixels: boxes [[10, 10, 50, 40], [20, 20, 30, 60]], scores
+    [mean(input), 0.9], labels [1, 2] (label_offset 1: 0 is background). The first score
+    shows what pre-processing the runtime applied.
+    """
+    from edge_buffet.detectors.metadata import DetectorMetadata, InputSpec, attach_metadata
+
+    h, w = size
+    x = helper.make_tensor_value_info("images", input_type, [1, channels, h, w])
+    boxes = helper.make_tensor_value_info("boxes", TensorProto.FLOAT, [2, 4])
+    scores = helper.make_tensor_value_info("scores", TensorProto.FLOAT, [2])
+    labels = helper.make_tensor_value_info("labels", TensorProto.INT64, [2])
+    b = numpy_helper.from_array(np.array([[10, 10, 50, 40], [20, 20, 30, 60]], np.float32), "b")
+    c = numpy_helper.from_array(np.array([0.9], np.float32), "c")
+    lab = numpy_helper.from_array(np.array([1, 2], np.int64), "lab")
+    nodes = [
+        helper.make_node("Identity", ["b"], ["boxes"]),
+        helper.make_node("Identity", ["lab"], ["labels"]),
+        helper.make_node("Cast", ["images"], ["f"], to=TensorProto.FLOAT),
+        helper.make_node("ReduceMean", ["f"], ["m"], keepdims=0),
+        helper.make_node("Reshape", ["m", "one"], ["m1"]),
+        helper.make_node("Concat", ["m1", "c"], ["scores"], axis=0),
+    ]
+    one = numpy_helper.from_array(np.array([1], np.int64), "one")
+    graph = helper.make_graph(
+        nodes, "fake", [x], [boxes, scores, labels], initializer=[b, c, lab, one]
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    if meta:
+        attach_metadata(
+            model,
+            DetectorMetadata(
+                classes=("car", "pedestrian"),
+                modality="rgb",
+                input=InputSpec(
+                    "images", "nchw", 3, "float32", (h, w), 1 / 255, (mean,) * 3, (std,) * 3, "rgb"
+                ),
+                label_offset=1,
+            ),
+        )
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path

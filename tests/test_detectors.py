@@ -1,0 +1,169 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+from onnx import TensorProto
+from onnx_models import fake_detector
+
+from edge_buffet import ClassList, Detections
+from edge_buffet.data.kitti import KITTI_CLASSES, read_kitti_tracking
+from edge_buffet.detectors import KINDS, build_detector, build_portfolio
+from edge_buffet.detectors.base import Detector
+from edge_buffet.detectors.hog import OpenCvHogDetector
+from edge_buffet.detectors.onnx import OnnxDetector
+from edge_buffet.detectors.recorded import RecordedDetector
+from edge_buffet.errors import InputError
+from edge_buffet.portfolio import parse_portfolio
+from edge_buffet.table import build_from_kitti
+
+KITTI = Path(__file__).parent / "data" / "kitti-tracking"
+
+
+@pytest.fixture(scope="module")
+def kitti_frames():
+    seq = read_kitti_tracking(KITTI, ["0001"]).sequence("0001")
+    return [f for f in seq if f.has_image("rgb")]
+
+
+def test_hog_on_real_kitti_frames(kitti_frames):
+    for setting in ("fast", "balanced"):
+        det = OpenCvHogDetector("hog", KITTI_CLASSES, setting=setting)
+        assert isinstance(det, Detector)
+        for f in kitti_frames:
+            d = det.detect(f)
+            assert isinstance(d, Detections)
+            assert (d.labels == KITTI_CLASSES.label("pedestrian")).all()
+            assert (d.xyxy[:, 2] <= 1242 + 1).all() and (d.xyxy[:, 3] <= 375 + 1).all()
+    with pytest.raises(InputError, match="unknown HOG setting 'quick'"):
+        OpenCvHogDetector(setting="quick")
+    with pytest.raises(InputError, match="none of the model's classes"):
+        OpenCvHogDetector(classes=ClassList(("car",)))
+
+
+def test_onnx_detector_uses_the_models_own_preprocessing(tmp_path):
+    path = fake_detector(tmp_path / "fake.onnx", size=(64, 96), mean=0.5, std=0.25)
+    det = OnnxDetector(path, classes=KITTI_CLASSES, score_threshold=-10.0)
+    assert det.provider == "CPUExecutionProvider" and det.modality == "rgb"
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (128, 192, 3), dtype=np.uint8)  # twice the model's input size
+    out = det.detect(frame)
+    # boxes come back in frame pixels (x2), labels shifted by the offset and mapped by name
+    np.testing.assert_allclose(out.xyxy, [[40, 40, 60, 120], [20, 20, 100, 80]])  # sorted by score
+    assert out.labels.tolist() == [1, 0]
+    import cv2
+
+    small = cv2.resize(frame, (96, 64), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    expected = ((small / 255 - 0.5) / 0.25).mean()
+    assert out.scores[1] == pytest.approx(expected, abs=1e-4)
+    # score threshold and max detections
+    assert len(OnnxDetector(path, score_threshold=0.5).detect(frame)) == 1  # only the 0.9 box
+    assert len(OnnxDetector(path, max_detections=1, score_threshold=-10).detect(frame)) == 1
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"meta": False}, "no edge_buffet metadata"),
+        ({"channels": 1}, "does not take 3-channel nchw images"),
+        ({"input_type": TensorProto.UINT8}, r"is tensor\(uint8\), metadata says float32"),
+    ],
+)
+def test_onnx_detector_load_errors(tmp_path, kwargs, message):
+    path = fake_detector(tmp_path / "bad.onnx", **kwargs)
+    with pytest.raises(InputError, match=message):
+        OnnxDetector(path)
+
+
+def test_onnx_detector_missing_and_garbage(tmp_path):
+    with pytest.raises(InputError, match="ONNX model not found"):
+        OnnxDetector(tmp_path / "none.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"\x00\x01 not onnx")
+    with pytest.raises(InputError, match="cannot load ONNX model"):
+        OnnxDetector(junk)
+
+
+def test_recorded_detector_replays_the_table():
+    table = build_from_kitti(KITTI, ["0003"], max_age=0)
+    det = RecordedDetector(table, "rrc")
+    seq = read_kitti_tracking(KITTI, ["0003"]).sequence("0003")
+    assert det.detect(seq[7]) == table.prediction("rrc", 7)
+    assert det.modality == "rgb" and det.classes == table.classes
+    with pytest.raises(InputError, match="needs a dataset frame"):
+        det.detect(np.zeros((10, 10, 3), np.uint8))
+
+
+def test_portfolio_builds_every_kind(tmp_path):
+    model = fake_detector(tmp_path / "fake.onnx")
+    doc = {
+        "classes": ["car", "pedestrian"],
+        "detectors": [
+            {
+                "name": "fake",
+                "modality": "rgb",
+                "kind": "onnx",
+                "model": "fake.onnx",
+                "options": {"score_threshold": 0.0},
+            },
+            {"name": "rrc", "modality": "rgb", "kind": "recorded"},
+            {
+                "name": "hog",
+                "modality": "rgb",
+                "kind": "opencv-hog",
+                "options": {"setting": "fast"},
+            },
+        ],
+    }
+    portfolio = parse_portfolio(doc, tmp_path / "buffet.yaml")
+    assert portfolio.detector("fake").model == model
+    table = build_from_kitti(KITTI, ["0003"], max_age=0)
+    dets = build_portfolio(portfolio, table=table)
+    assert [d.name for d in dets] == ["fake", "rrc", "hog"]
+    assert set(KINDS) == {"onnx", "recorded", "opencv-hog"}
+    bad = parse_portfolio(
+        {
+            "detectors": [
+                {"name": "h", "modality": "rgb", "kind": "opencv-hog", "options": {"stride": 4}}
+            ]
+        },
+        tmp_path / "p.yaml",
+    )
+    with pytest.raises(InputError, match="detector 'h': unknown option"):
+        build_portfolio(bad)
+    lidar = parse_portfolio(
+        {"detectors": [{"name": "f", "modality": "lidar", "kind": "onnx", "model": "fake.onnx"}]},
+        tmp_path / "p.yaml",
+    )
+    with pytest.raises(InputError, match="the portfolio says modality 'lidar', the model 'rgb'"):
+        build_detector(lidar.detectors[0])
+    with pytest.raises(InputError, match="needs a prediction table"):
+        build_portfolio(portfolio)
+
+
+@pytest.mark.parametrize(
+    ("doc", "message"),
+    [
+        ({"detectors": []}, "non-empty list"),
+        (
+            {"detectors": [{"name": "a", "modality": "rgb", "kind": "onxx"}]},
+            r"unknown kind 'onxx' \(did you mean 'onnx'\?\)",
+        ),
+        (
+            {"detectors": [{"name": "a", "modality": "rgb", "kind": "onnx"}]},
+            "needs 'model: FILE.onnx'",
+        ),
+        (
+            {"detectors": [{"name": "a", "modality": "rgb", "kind": "recorded", "modle": "x"}]},
+            r"unknown key 'modle'",
+        ),
+        ({"detectors": [{"name": "a", "kind": "recorded"}]}, "needs 'modality'"),
+        (
+            {"detectors": [{"name": "a", "modality": "rgb", "kind": "recorded"}] * 2},
+            "duplicate detector name 'a'",
+        ),
+        ({"detector": []}, r"unknown key 'detector' \(did you mean 'detectors'\?\)"),
+    ],
+)
+def test_portfolio_validation(tmp_path, doc, message):
+    with pytest.raises(InputError, match=message):
+        parse_portfolio(doc, tmp_path / "p.yaml")
