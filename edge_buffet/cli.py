@@ -13,6 +13,8 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from edge_buffet import __version__
 from edge_buffet.errors import InputError
 
@@ -281,6 +283,92 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _need_torch() -> None:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise InputError(
+            "this command needs the training extra: pip install 'edge-buffet[train]'"
+        ) from None
+
+
+def _detector_train(args: argparse.Namespace) -> int:
+    _need_torch()
+    from edge_buffet.train.detector import TrainArgs, train
+
+    targs = TrainArgs(
+        arch=args.arch,
+        modality=args.modality,
+        data=str(args.data),
+        out=str(args.out),
+        split=args.split,
+        folds=args.folds,
+        holdout=args.holdout,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        optimizer=args.optimizer,
+        warmup_iters=args.warmup,
+        max_iters=args.max_iters,
+        seed=args.seed,
+        threads=args.threads,
+    )
+    record = train(targs, resume=args.resume, progress=_progress(not args.quiet))
+    val = record.get("val", {})
+    print(
+        f"epoch {record.get('epoch')}, iteration {record.get('iteration')}, loss {record.get('loss_last')}"
+        + (f", validation {json.dumps(val)}" if val else "")
+        + f"; checkpoint {args.out / 'checkpoint.pt'}"
+    )
+    return 0
+
+
+def _detector_export(args: argparse.Namespace) -> int:
+    _need_torch()
+    from edge_buffet.fileio import check_writable
+    from edge_buffet.train.detector import load_checkpoint
+    from edge_buffet.train.export import export_detector, parity
+
+    check_writable(args.out)
+    model, state = load_checkpoint(args.checkpoint)
+    size = (args.height, args.width) if args.height and args.width else tuple(state["image_size"])
+    modality = state["args"]["modality"]
+    export_detector(
+        model,
+        args.out,
+        state["classes"],
+        modality,
+        (int(size[0]), int(size[1])),
+        dynamic=args.dynamic,
+        extra={"arch": state["args"]["arch"], "epochs": state.get("epoch")},
+    )
+    frames: list[np.ndarray]
+    if args.frames is not None:
+        from edge_buffet.data.images import load_frames
+
+        frames = list(load_frames(args.frames, limit=8, modality=modality))
+    else:
+        rng = np.random.default_rng(0)
+        frames = [
+            rng.integers(0, 256, (int(size[0]), int(size[1]), 3), dtype=np.uint8) for _ in range(4)
+        ]
+    if not args.dynamic:
+        import cv2
+
+        frames = [
+            cv2.resize(f, (int(size[1]), int(size[0]))) if f.shape[:2] != tuple(size) else f
+            for f in frames
+        ]
+    report = parity(model, args.out, frames)
+    print(f"wrote {args.out}")
+    print(report.summary())
+    if not report.ok:
+        raise InputError(
+            f"export of {args.checkpoint} failed the parity check: {'; '.join(report.problems) or report.summary()}"
+        )
+    return 0
+
+
 # ------------------------------------------------------------------------------ parser
 
 
@@ -433,6 +521,61 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=_calibrate)
+
+    # detector
+    p_det = sub.add_parser(
+        "detector",
+        help="train and export detectors (needs the train extra)",
+        description="Train detectors of the buffet and export them to ONNX.",
+    )
+    dsub_ = p_det.add_subparsers(dest="detector_command", metavar="ACTION", required=True)
+    p = dsub_.add_parser(
+        "train",
+        help="train one detector",
+        description="Train one detector (torchvision Faster R-CNN).",
+    )
+    p.add_argument(
+        "--arch", required=True, help="fbnet-fpn-lite, resnet18-fpn-lite, fbnet-fpn or resnet50-fpn"
+    )
+    p.add_argument("--modality", required=True, help="rgb or lidar")
+    p.add_argument(
+        "--data", type=Path, required=True, help="data folder (annotations.json) or COCO-style JSON"
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, help="output folder (checkpoint.pt, log.jsonl)"
+    )
+    p.add_argument(
+        "--split", help="train only on sequences with this split tag, e.g. detector-train"
+    )
+    p.add_argument("--folds", type=int, default=0, help="K folds by sequence (paper: 5)")
+    p.add_argument("--holdout", type=int, default=0, help="the fold to leave out")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--optimizer", choices=["adamw", "sgd"], default="adamw")
+    p.add_argument("--warmup", type=int, default=100, help="linear warm-up iterations")
+    p.add_argument("--max-iters", type=int, default=0, help="stop after N iterations (0: no limit)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=_detector_train)
+    p = dsub_.add_parser(
+        "export",
+        help="export a checkpoint to ONNX and check parity",
+        description="Export to ONNX with metadata; fail unless ONNX Runtime matches PyTorch.",
+    )
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    p.add_argument("--height", type=int, help="input height (default: the training size)")
+    p.add_argument("--width", type=int, help="input width (default: the training size)")
+    p.add_argument("--dynamic", action="store_true", help="any input size")
+    p.add_argument(
+        "--frames",
+        type=Path,
+        help="real frames for the parity check (image folder, video, COCO JSON)",
+    )
+    p.set_defaults(handler=_detector_export)
 
     # dataset
     p_data = sub.add_parser(

@@ -1,0 +1,1 @@
+"""Training and export of detectors (extra ``train``: torch, torchvision, timm)."""

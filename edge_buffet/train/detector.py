@@ -1,0 +1,286 @@
+"""``edge-buffet detector train``: train one detector of the buffet (needs torch).
+
+Read top to bottom: arguments, data (folds split by sequence), model, loop (warm-up,
+AdamW or SGD, AMP on CUDA), checkpoint every epoch, validation AP every epoch.
+
+``--folds K --holdout i`` trains on every fold but i (sequences are assigned to folds in
+name order), as the paper does so that each training frame gets a prediction from a model
+that never saw it; validation is then fold i. Without folds the model trains on every
+sequence of the training split. Ground-truth boxes marked ignore are left out of the
+targets (torchvision has no ignore regions); frames without boxes are kept as negatives.
+Checkpoints hold only tensors and plain values and are loaded with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from edge_buffet.data.types import Dataset, Frame
+from edge_buffet.errors import InputError
+
+
+@dataclass
+class TrainArgs:
+    """Everything a training run depends on (saved in the checkpoint)."""
+
+    arch: str
+    """zoo architecture, e.g. fbnet-fpn-lite"""
+    modality: str
+    """which image the detector sees: rgb or lidar"""
+    data: str
+    """COCO-style video JSON, or a folder holding annotations.json"""
+    out: str
+    """output folder: checkpoint.pt, log.jsonl"""
+    split: str | None = None
+    """train only on sequences whose frames carry this split tag (e.g. detector-train)"""
+    folds: int = 0
+    """number of folds (0: no folds)"""
+    holdout: int = 0
+    """the fold left out for validation"""
+    epochs: int = 10
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    optimizer: str = "adamw"
+    """adamw or sgd (momentum 0.9)"""
+    warmup_iters: int = 100
+    max_iters: int = 0
+    """stop after this many iterations in total (0: no limit), for smoke tests"""
+    seed: int = 0
+    threads: int = 2
+    val_frames: int = 200
+    """validation frames at most (evenly spread)"""
+
+
+@dataclass
+class Sample:
+    frame: Frame
+    flip: bool = False
+
+
+def load_training_data(args: TrainArgs) -> tuple[Dataset, list[Frame], list[Frame]]:
+    from edge_buffet.data.coco import read_coco_dataset
+
+    path = Path(args.data)
+    path = path / "annotations.json" if path.is_dir() else path
+    dataset = read_coco_dataset(path)
+    seqs = list(dataset.sequences)
+    if args.split is not None:
+        seqs = [s for s in seqs if s.frames and s.frames[0].tags.get("split") == args.split]
+        if not seqs:
+            raise InputError(f"{path}: no sequence has split {args.split!r}")
+    seqs.sort(key=lambda s: s.name)
+    if args.folds:
+        if args.folds < 2 or not 0 <= args.holdout < args.folds:
+            raise InputError(
+                f"--holdout must be in 0..{args.folds - 1} and --folds >= 2, got {args.holdout}/{args.folds}"
+            )
+        if len(seqs) < args.folds:
+            raise InputError(f"{len(seqs)} sequences cannot make {args.folds} folds")
+        train = [f for i, s in enumerate(seqs) if i % args.folds != args.holdout for f in s.frames]
+        val = [f for i, s in enumerate(seqs) if i % args.folds == args.holdout for f in s.frames]
+    else:
+        train = [f for s in seqs for f in s.frames]
+        val = [
+            f
+            for s in dataset.sequences
+            if s not in seqs
+            for f in s.frames
+            if f.tags.get("split") == "test"
+        ]
+    missing = [f for f in train[:1] if not f.has_image(args.modality)]
+    if missing:
+        raise InputError(f"{path}: frames have no {args.modality!r} image")
+    return dataset, train, val
+
+
+def _tensor(
+    frame: Frame, modality: str, flip: bool, rng: np.random.Generator, photometric: bool
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    img = frame.image(modality).astype(np.float32) / 255.0
+    keep = ~frame.gt.ignore
+    boxes = frame.gt.xyxy[keep].copy()
+    labels = frame.gt.labels[keep] + 1
+    w = img.shape[1]
+    if flip:
+        img = img[:, ::-1]
+        boxes[:, [0, 2]] = w - boxes[:, [2, 0]]
+    if photometric:  # brightness and contrast: day to dusk, sensor gain
+        img = np.clip((img - 0.5) * rng.uniform(0.7, 1.3) + 0.5 * rng.uniform(0.5, 1.3), 0, 1)
+    ok = (boxes[:, 2] - boxes[:, 0] >= 1) & (boxes[:, 3] - boxes[:, 1] >= 1)
+    x = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float()
+    target = {
+        "boxes": torch.from_numpy(boxes[ok]).float().reshape(-1, 4),
+        "labels": torch.from_numpy(labels[ok]).long(),
+    }
+    return x, target
+
+
+def evaluate(model: torch.nn.Module, frames: Sequence[Frame], modality: str) -> dict[str, float]:
+    """Mean per-frame AP and dataset AP at the paper's settings on ``frames``."""
+    from edge_buffet.detections import Detections
+    from edge_buffet.metrics import dataset_ap_settings, frame_ap_settings
+
+    model.eval()
+    preds = []
+    with torch.no_grad():
+        for f in frames:
+            x = torch.from_numpy(f.image(modality).astype(np.float32).transpose(2, 0, 1) / 255.0)
+            out = model([x])[0]
+            preds.append(
+                Detections(out["boxes"].numpy(), out["scores"].numpy(), out["labels"].numpy() - 1)
+            )
+    gts = [f.gt for f in frames]
+    settings: list[Any] = [0.7, 0.5, "coco"]
+    fa = frame_ap_settings(gts, preds, settings).mean(axis=1)
+    da = dataset_ap_settings(gts, preds, settings)
+    model.train()
+    return {
+        "frame_ap@0.7": float(fa[0]),
+        "frame_ap@0.5": float(fa[1]),
+        "frame_ap@0.5:0.95": float(fa[2]),
+        "ap@0.5:0.95": float(da[2]),
+    }
+
+
+def train(
+    args: TrainArgs,
+    resume: bool = False,
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+) -> dict[str, Any]:
+    """Train; returns the final record (epoch, iteration, losses, validation AP)."""
+    from edge_buffet.train.zoo import build_detector
+
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    dataset, train_frames, val_frames = load_training_data(args)
+    if not train_frames:
+        raise InputError(f"{args.data}: no training frames")
+    h, w = train_frames[0].image(args.modality).shape[:2]
+    model = build_detector(args.arch, len(dataset.classes), (h, w))
+    params = [p for p in model.parameters() if p.requires_grad]
+    if args.optimizer == "adamw":
+        opt: torch.optim.Optimizer = torch.optim.AdamW(
+            params, lr=args.lr, weight_decay=args.weight_decay
+        )
+    elif args.optimizer == "sgd":
+        opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
+    else:
+        raise InputError(f"unknown optimizer {args.optimizer!r}; use adamw or sgd")
+    start_epoch, iteration = 0, 0
+    if resume and ckpt_path.is_file():
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        start_epoch, iteration = int(state["epoch"]), int(state["iteration"])
+        rng = np.random.default_rng([args.seed, start_epoch])
+    elif resume:
+        raise InputError(f"--resume: no checkpoint at {ckpt_path}")
+    use_amp = torch.cuda.is_available()
+    device = torch.device("cuda" if use_amp else "cpu")
+    model.to(device).train()
+    photometric = args.modality == "rgb"
+    per_epoch = math.ceil(len(train_frames) / args.batch_size)
+    record: dict[str, Any] = {}
+    log = out / "log.jsonl"
+    val = val_frames
+    if len(val) > args.val_frames:
+        val = [val[i] for i in np.linspace(0, len(val) - 1, args.val_frames).round().astype(int)]
+    for epoch in range(start_epoch, args.epochs):
+        order = rng.permutation(len(train_frames))
+        batches: Iterable[int] = range(per_epoch)
+        if progress is not None:
+            batches = progress(batches, per_epoch, f"epoch {epoch + 1}/{args.epochs}")
+        losses: list[float] = []
+        t0 = time.perf_counter()
+        for b in batches:
+            idx = order[b * args.batch_size : (b + 1) * args.batch_size]
+            items = [
+                _tensor(train_frames[i], args.modality, bool(rng.random() < 0.5), rng, photometric)
+                for i in idx
+            ]
+            images = [x.to(device) for x, _ in items]
+            targets = [{k: v.to(device) for k, v in t.items()} for _, t in items]
+            warm = min(1.0, (iteration + 1) / max(1, args.warmup_iters))
+            for g in opt.param_groups:
+                g["lr"] = args.lr * warm
+            with torch.autocast("cuda", enabled=use_amp):
+                loss_dict = model(images, targets)
+                loss = sum(loss_dict.values())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            opt.step()
+            losses.append(float(loss.detach()))
+            iteration += 1
+            if hasattr(batches, "set_postfix"):
+                batches.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            if args.max_iters and iteration >= args.max_iters:
+                break
+        state = {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "epoch": epoch + 1,
+            "iteration": iteration,
+            "args": asdict(args),
+            "classes": list(dataset.classes.names),
+            "image_size": [h, w],
+        }
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(ckpt_path)
+        record = {
+            "epoch": epoch + 1,
+            "iteration": iteration,
+            "loss_first": losses[0] if losses else None,
+            "loss_last": losses[-1] if losses else None,
+            "losses": losses,
+            "seconds": round(time.perf_counter() - t0, 2),
+        }
+        if val:
+            record["val"] = evaluate(model, val, args.modality)
+        with log.open("a", encoding="utf-8") as fh:
+            fh.write(json.dumps({k: v for k, v in record.items() if k != "losses"}) + "\n")
+        if args.max_iters and iteration >= args.max_iters:
+            break
+    return record
+
+
+def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """Model and its saved training state (``weights_only=True``: no pickled objects)."""
+    from edge_buffet.train.zoo import build_detector
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise InputError(
+            f"{path}: not a loadable checkpoint ({str(exc).splitlines()[0]})"
+        ) from None
+    for key in ("model", "args", "classes", "image_size"):
+        if key not in state:
+            raise InputError(f"{path}: not an edge-buffet detector checkpoint (no {key!r})")
+    args = state["args"]
+    h, w = state["image_size"]
+    model = build_detector(args["arch"], len(state["classes"]), (int(h), int(w)))
+    model.load_state_dict(state["model"])
+    model.eval()
+    return model, state
+
+
+__all__ = ["TrainArgs", "evaluate", "load_checkpoint", "train"]

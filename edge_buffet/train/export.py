@@ -1,0 +1,151 @@
+"""Export a torchvision detector to ONNX, with its metadata, and prove the export right.
+
+The TorchScript-based exporter (``dynamo=False``, opset 17) handles torchvision's Faster
+R-CNN (the torch.export-based one fails inside ``batched_nms``). The graph takes one
+``(1, 3, H, W)`` float image in [0, 1] and returns ``boxes`` (xyxy input pixels),
+``scores`` and ``labels`` (0 is background, hence ``label_offset`` 1). Pre-processing is
+written into the file (:mod:`edge_buffet.detectors.metadata`), and :func:`parity` runs
+PyTorch eager and ONNX Runtime on the same frames: same number of boxes, boxes within
+0.5 px, scores within 1e-4, labels equal.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from edge_buffet.detectors.metadata import DetectorMetadata, InputSpec, attach_metadata
+from edge_buffet.errors import InputError
+
+BOX_TOL_PX = 0.5
+SCORE_TOL = 1e-4
+
+
+class _SingleImage(nn.Module):
+    """(1, 3, H, W) -> boxes, scores, labels of that image (what ONNX Runtime sees)."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out = self.model([images[0]])[0]
+        return out["boxes"], out["scores"], out["labels"]
+
+
+def export_detector(
+    model: nn.Module,
+    path: str | Path,
+    classes: Sequence[str],
+    modality: str,
+    image_size: tuple[int, int],
+    dynamic: bool = False,
+    opset: int = 17,
+    extra: dict[str, object] | None = None,
+) -> DetectorMetadata:
+    """Write ``model`` as ONNX with metadata and check it with ``onnx.checker``."""
+    import onnx
+
+    h, w = image_size
+    model.eval()
+    wrapper = _SingleImage(model).eval()
+    dummy = torch.rand(1, 3, h, w)
+    path = Path(path)
+    tmp = path.with_suffix(".tmp.onnx")
+    axes = {"images": {2: "height", 3: "width"}} if dynamic else None
+    with torch.no_grad():
+        torch.onnx.export(
+            wrapper,
+            (dummy,),
+            str(tmp),
+            dynamo=False,
+            opset_version=opset,
+            input_names=["images"],
+            output_names=["boxes", "scores", "labels"],
+            dynamic_axes=axes,
+        )
+    proto = onnx.load(str(tmp))
+    meta = DetectorMetadata(
+        classes=tuple(classes),
+        modality=modality,
+        input=InputSpec(
+            "images",
+            "nchw",
+            3,
+            "float32",
+            None if dynamic else (h, w),
+            1 / 255,
+            (0.0,) * 3,
+            (1.0,) * 3,
+        ),
+        label_offset=1,
+        extra=dict(extra or {}),
+    )
+    attach_metadata(proto, meta)
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+    tmp.unlink(missing_ok=True)
+    return meta
+
+
+@dataclass
+class ParityReport:
+    frames: int = 0
+    boxes: int = 0
+    counts_equal: bool = True
+    labels_equal: bool = True
+    max_box_diff: float = 0.0
+    max_score_diff: float = 0.0
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return (
+            self.counts_equal
+            and self.labels_equal
+            and self.max_box_diff <= BOX_TOL_PX
+            and self.max_score_diff <= SCORE_TOL
+        )
+
+    def summary(self) -> str:
+        verdict = "OK" if self.ok else "FAILED"
+        return (
+            f"parity {verdict}: {self.frames} frames, {self.boxes} boxes, counts equal {self.counts_equal}, "
+            f"labels equal {self.labels_equal}, max box diff {self.max_box_diff:.2e} px (<= {BOX_TOL_PX}), "
+            f"max score diff {self.max_score_diff:.2e} (<= {SCORE_TOL})"
+        )
+
+
+def parity(model: nn.Module, onnx_path: str | Path, frames: Sequence[np.ndarray]) -> ParityReport:
+    """Eager PyTorch vs ONNX Runtime on the same RGB frames (H x W x 3 uint8)."""
+    from edge_buffet.onnxrt import create_session
+
+    if not frames:
+        raise InputError("parity needs at least one frame")
+    sess = create_session(onnx_path)
+    model.eval()
+    rep = ParityReport()
+    for i, frame in enumerate(frames):
+        x = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1).float().div(255.0)
+        with torch.no_grad():
+            eager = model([x])[0]
+        b, s, lab = sess.run({"images": x[None].numpy()})
+        eb, es, el = eager["boxes"].numpy(), eager["scores"].numpy(), eager["labels"].numpy()
+        rep.frames += 1
+        rep.boxes += len(eb)
+        if len(eb) != len(b):
+            rep.counts_equal = False
+            rep.problems.append(f"frame {i}: eager {len(eb)} boxes, onnx {len(b)}")
+            continue
+        if len(eb):
+            rep.max_box_diff = max(rep.max_box_diff, float(np.abs(eb - b).max()))
+            rep.max_score_diff = max(rep.max_score_diff, float(np.abs(es - s).max()))
+            if not np.array_equal(el, lab):
+                rep.labels_equal = False
+                rep.problems.append(f"frame {i}: labels differ")
+    return rep

@@ -1,0 +1,161 @@
+"""The paper's detectors and reduced-width members that train on a CPU (needs torch).
+
+All are torchvision Faster R-CNN models with random initialisation (no weights can be
+downloaded here) and real BatchNorm (torchvision's FrozenBatchNorm does nothing at
+random init). The input is a 3-channel image: RGB, or the projected lidar image.
+
+==================  ===========================================  ======================
+arch                backbone + FPN                                purpose
+==================  ===========================================  ======================
+resnet50-fpn        ResNet-50, FPN 256 (torchvision)              the paper's big model
+fbnet-fpn           FBNet-C (timm ``fbnetc_100``), FPN 128        the paper's small model
+resnet18-fpn-lite   ResNet-18, FPN 128, 300 proposals             big family, CPU-trainable
+fbnet-fpn-lite      FBNet-C x0.5, FPN 64, 100 proposals, light    small family, CPU-trainable
+==================  ===========================================  ======================
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+from torchvision.models.detection import FasterRCNN
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.ops import FeaturePyramidNetwork, MultiScaleRoIAlign
+from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
+
+from edge_buffet.errors import InputError, suggest
+
+
+@dataclass(frozen=True)
+class ArchConfig:
+    family: str  # "resnet" | "fbnet"
+    backbone: str
+    fpn_channels: int
+    proposals_test: int
+    proposals_train: int
+    box_head: int
+    width: float = 1.0
+
+
+ARCHS: dict[str, ArchConfig] = {
+    "resnet50-fpn": ArchConfig("resnet", "resnet50", 256, 1000, 2000, 1024),
+    "fbnet-fpn": ArchConfig("fbnet", "fbnetc_100", 128, 1000, 2000, 1024),
+    "resnet18-fpn-lite": ArchConfig("resnet", "resnet18", 128, 300, 600, 256),
+    "fbnet-fpn-lite": ArchConfig("fbnet", "fbnetc_100", 64, 100, 300, 128, width=0.5),
+}
+
+
+class TimmFpnBackbone(nn.Module):
+    """A timm feature extractor (strides 8, 16, 32) with an FPN and a max-pool level."""
+
+    def __init__(self, name: str, width: float, out_channels: int) -> None:
+        super().__init__()
+        body: Any
+        if width == 1.0:
+            import timm
+
+            body = timm.create_model(
+                name, pretrained=False, features_only=True, out_indices=(2, 3, 4)
+            )
+        else:  # timm's create_model rejects channel_multiplier for fbnetc; the generator takes it
+            from timm.models.efficientnet import _gen_fbnetc
+
+            body = _gen_fbnetc(
+                name, width, pretrained=False, features_only=True, out_indices=(2, 3, 4)
+            )
+        self.body = body
+        self.fpn = FeaturePyramidNetwork(
+            list(body.feature_info.channels()), out_channels, LastLevelMaxPool()
+        )
+        self.out_channels = out_channels
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        feats = self.body(x)
+        return self.fpn(OrderedDict((str(i), f) for i, f in enumerate(feats)))
+
+
+def build_detector(
+    arch: str,
+    num_classes: int,
+    image_size: tuple[int, int] = (288, 480),
+    score_threshold: float = 0.05,
+    detections_per_img: int = 100,
+) -> FasterRCNN:
+    """A random-init Faster R-CNN of ``arch`` for ``num_classes`` classes (+ background).
+
+    ``image_size`` (H, W) is the size the model runs at: torchvision's transform is set
+    so that frames of that size are not rescaled (its default upscales to 800 px).
+    """
+    if arch not in ARCHS:
+        raise InputError(
+            f"unknown detector architecture {arch!r}{suggest(arch, ARCHS)}; use {', '.join(ARCHS)}"
+        )
+    if num_classes < 1:
+        raise InputError(f"num_classes must be >= 1, got {num_classes}")
+    cfg = ARCHS[arch]
+    backbone: Any
+    if cfg.family == "resnet":
+        backbone = resnet_fpn_backbone(
+            backbone_name=cfg.backbone,
+            weights=None,
+            norm_layer=nn.BatchNorm2d,
+            trainable_layers=5,
+            returned_layers=[2, 3, 4],
+            extra_blocks=LastLevelMaxPool(),
+        )
+        # resnet_fpn_backbone fixes 256 FPN channels; rebuild the FPN at the configured width
+        if cfg.fpn_channels != 256:
+            in_list = [blk[0].in_channels for blk in backbone.fpn.inner_blocks]
+            backbone.fpn = FeaturePyramidNetwork(in_list, cfg.fpn_channels, LastLevelMaxPool())
+            backbone.out_channels = cfg.fpn_channels
+        names = ["0", "1", "2"]
+    else:
+        backbone = TimmFpnBackbone(cfg.backbone, cfg.width, cfg.fpn_channels)
+        names = ["0", "1", "2"]
+    # strides 8, 16, 32 and the pool level; anchors from 16 px for small, far objects
+    anchors = AnchorGenerator(
+        sizes=((16,), (32,), (64,), (128,)), aspect_ratios=((0.5, 1.0, 2.0),) * 4
+    )
+    roi = MultiScaleRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
+    head = TwoMLPHead(cfg.fpn_channels * 7 * 7, cfg.box_head)
+    h, w = image_size
+    model = FasterRCNN(
+        backbone,
+        num_classes=None,
+        box_predictor=FastRCNNPredictor(cfg.box_head, num_classes + 1),
+        min_size=min(h, w),
+        max_size=max(h, w),
+        image_mean=[0.0, 0.0, 0.0],
+        image_std=[1.0, 1.0, 1.0],
+        rpn_anchor_generator=anchors,
+        box_roi_pool=roi,
+        box_head=head,
+        rpn_pre_nms_top_n_test=cfg.proposals_test,
+        rpn_post_nms_top_n_test=cfg.proposals_test,
+        rpn_pre_nms_top_n_train=cfg.proposals_train,
+        rpn_post_nms_top_n_train=cfg.proposals_train,
+        box_score_thresh=score_threshold,
+        box_detections_per_img=detections_per_img,
+    )
+    return model
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def model_summary(arch: str, classes: Sequence[str], image_size: tuple[int, int]) -> dict[str, Any]:
+    m = build_detector(arch, len(classes), image_size)
+    return {
+        "arch": arch,
+        "parameters": count_parameters(m),
+        "classes": list(classes),
+        "image_size": list(image_size),
+    }

@@ -1,0 +1,101 @@
+"""Training, checkpoints, zoo and ONNX export (needs the train extra: torch, torchvision, timm)."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from edge_buffet.data.synth import preset, write_dataset  # noqa: E402
+from edge_buffet.detectors.onnx import OnnxDetector  # noqa: E402
+from edge_buffet.errors import InputError  # noqa: E402
+from edge_buffet.train.detector import TrainArgs, load_checkpoint, load_training_data, train  # noqa: E402
+from edge_buffet.train.export import export_detector, parity  # noqa: E402
+from edge_buffet.train.zoo import ARCHS, build_detector, count_parameters  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    write_dataset(preset("tiny", seed=1), out)
+    return out
+
+
+def test_zoo_builds_every_arch():
+    sizes = {a: count_parameters(build_detector(a, 3, (96, 160))) for a in ARCHS}
+    assert sizes["resnet50-fpn"] > sizes["resnet18-fpn-lite"] > sizes["fbnet-fpn-lite"]
+    assert sizes["fbnet-fpn"] > sizes["fbnet-fpn-lite"]
+    with pytest.raises(InputError, match="unknown detector architecture 'fbnet'"):
+        build_detector("fbnet", 3)
+
+
+def test_training_reduces_the_loss_and_resumes(tiny, tmp_path):
+    args = TrainArgs(
+        "fbnet-fpn-lite",
+        "rgb",
+        str(tiny),
+        str(tmp_path / "run"),
+        epochs=1,
+        batch_size=2,
+        warmup_iters=4,
+        lr=1e-3,
+        threads=1,
+    )
+    first = train(args)
+    losses = first["losses"]
+    assert len(losses) == 12
+    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])
+    args.epochs = 2
+    second = train(args, resume=True)
+    assert second["epoch"] == 2 and second["iteration"] == 24
+    lines = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [1, 2]
+    _, state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert state["classes"] == ["car", "pedestrian", "cyclist"] and state["image_size"] == [
+        144,
+        240,
+    ]
+    with pytest.raises(InputError, match="no checkpoint"):
+        train(TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path / "empty")), resume=True)
+
+
+def test_folds_split_by_sequence(tiny, tmp_path):
+    args = TrainArgs("fbnet-fpn-lite", "lidar", str(tiny), str(tmp_path), folds=2, holdout=1)
+    _, tr, val = load_training_data(args)
+    assert {f.sequence for f in tr}.isdisjoint({f.sequence for f in val})
+    assert len(tr) == len(val) == 12
+    with pytest.raises(InputError, match=r"--holdout must be in 0\.\.1"):
+        load_training_data(
+            TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path), folds=2, holdout=2)
+        )
+    with pytest.raises(InputError, match="cannot make 3 folds"):
+        load_training_data(TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path), folds=3))
+
+
+@pytest.mark.parametrize("arch", ["fbnet-fpn-lite", "resnet18-fpn-lite"])
+def test_export_parity_and_runtime(tmp_path, arch):
+    torch.manual_seed(0)
+    model = build_detector(arch, 3, (96, 160), score_threshold=0.0)
+    path = tmp_path / f"{arch}.onnx"
+    export_detector(model, path, ["car", "pedestrian", "cyclist"], "lidar", (96, 160))
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (96, 160, 3), dtype=np.uint8) for _ in range(2)]
+    report = parity(model, path, frames)
+    assert report.ok, report.summary()
+    assert report.boxes > 0  # score threshold 0: there is something to compare
+    det = OnnxDetector(path, score_threshold=0.0)
+    assert det.modality == "lidar" and det.classes.names == ("car", "pedestrian", "cyclist")
+    big = np.repeat(np.repeat(frames[0], 2, axis=0), 2, axis=1)  # frame twice the model size
+    out = det.detect(big)
+    assert len(out) > 0 and out.xyxy[:, 2].max() <= 320 and out.labels.max() <= 2
+
+
+def test_load_checkpoint_rejects_other_files(tmp_path):
+    bad = tmp_path / "x.pt"
+    bad.write_bytes(b"nope")
+    with pytest.raises(InputError, match="not a loadable checkpoint"):
+        load_checkpoint(bad)
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "y.pt")
+    with pytest.raises(InputError, match="not an edge-buffet detector checkpoint"):
+        load_checkpoint(tmp_path / "y.pt")
