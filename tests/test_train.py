@@ -99,3 +99,25 @@ def test_load_checkpoint_rejects_other_files(tmp_path):
     torch.save({"weights": torch.zeros(2)}, tmp_path / "y.pt")
     with pytest.raises(InputError, match="not an edge-buffet detector checkpoint"):
         load_checkpoint(tmp_path / "y.pt")
+
+
+def test_exported_model_on_real_kitti_frames(tmp_path):
+    from pathlib import Path
+
+    from edge_buffet.data.kitti import KITTI_CLASSES, read_kitti_tracking
+
+    torch.manual_seed(1)
+    model = build_detector("fbnet-fpn-lite", 2, (96, 320), score_threshold=0.0)
+    path = tmp_path / "kitti.onnx"
+    export_detector(model, path, ["car", "pedestrian"], "rgb", (96, 320))
+    det = OnnxDetector(path, classes=KITTI_CLASSES, score_threshold=0.0)
+    seq = read_kitti_tracking(Path(__file__).parent / "data" / "kitti-tracking", ["0001"]).sequence(
+        "0001"
+    )
+    frames = [f for f in seq if f.has_image("rgb")]
+    assert len(frames) == 3
+    for f in frames:
+        out = det.detect(f)  # 1242 x 375 frames, resized to the model's 320 x 96 and back
+        assert len(out) > 0
+        assert out.xyxy[:, 2].max() <= 1242 and out.xyxy[:, 3].max() <= 375
+        assert out.xyxy[:, 2].max() > 320  # boxes are in the frame's pixels, not the model's
