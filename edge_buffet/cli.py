@@ -49,7 +49,23 @@ def _table_build(args: argparse.Namespace) -> int:
     from edge_buffet.fileio import check_writable
 
     check_writable(args.out)  # before minutes of work, not after
-    if args.source == "kitti":
+    if (args.source is None) == (args.portfolio is None):
+        raise InputError("table build needs either --from kitti|coco or --portfolio FILE")
+    if args.portfolio is not None:
+        if args.data is None:
+            raise InputError(
+                "table build --portfolio needs --data DIR (a data folder or COCO-style JSON)"
+            )
+        work = args.out.with_name(args.out.name + ".parts")
+        tab = table.build_from_portfolio(
+            args.portfolio,
+            args.data,
+            args.splits,
+            work,
+            args.max_age,
+            progress=_progress(not args.quiet),
+        )
+    elif args.source == "kitti":
         if args.root is None:
             raise InputError("table build --from kitti needs --root DIR (a KITTI tracking folder)")
         tab = table.build_from_kitti(
@@ -396,7 +412,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="Build a prediction table from recorded detections (KITTI layout or COCO files).",
     )
     p.add_argument(
-        "--from", dest="source", choices=["kitti", "coco"], required=True, help="input layout"
+        "--from",
+        dest="source",
+        choices=["kitti", "coco"],
+        help="recorded detections in this layout",
+    )
+    p.add_argument(
+        "--portfolio", type=Path, help="run this portfolio's detectors instead (with --data)"
+    )
+    p.add_argument("--data", type=Path, help="data folder or COCO-style JSON for --portfolio")
+    p.add_argument(
+        "--splits", type=_csv, help="with --portfolio: only sequences with these split tags"
     )
     p.add_argument(
         "--root", type=Path, help="KITTI tracking root (label_02/, seqmap.txt, detections/)"

@@ -547,3 +547,96 @@ def build_from_coco(
         name, path, modality = parse_prediction_spec(spec)
         sets.append(read_coco_results(path, dataset, name, modality))
     return PredictionTable.build(dataset, sets, max_age=max_age, progress=progress)
+
+
+def build_from_portfolio(
+    portfolio: str | Path,
+    data: str | Path,
+    splits: Iterable[str] | None = None,
+    work_dir: str | Path | None = None,
+    max_age: int = DEFAULT_MAX_AGE,
+    providers: Seq[str] = ("cpu",),
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+) -> PredictionTable:
+    """A table by running every detector of a portfolio on every frame of a data set.
+
+    ``splits`` keeps only sequences whose frames carry one of these ``split`` tags.
+    Finished sequences are kept in ``work_dir`` (one ``.npz`` per sequence), so an
+    interrupted build resumes where it stopped.
+    """
+    from edge_buffet.data.coco import read_coco_dataset
+    from edge_buffet.data.types import Dataset as _Dataset
+    from edge_buffet.detectors import build_portfolio
+    from edge_buffet.portfolio import load_portfolio
+
+    spec = load_portfolio(portfolio)
+    path = Path(data)
+    dataset = read_coco_dataset(path / "annotations.json" if path.is_dir() else path)
+    seqs = list(dataset.sequences)
+    if splits is not None:
+        wanted = set(splits)
+        seqs = [s for s in seqs if s.frames and s.frames[0].tags.get("split") in wanted]
+        if not seqs:
+            raise InputError(f"{path}: no sequence has split {', '.join(sorted(wanted))}")
+    detectors = build_portfolio(spec, providers=providers)
+    names = [d.name for d in detectors]
+    work = Path(work_dir) if work_dir is not None else None
+    if work is not None:
+        work.mkdir(parents=True, exist_ok=True)
+    per_det: list[dict[str, tuple[Detections, ...]]] = [{} for _ in detectors]
+    wrap = progress or (lambda it, total, desc: it)
+    for seq in seqs:
+        cached = _load_partial(work, seq.name, names, len(seq))
+        if cached is None:
+            rows: list[list[Detections]] = [[] for _ in detectors]
+            for frame in wrap(seq.frames, len(seq), f"{seq.name}"):
+                for k, det in enumerate(detectors):
+                    rows[k].append(det.detect(frame))
+            cached = [tuple(r) for r in rows]
+            _save_partial(work, seq.name, names, cached)
+        for k in range(len(detectors)):
+            per_det[k][seq.name] = cached[k]
+    subset = _Dataset(dataset.classes, tuple(seqs), dataset.source)
+    sets = [PredictionSet(d.name, d.modality, per_det[k]) for k, d in enumerate(detectors)]
+    return PredictionTable.build(
+        subset, sets, max_age=max_age, progress=progress, source=f"portfolio:{portfolio}"
+    )
+
+
+def _partial_path(work: Path, seq: str) -> Path:
+    return work / f"{seq}.npz"
+
+
+def _save_partial(
+    work: Path | None, seq: str, names: list[str], preds: list[tuple[Detections, ...]]
+) -> None:
+    if work is None:
+        return
+    arrays: dict[str, np.ndarray] = {"names": np.frombuffer(json.dumps(names).encode(), np.uint8)}
+    for k, p in enumerate(preds):
+        rows = _pack_dets(list(p))
+        arrays[f"d{k}_offsets"] = rows.offsets
+        arrays.update({f"d{k}_{f}": v for f, v in rows.fields.items()})
+    with atomic_write(_partial_path(work, seq), "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+
+
+def _load_partial(
+    work: Path | None, seq: str, names: list[str], n: int
+) -> list[tuple[Detections, ...]] | None:
+    if work is None or not _partial_path(work, seq).is_file():
+        return None
+    with np.load(_partial_path(work, seq), allow_pickle=False) as z:
+        if json.loads(bytes(z["names"]).decode()) != names:
+            return None  # made with another portfolio: run again
+        out = []
+        for k in range(len(names)):
+            rows = _Ragged(
+                z[f"d{k}_offsets"], {f: z[f"d{k}_{f}"] for f in ("xyxy", "scores", "labels")}
+            )
+            if rows.offsets.size != n + 1:
+                return None
+            out.append(
+                tuple(Detections(**{f: v for f, v in rows.rows(i).items()}) for i in range(n))
+            )
+    return out

@@ -167,3 +167,72 @@ def test_portfolio_builds_every_kind(tmp_path):
 def test_portfolio_validation(tmp_path, doc, message):
     with pytest.raises(InputError, match=message):
         parse_portfolio(doc, tmp_path / "p.yaml")
+
+
+def test_table_from_running_a_portfolio(tmp_path, monkeypatch, capsys):
+    from edge_buffet.cli import main
+    from edge_buffet.data.synth import preset, write_dataset
+    from edge_buffet.table import PredictionTable, build_from_portfolio
+
+    data = tmp_path / "data"
+    write_dataset(preset("tiny", seed=2), data)
+    fake_detector(tmp_path / "fake.onnx", size=(72, 120))
+    (tmp_path / "buffet.yaml").write_text(
+        "classes: [car, pedestrian, cyclist]\n"
+        "detectors:\n"
+        "  - {name: fake, modality: rgb, kind: onnx, model: fake.onnx, options: {score_threshold: -10}}\n"
+        "  - {name: hog, modality: lidar, kind: opencv-hog, options: {setting: fast}}\n"
+    )
+    work = tmp_path / "parts"
+    table = build_from_portfolio(tmp_path / "buffet.yaml", data, ["test"], work, max_age=2)
+    assert [s.name for s in table.sequences] == ["test-001"] and table.num_frames == 12
+    assert table.detector_names == ("fake", "hog") and [d.modality for d in table.detectors] == [
+        "rgb",
+        "lidar",
+    ]
+    assert len(table.prediction("fake", 0)) == 2  # the fake model's two boxes, on every frame
+    np.testing.assert_allclose(
+        table.prediction("fake", 0).xyxy[0], [40, 40, 60, 120]
+    )  # 240x144: x2
+    assert (work / "test-001.npz").is_file()
+
+    # a second build reuses the finished sequence instead of running the detectors again
+    from edge_buffet.data.types import Frame
+
+    calls = []
+    real = OnnxDetector.detect
+
+    def counting(self, frame):
+        if isinstance(frame, Frame):
+            calls.append(frame.index)
+        return real(self, frame)
+
+    monkeypatch.setattr(OnnxDetector, "detect", counting)
+    again = build_from_portfolio(tmp_path / "buffet.yaml", data, ["test"], work, max_age=2)
+    np.testing.assert_array_equal(again.ap_cache, table.ap_cache)
+    assert calls == []
+    monkeypatch.undo()
+    out = tmp_path / "t.npz"
+    assert (
+        main(
+            [
+                "table",
+                "build",
+                "--portfolio",
+                str(tmp_path / "buffet.yaml"),
+                "--data",
+                str(data),
+                "--splits",
+                "train",
+                "--out",
+                str(out),
+                "--max-age",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert PredictionTable.load(out).sequences[0].name == "train-000"
+    assert main(["table", "build", "--out", str(out)]) == 2
+    assert "either --from kitti|coco or --portfolio" in capsys.readouterr().err

@@ -11,6 +11,7 @@ resnet50-fpn        ResNet-50, FPN 256 (torchvision)              the paper's bi
 fbnet-fpn           FBNet-C (timm ``fbnetc_100``), FPN 128        the paper's small model
 resnet18-fpn-lite   ResNet-18, FPN 128, 300 proposals             big family, CPU-trainable
 fbnet-fpn-lite      FBNet-C x0.5, FPN 64, 100 proposals, light    small family, CPU-trainable
+resnet18-fpn-narrow ResNet-18 at 3/8 width (timm), FPN 64, 300    big family, 30 MB demo buffet
 ==================  ===========================================  ======================
 """
 
@@ -35,13 +36,15 @@ from edge_buffet.errors import InputError, suggest
 
 @dataclass(frozen=True)
 class ArchConfig:
-    family: str  # "resnet" | "fbnet"
+    family: str  # "resnet" (torchvision backbone) | "fbnet" | "timm" (timm backbone)
     backbone: str
     fpn_channels: int
     proposals_test: int
     proposals_train: int
     box_head: int
     width: float = 1.0
+    #: extra arguments for a timm backbone (e.g. narrower ResNet channels)
+    timm_args: tuple[tuple[str, Any], ...] = ()
 
 
 ARCHS: dict[str, ArchConfig] = {
@@ -49,20 +52,30 @@ ARCHS: dict[str, ArchConfig] = {
     "fbnet-fpn": ArchConfig("fbnet", "fbnetc_100", 128, 1000, 2000, 1024),
     "resnet18-fpn-lite": ArchConfig("resnet", "resnet18", 128, 300, 600, 256),
     "fbnet-fpn-lite": ArchConfig("fbnet", "fbnetc_100", 64, 100, 300, 128, width=0.5),
+    # the demo buffet's big model: a ResNet-18 at 3/8 width keeps four detectors in 30 MB
+    "resnet18-fpn-narrow": ArchConfig(
+        "timm",
+        "resnet18",
+        64,
+        300,
+        600,
+        128,
+        timm_args=(("channels", (24, 48, 96, 192)), ("stem_width", 24)),
+    ),
 }
 
 
 class TimmFpnBackbone(nn.Module):
     """A timm feature extractor (strides 8, 16, 32) with an FPN and a max-pool level."""
 
-    def __init__(self, name: str, width: float, out_channels: int) -> None:
+    def __init__(self, name: str, width: float, out_channels: int, **timm_args: Any) -> None:
         super().__init__()
         body: Any
         if width == 1.0:
             import timm
 
             body = timm.create_model(
-                name, pretrained=False, features_only=True, out_indices=(2, 3, 4)
+                name, pretrained=False, features_only=True, out_indices=(2, 3, 4), **timm_args
             )
         else:  # timm's create_model rejects channel_multiplier for fbnetc; the generator takes it
             from timm.models.efficientnet import _gen_fbnetc
@@ -117,7 +130,7 @@ def build_detector(
             backbone.out_channels = cfg.fpn_channels
         names = ["0", "1", "2"]
     else:
-        backbone = TimmFpnBackbone(cfg.backbone, cfg.width, cfg.fpn_channels)
+        backbone = TimmFpnBackbone(cfg.backbone, cfg.width, cfg.fpn_channels, **dict(cfg.timm_args))
         names = ["0", "1", "2"]
     # strides 8, 16, 32 and the pool level; anchors from 16 px for small, far objects
     anchors = AnchorGenerator(
