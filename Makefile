@@ -8,7 +8,7 @@ OUT    ?= edge-buffet-out
 # The KITTI tracking data beside the checkout when there is one, else the bundled subset.
 KITTI_ROOT ?= $(if $(wildcard ../shared/data/kitti-tracking/seqmap.txt),../shared/data/kitti-tracking,tests/data/kitti-tracking)
 
-.PHONY: demo test lint bench clean install install-dev
+.PHONY: demo demo-assets test lint bench clean install install-dev
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,12 @@ demo: $(VENV)/.runtime-installed
 	@mkdir -p $(OUT)
 	$(PY) -m edge_buffet table build --from kitti --root $(KITTI_ROOT) --out $(OUT)/kitti-table.npz
 	$(PY) -m edge_buffet table show $(OUT)/kitti-table.npz
+
+# Rebuild the bundled demo buffet from scratch: synthetic data, four detectors, ONNX
+# export with parity, the demo table and the model card (about an hour on 2 cores).
+demo-assets: $(VENV)/.dev-installed
+	bash export/demo_assets.sh
+	bash export/demo_card.sh
 
 lint: $(VENV)/.dev-installed
 	$(VENV)/bin/ruff check .

@@ -1,0 +1,235 @@
+"""``BuffetEnv``: the paper's decision problem as a gymnasium environment.
+
+Built from a :class:`~edge_buffet.table.PredictionTable` and a latency profile. Each
+sequence is an episode. At decision frame t the agent picks a detector (the action); with
+k blocked frames (:class:`~edge_buffet.profiles.LatencyModel`, cut to the frames left) the
+next decision frame is t + k + 1 (paper Fig. 3). Rewards come from the table's AP cache,
+so the inner loop never computes AP.
+
+Accounting (which prediction each frame is credited with):
+
+* ``paper`` (eq. 1, default): frame t gets the new prediction, frames t+1 .. t+k the
+  previous one (held): ``r = AP(t, a_t) + sum_{i=1..k} AP(t+i, a_{t-1})``.
+* ``streaming`` (what a real-time consumer gets, sAP-style): the new prediction is usable
+  from frame t+k on, so frames t .. t+k-1 get the previous one and frame t+k the new one.
+
+Every frame is credited exactly once, so a policy's mean per-frame AP is the sum of its
+rewards divided by the number of frames. The previous prediction at the start of a
+sequence is empty (AP 1 on frames without ground truth, else 0). Extrapolation is
+``hold`` (copy, the paper); constant-velocity extrapolation is not implemented yet.
+
+Observations: ``rgb84`` (the frame's RGB at 84x84, uint8, channels first; the paper's
+state), ``raster84`` (the last available prediction drawn on 84x84, one channel per
+class holding the box score, plus one channel of its age in frames, for data without
+images such as KITTI), or ``both`` (concatenated channels).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+
+from edge_buffet.errors import InputError, suggest
+from edge_buffet.profiles import LatencyModel, LatencyProfile
+from edge_buffet.table import OBS_SIZE, PredictionTable
+
+ACCOUNTINGS = ("paper", "streaming")
+OBSERVATIONS = ("rgb84", "raster84", "both")
+EXTRAPOLATIONS = ("hold",)
+
+
+@dataclass(frozen=True)
+class FrameCredit:
+    """Which prediction a frame was credited with: made by ``detector`` on ``pred_row``
+    (``detector`` -1: the empty prediction at the start of a sequence)."""
+
+    row: int
+    detector: int
+    pred_row: int
+    ap: float
+    new: bool
+
+
+class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        table: PredictionTable,
+        profile: LatencyProfile,
+        detectors: Sequence[str] | None = None,
+        setting: str = "AP@0.5:0.95",
+        accounting: str = "paper",
+        observation: str = "rgb84",
+        extrapolation: str = "hold",
+        latency_mode: str = "quantile",
+        quantile: float = 0.99,
+        sequences: Sequence[str] | None = None,
+        fps: float | None = None,
+        shuffle: bool = False,
+        record: bool = False,
+    ) -> None:
+        super().__init__()
+        for value, allowed, what in ((accounting, ACCOUNTINGS, "accounting"), (observation, OBSERVATIONS, "observation"),
+                                     (extrapolation, EXTRAPOLATIONS, "extrapolation")):
+            if value not in allowed:
+                raise InputError(f"unknown {what} {value!r}{suggest(value, allowed)}; use {', '.join(allowed)}")
+        self.table = table
+        names = list(detectors) if detectors is not None else list(table.detector_names)
+        self.det_index = np.array([table.detector(n) for n in names], np.int64)
+        self.names = names
+        profile.require(names)
+        self.profile = profile
+        self.s = table.setting(setting)
+        self.setting_name = table.settings[self.s]
+        self.accounting, self.observation_kind, self.extrapolation = accounting, observation, extrapolation
+        seqs = [table.sequence(n) for n in sequences] if sequences is not None else list(table.sequences)
+        if not seqs:
+            raise InputError("BuffetEnv needs at least one sequence")
+        self.seqs = seqs
+        rates = {s.fps for s in seqs}
+        self.fps = float(fps) if fps is not None else float(next(iter(rates)))
+        if fps is None and len(rates) > 1:
+            raise InputError(f"sequences have different frame rates {sorted(rates)}: pass fps")
+        self.latency = LatencyModel(profile, self.fps, latency_mode, quantile)
+        self.fixed_k = None if latency_mode == "sampled" else np.array([self.latency.blocked_frames(n) for n in names])
+        if observation in ("rgb84", "both") and (table.obs_index[np.concatenate([s.rows for s in seqs])] < 0).any():
+            raise InputError("observation rgb84 needs an image for every frame; this table has frames without one "
+                             "(use observation='raster84')")
+        self.classes = len(table.classes)
+        channels = {"rgb84": 3, "raster84": self.classes + 1, "both": 3 + self.classes + 1}[observation]
+        self.action_space = gym.spaces.Discrete(len(names))
+        self.observation_space = gym.spaces.Box(0, 255, (channels, OBS_SIZE, OBS_SIZE), np.uint8)
+        self._cache = table.ap_cache[self.s]  # (D, F, A + 1)
+        self._max_age = table.max_age
+        self._sizes = [self._image_size(s) for s in seqs]
+        self.shuffle, self.record = shuffle, record
+        self._episode = -1
+        self._seq = 0
+        self._t = 0
+        self._end = 0
+        self._prev = (-1, -1)  # (table detector index, row) of the last available prediction
+        self.credits: list[FrameCredit] = []
+
+    # ---------------------------------------------------------------- helpers
+
+    def _image_size(self, seq: Any) -> tuple[float, float]:
+        if seq.width and seq.height:
+            return float(seq.width), float(seq.height)
+        a, b = int(self.table.gt_rows.offsets[seq.start]), int(self.table.gt_rows.offsets[seq.start + seq.length])
+        boxes = self.table.gt_rows.fields["xyxy"][a:b]
+        if boxes.size == 0:
+            return 1242.0, 375.0  # KITTI's image size when nothing else tells
+        return float(max(boxes[:, 2].max(), 1.0)), float(max(boxes[:, 3].max(), 1.0))
+
+    def _ap(self, det: int, pred_row: int, row: int) -> float:
+        if det < 0:
+            return float(self.table.empty_ap[row])
+        age = row - pred_row
+        if age <= self._max_age:
+            return float(self._cache[det, pred_row, age])
+        return self.table.ap(det, pred_row, row, self.s)
+
+    def _obs(self) -> npt.NDArray[np.uint8]:
+        parts = []
+        if self.observation_kind in ("rgb84", "both"):
+            obs = self.table.observation(self._t)
+            assert obs is not None
+            parts.append(obs)
+        if self.observation_kind in ("raster84", "both"):
+            parts.append(self._raster())
+        return np.concatenate(parts).copy() if len(parts) > 1 else parts[0].copy()
+
+    def _raster(self) -> npt.NDArray[np.uint8]:
+        out = np.zeros((self.classes + 1, OBS_SIZE, OBS_SIZE), np.uint8)
+        det, row = self._prev
+        if det >= 0:
+            pred = self.table.prediction(det, row)
+            w, h = self._sizes[self._seq]
+            if len(pred):
+                b = np.clip(pred.xyxy / np.array([w, h, w, h], np.float32) * OBS_SIZE, 0, OBS_SIZE)
+                x1, y1 = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)
+                x2, y2 = np.maximum(np.ceil(b[:, 2]).astype(int), x1 + 1), np.maximum(np.ceil(b[:, 3]).astype(int), y1 + 1)
+                vals = np.clip(np.round(pred.scores * 255), 1, 255).astype(np.uint8)
+                for k in np.argsort(pred.scores, kind="stable"):  # the highest score wins overlaps
+                    c = int(pred.labels[k])
+                    if 0 <= c < self.classes:
+                        out[c, y1[k] : y2[k], x1[k] : x2[k]] = vals[k]
+            out[-1] = min(255, self._t - row)
+        else:
+            out[-1] = 255  # no prediction yet
+        return out
+
+    def blocked(self, action: int) -> int:
+        if self.fixed_k is not None:
+            return int(self.fixed_k[action])
+        return self.latency.blocked_frames(self.names[action])
+
+    # -------------------------------------------------------------------- API
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[npt.NDArray[np.uint8], dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is not None:  # a seed restarts the schedule: same seed, same episodes
+            self.latency.rng = np.random.default_rng(seed)
+            self._episode = -1
+        if options and "sequence" in options:
+            names = [s.name for s in self.seqs]
+            if options["sequence"] not in names:
+                raise InputError(f"no sequence {options['sequence']!r} in this env{suggest(str(options['sequence']), names)}")
+            self._seq = names.index(options["sequence"])
+        elif self.shuffle:
+            self._seq = int(self.np_random.integers(len(self.seqs)))
+        else:
+            self._episode += 1
+            self._seq = self._episode % len(self.seqs)
+        seq = self.seqs[self._seq]
+        self._t, self._end = seq.start, seq.start + seq.length
+        self._prev = (-1, -1)
+        self.credits = []
+        return self._obs(), {"row": self._t, "sequence": seq.name}
+
+    def step(self, action: int) -> tuple[npt.NDArray[np.uint8], float, bool, bool, dict[str, Any]]:
+        a = int(action)
+        if not 0 <= a < len(self.names):
+            raise InputError(f"action {action} out of range 0..{len(self.names) - 1}")
+        det = int(self.det_index[a])
+        t = self._t
+        k = min(self.blocked(a), self._end - t - 1)
+        pdet, prow = self._prev
+        reward = 0.0
+        if self.accounting == "paper":
+            frames = [(t, det, t, True)] + [(t + i, pdet, prow, False) for i in range(1, k + 1)]
+        else:
+            frames = [(t + i, pdet, prow, False) for i in range(k)] + [(t + k, det, t, True)]
+        for row, d, g, new in frames:
+            ap = self._ap(d, g, row)
+            reward += ap
+            if self.record:
+                self.credits.append(FrameCredit(row, d, g, ap, new))
+        self._prev = (det, t)
+        self._t = t + k + 1
+        terminated = self._t >= self._end
+        obs = self._obs() if not terminated else np.zeros(self.observation_space.shape, np.uint8)
+        return obs, reward, terminated, False, {"row": t, "blocked": k, "frames": k + 1, "detector": self.names[a]}
+
+
+def mean_frame_ap(env: BuffetEnv, policy: Any, episodes: int | None = None) -> tuple[float, np.ndarray]:
+    """Mean per-frame AP of ``policy(obs, env) -> action`` over every sequence (or
+    ``episodes``), and the action counts."""
+    total, frames = 0.0, 0
+    counts = np.zeros(env.action_space.n, np.int64)  # type: ignore[attr-defined]
+    for _ in range(episodes or len(env.seqs)):
+        obs, _ = env.reset()
+        done = False
+        while not done:
+            a = int(policy(obs, env))
+            counts[a] += 1
+            obs, r, done, _, info = env.step(a)
+            total += r
+            frames += info["frames"]
+    return total / max(frames, 1), counts

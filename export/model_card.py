@@ -1,0 +1,119 @@
+"""Write the demo buffet's MODEL_CARD.md from its prediction table and training runs.
+
+    .venv/bin/python export/model_card.py --table build/demo-table.npz --runs build/demo-runs \
+        --assets edge_buffet/assets/demo --data build/demo-data
+
+Every AP figure is computed here from the prediction table (the exported ONNX models run
+on the policy-train and test splits by ``edge-buffet table build --portfolio``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from edge_buffet.data.coco import read_coco_dataset
+from edge_buffet.metrics import dataset_ap_settings
+from edge_buffet.report import format_rows
+from edge_buffet.table import PredictionTable
+
+#: portfolio name -> (run folder, zoo arch, modality)
+MODELS = {
+    "resnet50-fpn-rgb": ("resnet-rgb", "resnet18-fpn-narrow", "rgb"),
+    "resnet50-fpn-lidar": ("resnet-lidar", "resnet18-fpn-narrow", "lidar"),
+    "fbnet-rgb": ("fbnet-rgb", "fbnet-fpn-lite", "rgb"),
+    "fbnet-lidar": ("fbnet-lidar", "fbnet-fpn-lite", "lidar"),
+}
+LIGHTS = ("day", "dusk", "night", "tunnel")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--table", type=Path, required=True)
+    ap.add_argument("--runs", type=Path, required=True)
+    ap.add_argument("--assets", type=Path, required=True)
+    ap.add_argument("--data", type=Path, default=Path("build/demo-data"))
+    args = ap.parse_args()
+
+    from edge_buffet.train.detector import load_checkpoint
+    from edge_buffet.train.zoo import count_parameters
+
+    t = PredictionTable.load(args.table)
+    test = [s for s in t.sequences if s.name.startswith("test-")]
+    rows = np.concatenate([np.arange(s.start, s.start + s.length) for s in test])
+    gts = [t.gt(int(r)) for r in rows]
+    ds = read_coco_dataset(args.data / "annotations.json")
+    light = {(f.sequence, f.index): str(f.tags.get("lighting")) for f in ds.frames()}
+    seq_of = t.sequence_of_rows()
+    lights = np.array([light[(t.sequences[int(seq_of[r])].name, int(t.frame_index[r]))] for r in rows])
+
+    table1, by_light, info = [], [], []
+    coco = t.setting("AP@0.5:0.95")
+    for name, (run, arch, modality) in MODELS.items():
+        d = t.detector(name)
+        preds = [t.prediction(d, int(r)) for r in rows]
+        dap = dataset_ap_settings(gts, preds, list(t.thresholds))
+        fap = t.ap_cache[:, d, rows, 0].mean(axis=1)
+        table1.append([name, modality, *dap.tolist(), *fap.tolist()])
+        per = t.ap_cache[coco, d, rows, 0]
+        by_light.append([name, *(float(per[lights == lv].mean()) if (lights == lv).any() else "-" for lv in LIGHTS)])
+        model, state = load_checkpoint(args.runs / run / "checkpoint.pt")
+        seconds = int((args.runs / run / "done").read_text().strip())
+        size = (args.assets / f"{run}.onnx").stat().st_size / 2**20
+        info.append([name, arch, modality, count_parameters(model), f"{size:.1f}", state["iteration"],
+                     f"{seconds / 60:.1f}"])
+    counts = {lv: int((lights == lv).sum()) for lv in LIGHTS}
+    card = [
+        "# Demo buffet: model card",
+        "",
+        "Four detectors mirroring the paper's buffet, {big, small} x {RGB, lidar}, trained from random",
+        "initialisation on the synthetic world's `detector-train` split (12 sequences, 1,440 frames of",
+        "`edge-buffet dataset synth --preset demo --seed 0`) on the 2-core development VM",
+        f"({platform.machine()}, CPU only, 2 threads), exported to ONNX with a passing parity check.",
+        "They are small on purpose, so that all four fit in 30 MB and train on a CPU: they stand in",
+        "for the paper's ResNet-50-FPN and FBNet models, whose Jetson AGX Xavier timings",
+        "(`profiles/jetson-agx-xavier.yaml`) they borrow by name.",
+        "",
+        "Rebuild all of it with `make demo-assets` (about an hour on that VM).",
+        "",
+        "## Models",
+        "",
+        "```",
+        format_rows(["portfolio name", "arch", "modality", "parameters", "ONNX MiB", "iterations", "train min"], info),
+        "```",
+        "",
+        "Training command (per model): `edge-buffet detector train --arch ARCH --modality M",
+        "--data build/demo-data --split detector-train --max-iters 1000 --batch-size 4 --lr 1e-3",
+        "--warmup 100 --seed 0` (AdamW, weight decay 0.05, horizontal flips; brightness and",
+        "contrast jitter for RGB). Ground-truth boxes marked ignore are not training targets.",
+        "",
+        f"## Accuracy on the test split ({len(test)} sequences, {rows.size} frames)",
+        "",
+        "Dataset-level COCO AP (paper Table I layout) and the paper's metric, mean per-frame AP:",
+        "",
+        "```",
+        format_rows(["detector", "modality", "AP@0.7", "AP@0.5", "AP@0.5:0.95",
+                     "frame AP@0.7", "frame AP@0.5", "frame AP@0.5:0.95"], table1),
+        "```",
+        "",
+        f"Mean per-frame AP@0.5:0.95 by lighting (test frames: {json.dumps(counts)}):",
+        "",
+        "```",
+        format_rows(["detector", *LIGHTS], by_light),
+        "```",
+        "",
+        "Computed by `python export/model_card.py` from the table written by `edge-buffet table build",
+        "--portfolio edge_buffet/assets/demo/portfolio.yaml --data build/demo-data --splits",
+        "policy-train,test`.",
+        "",
+    ]
+    (args.assets / "MODEL_CARD.md").write_text("\n".join(card))
+    print("\n".join(card))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+from edge_buffet import ClassList, Detections, GroundTruth  # noqa: E402
+from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence  # noqa: E402
+from edge_buffet.env import BuffetEnv, mean_frame_ap  # noqa: E402
+from edge_buffet.errors import InputError  # noqa: E402
+from edge_buffet.metrics import frame_ap  # noqa: E402
+from edge_buffet.profiles import load_profile, parse_profile  # noqa: E402
+from edge_buffet.table import PredictionTable, build_from_kitti  # noqa: E402
+
+KITTI = Path(__file__).parent / "data" / "kitti-tracking"
+
+
+def _profile(fast_ms: float = 50.0, slow_ms: float = 250.0):
+    return parse_profile(
+        {
+            "device": {"name": "toy", "provenance": {"type": "recorded", "source": "test"}},
+            "detectors": {"fast": {"samples_ms": [fast_ms]}, "slow": {"samples_ms": [slow_ms]}},
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def toy():
+    """6 frames, one moving box; 'fast' is sloppy, 'slow' is exact."""
+    frames, fast, slow = [], [], []
+    for i in range(6):
+        box = np.array([[10 + 8 * i, 10, 40 + 8 * i, 40]], np.float32)
+        frames.append(Frame("s", i, i / 10, GroundTruth(box, [0])))
+        fast.append(Detections(box + np.array([3, 3, 3, 3], np.float32), [0.9], [0]))
+        slow.append(Detections(box, [0.9], [0]))
+    ds = Dataset(ClassList(("car",)), (Sequence("s", 10.0, tuple(frames), 64, 48),))
+    sets = [
+        PredictionSet("fast", "rgb", {"s": tuple(fast)}),
+        PredictionSet("slow", "rgb", {"s": tuple(slow)}),
+    ]
+    return (
+        PredictionTable.build(ds, sets, max_age=3, images=False),
+        ds,
+        {"fast": fast, "slow": slow},
+    )
+
+
+def test_rewards_follow_equation_1_and_streaming(toy):
+    table, ds, preds = toy
+    gt = [f.gt for f in ds.sequences[0]]
+    slow = preds["slow"]
+
+    def ap(pred, f):
+        return frame_ap(gt[f], pred, "coco")
+
+    empty = Detections.empty()
+    for accounting, expected in [
+        (
+            "paper",
+            [
+                ap(slow[0], 0) + ap(empty, 1) + ap(empty, 2),
+                ap(slow[3], 3) + ap(slow[0], 4) + ap(slow[0], 5),
+            ],
+        ),
+        (
+            "streaming",
+            [
+                ap(empty, 0) + ap(empty, 1) + ap(slow[0], 2),
+                ap(slow[0], 3) + ap(slow[0], 4) + ap(slow[3], 5),
+            ],
+        ),
+    ]:
+        env = BuffetEnv(
+            table, _profile(), observation="raster84", accounting=accounting, record=True
+        )
+        env.reset()
+        rewards, rows = [], []
+        done = False
+        while not done:
+            _, r, done, _, info = env.step(1)  # always the slow detector: k = ceil(250/100) - 1 = 2
+            rewards.append(r)
+            rows.append(info["row"])
+            assert info["blocked"] == 2
+        assert rows == [0, 3]
+        assert rewards == pytest.approx(expected, abs=1e-12)
+        assert [c.row for c in env.credits] == [0, 1, 2, 3, 4, 5] or accounting == "paper"
+        assert sorted(c.row for c in env.credits) == list(range(6))  # each frame credited once
+
+
+def test_blocking_is_cut_at_the_end_and_mean_ap(toy):
+    table, _, _ = toy
+    env = BuffetEnv(table, _profile(slow_ms=450.0), observation="raster84")
+    env.reset()
+    env.step(0)  # fast at 0 -> next decision at 1
+    _, _, done, _, info = env.step(1)  # slow blocks 4, only 4 frames are left after frame 1
+    assert info["blocked"] == 4 and done
+    ap_fast, counts = mean_frame_ap(env, lambda obs, e: 0)
+    assert ap_fast == pytest.approx(table.fresh_ap("fast", "AP@0.5:0.95").mean(), abs=1e-12)
+    assert counts.tolist() == [6, 0]
+
+
+def test_raster_observation_shows_the_last_prediction(toy):
+    table, _, _ = toy
+    env = BuffetEnv(table, _profile(), observation="raster84")
+    obs, _ = env.reset()
+    assert obs.shape == (2, 84, 84) and obs[0].max() == 0 and (obs[1] == 255).all()  # nothing yet
+    obs, *_ = env.step(0)
+    assert obs[0].max() == round(0.9 * 255) and (obs[1] == 1).all()  # the box, one frame old
+    ys, xs = np.nonzero(obs[0])
+    assert xs.min() == int(13 / 64 * 84) and ys.min() == int(13 / 48 * 84)
+
+
+def test_check_env_on_kitti():
+    table = build_from_kitti(KITTI, ["0003"], max_age=4)
+    env = BuffetEnv(table, load_profile("kitti-buffet"), observation="raster84")
+    check_env(env, skip_render_check=True)
+    assert env.fixed_k.tolist() == [0, 3]  # pointrcnn like FBNet, rrc like ResNet-50-FPN
+    with pytest.raises(InputError, match="needs an image for every frame"):
+        BuffetEnv(table, load_profile("kitti-buffet"), observation="rgb84")
+    with pytest.raises(InputError, match="unknown accounting 'papr'"):
+        BuffetEnv(table, load_profile("kitti-buffet"), observation="raster84", accounting="papr")
+    with pytest.raises(InputError, match="no timing for detector"):
+        BuffetEnv(table, load_profile("jetson-agx-xavier"), observation="raster84")
