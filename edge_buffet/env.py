@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -56,7 +56,7 @@ class FrameCredit:
 
 
 class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(
         self,
@@ -75,10 +75,15 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         record: bool = False,
     ) -> None:
         super().__init__()
-        for value, allowed, what in ((accounting, ACCOUNTINGS, "accounting"), (observation, OBSERVATIONS, "observation"),
-                                     (extrapolation, EXTRAPOLATIONS, "extrapolation")):
+        for value, allowed, what in (
+            (accounting, ACCOUNTINGS, "accounting"),
+            (observation, OBSERVATIONS, "observation"),
+            (extrapolation, EXTRAPOLATIONS, "extrapolation"),
+        ):
             if value not in allowed:
-                raise InputError(f"unknown {what} {value!r}{suggest(value, allowed)}; use {', '.join(allowed)}")
+                raise InputError(
+                    f"unknown {what} {value!r}{suggest(value, allowed)}; use {', '.join(allowed)}"
+                )
         self.table = table
         names = list(detectors) if detectors is not None else list(table.detector_names)
         self.det_index = np.array([table.detector(n) for n in names], np.int64)
@@ -87,8 +92,16 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         self.profile = profile
         self.s = table.setting(setting)
         self.setting_name = table.settings[self.s]
-        self.accounting, self.observation_kind, self.extrapolation = accounting, observation, extrapolation
-        seqs = [table.sequence(n) for n in sequences] if sequences is not None else list(table.sequences)
+        self.accounting, self.observation_kind, self.extrapolation = (
+            accounting,
+            observation,
+            extrapolation,
+        )
+        seqs = (
+            [table.sequence(n) for n in sequences]
+            if sequences is not None
+            else list(table.sequences)
+        )
         if not seqs:
             raise InputError("BuffetEnv needs at least one sequence")
         self.seqs = seqs
@@ -97,14 +110,26 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         if fps is None and len(rates) > 1:
             raise InputError(f"sequences have different frame rates {sorted(rates)}: pass fps")
         self.latency = LatencyModel(profile, self.fps, latency_mode, quantile)
-        self.fixed_k = None if latency_mode == "sampled" else np.array([self.latency.blocked_frames(n) for n in names])
-        if observation in ("rgb84", "both") and (table.obs_index[np.concatenate([s.rows for s in seqs])] < 0).any():
-            raise InputError("observation rgb84 needs an image for every frame; this table has frames without one "
-                             "(use observation='raster84')")
+        self.fixed_k = (
+            None
+            if latency_mode == "sampled"
+            else np.array([self.latency.blocked_frames(n) for n in names])
+        )
+        if (
+            observation in ("rgb84", "both")
+            and (table.obs_index[np.concatenate([s.rows for s in seqs])] < 0).any()
+        ):
+            raise InputError(
+                "observation rgb84 needs an image for every frame; this table has frames without one "
+                "(use observation='raster84')"
+            )
         self.classes = len(table.classes)
-        channels = {"rgb84": 3, "raster84": self.classes + 1, "both": 3 + self.classes + 1}[observation]
+        channels = {"rgb84": 3, "raster84": self.classes + 1, "both": 3 + self.classes + 1}[
+            observation
+        ]
         self.action_space = gym.spaces.Discrete(len(names))
-        self.observation_space = gym.spaces.Box(0, 255, (channels, OBS_SIZE, OBS_SIZE), np.uint8)
+        self.obs_shape = (channels, OBS_SIZE, OBS_SIZE)
+        self.observation_space = gym.spaces.Box(0, 255, self.obs_shape, np.uint8)
         self._cache = table.ap_cache[self.s]  # (D, F, A + 1)
         self._max_age = table.max_age
         self._sizes = [self._image_size(s) for s in seqs]
@@ -121,7 +146,10 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
     def _image_size(self, seq: Any) -> tuple[float, float]:
         if seq.width and seq.height:
             return float(seq.width), float(seq.height)
-        a, b = int(self.table.gt_rows.offsets[seq.start]), int(self.table.gt_rows.offsets[seq.start + seq.length])
+        a, b = (
+            int(self.table.gt_rows.offsets[seq.start]),
+            int(self.table.gt_rows.offsets[seq.start + seq.length]),
+        )
         boxes = self.table.gt_rows.fields["xyxy"][a:b]
         if boxes.size == 0:
             return 1242.0, 375.0  # KITTI's image size when nothing else tells
@@ -154,7 +182,10 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
             if len(pred):
                 b = np.clip(pred.xyxy / np.array([w, h, w, h], np.float32) * OBS_SIZE, 0, OBS_SIZE)
                 x1, y1 = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)
-                x2, y2 = np.maximum(np.ceil(b[:, 2]).astype(int), x1 + 1), np.maximum(np.ceil(b[:, 3]).astype(int), y1 + 1)
+                x2, y2 = (
+                    np.maximum(np.ceil(b[:, 2]).astype(int), x1 + 1),
+                    np.maximum(np.ceil(b[:, 3]).astype(int), y1 + 1),
+                )
                 vals = np.clip(np.round(pred.scores * 255), 1, 255).astype(np.uint8)
                 for k in np.argsort(pred.scores, kind="stable"):  # the highest score wins overlaps
                     c = int(pred.labels[k])
@@ -172,7 +203,9 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
 
     # -------------------------------------------------------------------- API
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[npt.NDArray[np.uint8], dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[npt.NDArray[np.uint8], dict[str, Any]]:
         super().reset(seed=seed)
         if seed is not None:  # a seed restarts the schedule: same seed, same episodes
             self.latency.rng = np.random.default_rng(seed)
@@ -180,7 +213,9 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         if options and "sequence" in options:
             names = [s.name for s in self.seqs]
             if options["sequence"] not in names:
-                raise InputError(f"no sequence {options['sequence']!r} in this env{suggest(str(options['sequence']), names)}")
+                raise InputError(
+                    f"no sequence {options['sequence']!r} in this env{suggest(str(options['sequence']), names)}"
+                )
             self._seq = names.index(options["sequence"])
         elif self.shuffle:
             self._seq = int(self.np_random.integers(len(self.seqs)))
@@ -214,11 +249,19 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         self._prev = (det, t)
         self._t = t + k + 1
         terminated = self._t >= self._end
-        obs = self._obs() if not terminated else np.zeros(self.observation_space.shape, np.uint8)
-        return obs, reward, terminated, False, {"row": t, "blocked": k, "frames": k + 1, "detector": self.names[a]}
+        obs = self._obs() if not terminated else np.zeros(self.obs_shape, np.uint8)
+        return (
+            obs,
+            reward,
+            terminated,
+            False,
+            {"row": t, "blocked": k, "frames": k + 1, "detector": self.names[a]},
+        )
 
 
-def mean_frame_ap(env: BuffetEnv, policy: Any, episodes: int | None = None) -> tuple[float, np.ndarray]:
+def mean_frame_ap(
+    env: BuffetEnv, policy: Any, episodes: int | None = None
+) -> tuple[float, np.ndarray]:
     """Mean per-frame AP of ``policy(obs, env) -> action`` over every sequence (or
     ``episodes``), and the action counts."""
     total, frames = 0.0, 0

@@ -49,7 +49,9 @@ def main() -> None:
     ds = read_coco_dataset(args.data / "annotations.json")
     light = {(f.sequence, f.index): str(f.tags.get("lighting")) for f in ds.frames()}
     seq_of = t.sequence_of_rows()
-    lights = np.array([light[(t.sequences[int(seq_of[r])].name, int(t.frame_index[r]))] for r in rows])
+    lights = np.array(
+        [light[(t.sequences[int(seq_of[r])].name, int(t.frame_index[r]))] for r in rows]
+    )
 
     table1, by_light, info = [], [], []
     coco = t.setting("AP@0.5:0.95")
@@ -60,12 +62,29 @@ def main() -> None:
         fap = t.ap_cache[:, d, rows, 0].mean(axis=1)
         table1.append([name, modality, *dap.tolist(), *fap.tolist()])
         per = t.ap_cache[coco, d, rows, 0]
-        by_light.append([name, *(float(per[lights == lv].mean()) if (lights == lv).any() else "-" for lv in LIGHTS)])
+        by_light.append(
+            [
+                name,
+                *(
+                    float(per[lights == lv].mean()) if (lights == lv).any() else "-"
+                    for lv in LIGHTS
+                ),
+            ]
+        )
         model, state = load_checkpoint(args.runs / run / "checkpoint.pt")
         seconds = int((args.runs / run / "done").read_text().strip())
         size = (args.assets / f"{run}.onnx").stat().st_size / 2**20
-        info.append([name, arch, modality, count_parameters(model), f"{size:.1f}", state["iteration"],
-                     f"{seconds / 60:.1f}"])
+        info.append(
+            [
+                name,
+                arch,
+                modality,
+                count_parameters(model),
+                f"{size:.1f}",
+                state["iteration"],
+                f"{seconds / 60:.1f}",
+            ]
+        )
     counts = {lv: int((lights == lv).sum()) for lv in LIGHTS}
     card = [
         "# Demo buffet: model card",
@@ -83,7 +102,18 @@ def main() -> None:
         "## Models",
         "",
         "```",
-        format_rows(["portfolio name", "arch", "modality", "parameters", "ONNX MiB", "iterations", "train min"], info),
+        format_rows(
+            [
+                "portfolio name",
+                "arch",
+                "modality",
+                "parameters",
+                "ONNX MiB",
+                "iterations",
+                "train min",
+            ],
+            info,
+        ),
         "```",
         "",
         "Training command (per model): `edge-buffet detector train --arch ARCH --modality M",
@@ -96,8 +126,19 @@ def main() -> None:
         "Dataset-level COCO AP (paper Table I layout) and the paper's metric, mean per-frame AP:",
         "",
         "```",
-        format_rows(["detector", "modality", "AP@0.7", "AP@0.5", "AP@0.5:0.95",
-                     "frame AP@0.7", "frame AP@0.5", "frame AP@0.5:0.95"], table1),
+        format_rows(
+            [
+                "detector",
+                "modality",
+                "AP@0.7",
+                "AP@0.5",
+                "AP@0.5:0.95",
+                "frame AP@0.7",
+                "frame AP@0.5",
+                "frame AP@0.5:0.95",
+            ],
+            table1,
+        ),
         "```",
         "",
         f"Mean per-frame AP@0.5:0.95 by lighting (test frames: {json.dumps(counts)}):",
