@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -56,7 +56,7 @@ class FrameCredit:
 
 
 class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium declares it an instance attribute)
 
     def __init__(
         self,
@@ -127,7 +127,7 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         channels = {"rgb84": 3, "raster84": self.classes + 1, "both": 3 + self.classes + 1}[
             observation
         ]
-        self.action_space = gym.spaces.Discrete(len(names))
+        self.action_space = gym.spaces.Discrete(len(names))  # type: ignore[assignment]
         self.obs_shape = (channels, OBS_SIZE, OBS_SIZE)
         self.observation_space = gym.spaces.Box(0, 255, self.obs_shape, np.uint8)
         self._cache = table.ap_cache[self.s]  # (D, F, A + 1)
