@@ -385,6 +385,25 @@ def _detector_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from edge_buffet.evaluate import evaluate, format_results, write_results
+    from edge_buffet.profiles import load_profile
+    from edge_buffet.table import PredictionTable
+
+    table = PredictionTable.load(args.table)
+    profile = load_profile(args.profile)
+    lighting = tuple(args.lighting) if args.lighting else None
+    if lighting is not None and len(lighting) != 2:
+        raise InputError(
+            "--lighting takes DARK,BRIGHT: the detector for dark frames, then for bright ones"
+        )
+    res = evaluate(table, profile, args.detectors, args.accounting, args.without, lighting)
+    if args.out is not None:
+        write_results(res, args.out)
+    print(json.dumps(res, indent=2) if args.json else format_results(res))
+    return 0
+
+
 # ------------------------------------------------------------------------------ parser
 
 
@@ -602,6 +621,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="real frames for the parity check (image folder, video, COCO JSON)",
     )
     p.set_defaults(handler=_detector_export)
+
+    # evaluate
+    p = sub.add_parser(
+        "evaluate",
+        help="mean per-frame AP of every policy (paper Table III)",
+        description="Evaluate single detectors, random, alternating, the lighting heuristic and the "
+        "hindsight oracle on a prediction table under a latency profile.",
+    )
+    p.add_argument("--table", type=Path, required=True)
+    p.add_argument("--profile", required=True, help="profile name or YAML file")
+    p.add_argument(
+        "--detectors", type=_csv, help="the buffet: a subset of the table's detectors (default all)"
+    )
+    p.add_argument("--accounting", choices=["paper", "streaming"], default="paper")
+    p.add_argument("--without", help="also evaluate random and alternating without this detector")
+    p.add_argument(
+        "--lighting", type=_csv, metavar="DARK,BRIGHT", help="lighting heuristic detectors"
+    )
+    p.add_argument("--out", type=Path, help="write results.json, results.csv and results.md here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_evaluate)
 
     # dataset
     p_data = sub.add_parser(
