@@ -7,6 +7,7 @@ status 2; ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable, Iterable, Sequence
@@ -404,6 +405,100 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _split_sequences(
+    table: Any, train: list[str] | None, val: list[str] | None
+) -> tuple[list[str], list[str]]:
+    names = [s.name for s in table.sequences]
+
+    def expand(items: list[str]) -> list[str]:
+        out = []
+        for it in items:
+            hit = [n for n in names if n == it or (it.endswith("*") and n.startswith(it[:-1]))]
+            if not hit:
+                raise InputError(
+                    f"no sequence {it!r} in the table (a name, or a prefix ending in *)"
+                )
+            out += [n for n in hit if n not in out]
+        return out
+
+    val_names = expand(val) if val else []
+    train_names = expand(train) if train else [n for n in names if n not in val_names]
+    if set(train_names) & set(val_names):
+        raise InputError(
+            f"sequences in both training and validation: {sorted(set(train_names) & set(val_names))}"
+        )
+    if not train_names:
+        raise InputError("no training sequences left")
+    return train_names, val_names or train_names
+
+
+def _train_agent(args: argparse.Namespace) -> int:
+    _need_torch()
+    from edge_buffet.env import BuffetEnv
+    from edge_buffet.profiles import load_profile
+    from edge_buffet.rl.agent import RainbowConfig, train
+    from edge_buffet.table import PredictionTable
+
+    table = PredictionTable.load(args.table)
+    profile = load_profile(args.profile)
+    cfg = RainbowConfig.from_file(args.config, steps=args.steps, seed=args.seed)
+    if args.steps is not None and args.config is None:
+        # a shorter run keeps the paper's schedule in proportion
+        scale = args.steps / 300_000
+        cfg = dataclasses.replace(
+            cfg,
+            eps_steps=args.steps,
+            learning_starts=max(200, int(20_000 * scale)),
+            target_every=max(100, int(8_000 * scale)),
+            eval_every=max(500, args.steps // 12),
+        )
+    train_seqs, val_seqs = _split_sequences(table, args.train_sequences, args.val_sequences)
+    kw = dict(
+        detectors=args.detectors,
+        setting=args.iou,
+        accounting=args.accounting,
+        observation=args.observation,
+    )
+    env = BuffetEnv(table, profile, sequences=train_seqs, shuffle=True, **kw)
+    val_env = BuffetEnv(table, profile, sequences=val_seqs, **kw)
+    meta = {
+        "table": str(args.table),
+        "profile": profile.name,
+        "train_sequences": train_seqs,
+        "val_sequences": val_seqs,
+    }
+    record = train(
+        env,
+        val_env,
+        cfg,
+        args.out,
+        resume=args.resume,
+        progress=_progress(not args.quiet),
+        meta=meta,
+    )
+    print(
+        f"step {record.get('step')}: validation mean per-frame AP {record.get('eval_ap', float('nan')):.4f} "
+        f"(best {record.get('best', float('nan')):.4f}), usage {record.get('usage')}; run in {args.out}"
+    )
+    return 0
+
+
+def _export_policy(args: argparse.Namespace) -> int:
+    _need_torch()
+    from edge_buffet.fileio import check_writable
+    from edge_buffet.rl.export import export_policy
+
+    check_writable(args.out)
+    ckpt = args.run / f"{args.which}.pt" if args.run.is_dir() else args.run
+    res = export_policy(ckpt, args.out)
+    print(
+        f"wrote {args.out}: actions {res['actions']}, observation {res['observation']}, {res['setting']}, "
+        f"{res['accounting']} accounting; max |Q torch - Q onnx| {res['max_q_diff']:.2e} "
+        f"({res['relative_diff']:.1e} of max |Q| {res['max_q']:.1f}), argmax equal"
+    )
+    return 0
+
+
 # ------------------------------------------------------------------------------ parser
 
 
@@ -621,6 +716,51 @@ def build_parser() -> argparse.ArgumentParser:
         help="real frames for the parity check (image folder, video, COCO JSON)",
     )
     p.set_defaults(handler=_detector_export)
+
+    # train (the agent)
+    p = sub.add_parser(
+        "train",
+        help="train the Rainbow agent on a prediction table (needs the train extra)",
+        description="Train the detector-choosing Rainbow agent in BuffetEnv (paper configuration).",
+    )
+    p.add_argument("--table", type=Path, required=True)
+    p.add_argument("--profile", required=True, help="profile name or YAML file")
+    p.add_argument("--iou", default="coco", help="reward IoU setting: 0.5, 0.7 or coco (default)")
+    p.add_argument("--out", type=Path, required=True, help="run folder (last.pt, best.pt, log.csv)")
+    p.add_argument("--config", type=Path, help="YAML of agent settings (see RainbowConfig)")
+    p.add_argument("--steps", type=int, help="environment steps (default 300000, the paper's)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--detectors", type=_csv, help="the buffet: a subset of the table's detectors")
+    p.add_argument("--observation", choices=["rgb84", "raster84", "both"], default="rgb84")
+    p.add_argument("--accounting", choices=["paper", "streaming"], default="paper")
+    p.add_argument(
+        "--train-sequences",
+        type=_csv,
+        help="names or prefixes ending in * (default: all but validation)",
+    )
+    p.add_argument(
+        "--val-sequences", type=_csv, help="validation sequences (default: the training ones)"
+    )
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=_train_agent)
+
+    # export policy
+    p_exp = sub.add_parser(
+        "export",
+        help="export a trained policy to ONNX",
+        description="Export trained models to ONNX.",
+    )
+    esub = p_exp.add_subparsers(dest="export_command", metavar="WHAT", required=True)
+    p = esub.add_parser(
+        "policy",
+        help="the Q-network of a run",
+        description="Export a run's Q-network with metadata.",
+    )
+    p.add_argument("--run", type=Path, required=True, help="run folder (or a checkpoint file)")
+    p.add_argument("--which", choices=["best", "last"], default="best")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(handler=_export_policy)
 
     # evaluate
     p = sub.add_parser(

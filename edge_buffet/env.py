@@ -164,21 +164,30 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         return self.table.ap(det, pred_row, row, self.s)
 
     def _obs(self) -> npt.NDArray[np.uint8]:
+        return self.observe(self.key())
+
+    def key(self) -> tuple[int, int, int, int]:
+        """What the current observation is made of: (row, previous detector, its row,
+        sequence). A replay buffer stores these four integers instead of images."""
+        return (self._t, self._prev[0], self._prev[1], self._seq)
+
+    def observe(self, key: tuple[int, int, int, int]) -> npt.NDArray[np.uint8]:
+        """The observation for a :meth:`key` (a new array)."""
+        row, det, prow, seq = key
         parts = []
         if self.observation_kind in ("rgb84", "both"):
-            obs = self.table.observation(self._t)
+            obs = self.table.observation(row)
             assert obs is not None
             parts.append(obs)
         if self.observation_kind in ("raster84", "both"):
-            parts.append(self._raster())
-        return np.concatenate(parts).copy() if len(parts) > 1 else parts[0].copy()
+            parts.append(self._raster(row, det, prow, seq))
+        return np.concatenate(parts) if len(parts) > 1 else parts[0].copy()
 
-    def _raster(self) -> npt.NDArray[np.uint8]:
+    def _raster(self, row_now: int, det: int, row: int, seq: int) -> npt.NDArray[np.uint8]:
         out = np.zeros((self.classes + 1, OBS_SIZE, OBS_SIZE), np.uint8)
-        det, row = self._prev
         if det >= 0:
             pred = self.table.prediction(det, row)
-            w, h = self._sizes[self._seq]
+            w, h = self._sizes[seq]
             if len(pred):
                 b = np.clip(pred.xyxy / np.array([w, h, w, h], np.float32) * OBS_SIZE, 0, OBS_SIZE)
                 x1, y1 = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)
@@ -191,7 +200,7 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
                     c = int(pred.labels[k])
                     if 0 <= c < self.classes:
                         out[c, y1[k] : y2[k], x1[k] : x2[k]] = vals[k]
-            out[-1] = min(255, self._t - row)
+            out[-1] = min(255, row_now - row)
         else:
             out[-1] = 255  # no prediction yet
         return out

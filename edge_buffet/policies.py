@@ -168,3 +168,46 @@ def oracle(env: Any, sequence: int) -> tuple[float, list[int], int]:
         actions.append(a)
         t, p = t + min(ks[a], end - t - 1) + 1, a
     return float(value[0, n_act]), actions, seq.length
+
+
+class OnnxPolicy:
+    """A learned policy exported by ``edge-buffet export policy`` (runs without torch)."""
+
+    def __init__(
+        self, path: str | Any, detectors: Sequence[str] | None = None, name: str = "learned"
+    ) -> None:
+        import json
+        from pathlib import Path
+
+        from edge_buffet.onnxrt import create_session
+
+        self.path = Path(path)
+        self.session = create_session(self.path, threads=1)
+        meta_map = self.session.session.get_modelmeta().custom_metadata_map
+        if "edge_buffet_policy" not in meta_map:
+            raise InputError(
+                f"{self.path}: not an edge-buffet policy (no edge_buffet_policy metadata)"
+            )
+        try:
+            self.meta = json.loads(meta_map["edge_buffet_policy"])
+            self.actions = [str(a) for a in self.meta["actions"]]
+            self.observation = str(self.meta["observation"])
+        except (ValueError, KeyError, TypeError):
+            raise InputError(f"{self.path}: malformed edge_buffet_policy metadata") from None
+        if detectors is not None and list(detectors) != self.actions:
+            raise InputError(
+                f"{self.path}: the policy chooses among {self.actions}, the buffet has {list(detectors)} "
+                "(same detectors in the same order needed)"
+            )
+        self.name = name
+
+    def q_values(self, observation: np.ndarray) -> np.ndarray:
+        return np.asarray(
+            self.session.run({"observation": np.ascontiguousarray(observation[None])})[0][0]
+        )
+
+    def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
+        return int(np.argmax(self.q_values(observation)))
+
+    def reset(self) -> None:
+        pass

@@ -1,0 +1,431 @@
+"""``edge-buffet train``: Rainbow without prioritized replay, epsilon-greedy (paper §III-B).
+
+Read top to bottom: the config (paper values: 300k steps, epsilon 1.0 -> 0.01 linearly over
+them, target update every 8,000 steps, learning after 20,000 transitions; the rest as in
+Rainbow: C51 with 51 atoms, dueling, double Q, 3-step returns, Adam lr 6.25e-5 eps 1.5e-4,
+batch 32, gamma 0.99, an update every 4 steps), the network (3 conv layers and one hidden
+fully connected layer of 512 in each dueling stream), the replay buffer (observation keys,
+not images), and the loop with evaluation, CSV log, best and last checkpoints and resume.
+
+Rewards are not clipped: clipping would change which detector is best. The value support
+is [0, (1 + k_max) / (1 - gamma)]: a reward is at most the k_max + 1 frames it covers
+(per-frame AP <= 1), and a discounted sum of those is at most that over 1 - gamma.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from edge_buffet.errors import InputError
+from edge_buffet.rl.math import nstep, project, support
+
+
+@dataclass
+class RainbowConfig:
+    """Agent and training settings (defaults: the paper's, else Rainbow's)."""
+
+    steps: int = 300_000
+    """environment steps in total"""
+    learning_starts: int = 20_000
+    """transitions in the buffer before the first update"""
+    eps_start: float = 1.0
+    eps_end: float = 0.01
+    eps_steps: int = 300_000
+    """linear epsilon decay over this many steps"""
+    target_every: int = 8_000
+    update_every: int = 4
+    batch_size: int = 32
+    gamma: float = 0.99
+    n_step: int = 3
+    atoms: int = 51
+    lr: float = 6.25e-5
+    adam_eps: float = 1.5e-4
+    buffer: int = 300_000
+    hidden: int = 512
+    eval_every: int = 25_000
+    """steps between evaluations on the validation sequences"""
+    seed: int = 0
+    threads: int = 1
+    """torch threads: 1 is fastest for this small net on 2 cores"""
+
+    @classmethod
+    def from_file(cls, path: str | Path | None, **overrides: Any) -> RainbowConfig:
+        values: dict[str, Any] = {}
+        if path is not None:
+            import yaml
+
+            p = Path(path)
+            if not p.is_file():
+                raise InputError(f"config file not found: {p}")
+            doc = yaml.safe_load(p.read_text()) or {}
+            if not isinstance(doc, dict):
+                raise InputError(f"{p}: must be a mapping of setting to value")
+            values.update(doc)
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for k in values:
+            if k not in fields:
+                from edge_buffet.errors import suggest
+
+                raise InputError(f"unknown agent setting {k!r}{suggest(k, fields)}")
+        return cls(**values)
+
+
+class QNetwork(nn.Module):
+    """Nature-DQN convolutions, dueling C51 head: (B, C, 84, 84) uint8 -> (B, A, atoms) log-probs."""
+
+    def __init__(self, channels: int, actions: int, atoms: int, hidden: int = 512) -> None:
+        super().__init__()
+        self.actions, self.atoms = actions, atoms
+        self.conv = nn.Sequential(
+            nn.Conv2d(channels, 32, 8, 4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, 4, 2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, 3, 1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        self.value = nn.Sequential(nn.Linear(3136, hidden), nn.ReLU(), nn.Linear(hidden, atoms))
+        self.advantage = nn.Sequential(
+            nn.Linear(3136, hidden), nn.ReLU(), nn.Linear(hidden, actions * atoms)
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        h = self.conv(obs.float() / 255.0)
+        v = self.value(h).view(-1, 1, self.atoms)
+        a = self.advantage(h).view(-1, self.actions, self.atoms)
+        return torch.log_softmax(v + a - a.mean(dim=1, keepdim=True), dim=-1)
+
+
+class QValues(nn.Module):
+    """What is exported: observation -> expected return per action."""
+
+    def __init__(self, net: QNetwork, z: torch.Tensor) -> None:
+        super().__init__()
+        self.net = net
+        self.register_buffer("z", z)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return (self.net(obs).exp() * self.z).sum(-1)
+
+
+class Replay:
+    """Transitions as observation keys (4 ints), actions, rewards and episode ends."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.keys = np.zeros((capacity, 4), np.int32)
+        self.actions = np.zeros(capacity, np.int64)
+        self.rewards = np.zeros(capacity, np.float64)
+        self.dones = np.zeros(capacity, bool)
+        self.next_keys = np.zeros((capacity, 4), np.int32)
+        self.size = 0
+        self.pos = 0
+
+    def add(
+        self,
+        key: tuple[int, ...],
+        action: int,
+        reward: float,
+        done: bool,
+        next_key: tuple[int, ...],
+    ) -> None:
+        i = self.pos
+        self.keys[i], self.actions[i], self.rewards[i], self.dones[i], self.next_keys[i] = (
+            key,
+            action,
+            reward,
+            done,
+            next_key,
+        )
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(
+        self, rng: np.random.Generator, batch: int, n: int, gamma: float
+    ) -> tuple[np.ndarray, ...]:
+        """Indices with their n-step return, bootstrap discount and bootstrap key."""
+        idx = rng.integers(0, self.size - n, batch)
+        idx = (
+            idx + (self.pos if self.size == self.capacity else 0)
+        ) % self.capacity  # skip the write head
+        rets, discs, boot = np.zeros(batch), np.zeros(batch), np.zeros((batch, 4), np.int32)
+        for j, i in enumerate(idx):
+            span = [(i + m) % self.capacity for m in range(n)]
+            r, d, used = nstep(self.rewards[span], self.dones[span], gamma)
+            rets[j], discs[j], boot[j] = r, d, self.next_keys[span[used - 1]]
+        return idx, rets, discs, boot
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "keys": torch.from_numpy(self.keys[: self.size].copy()),
+            "actions": torch.from_numpy(self.actions[: self.size].copy()),
+            "rewards": torch.from_numpy(self.rewards[: self.size].copy()),
+            "dones": torch.from_numpy(self.dones[: self.size].copy()),
+            "next_keys": torch.from_numpy(self.next_keys[: self.size].copy()),
+            "pos": self.pos,
+        }
+
+    def load(self, st: dict[str, Any]) -> None:
+        n = int(st["keys"].shape[0])
+        self.keys[:n], self.actions[:n], self.rewards[:n] = (
+            st["keys"].numpy(),
+            st["actions"].numpy(),
+            st["rewards"].numpy(),
+        )
+        self.dones[:n], self.next_keys[:n] = st["dones"].numpy(), st["next_keys"].numpy()
+        self.size, self.pos = n, int(st["pos"])
+
+
+def value_support(env: Any, cfg: RainbowConfig) -> torch.Tensor:
+    k_max = int(max(env.fixed_k)) if env.fixed_k is not None else 30
+    return support(0.0, (1 + k_max) / (1 - cfg.gamma), cfg.atoms)
+
+
+def _batch_obs(env: Any, keys: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.stack([env.observe(tuple(int(v) for v in k)) for k in keys]))
+
+
+def update(
+    net: QNetwork,
+    target: QNetwork,
+    opt: torch.optim.Optimizer,
+    z: torch.Tensor,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    returns: torch.Tensor,
+    discounts: torch.Tensor,
+    next_obs: torch.Tensor,
+) -> float:
+    """One C51 double-Q update; returns the mean cross-entropy loss."""
+    with torch.no_grad():
+        next_a = (net(next_obs).exp() * z).sum(-1).argmax(1)  # double Q: online net picks
+        next_p = target(next_obs).exp()[torch.arange(len(next_a)), next_a]  # target net values
+        m = project(next_p, returns, discounts, z)
+    logp = net(obs)[torch.arange(len(actions)), actions]
+    loss = -(m * logp).sum(-1).mean()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+    opt.step()
+    return float(loss.detach())
+
+
+def greedy(net: QNetwork, z: torch.Tensor) -> Callable[[np.ndarray], int]:
+    def act(obs: np.ndarray) -> int:
+        with torch.no_grad():
+            return int((net(torch.from_numpy(obs[None])).exp() * z).sum(-1).argmax(1))
+
+    return act
+
+
+def evaluate_greedy(env: Any, act: Callable[[np.ndarray], int]) -> tuple[float, np.ndarray]:
+    total, frames = 0.0, 0
+    counts = np.zeros(len(env.names), np.int64)
+    for q in range(len(env.seqs)):
+        obs, _ = env.reset(options={"sequence": env.seqs[q].name})
+        done = False
+        while not done:
+            a = act(obs)
+            counts[a] += 1
+            obs, r, done, _, info = env.step(a)
+            total += r
+            frames += info["frames"]
+    return total / max(frames, 1), counts
+
+
+def train(
+    env: Any,
+    val_env: Any,
+    cfg: RainbowConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+    meta: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train on ``env``'s sequences, evaluate on ``val_env``'s; write ``out``/last.pt, best.pt, log.csv."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    z = value_support(env, cfg)
+    channels = env.obs_shape[0]
+    net = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
+    target = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
+    target.load_state_dict(net.state_dict())
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+    replay = Replay(min(cfg.buffer, max(cfg.steps, cfg.batch_size + cfg.n_step + 1)))
+    step, best, episode = 0, -1.0, 0
+    last = out / "last.pt"
+    if resume:
+        if not last.is_file():
+            raise InputError(f"--resume: no checkpoint at {last}")
+        st = torch.load(last, map_location="cpu", weights_only=True)
+        net.load_state_dict(st["net"])
+        target.load_state_dict(st["target"])
+        opt.load_state_dict(st["opt"])
+        replay.load(st["replay"])
+        step, best, episode = int(st["step"]), float(st["best"]), int(st["episode"])
+        rng = np.random.default_rng([cfg.seed, step])
+    info_meta = dict(meta or {})
+    info_meta.update(
+        {
+            "actions": list(env.names),
+            "observation": env.observation_kind,
+            "setting": env.setting_name,
+            "accounting": env.accounting,
+            "channels": channels,
+            "support": [float(z[0]), float(z[-1])],
+        }
+    )
+
+    def save(path: Path) -> None:
+        state = {
+            "net": net.state_dict(),
+            "target": target.state_dict(),
+            "opt": opt.state_dict(),
+            "replay": replay.state(),
+            "step": step,
+            "best": best,
+            "episode": episode,
+            "config": asdict(cfg),
+            "meta": json.dumps(info_meta),
+            "z": z,
+        }
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+    log_path = out / "log.csv"
+    new_log = not log_path.exists() or not resume
+    log_fh = log_path.open("w" if new_log else "a", newline="", encoding="utf-8")
+    log = csv.writer(log_fh)
+    if new_log:
+        log.writerow(
+            [
+                "step",
+                "episode",
+                "epsilon",
+                "loss",
+                "eval_ap",
+                "steps_per_s",
+                *[f"use_{n}" for n in env.names],
+            ]
+        )
+    obs, _ = env.reset(seed=cfg.seed + episode)
+    key = env.key()
+    losses: list[float] = []
+    t0, s0 = time.perf_counter(), step
+    bar: Any = None
+    if progress is not None:
+        bar = progress(range(step, cfg.steps), cfg.steps - step, "steps")
+        bar = iter(bar)
+    record: dict[str, Any] = {}
+    try:
+        while step < cfg.steps:
+            eps = max(
+                cfg.eps_end,
+                cfg.eps_start + (cfg.eps_end - cfg.eps_start) * step / max(1, cfg.eps_steps),
+            )
+            if rng.random() < eps:
+                a = int(rng.integers(len(env.names)))
+            else:
+                with torch.no_grad():
+                    a = int((net(torch.from_numpy(obs[None])).exp() * z).sum(-1).argmax(1))
+            obs, r, done, _, _ = env.step(a)
+            next_key = env.key()
+            replay.add(key, a, r, done, next_key)
+            step += 1
+            if bar is not None:
+                next(bar, None)
+            if done:
+                episode += 1
+                obs, _ = env.reset()
+            key = env.key()
+            if (
+                step >= cfg.learning_starts
+                and step % cfg.update_every == 0
+                and replay.size > cfg.batch_size + cfg.n_step
+            ):
+                idx, rets, discs, boot = replay.sample(rng, cfg.batch_size, cfg.n_step, cfg.gamma)
+                loss = update(
+                    net,
+                    target,
+                    opt,
+                    z,
+                    _batch_obs(env, replay.keys[idx]),
+                    torch.from_numpy(replay.actions[idx]),
+                    torch.from_numpy(rets).float(),
+                    torch.from_numpy(discs).float(),
+                    _batch_obs(env, boot),
+                )
+                losses.append(loss)
+            if step % cfg.target_every == 0:
+                target.load_state_dict(net.state_dict())
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                ap, counts = evaluate_greedy(val_env, greedy(net, z))
+                if ap > best:
+                    best = ap
+                    save(out / "best.pt")
+                sps = (step - s0) / max(1e-9, time.perf_counter() - t0)
+                log.writerow(
+                    [
+                        step,
+                        episode,
+                        round(eps, 4),
+                        round(float(np.mean(losses[-500:])), 5) if losses else "",
+                        round(ap, 6),
+                        round(sps, 1),
+                        *counts.tolist(),
+                    ]
+                )
+                log_fh.flush()
+                record = {
+                    "step": step,
+                    "eval_ap": ap,
+                    "best": best,
+                    "usage": counts.tolist(),
+                    "steps_per_s": sps,
+                }
+                save(last)
+                if bar is not None and hasattr(bar, "set_postfix"):
+                    bar.set_postfix(eps=f"{eps:.2f}", ap=f"{ap:.3f}")
+    finally:
+        log_fh.close()
+    return record
+
+
+def load_agent(path: str | Path) -> tuple[QNetwork, torch.Tensor, dict[str, Any]]:
+    """The online network, its value support and its metadata from a checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"agent checkpoint not found: {path}")
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise InputError(
+            f"{path}: not a loadable agent checkpoint ({str(exc).splitlines()[0]})"
+        ) from None
+    if "net" not in st or "meta" not in st:
+        raise InputError(f"{path}: not an edge-buffet agent checkpoint")
+    meta = json.loads(st["meta"])
+    cfg = st["config"]
+    net = QNetwork(
+        int(meta["channels"]), len(meta["actions"]), int(cfg["atoms"]), int(cfg["hidden"])
+    )
+    net.load_state_dict(st["net"])
+    net.eval()
+    return net, st["z"], meta

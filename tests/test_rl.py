@@ -1,0 +1,137 @@
+"""Rainbow math (hand-computed), the update, training with resume, and policy export."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("gymnasium")
+
+from test_env import _profile, toy  # noqa: E402, F401  (fixture)
+
+from edge_buffet.env import BuffetEnv  # noqa: E402
+from edge_buffet.errors import InputError  # noqa: E402
+from edge_buffet.policies import OnnxPolicy  # noqa: E402
+from edge_buffet.rl.agent import QNetwork, RainbowConfig, Replay, train, update, value_support  # noqa: E402
+from edge_buffet.rl.export import export_policy  # noqa: E402
+from edge_buffet.rl.math import nstep, project, support  # noqa: E402
+
+
+def test_projection_hand_computed():
+    z = support(0, 4, 5)  # atoms 0, 1, 2, 3, 4
+    at1 = torch.tensor([[0.0, 1, 0, 0, 0]])
+    # 0.5 + 1 * z: mass at 1.5 splits evenly between atoms 1 and 2
+    torch.testing.assert_close(
+        project(at1, torch.tensor([0.5]), torch.tensor([1.0]), z),
+        torch.tensor([[0, 0.5, 0.5, 0, 0]]),
+    )
+    # landing exactly on an atom keeps all the mass there
+    torch.testing.assert_close(
+        project(at1, torch.tensor([1.0]), torch.tensor([1.0]), z), torch.tensor([[0.0, 0, 1, 0, 0]])
+    )
+    # beyond v_max is clamped to the last atom
+    at4 = torch.tensor([[0.0, 0, 0, 0, 1]])
+    torch.testing.assert_close(
+        project(at4, torch.tensor([3.0]), torch.tensor([1.0]), z), torch.tensor([[0.0, 0, 0, 0, 1]])
+    )
+    # uniform, halved: atoms 0, .5, 1, 1.5, 2 -> 0.3, 0.4, 0.3
+    uni = torch.full((1, 5), 0.2)
+    torch.testing.assert_close(
+        project(uni, torch.tensor([0.0]), torch.tensor([0.5]), z),
+        torch.tensor([[0.3, 0.4, 0.3, 0, 0]]),
+    )
+    # terminal: discount 0 puts everything at the reward
+    torch.testing.assert_close(
+        project(uni, torch.tensor([2.0]), torch.tensor([0.0]), z), torch.tensor([[0.0, 0, 1, 0, 0]])
+    )
+
+
+def test_nstep_hand_computed():
+    assert nstep(np.array([1.0, 2, 3]), np.array([False, False, False]), 0.5) == (
+        1 + 1 + 0.75,
+        0.125,
+        3,
+    )
+    assert nstep(np.array([1.0, 2, 3]), np.array([False, True, False]), 0.5) == (2.0, 0.0, 2)
+    assert nstep(np.array([4.0]), np.array([True]), 0.9) == (4.0, 0.0, 1)
+
+
+def test_network_shapes_and_update_learns_a_fixed_target():
+    torch.manual_seed(0)
+    net, target = QNetwork(3, 2, 11), QNetwork(3, 2, 11)
+    target.load_state_dict(net.state_dict())
+    obs = torch.randint(0, 256, (8, 3, 84, 84), dtype=torch.uint8)
+    logp = net(obs)
+    assert logp.shape == (8, 2, 11)
+    torch.testing.assert_close(logp.exp().sum(-1), torch.ones(8, 2))
+    z = support(0, 10, 11)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    args = (obs, torch.zeros(8, dtype=torch.long), torch.full((8,), 3.0), torch.zeros(8), obs)
+    losses = [update(net, target, opt, z, *args) for _ in range(30)]
+    assert losses[-1] < 0.3 * losses[0]  # learns that action 0 returns exactly 3
+    q = (net(obs).exp() * z).sum(-1)[:, 0]
+    assert float((q - 3).abs().max()) < 0.5
+
+
+def test_replay_nstep_sampling():
+    rb = Replay(10)
+    for i in range(6):
+        rb.add((i, -1, -1, 0), 0, float(i), i == 3, (i + 1, 0, i, 0))
+    idx, rets, discs, boot = rb.sample(np.random.default_rng(0), 64, 3, 0.5)
+    for i, r, d, b in zip(idx, rets, discs, boot, strict=True):
+        expect = nstep(rb.rewards[i : i + 3], rb.dones[i : i + 3], 0.5)
+        assert (r, d) == pytest.approx(expect[:2])
+        assert b[0] == i + expect[2]  # the key after the last step used
+
+
+def test_value_support_from_reward_scale(toy):  # noqa: F811
+    table, _, _ = toy
+    env = BuffetEnv(table, _profile(), observation="raster84")  # slow blocks 2 frames: rewards <= 3
+    z = value_support(env, RainbowConfig())
+    assert float(z[0]) == 0.0 and float(z[-1]) == pytest.approx(3 / 0.01)
+
+
+def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
+    table, _, _ = toy
+    env = BuffetEnv(table, _profile(), observation="raster84", shuffle=True)
+    val = BuffetEnv(table, _profile(), observation="raster84")
+    cfg = RainbowConfig(
+        steps=300,
+        learning_starts=50,
+        eps_steps=300,
+        target_every=50,
+        eval_every=100,
+        buffer=1000,
+        update_every=2,
+        batch_size=8,
+        hidden=32,
+    )
+    rec = train(env, val, cfg, tmp_path / "run")
+    assert rec["step"] == 300
+    log = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert log[0].startswith("step,episode,epsilon,loss,eval_ap") and len(log) == 4
+    cfg.steps = 400
+    rec2 = train(env, val, cfg, tmp_path / "run", resume=True)
+    assert rec2["step"] == 400 and len((tmp_path / "run" / "log.csv").read_text().splitlines()) == 5
+    res = export_policy(tmp_path / "run" / "best.pt", tmp_path / "policy.onnx")
+    assert (
+        res["argmax_equal"] and res["relative_diff"] <= 1e-5 and res["actions"] == ["fast", "slow"]
+    )
+    policy = OnnxPolicy(tmp_path / "policy.onnx", ["fast", "slow"])
+    obs, _ = val.reset()
+    assert policy.act(obs) in (0, 1) and policy.q_values(obs).shape == (2,)
+    with pytest.raises(InputError, match="the policy chooses among"):
+        OnnxPolicy(tmp_path / "policy.onnx", ["slow", "fast"])
+    with pytest.raises(InputError, match="no checkpoint"):
+        train(env, val, cfg, tmp_path / "other", resume=True)
+
+
+def test_config_file_and_overrides(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("steps: 1000\nlr: 0.001\n")
+    cfg = RainbowConfig.from_file(path, steps=500)
+    assert cfg.steps == 500 and cfg.lr == 0.001 and cfg.atoms == 51 and cfg.n_step == 3
+    path.write_text("stepz: 10\n")
+    with pytest.raises(
+        InputError, match=r"unknown agent setting 'stepz' \(did you mean 'steps'\?\)"
+    ):
+        RainbowConfig.from_file(path)
