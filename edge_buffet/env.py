@@ -134,6 +134,9 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         self._max_age = table.max_age
         self._sizes = [self._image_size(s) for s in seqs]
         self.shuffle, self.record = shuffle, record
+        self._raster_cache: dict[
+            int, tuple[np.ndarray, list[tuple[int, int, int, int, int, int]]]
+        ] = {}
         self._episode = -1
         self._seq = 0
         self._t = 0
@@ -183,23 +186,51 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
             parts.append(self._raster(row, det, prow, seq))
         return np.concatenate(parts) if len(parts) > 1 else parts[0].copy()
 
+    def _raster_boxes(
+        self, det: int
+    ) -> tuple[np.ndarray, list[tuple[int, int, int, int, int, int]]]:
+        """Every box of a detector, drawn once in 84x84 cells: per-row offsets and
+        (class, y1, y2, x1, x2, value) in drawing order (the highest score last)."""
+        cached = self._raster_cache.get(det)
+        if cached is not None:
+            return cached
+        rows = self.table.pred_rows[det]
+        xyxy, scores, labels = rows.fields["xyxy"], rows.fields["scores"], rows.fields["labels"]
+        box_row = np.repeat(np.arange(self.table.num_frames), np.diff(rows.offsets))
+        seq_of = self.table.sequence_of_rows()[box_row]
+        sizes = np.array([self._image_size(s) for s in self.table.sequences], np.float32).reshape(
+            -1, 2
+        )
+        wh = (
+            np.concatenate([sizes[seq_of], sizes[seq_of]], axis=1)
+            if len(box_row)
+            else np.zeros((0, 4), np.float32)
+        )
+        b = np.clip(xyxy / np.maximum(wh, 1) * OBS_SIZE, 0, OBS_SIZE)
+        x1, y1 = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)
+        x2, y2 = (
+            np.maximum(np.ceil(b[:, 2]).astype(int), x1 + 1),
+            np.maximum(np.ceil(b[:, 3]).astype(int), y1 + 1),
+        )
+        vals = np.clip(np.round(scores * 255), 1, 255).astype(int)
+        items: list[tuple[int, int, int, int, int, int]] = []
+        for r in range(self.table.num_frames):
+            a, e = int(rows.offsets[r]), int(rows.offsets[r + 1])
+            for k in a + np.argsort(scores[a:e], kind="stable"):  # the highest score wins overlaps
+                items.append(
+                    (int(labels[k]), int(y1[k]), int(y2[k]), int(x1[k]), int(x2[k]), int(vals[k]))
+                )
+        cached = (rows.offsets, items)
+        self._raster_cache[det] = cached
+        return cached
+
     def _raster(self, row_now: int, det: int, row: int, seq: int) -> npt.NDArray[np.uint8]:
         out = np.zeros((self.classes + 1, OBS_SIZE, OBS_SIZE), np.uint8)
         if det >= 0:
-            pred = self.table.prediction(det, row)
-            w, h = self._sizes[seq]
-            if len(pred):
-                b = np.clip(pred.xyxy / np.array([w, h, w, h], np.float32) * OBS_SIZE, 0, OBS_SIZE)
-                x1, y1 = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)
-                x2, y2 = (
-                    np.maximum(np.ceil(b[:, 2]).astype(int), x1 + 1),
-                    np.maximum(np.ceil(b[:, 3]).astype(int), y1 + 1),
-                )
-                vals = np.clip(np.round(pred.scores * 255), 1, 255).astype(np.uint8)
-                for k in np.argsort(pred.scores, kind="stable"):  # the highest score wins overlaps
-                    c = int(pred.labels[k])
-                    if 0 <= c < self.classes:
-                        out[c, y1[k] : y2[k], x1[k] : x2[k]] = vals[k]
+            offsets, items = self._raster_boxes(det)
+            for c, y1, y2, x1, x2, v in items[int(offsets[row]) : int(offsets[row + 1])]:
+                if 0 <= c < self.classes:
+                    out[c, y1:y2, x1:x2] = v
             out[-1] = min(255, row_now - row)
         else:
             out[-1] = 255  # no prediction yet
