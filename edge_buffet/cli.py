@@ -398,7 +398,16 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise InputError(
             "--lighting takes DARK,BRIGHT: the detector for dark frames, then for bright ones"
         )
-    res = evaluate(table, profile, args.detectors, args.accounting, args.without, lighting)
+    res = evaluate(
+        table,
+        profile,
+        args.detectors,
+        args.accounting,
+        args.without,
+        lighting,
+        policies=args.policy,
+        sequences=args.sequences,
+    )
     if args.out is not None:
         write_results(res, args.out)
     print(json.dumps(res, indent=2) if args.json else format_results(res))
@@ -779,6 +788,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lighting", type=_csv, metavar="DARK,BRIGHT", help="lighting heuristic detectors"
     )
+    p.add_argument(
+        "--policy", type=Path, action="append", default=[], help="a learned policy (ONNX); repeat"
+    )
+    p.add_argument("--sequences", type=_csv, help="evaluate on these sequences only (default all)")
     p.add_argument("--out", type=Path, help="write results.json, results.csv and results.md here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_evaluate)

@@ -40,8 +40,16 @@ def evaluate(
     without: str | None = None,
     lighting: tuple[str, str] | None = None,
     seed: int = 0,
+    policies: Sequence[str | Path] = (),
+    sequences: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Results per policy and setting; ``lighting`` = (dark detector, bright detector)."""
+    """Results per policy and setting; ``lighting`` = (dark detector, bright detector).
+
+    ``policies`` are exported ONNX policies: each is evaluated at its own IoU setting and
+    observation (as trained), with its detector usage (paper Table IV) and the share of the
+    gap between the best single detector and the oracle that it closes."""
+    from edge_buffet.policies import OnnxPolicy
+
     names = list(detectors) if detectors else list(table.detector_names)
     has_images = bool(np.isfinite(table.mean_pixel).all())
     out: dict[str, Any] = {
@@ -51,7 +59,9 @@ def evaluate(
         "rows": {},
     }
     for s in table.settings:
-        env = BuffetEnv(table, profile, names, s, accounting, observation="raster84")
+        env = BuffetEnv(
+            table, profile, names, s, accounting, observation="raster84", sequences=sequences
+        )
         res: dict[str, Any] = {}
         for i, n in enumerate(names):
             res[n] = run_policy(env, SinglePolicy(i, n))[0]
@@ -76,14 +86,40 @@ def evaluate(
             out["rows"].setdefault(policy, {})[s] = float(value)
     best_single = {s: max(out["rows"][n][s] for n in names) for s in table.settings}
     out["best_single"] = best_single
+    for path in policies:
+        pol = OnnxPolicy(path, names, name=Path(path).stem)
+        s = table.settings[table.setting(pol.meta["setting"])]
+        if pol.meta["accounting"] != accounting:
+            out.setdefault("notes", []).append(
+                f"{path}: trained with {pol.meta['accounting']} accounting"
+            )
+        env = BuffetEnv(
+            table, profile, names, s, accounting, observation=pol.observation, sequences=sequences
+        )
+        value, counts, _ = run_policy(env, pol)
+        label = f"learned {pol.name} ({s})"
+        out["rows"].setdefault(label, {})[s] = float(value)
+        gap = out["rows"]["oracle (hindsight bound)"][s] - best_single[s]
+        out.setdefault("learned", {})[label] = {
+            "setting": s,
+            "ap": float(value),
+            "usage": {
+                n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)
+            },
+            "gap_closed": float((value - best_single[s]) / gap) if gap > 0 else float("nan"),
+        }
     return out
 
 
 def format_results(res: dict[str, Any]) -> str:
     settings = res["settings"]
-    rows = [[name, *(vals[s] for s in settings)] for name, vals in res["rows"].items()]
+    rows = [[name, *(vals.get(s, "-") for s in settings)] for name, vals in res["rows"].items()]
     head = f"Mean per-frame AP, {res['accounting']} accounting, detectors {', '.join(res['detectors'])}"
-    return head + "\n" + format_rows(["policy", *settings], rows)
+    text = head + "\n" + format_rows(["policy", *settings], rows)
+    for label, info in res.get("learned", {}).items():
+        usage = ", ".join(f"{n} {100 * u:.0f}%" for n, u in info["usage"].items())
+        text += f"\n{label}: usage {usage}; closes {100 * info['gap_closed']:.0f}% of the best-single-to-oracle gap"
+    return text
 
 
 def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
@@ -101,12 +137,20 @@ def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
     with atomic_write(paths[1]) as fh:
         fh.write("policy," + ",".join(settings) + "\n")
         for name, vals in res["rows"].items():
-            fh.write(f'"{name}",' + ",".join(f"{vals[s]:.6f}" for s in settings) + "\n")
+            fh.write(
+                f'"{name}",'
+                + ",".join(f"{vals[s]:.6f}" if s in vals else "" for s in settings)
+                + "\n"
+            )
     with atomic_write(paths[2]) as fh:
         fh.write(f"Mean per-frame AP ({res['accounting']} accounting)\n\n")
         fh.write("| policy | " + " | ".join(settings) + " |\n|---|" + "---|" * len(settings) + "\n")
         for name, vals in res["rows"].items():
-            fh.write(f"| {name} | " + " | ".join(f"{vals[s]:.3f}" for s in settings) + " |\n")
+            fh.write(
+                f"| {name} | "
+                + " | ".join(f"{vals[s]:.3f}" if s in vals else "-" for s in settings)
+                + " |\n"
+            )
     return paths
 
 

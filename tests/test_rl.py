@@ -119,6 +119,17 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     policy = OnnxPolicy(tmp_path / "policy.onnx", ["fast", "slow"])
     obs, _ = val.reset()
     assert policy.act(obs) in (0, 1) and policy.q_values(obs).shape == (2,)
+    from edge_buffet.evaluate import evaluate
+
+    res = evaluate(table, _profile(), policies=[tmp_path / "policy.onnx"])
+    label = next(iter(res["learned"]))
+    info = res["learned"][label]
+    assert info["setting"] == "AP@0.5:0.95" and sum(info["usage"].values()) == pytest.approx(1.0)
+    oracle_ap = res["rows"]["oracle (hindsight bound)"]["AP@0.5:0.95"]
+    assert info["ap"] <= oracle_ap + 1e-12
+    assert info["gap_closed"] == pytest.approx(
+        (info["ap"] - res["best_single"]["AP@0.5:0.95"]) / (oracle_ap - res["best_single"]["AP@0.5:0.95"])
+    )
     with pytest.raises(InputError, match="the policy chooses among"):
         OnnxPolicy(tmp_path / "policy.onnx", ["slow", "fast"])
     with pytest.raises(InputError, match="no checkpoint"):
