@@ -274,11 +274,15 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
             raise InputError(f"action {action} out of range 0..{len(self.names) - 1}")
         det = int(self.det_index[a])
         t = self._t
-        k = min(self.blocked(a), self._end - t - 1)
+        left = self._end - t - 1
+        blocked = self.blocked(a)
+        k = min(blocked, left)
         pdet, prow = self._prev
         reward = 0.0
         if self.accounting == "paper":
             frames = [(t, det, t, True)] + [(t + i, pdet, prow, False) for i in range(1, k + 1)]
+        elif blocked > left:  # the result would arrive after the sequence: it never counts
+            frames = [(t + i, pdet, prow, False) for i in range(k + 1)]
         else:
             frames = [(t + i, pdet, prow, False) for i in range(k)] + [(t + k, det, t, True)]
         for row, d, g, new in frames:

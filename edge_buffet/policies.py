@@ -153,6 +153,8 @@ def oracle(env: Any, sequence: int) -> tuple[float, list[int], int]:
                     r = env._ap(dets[a], t, t) + sum(
                         env._ap(pdet, prow, t + i) for i in range(1, k + 1)
                     )
+                elif ks[a] > end - t - 1:  # the result would come after the sequence ends
+                    r = sum(env._ap(pdet, prow, t + i) for i in range(k + 1))
                 else:
                     r = sum(env._ap(pdet, prow, t + i) for i in range(k)) + env._ap(
                         dets[a], t, t + k

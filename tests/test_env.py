@@ -124,3 +124,18 @@ def test_check_env_on_kitti():
         BuffetEnv(table, load_profile("kitti-buffet"), observation="raster84", accounting="papr")
     with pytest.raises(InputError, match="no timing for detector"):
         BuffetEnv(table, load_profile("jetson-agx-xavier"), observation="raster84")
+
+
+def test_streaming_never_credits_a_result_after_the_sequence(toy):
+    table, _, _ = toy
+    env = BuffetEnv(table, _profile(), observation="raster84", accounting="streaming", record=True)
+    env.reset()
+    for _ in range(4):
+        env.step(0)  # fast at frames 0..3
+    _, _, done, _, info = env.step(1)  # slow at frame 4 would answer at frame 6: after the end
+    assert done and info["blocked"] == 1
+    last = env.credits[-2:]
+    assert [(c.row, c.detector, c.pred_row, c.new) for c in last] == [
+        (4, 0, 3, False),
+        (5, 0, 3, False),
+    ]

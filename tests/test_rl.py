@@ -128,7 +128,8 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     oracle_ap = res["rows"]["oracle (hindsight bound)"]["AP@0.5:0.95"]
     assert info["ap"] <= oracle_ap + 1e-12
     assert info["gap_closed"] == pytest.approx(
-        (info["ap"] - res["best_single"]["AP@0.5:0.95"]) / (oracle_ap - res["best_single"]["AP@0.5:0.95"])
+        (info["ap"] - res["best_single"]["AP@0.5:0.95"])
+        / (oracle_ap - res["best_single"]["AP@0.5:0.95"])
     )
     with pytest.raises(InputError, match="the policy chooses among"):
         OnnxPolicy(tmp_path / "policy.onnx", ["slow", "fast"])
@@ -146,3 +147,48 @@ def test_config_file_and_overrides(tmp_path):
         InputError, match=r"unknown agent setting 'stepz' \(did you mean 'steps'\?\)"
     ):
         RainbowConfig.from_file(path)
+
+
+def test_rgb84_training_bootstraps_terminal_states_safely(toy, tmp_path):  # noqa: F811
+    # the last sequence ends at the last table row: a terminal transition must not ask
+    # for the observation of the row after it
+    import copy
+
+    table, _, _ = toy
+    with_images = copy.copy(table)
+    with_images.obs = np.random.default_rng(0).integers(
+        0, 256, (table.num_frames, 3, 84, 84), dtype=np.uint8
+    )
+    with_images.obs_index = np.arange(table.num_frames)
+    env = BuffetEnv(with_images, _profile(), observation="rgb84", shuffle=True)
+    cfg = RainbowConfig(
+        steps=200,
+        learning_starts=20,
+        eps_steps=200,
+        target_every=50,
+        eval_every=100,
+        buffer=500,
+        update_every=1,
+        batch_size=16,
+        hidden=16,
+    )
+    assert (
+        train(env, BuffetEnv(with_images, _profile(), observation="rgb84"), cfg, tmp_path / "r")[
+            "step"
+        ]
+        == 200
+    )
+
+
+def test_replay_cut_at_a_resume():
+    rb = Replay(10)
+    for i in range(5):
+        rb.add((i, -1, -1, 0), 0, 1.0, False, (i + 1, 0, i, 0))
+    other = Replay(10)
+    other.load(rb.state())
+    assert other.truncated.tolist() == [False] * 4 + [True] + [False] * 5
+    other.add((9, -1, -1, 0), 0, 5.0, False, (10, 0, 9, 0))  # a new episode after the resume
+    _, rets, _, _ = other.sample(np.random.default_rng(0), 200, 3, 0.5)
+    assert rets.max() < 5.0 + 1e-9 and not np.any(
+        (rets > 2.5) & (rets < 5.0)
+    )  # never sums across the cut

@@ -130,6 +130,7 @@ class Replay:
         self.actions = np.zeros(capacity, np.int64)
         self.rewards = np.zeros(capacity, np.float64)
         self.dones = np.zeros(capacity, bool)
+        self.truncated = np.zeros(capacity, bool)
         self.next_keys = np.zeros((capacity, 4), np.int32)
         self.size = 0
         self.pos = 0
@@ -143,6 +144,7 @@ class Replay:
         next_key: tuple[int, ...],
     ) -> None:
         i = self.pos
+        self.truncated[i] = False
         self.keys[i], self.actions[i], self.rewards[i], self.dones[i], self.next_keys[i] = (
             key,
             action,
@@ -157,14 +159,14 @@ class Replay:
         self, rng: np.random.Generator, batch: int, n: int, gamma: float
     ) -> tuple[np.ndarray, ...]:
         """Indices with their n-step return, bootstrap discount and bootstrap key."""
-        idx = rng.integers(0, self.size - n, batch)
+        idx = rng.integers(0, self.size - n + 1, batch)
         idx = (
             idx + (self.pos if self.size == self.capacity else 0)
         ) % self.capacity  # skip the write head
         rets, discs, boot = np.zeros(batch), np.zeros(batch), np.zeros((batch, 4), np.int32)
         for j, i in enumerate(idx):
             span = [(i + m) % self.capacity for m in range(n)]
-            r, d, used = nstep(self.rewards[span], self.dones[span], gamma)
+            r, d, used = nstep(self.rewards[span], self.dones[span], gamma, self.truncated[span])
             rets[j], discs[j], boot[j] = r, d, self.next_keys[span[used - 1]]
         return idx, rets, discs, boot
 
@@ -187,6 +189,9 @@ class Replay:
         )
         self.dones[:n], self.next_keys[:n] = st["dones"].numpy(), st["next_keys"].numpy()
         self.size, self.pos = n, int(st["pos"])
+        # the episode running at the save does not continue after a resume: cut it there
+        if n:
+            self.truncated[(self.pos - 1) % self.capacity] = True
 
 
 def value_support(env: Any, cfg: RainbowConfig) -> torch.Tensor:
@@ -346,7 +351,9 @@ def train(
                 with torch.no_grad():
                     a = int((net(torch.from_numpy(obs[None])).exp() * z).sum(-1).argmax(1))
             obs, r, done, _, _ = env.step(a)
-            next_key = env.key()
+            # a terminal transition is never bootstrapped; past the sequence end there is no
+            # frame to observe, so it keeps its own (valid) key
+            next_key = env.key() if not done else key
             replay.add(key, a, r, done, next_key)
             step += 1
             if bar is not None:

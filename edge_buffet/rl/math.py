@@ -41,13 +41,22 @@ def project(
 
 
 def nstep(
-    rewards: npt.NDArray[np.float64], dones: npt.NDArray[np.bool_], gamma: float
+    rewards: npt.NDArray[np.float64],
+    dones: npt.NDArray[np.bool_],
+    gamma: float,
+    truncated: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[float, float, int]:
-    """(return, bootstrap discount, steps used) for the next len(rewards) transitions."""
+    """(return, bootstrap discount, steps used) for the next len(rewards) transitions.
+
+    A ``done`` transition ends the episode (no bootstrap: discount 0); a ``truncated`` one
+    (the stream was cut there, e.g. by a resume) stops the sum but still bootstraps from it.
+    """
     total, discount = 0.0, 1.0
     for i, (r, d) in enumerate(zip(rewards, dones, strict=True)):
         total += discount * float(r)
         discount *= gamma
         if d:
             return total, 0.0, i + 1
+        if truncated is not None and truncated[i]:
+            return total, discount, i + 1
     return total, discount, len(rewards)
