@@ -30,13 +30,39 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
 from edge_buffet.errors import InputError, suggest
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.table import OBS_SIZE, PredictionTable
+
+try:  # training uses gymnasium; evaluation and the runtime work without it
+    import gymnasium as gym
+
+    _Base: Any = gym.Env
+except ImportError:  # pragma: no cover - exercised where gymnasium is not installed
+    gym = None  # type: ignore[assignment]
+
+    class _Base:  # type: ignore[no-redef]
+        """The little of ``gymnasium.Env`` that BuffetEnv uses: seeded ``np_random``."""
+
+        np_random: np.random.Generator = np.random.default_rng()
+
+        def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
+            if seed is not None:
+                self.np_random = np.random.default_rng(seed)
+
+
+class _Discrete:
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+
+class _Box:
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self.shape, self.dtype = shape, np.uint8
+
 
 ACCOUNTINGS = ("paper", "streaming")
 OBSERVATIONS = ("rgb84", "raster84", "both")
@@ -55,8 +81,8 @@ class FrameCredit:
     new: bool
 
 
-class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
-    metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium declares it an instance attribute)
+class BuffetEnv(_Base):
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (an instance attribute in gymnasium)
 
     def __init__(
         self,
@@ -74,7 +100,8 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         shuffle: bool = False,
         record: bool = False,
     ) -> None:
-        super().__init__()
+        if gym is not None:
+            super().__init__()
         for value, allowed, what in (
             (accounting, ACCOUNTINGS, "accounting"),
             (observation, OBSERVATIONS, "observation"),
@@ -127,9 +154,11 @@ class BuffetEnv(gym.Env[npt.NDArray[np.uint8], int]):
         channels = {"rgb84": 3, "raster84": self.classes + 1, "both": 3 + self.classes + 1}[
             observation
         ]
-        self.action_space = gym.spaces.Discrete(len(names))  # type: ignore[assignment]
+        self.action_space: Any = gym.spaces.Discrete(len(names)) if gym else _Discrete(len(names))
         self.obs_shape = (channels, OBS_SIZE, OBS_SIZE)
-        self.observation_space = gym.spaces.Box(0, 255, self.obs_shape, np.uint8)
+        self.observation_space: Any = (
+            gym.spaces.Box(0, 255, self.obs_shape, np.uint8) if gym else _Box(self.obs_shape)
+        )
         self._cache = table.ap_cache[self.s]  # (D, F, A + 1)
         self._max_age = table.max_age
         self._sizes = [self._image_size(s) for s in seqs]
@@ -309,7 +338,7 @@ def mean_frame_ap(
     """Mean per-frame AP of ``policy(obs, env) -> action`` over every sequence (or
     ``episodes``), and the action counts."""
     total, frames = 0.0, 0
-    counts = np.zeros(env.action_space.n, np.int64)  # type: ignore[attr-defined]
+    counts = np.zeros(env.action_space.n, np.int64)
     for _ in range(episodes or len(env.seqs)):
         obs, _ = env.reset()
         done = False

@@ -202,12 +202,12 @@ def test_python_dash_m_and_error_line(tmp_path):
 
 
 def test_runtime_modules_import_without_torch():
-    # block torch (and torchvision) at import time, then import every runtime module
+    # block torch, torchvision and gymnasium (training-only) at import, then import every runtime module
     code = (
         "import sys\n"
         "class Block:\n"
         "    def find_spec(self, name, path=None, target=None):\n"
-        "        if name.split('.')[0] in ('torch', 'torchvision'):\n"
+        "        if name.split('.')[0] in ('torch', 'torchvision', 'gymnasium'):\n"
         "            raise ImportError('torch is blocked in this test')\n"
         "sys.meta_path.insert(0, Block())\n"
         "import pkgutil, importlib, edge_buffet\n"
