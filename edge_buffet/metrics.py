@@ -288,6 +288,13 @@ def _valid_count(tps: np.ndarray, fps: np.ndarray) -> npt.NDArray[np.int64]:
     return np.where(any_counted, last + 1, 0).astype(np.int64)
 
 
+def _check_pairs(gts: Sequence[GroundTruth], preds: Sequence[Detections], max_dets: int) -> None:
+    if len(gts) != len(preds):
+        raise ValueError(f"{len(gts)} ground truths but {len(preds)} predictions")
+    if max_dets < 1:
+        raise InputError(f"max_dets must be >= 1, got {max_dets}")
+
+
 def _threshold_union(settings: Sequence[IouSetting]) -> tuple[F64, list[npt.NDArray[np.intp]]]:
     """All thresholds of the settings, sorted and unique, and each setting's columns in it.
 
@@ -336,10 +343,7 @@ def frame_ap_settings(
     max_dets: int = MAX_DETS,
 ) -> F64:
     """Per-frame AP of many pairs for several IoU settings with one matching pass: (S, B)."""
-    if len(gts) != len(preds):
-        raise ValueError(f"{len(gts)} ground truths but {len(preds)} predictions")
-    if max_dets < 1:
-        raise InputError(f"max_dets must be >= 1, got {max_dets}")
+    _check_pairs(gts, preds, max_dets)
     union, cols = _threshold_union(settings)
     out = np.empty((len(settings), len(gts)))
     for lo in range(0, len(gts), _CHUNK):
@@ -407,8 +411,7 @@ def dataset_ap_settings(
     max_dets: int = MAX_DETS,
 ) -> F64:
     """Dataset-level AP for several IoU settings: (S,)."""
-    if len(gts) != len(preds):
-        raise ValueError(f"{len(gts)} ground truths but {len(preds)} predictions")
+    _check_pairs(gts, preds, max_dets)
     union, cols = _threshold_union(settings)
     labels = [g.labels[~g.ignore] for g in gts]
     classes = np.unique(np.concatenate(labels)) if gts else np.zeros(0, np.int64)
