@@ -32,25 +32,16 @@ def test_every_subcommand_has_help(capsys):
         assert "usage: edge-buffet" in capsys.readouterr().out
 
 
+def run(command: str, *extra: str) -> int:
+    """main() on a command line written as one string (plus arguments with spaces)."""
+    return main([*command.split(), *extra])
+
+
 def test_build_show_and_json(tmp_path, capsys):
     out = tmp_path / "k.npz"
     assert (
-        main(
-            [
-                "table",
-                "build",
-                "--from",
-                "kitti",
-                "--root",
-                str(KITTI),
-                "--out",
-                str(out),
-                "--sequences",
-                "0003",
-                "--max-age",
-                "2",
-                "--quiet",
-            ]
+        run(
+            f"table build --from kitti --root {KITTI} --out {out} --sequences 0003 --max-age 2 --quiet"
         )
         == 0
     )
@@ -65,56 +56,18 @@ def test_build_show_and_json(tmp_path, capsys):
 
 
 def test_export_then_build_from_coco_gives_same_ap(tmp_path, capsys):
+    coco = tmp_path / "coco"
+    assert run(f"dataset export --root {KITTI} --out {coco} --sequences 0003") == 0
     assert (
-        main(
-            [
-                "dataset",
-                "export",
-                "--root",
-                str(KITTI),
-                "--out",
-                str(tmp_path / "coco"),
-                "--sequences",
-                "0003",
-            ]
+        run(
+            f"table build --from kitti --root {KITTI} --sequences 0003 --out {tmp_path / 'a.npz'} --quiet"
         )
         == 0
     )
     assert (
-        main(
-            [
-                "table",
-                "build",
-                "--from",
-                "kitti",
-                "--root",
-                str(KITTI),
-                "--sequences",
-                "0003",
-                "--out",
-                str(tmp_path / "a.npz"),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
-    assert (
-        main(
-            [
-                "table",
-                "build",
-                "--from",
-                "coco",
-                "--gt",
-                str(tmp_path / "coco" / "gt.json"),
-                "--pred",
-                f"rrc={tmp_path / 'coco' / 'rrc.results.json'}",
-                "--pred",
-                f"pointrcnn={tmp_path / 'coco' / 'pointrcnn.results.json'}:lidar",
-                "--out",
-                str(tmp_path / "b.npz"),
-                "--quiet",
-            ]
+        run(
+            f"table build --from coco --gt {coco / 'gt.json'} --out {tmp_path / 'b.npz'} --quiet "
+            f"--pred rrc={coco / 'rrc.results.json'} --pred pointrcnn={coco / 'pointrcnn.results.json'}:lidar"
         )
         == 0
     )
