@@ -5,8 +5,9 @@ R-CNN (the torch.export-based one fails inside ``batched_nms``). The graph takes
 ``(1, 3, H, W)`` float image in [0, 1] and returns ``boxes`` (xyxy input pixels),
 ``scores`` and ``labels`` (0 is background, hence ``label_offset`` 1). Pre-processing is
 written into the file (:mod:`edge_buffet.detectors.metadata`), and :func:`parity` runs
-PyTorch eager and ONNX Runtime on the same frames: same number of boxes, boxes within
-0.5 px, scores within 1e-4, labels equal.
+PyTorch eager and ONNX Runtime on the same frames: same number of boxes, and every eager
+box has an ONNX twin of the same label within 0.5 px and 1e-4 in score (boxes whose scores
+tie within float noise may swap places in the output order).
 """
 
 from __future__ import annotations
@@ -143,9 +144,19 @@ def parity(model: nn.Module, onnx_path: str | Path, frames: Sequence[np.ndarray]
             rep.problems.append(f"frame {i}: eager {len(eb)} boxes, onnx {len(b)}")
             continue
         if len(eb):
-            rep.max_box_diff = max(rep.max_box_diff, float(np.abs(eb - b).max()))
-            rep.max_score_diff = max(rep.max_score_diff, float(np.abs(es - s).max()))
-            if not np.array_equal(el, lab):
-                rep.labels_equal = False
-                rep.problems.append(f"frame {i}: labels differ")
+            # pair each eager box with its ONNX twin: same label, closest box. Boxes whose
+            # scores tie within float noise may come out in either order.
+            free = np.ones(len(b), bool)
+            for k in range(len(eb)):
+                cand = np.flatnonzero(free & (lab == el[k]))
+                if cand.size == 0:
+                    rep.labels_equal = False
+                    rep.problems.append(
+                        f"frame {i}: eager box {k} (label {el[k]}) has no ONNX twin"
+                    )
+                    continue
+                j = int(cand[np.argmin(np.abs(b[cand] - eb[k]).max(axis=1))])
+                free[j] = False
+                rep.max_box_diff = max(rep.max_box_diff, float(np.abs(b[j] - eb[k]).max()))
+                rep.max_score_diff = max(rep.max_score_diff, float(abs(s[j] - es[k])))
     return rep
