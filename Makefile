@@ -24,13 +24,20 @@ $(VENV)/.dev-installed: pyproject.toml | $(PY)
 install: $(VENV)/.runtime-installed
 install-dev: $(VENV)/.dev-installed
 
-# The main job on the bundled default. Until the runtime lands this is the best
-# end-to-end path that exists: build the KITTI prediction table from the recorded
-# camera (RRC) and lidar (PointRCNN) detections and print its per-detector AP table.
+# The main job on the bundled default. Until the runtime (`edge-buffet run`) lands this is
+# the best end-to-end path that exists: a 30 s synthetic day-to-night drive, the bundled
+# ONNX buffet run on every frame, and every policy evaluated under the Jetson AGX Xavier
+# profile (paper Table III layout, with the hindsight oracle); then the KITTI table.
+DEMO_PORTFOLIO ?= edge_buffet/assets/demo/portfolio.yaml
 demo: $(VENV)/.runtime-installed
 	@mkdir -p $(OUT)
-	$(PY) -m edge_buffet table build --from kitti --root $(KITTI_ROOT) --out $(OUT)/kitti-table.npz
-	$(PY) -m edge_buffet table show $(OUT)/kitti-table.npz
+	@[ -f $(OUT)/stream/annotations.json ] || $(PY) -m edge_buffet dataset synth --preset stream --frames 300 --out $(OUT)/stream --quiet
+	$(PY) -m edge_buffet table build --portfolio $(DEMO_PORTFOLIO) --data $(OUT)/stream --out $(OUT)/stream-table.npz --quiet
+	$(PY) -m edge_buffet table show $(OUT)/stream-table.npz
+	$(PY) -m edge_buffet evaluate --table $(OUT)/stream-table.npz --profile jetson-agx-xavier \
+	    --lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar --out $(OUT)/evaluate
+	$(PY) -m edge_buffet table build --from kitti --root $(KITTI_ROOT) --out $(OUT)/kitti-table.npz --quiet
+	$(PY) -m edge_buffet evaluate --table $(OUT)/kitti-table.npz --profile kitti-buffet
 
 # Rebuild the bundled demo buffet from scratch: synthetic data, four detectors, ONNX
 # export with parity, the demo table and the model card (about an hour on 2 cores).

@@ -86,6 +86,27 @@ def main() -> None:
             ]
         )
     counts = {lv: int((lights == lv).sum()) for lv in LIGHTS}
+    # the order the buffet is meant to have, checked on these numbers
+    day = {row[0]: row[1 + LIGHTS.index("day")] for row in by_light}
+    night = {row[0]: row[1 + LIGHTS.index("night")] for row in by_light}
+    coco_col = 2 + 2  # AP@0.5:0.95 in table1 rows: name, modality, 0.7, 0.5, 0.5:0.95
+    overall = {row[0]: row[coco_col] for row in table1}
+    checks = [
+        (
+            "the big RGB model is the best detector by day",
+            max(day, key=lambda n: day[n]) == "resnet50-fpn-rgb",
+        ),
+        (
+            "each lidar model beats its RGB twin at night",
+            night["resnet50-fpn-lidar"] > night["resnet50-fpn-rgb"]
+            and night["fbnet-lidar"] > night["fbnet-rgb"],
+        ),
+        (
+            "each small model is weaker than its big twin",
+            overall["fbnet-rgb"] < overall["resnet50-fpn-rgb"]
+            and overall["fbnet-lidar"] < overall["resnet50-fpn-lidar"],
+        ),
+    ]
     card = [
         "# Demo buffet: model card",
         "",
@@ -146,6 +167,14 @@ def main() -> None:
         "```",
         format_rows(["detector", *LIGHTS], by_light),
         "```",
+        "",
+        "The order the buffet is meant to have, checked on these numbers:",
+        "",
+        *(f"- {text}: {'yes' if ok else '**no**'}" for text, ok in checks),
+        "",
+        "The test split holds few daylight frames (its conditions are drawn per sequence from the",
+        "seed), and the RGB models trained on 1,000 iterations lag the lidar ones even by day:",
+        "a longer RGB training is the next step for this buffet.",
         "",
         "Computed by `python export/model_card.py` from the table written by `edge-buffet table build",
         "--portfolio edge_buffet/assets/demo/portfolio.yaml --data build/demo-data --splits",
