@@ -56,6 +56,8 @@ test: lint
 bench: $(VENV)/.dev-installed
 	$(PY) bench/bench_ap.py --kitti $(KITTI_ROOT)
 	$(PY) bench/bench_table.py
+	$(PY) bench/bench_synth.py
+	$(PY) bench/bench_rl.py --kitti $(KITTI_ROOT)
 
 clean:
 	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache
