@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import run
 
 from edge_buffet.cli import build_parser, main
 
@@ -30,11 +31,6 @@ def test_every_subcommand_has_help(capsys):
             main([*cmd, "--help"])
         assert exc.value.code == 0
         assert "usage: edge-buffet" in capsys.readouterr().out
-
-
-def run(command: str, *extra: str) -> int:
-    """main() on a command line written as one string (plus arguments with spaces)."""
-    return main([*command.split(), *extra])
 
 
 def test_build_show_and_json(tmp_path, capsys):

@@ -3,6 +3,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import run
 
 from edge_buffet.cli import main
 from edge_buffet.data.coco import read_coco_dataset
@@ -192,20 +193,8 @@ def test_conditions_change_within_a_sequence():
 def test_contact_sheet_and_cli(tmp_path, capsys):
     out = tmp_path / "data"
     assert (
-        main(
-            [
-                "dataset",
-                "synth",
-                "--preset",
-                "tiny",
-                "--frames",
-                "4",
-                "--out",
-                str(out),
-                "--preview",
-                str(tmp_path / "sheet.png"),
-                "--quiet",
-            ]
+        run(
+            f"dataset synth --preset tiny --frames 4 --out {out} --preview {tmp_path / 'sheet.png'} --quiet"
         )
         == 0
     )
@@ -213,20 +202,8 @@ def test_contact_sheet_and_cli(tmp_path, capsys):
     sheet = read_image(tmp_path / "sheet.png")
     assert sheet.shape[1] == 2 * 240 + 4 and sheet.shape[0] >= 4 * 144
     assert (
-        main(
-            [
-                "dataset",
-                "synth",
-                "--preset",
-                "tiny",
-                "--frames",
-                "2",
-                "--rgb-format",
-                "jpg",
-                "--out",
-                str(tmp_path / "jpg"),
-                "--quiet",
-            ]
+        run(
+            f"dataset synth --preset tiny --frames 2 --rgb-format jpg --out {tmp_path / 'jpg'} --quiet"
         )
         == 0
     )
