@@ -332,20 +332,32 @@ class BuffetEnv(_Base):
         )
 
 
-def mean_frame_ap(
-    env: BuffetEnv, policy: Any, episodes: int | None = None
-) -> tuple[float, np.ndarray]:
-    """Mean per-frame AP of ``policy(obs, env) -> action`` over every sequence (or
-    ``episodes``), and the action counts."""
+def play(
+    env: BuffetEnv,
+    act: Any,
+    on_episode: Any = None,
+) -> tuple[float, np.ndarray, list[list[int]]]:
+    """Run ``act(observation, info) -> action`` once over every sequence of ``env``, in order.
+
+    ``info`` holds the decision ``row`` and that frame's ``mean_pixel``; ``on_episode()``
+    is called before each sequence. Returns the mean per-frame AP (every frame is credited
+    once, so it is the sum of rewards over the number of frames), the action counts and the
+    actions of each sequence.
+    """
     total, frames = 0.0, 0
-    counts = np.zeros(env.action_space.n, np.int64)
-    for _ in range(episodes or len(env.seqs)):
-        obs, _ = env.reset()
-        done = False
+    counts = np.zeros(len(env.names), np.int64)
+    schedules: list[list[int]] = []
+    for seq in env.seqs:
+        obs, _ = env.reset(options={"sequence": seq.name})
+        if on_episode is not None:
+            on_episode()
+        done, actions = False, []
         while not done:
-            a = int(policy(obs, env))
+            a = int(act(obs, {"row": env._t, "mean_pixel": float(env.table.mean_pixel[env._t])}))
             counts[a] += 1
+            actions.append(a)
             obs, r, done, _, info = env.step(a)
             total += r
             frames += info["frames"]
-    return total / max(frames, 1), counts
+        schedules.append(actions)
+    return total / max(frames, 1), counts, schedules

@@ -97,24 +97,9 @@ class LightingPolicy:
 def run_policy(env: Any, policy: Policy) -> tuple[float, np.ndarray, list[list[int]]]:
     """Mean per-frame AP of ``policy`` over every sequence of ``env`` (a BuffetEnv), the
     action counts, and the actions per sequence."""
-    total, frames = 0.0, 0
-    counts = np.zeros(len(env.names), np.int64)
-    schedules: list[list[int]] = []
-    for _ in env.seqs:
-        obs, info = env.reset()
-        policy.reset()
-        done, actions = False, []
-        while not done:
-            a = int(
-                policy.act(obs, {"row": env._t, "mean_pixel": float(env.table.mean_pixel[env._t])})
-            )
-            counts[a] += 1
-            actions.append(a)
-            obs, r, done, _, info = env.step(a)
-            total += r
-            frames += info["frames"]
-        schedules.append(actions)
-    return total / max(frames, 1), counts, schedules
+    from edge_buffet.env import play
+
+    return play(env, policy.act, policy.reset)
 
 
 def oracle(env: Any, sequence: int) -> tuple[float, list[int], int]:

@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from edge_buffet import ClassList, Detections, GroundTruth  # noqa: E402
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence  # noqa: E402
-from edge_buffet.env import BuffetEnv, mean_frame_ap  # noqa: E402
+from edge_buffet.env import BuffetEnv  # noqa: E402
 from edge_buffet.errors import InputError  # noqa: E402
 from edge_buffet.metrics import frame_ap  # noqa: E402
 from edge_buffet.profiles import load_profile, parse_profile  # noqa: E402
@@ -97,7 +97,9 @@ def test_blocking_is_cut_at_the_end_and_mean_ap(toy):
     env.step(0)  # fast at 0 -> next decision at 1
     _, _, done, _, info = env.step(1)  # slow blocks 4, only 4 frames are left after frame 1
     assert info["blocked"] == 4 and done
-    ap_fast, counts = mean_frame_ap(env, lambda obs, e: 0)
+    from edge_buffet.policies import SinglePolicy, run_policy
+
+    ap_fast, counts, _ = run_policy(env, SinglePolicy(0, "fast"))
     assert ap_fast == pytest.approx(table.fresh_ap("fast", "AP@0.5:0.95").mean(), abs=1e-12)
     assert counts.tolist() == [6, 0]
 

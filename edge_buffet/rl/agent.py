@@ -237,18 +237,11 @@ def greedy(net: QNetwork, z: torch.Tensor) -> Callable[[np.ndarray], int]:
 
 
 def evaluate_greedy(env: Any, act: Callable[[np.ndarray], int]) -> tuple[float, np.ndarray]:
-    total, frames = 0.0, 0
-    counts = np.zeros(len(env.names), np.int64)
-    for q in range(len(env.seqs)):
-        obs, _ = env.reset(options={"sequence": env.seqs[q].name})
-        done = False
-        while not done:
-            a = act(obs)
-            counts[a] += 1
-            obs, r, done, _, info = env.step(a)
-            total += r
-            frames += info["frames"]
-    return total / max(frames, 1), counts
+    """Mean per-frame AP and action counts of a greedy policy on every sequence of ``env``."""
+    from edge_buffet.env import play
+
+    ap, counts, _ = play(env, lambda obs, info: act(obs))
+    return ap, counts
 
 
 def train(
