@@ -60,7 +60,7 @@ def main() -> None:
         from edge_buffet.data.types import PredictionSet
 
         sets = [
-            PredictionSet(n, "rgb", {s.name: tuple(f.gt and _as_dets(f.gt) for f in s) for s in ds})
+            PredictionSet(n, "rgb", {s.name: tuple(_as_dets(f.gt) for f in s) for s in ds})
             for n in ("a", "b")
         ]
         synth = PredictionTable.build(ds, sets, max_age=15)
