@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 
 from edge_buffet.env import BuffetEnv
-from edge_buffet.errors import InputError
 from edge_buffet.policies import (
     AlternatingPolicy,
     LightingPolicy,
@@ -152,10 +151,3 @@ def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
                 + " |\n"
             )
     return paths
-
-
-def check_detectors(table: PredictionTable, names: Sequence[str]) -> None:
-    for n in names:
-        table.detector(n)
-    if len(names) < 1:
-        raise InputError("evaluate needs at least one detector")

@@ -46,7 +46,7 @@ import itertools
 import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -225,12 +225,6 @@ class LatencyProfile:
         if mode == "sampled":
             raise InputError("sampled mode draws per dispatch: use LatencyModel")
         return LatencyModel(self, fps, mode, quantile).blocked_frames(detector)
-
-    def with_detectors(self, names: Iterable[str]) -> LatencyProfile:
-        """A copy restricted to ``names`` (each must exist)."""
-        names = list(names)
-        self.require(names)
-        return replace(self, detectors={n: self.detectors[n] for n in names})
 
 
 class LatencyModel:

@@ -18,7 +18,6 @@ resnet18-fpn-narrow ResNet-18 at 3/8 width (timm), FPN 64, 300    big family, 30
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -162,13 +161,3 @@ def build_detector(
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
-
-
-def model_summary(arch: str, classes: Sequence[str], image_size: tuple[int, int]) -> dict[str, Any]:
-    m = build_detector(arch, len(classes), image_size)
-    return {
-        "arch": arch,
-        "parameters": count_parameters(m),
-        "classes": list(classes),
-        "image_size": list(image_size),
-    }
