@@ -161,6 +161,30 @@ def test_lidar_sparser_with_range():
     assert counts[10.0] > 8 * counts[40.0] > 0
 
 
+def test_fewer_lidar_beams_thin_the_returns_and_leave_the_camera_alone():
+    frames = {}
+    for beams in (32, 16, 8):
+        cfg = SynthConfig(2, 3, 5, 240, 144, lidar_beams=beams)
+        frames[beams] = list(generate(cfg))
+    returns = {b: sum(int((f.lidar.sum(axis=2) > 0).sum()) for f in fs) for b, fs in frames.items()}
+    # every 2nd / 4th beam: about half / a quarter of the returns (the far beams count less)
+    assert 0.35 < returns[16] / returns[32] < 0.65
+    assert 0.15 < returns[8] / returns[32] < 0.35
+    for a, b in zip(frames[32], frames[8], strict=True):
+        assert np.array_equal(a.rgb, b.rgb) and a.gt == b.gt  # same scene and random stream
+
+
+def test_demo_preset_splits_hold_every_light():
+    cfg = preset("demo")
+    assert cfg.lidar_beams == 16 and cfg.conditions is not None
+    for split in ("policy-train", "test"):
+        conds = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == split]
+        assert None not in conds and len(conds) == 6
+        assert {level for c in conds if c for _, level in c.lighting} == {"day", "dusk", "night"}
+    train = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == "detector-train"]
+    assert train == [None] * 12  # drawn from the seed
+
+
 def test_night_hides_objects_from_rgb_not_from_lidar(tmp_path):
     reports = {}
     for level in ("day", "night"):
@@ -227,3 +251,5 @@ def test_bad_config():
         SynthConfig(1, 10, width=10)
     with pytest.raises(InputError, match="unknown preset"):
         preset("huge")
+    with pytest.raises(InputError, match="lidar beams must be 8, 16 or 32, got 12"):
+        SynthConfig(1, 10, lidar_beams=12)

@@ -8,7 +8,8 @@ pedestrians (on the sidewalks and crossing) and cyclists, plus unlabelled scener
 * a pinhole **RGB camera** (1.65 m high, 80 degrees horizontal field of view) whose image
   depends on the light: day, dusk, night (dark, sensor noise, headlights and their
   glare), tunnels (sudden dark), fog and rain;
-* a **lidar** (32 beams from +3 to -25 degrees, 0.35 degree azimuth steps, 70 m range,
+* a **lidar** (32 beams from +3 to -25 degrees, or every 2nd / 4th of them for a 16- or
+  8-beam sensor, 0.35 degree azimuth steps, 70 m range,
   dropouts and range noise, shorter range and more dropouts in fog and rain) ray-cast
   against the same scene, its returns projected onto the image as three channels
   (depth, height above ground, intensity), zero where there is no return. It is sparse,
@@ -91,11 +92,14 @@ class SynthConfig:
     height: int = 288
     #: per-sequence split names (cycled); a preset sets disjoint splits
     splits: tuple[str, ...] = ("all",)
-    #: per-sequence conditions (cycled); None draws them from the seed
-    conditions: tuple[Conditions, ...] | None = None
+    #: per-sequence conditions (cycled); None, or a None entry, draws them from the seed
+    conditions: tuple[Conditions | None, ...] | None = None
     #: file format of the RGB frames: png (lossless, ~270 KB a frame at 480x288 since
     #: sensor noise does not compress) or jpg (quality 92, ~10x smaller); lidar is always png
     rgb_format: str = "png"
+    #: lidar beams: 32, or 16 / 8 (every 2nd / 4th beam of the 32-beam grid; the random
+    #: stream is the same, so the RGB frames do not depend on this)
+    lidar_beams: int = 32
 
     def __post_init__(self) -> None:
         if self.sequences < 1 or self.frames < 1:
@@ -106,9 +110,21 @@ class SynthConfig:
             raise InputError(f"image size {self.width}x{self.height} outside 64x48 .. 4096x4096")
         if self.rgb_format not in ("png", "jpg"):
             raise InputError(f"RGB format must be png or jpg, got {self.rgb_format!r}")
+        if self.lidar_beams not in (8, 16, 32):
+            raise InputError(f"lidar beams must be 8, 16 or 32, got {self.lidar_beams}")
 
 
 _NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.42, "night": 0.07}
+
+#: the demo preset's policy-training and test sequences: every light in each split
+DEMO_PLAN: tuple[Conditions, ...] = (
+    Conditions(((0.0, "day"),)),
+    Conditions(((0.0, "day"), (0.5, "dusk")), "rain", (0.6, 1.0)),
+    Conditions(((0.0, "day"),), "fog", (0.3, 0.8)),
+    Conditions(((0.0, "dusk"), (0.5, "night"))),
+    Conditions(((0.0, "night"),)),
+    Conditions(((0.0, "night"), (0.5, "dusk")), "fog", (0.0, 0.5)),
+)
 
 
 def preset(name: str, seed: int = 0) -> SynthConfig:
@@ -117,15 +133,21 @@ def preset(name: str, seed: int = 0) -> SynthConfig:
         conds = (Conditions(((0.0, "day"), (0.5, "night"))), Conditions(((0.0, "dusk"),), "fog"))
         return SynthConfig(2, 12, seed, 240, 144, ("train", "test"), conds)
     if name == "demo":
-        # 12 detector-training, 6 policy-training and 6 test sequences of 12 s, conditions
-        # drawn per sequence; RGB as JPEG keeps the 2,880 frames near 200 MB instead of 900
+        # 12 detector-training sequences with conditions drawn from the seed, then 6
+        # policy-training and 6 test sequences of 12 s with one planned mix each (day,
+        # day to dusk in rain, day with fog, dusk to night, night, night to dusk in fog)
+        # so both splits hold every light; a 16-beam lidar (a VLP-16-class sensor, as on
+        # many Jetson robots); RGB as JPEG keeps the 2,880 frames near 200 MB instead of 900
         splits = ("detector-train",) * 12 + ("policy-train",) * 6 + ("test",) * 6
-        return SynthConfig(len(splits), 120, seed, 480, 288, splits, None, rgb_format="jpg")
+        plan: tuple[Conditions | None, ...] = (None,) * 12 + DEMO_PLAN * 2
+        return SynthConfig(
+            len(splits), 120, seed, 480, 288, splits, plan, rgb_format="jpg", lidar_beams=16
+        )
     if name == "stream":
         cond = Conditions(
             ((0.0, "day"), (0.35, "dusk"), (0.6, "night")), "rain", (0.75, 0.9), tunnels=2
         )
-        return SynthConfig(1, 3000, seed, 480, 288, ("stream",), (cond,))
+        return SynthConfig(1, 3000, seed, 480, 288, ("stream",), (cond,), lidar_beams=16)
     raise InputError(f"unknown preset {name!r}; presets: tiny, demo, stream")
 
 
@@ -588,6 +610,7 @@ class World:
         # lidar ray grid over the camera's field of view
         half = math.radians(HFOV_DEG / 2) + 0.02
         self.az = np.arange(-half, half, LIDAR_AZ_STEP)
+        self.beam_on = np.arange(len(LIDAR_BEAMS)) % (len(LIDAR_BEAMS) // self.cfg.lidar_beams) == 0
         el = LIDAR_BEAMS[:, None]
         az = self.az[None, :]
         self.ray = np.stack(
@@ -844,7 +867,7 @@ class World:
             keep |= spur
             refl = np.where(spur, 0.05, refl)
         out = np.zeros((H, W, 3), np.uint8)
-        sel = keep & (pts[..., 0] > 0.5)
+        sel = keep & (pts[..., 0] > 0.5) & self.beam_on[:, None]
         p = pts[sel]
         u, v, _ = cam.project(np.column_stack([p[:, 0], p[:, 1], p[:, 2]]))
         ui, vi = np.round(u).astype(int), np.round(v).astype(int)
@@ -968,11 +991,8 @@ def generate(config: SynthConfig) -> Iterator[SynthFrame]:
     root = np.random.SeedSequence(config.seed)
     for idx, child in enumerate(root.spawn(config.sequences)):
         rng = np.random.default_rng(child)
-        cond = (
-            config.conditions[idx % len(config.conditions)]
-            if config.conditions
-            else draw_conditions(rng, config.frames)
-        )
+        planned = config.conditions[idx % len(config.conditions)] if config.conditions else None
+        cond = planned or draw_conditions(rng, config.frames)
         split = config.splits[idx % len(config.splits)]
         world = World(config, idx, cond, rng)
         name = f"{split}-{idx:03d}" if split != "all" else f"seq-{idx:03d}"
