@@ -121,6 +121,7 @@ def _dataset_synth(args: argparse.Namespace) -> int:
         width=args.width,
         height=args.height,
         rgb_format=args.rgb_format,
+        lidar_beams=args.lidar_beams,
     )
     if args.preview is not None:
         check_writable(args.preview)
@@ -407,6 +408,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         lighting,
         policies=args.policy,
         sequences=args.sequences,
+        extrapolation=args.extrapolate,
     )
     if args.out is not None:
         write_results(res, args.out)
@@ -467,6 +469,7 @@ def _train_agent(args: argparse.Namespace) -> int:
         setting=args.iou,
         accounting=args.accounting,
         observation=args.observation,
+        extrapolation=args.extrapolate,
     )
     env = BuffetEnv(table, profile, sequences=train_seqs, shuffle=True, **kw)
     val_env = BuffetEnv(table, profile, sequences=val_seqs, **kw)
@@ -743,6 +746,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--observation", choices=["rgb84", "raster84", "both"], default="rgb84")
     p.add_argument("--accounting", choices=["paper", "streaming"], default="paper")
     p.add_argument(
+        "--extrapolate",
+        choices=["hold", "constant-velocity"],
+        default="hold",
+        help="how the latest prediction is carried to the frames in between (default hold)",
+    )
+    p.add_argument(
         "--train-sequences",
         type=_csv,
         help="names or prefixes ending in * (default: all but validation)",
@@ -784,6 +793,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--detectors", type=_csv, help="the buffet: a subset of the table's detectors (default all)"
     )
     p.add_argument("--accounting", choices=["paper", "streaming"], default="paper")
+    p.add_argument(
+        "--extrapolate",
+        choices=["hold", "constant-velocity"],
+        default="hold",
+        help="how the latest prediction is carried to the frames in between (default hold)",
+    )
     p.add_argument("--without", help="also evaluate random and alternating without this detector")
     p.add_argument(
         "--lighting", type=_csv, metavar="DARK,BRIGHT", help="lighting heuristic detectors"
@@ -840,6 +855,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--rgb-format",
         choices=["png", "jpg"],
         help="RGB file format (default png; jpg is ~10x smaller)",
+    )
+    p.add_argument(
+        "--lidar-beams",
+        type=int,
+        choices=[8, 16, 32],
+        help="lidar beams (default 32, or the preset's: the demo and stream presets use 16)",
     )
     p.add_argument("--preview", type=Path, help="write a contact sheet PNG of the first sequence")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

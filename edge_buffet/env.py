@@ -15,8 +15,10 @@ Accounting (which prediction each frame is credited with):
 
 Every frame is credited exactly once, so a policy's mean per-frame AP is the sum of its
 rewards divided by the number of frames. The previous prediction at the start of a
-sequence is empty (AP 1 on frames without ground truth, else 0). Extrapolation is
-``hold`` (copy, the paper); constant-velocity extrapolation is not implemented yet.
+sequence is empty (AP 1 on frames without ground truth, else 0). Extrapolation
+(:mod:`edge_buffet.extrapolate`) is ``hold`` (copy, the paper; served from the AP cache)
+or ``constant-velocity`` (the latest prediction moved on at the velocity seen since the
+one before it; its AP is computed on first use and remembered, so steps are slower).
 
 Observations: ``rgb84`` (the frame's RGB at 84x84, uint8, channels first; the paper's
 state), ``raster84`` (the last available prediction drawn on 84x84, one channel per
@@ -34,6 +36,8 @@ import numpy as np
 import numpy.typing as npt
 
 from edge_buffet.errors import InputError, suggest
+from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
+from edge_buffet.metrics import frame_ap_settings
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.table import OBS_SIZE, PredictionTable
 
@@ -66,7 +70,8 @@ class _Box:
 
 ACCOUNTINGS = ("paper", "streaming")
 OBSERVATIONS = ("rgb84", "raster84", "both")
-EXTRAPOLATIONS = ("hold",)
+#: constant-velocity AP values remembered at most (then the memo starts afresh)
+CV_MEMO = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -171,6 +176,10 @@ class BuffetEnv(_Base):
         self._t = 0
         self._end = 0
         self._prev = (-1, -1)  # (table detector index, row) of the last available prediction
+        self._prev2 = (-1, -1)  # and of the one before it (for constant-velocity)
+        self._cv_memo: dict[tuple[int, int, int, int, int], float] = {}
+        self._row_seq = table.sequence_of_rows()
+        self._table_sizes: list[tuple[float, float]] | None = None
         self.credits: list[FrameCredit] = []
 
     # ---------------------------------------------------------------- helpers
@@ -194,6 +203,32 @@ class BuffetEnv(_Base):
         if age <= self._max_age:
             return float(self._cache[det, pred_row, age])
         return self.table.ap(det, pred_row, row, self.s)
+
+    def credit_ap(self, det: int, pred_row: int, det0: int, pred_row0: int, row: int) -> float:
+        """AP on ``row`` of the latest prediction (``det`` on ``pred_row``) carried forward
+        by the env's extrapolation, ``(det0, pred_row0)`` being the prediction before it
+        (-1: none)."""
+        if self.extrapolation == "hold" or det < 0 or det0 < 0 or row == pred_row:
+            return self._ap(det, pred_row, row)
+        key = (det, pred_row, det0, pred_row0, row)
+        value = self._cv_memo.get(key)
+        if value is None:
+            if self._table_sizes is None:
+                self._table_sizes = [self._image_size(s) for s in self.table.sequences]
+            t = self.table
+            moved = constant_velocity(
+                t.prediction(det0, pred_row0),
+                pred_row0,
+                t.prediction(det, pred_row),
+                pred_row,
+                row,
+                self._table_sizes[int(self._row_seq[row])],
+            )
+            value = float(frame_ap_settings([t.gt(row)], [moved], [t.thresholds[self.s]])[0, 0])
+            if len(self._cv_memo) >= CV_MEMO:
+                self._cv_memo.clear()
+            self._cv_memo[key] = value
+        return value
 
     def _obs(self) -> npt.NDArray[np.uint8]:
         return self.observe(self.key())
@@ -293,7 +328,7 @@ class BuffetEnv(_Base):
             self._seq = self._episode % len(self.seqs)
         seq = self.seqs[self._seq]
         self._t, self._end = seq.start, seq.start + seq.length
-        self._prev = (-1, -1)
+        self._prev = self._prev2 = (-1, -1)
         self.credits = []
         return self._obs(), {"row": self._t, "sequence": seq.name}
 
@@ -306,20 +341,25 @@ class BuffetEnv(_Base):
         left = self._end - t - 1
         blocked = self.blocked(a)
         k = min(blocked, left)
-        pdet, prow = self._prev
+        (pdet, prow), (qdet, qrow) = self._prev, self._prev2
         reward = 0.0
+        # (frame, latest prediction, the one before it, new?)
         if self.accounting == "paper":
-            frames = [(t, det, t, True)] + [(t + i, pdet, prow, False) for i in range(1, k + 1)]
+            frames = [(t, det, t, pdet, prow, True)] + [
+                (t + i, pdet, prow, qdet, qrow, False) for i in range(1, k + 1)
+            ]
         elif blocked > left:  # the result would arrive after the sequence: it never counts
-            frames = [(t + i, pdet, prow, False) for i in range(k + 1)]
+            frames = [(t + i, pdet, prow, qdet, qrow, False) for i in range(k + 1)]
         else:
-            frames = [(t + i, pdet, prow, False) for i in range(k)] + [(t + k, det, t, True)]
-        for row, d, g, new in frames:
-            ap = self._ap(d, g, row)
+            frames = [(t + i, pdet, prow, qdet, qrow, False) for i in range(k)] + [
+                (t + k, det, t, pdet, prow, True)
+            ]
+        for row, d, g, d0, g0, new in frames:
+            ap = self.credit_ap(d, g, d0, g0, row)
             reward += ap
             if self.record:
                 self.credits.append(FrameCredit(row, d, g, ap, new))
-        self._prev = (det, t)
+        self._prev, self._prev2 = (det, t), self._prev
         self._t = t + k + 1
         terminated = self._t >= self._end
         obs = self._obs() if not terminated else np.zeros(self.obs_shape, np.uint8)

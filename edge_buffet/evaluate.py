@@ -41,6 +41,7 @@ def evaluate(
     seed: int = 0,
     policies: Sequence[str | Path] = (),
     sequences: Sequence[str] | None = None,
+    extrapolation: str = "hold",
 ) -> dict[str, Any]:
     """Results per policy and setting; ``lighting`` = (dark detector, bright detector).
 
@@ -53,13 +54,21 @@ def evaluate(
     has_images = bool(np.isfinite(table.mean_pixel).all())
     out: dict[str, Any] = {
         "accounting": accounting,
+        "extrapolation": extrapolation,
         "detectors": names,
         "settings": list(table.settings),
         "rows": {},
     }
     for s in table.settings:
         env = BuffetEnv(
-            table, profile, names, s, accounting, observation="raster84", sequences=sequences
+            table,
+            profile,
+            names,
+            s,
+            accounting,
+            observation="raster84",
+            extrapolation=extrapolation,
+            sequences=sequences,
         )
         res: dict[str, Any] = {}
         for i, n in enumerate(names):
@@ -88,12 +97,19 @@ def evaluate(
     for path in policies:
         pol = OnnxPolicy(path, names, name=Path(path).stem)
         s = table.settings[table.setting(pol.meta["setting"])]
-        if pol.meta["accounting"] != accounting:
-            out.setdefault("notes", []).append(
-                f"{path}: trained with {pol.meta['accounting']} accounting"
-            )
+        for what, used in (("accounting", accounting), ("extrapolation", extrapolation)):
+            trained = pol.meta.get(what, "hold")
+            if trained != used:
+                out.setdefault("notes", []).append(f"{path}: trained with {trained} {what}")
         env = BuffetEnv(
-            table, profile, names, s, accounting, observation=pol.observation, sequences=sequences
+            table,
+            profile,
+            names,
+            s,
+            accounting,
+            observation=pol.observation,
+            extrapolation=extrapolation,
+            sequences=sequences,
         )
         value, counts, _ = run_policy(env, pol)
         label = f"learned {pol.name} ({s})"
@@ -113,7 +129,10 @@ def evaluate(
 def format_results(res: dict[str, Any]) -> str:
     settings = res["settings"]
     rows = [[name, *(vals.get(s, "-") for s in settings)] for name, vals in res["rows"].items()]
-    head = f"Mean per-frame AP, {res['accounting']} accounting, detectors {', '.join(res['detectors'])}"
+    head = (
+        f"Mean per-frame AP, {res['accounting']} accounting, {res.get('extrapolation', 'hold')} "
+        f"extrapolation, detectors {', '.join(res['detectors'])}"
+    )
     text = head + "\n" + format_rows(["policy", *settings], rows)
     for label, info in res.get("learned", {}).items():
         usage = ", ".join(f"{n} {100 * u:.0f}%" for n, u in info["usage"].items())
@@ -142,7 +161,10 @@ def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
                 + "\n"
             )
     with atomic_write(paths[2]) as fh:
-        fh.write(f"Mean per-frame AP ({res['accounting']} accounting)\n\n")
+        fh.write(
+            f"Mean per-frame AP ({res['accounting']} accounting, "
+            f"{res.get('extrapolation', 'hold')} extrapolation)\n\n"
+        )
         fh.write("| policy | " + " | ".join(settings) + " |\n|---|" + "---|" * len(settings) + "\n")
         for name, vals in res["rows"].items():
             fh.write(

@@ -7,7 +7,8 @@ without some detectors), alternating round-robin, and the lighting heuristic (th
 detector when the mean pixel value is below a threshold, else the bright one).
 
 :func:`oracle` is the best schedule in hindsight for one sequence, by dynamic programming
-over (decision frame, previous detector) under the same accounting and blocked frames;
+over (decision frame, previous detector) under the same accounting, blocked frames and
+extrapolation;
 no policy can beat it, so it tells how much is left to gain.
 """
 
@@ -105,56 +106,69 @@ def run_policy(env: Any, policy: Policy) -> tuple[float, np.ndarray, list[list[i
 def oracle(env: Any, sequence: int) -> tuple[float, list[int], int]:
     """Best total AP for one sequence of ``env`` and the schedule reaching it.
 
-    Dynamic programming over (decision frame t, previous detector d): with blocked frames
-    fixed per detector, the previous prediction's frame is t - k_d - 1, so (t, d) is the
-    whole state. Returns (total AP, actions, frames).
+    Dynamic programming over (decision frame t, previous detector p), and with
+    constant-velocity extrapolation also the detector q before p (its boxes set the
+    velocity): with blocked frames fixed per detector, the previous prediction's frame is
+    t - k_p - 1 and the one before it t - k_p - k_q - 2, so that is the whole state.
+    Returns (total AP, actions, frames).
     """
     if env.fixed_k is None:
         raise InputError("the oracle needs fixed latencies (latency mode quantile or mean)")
     seq = env.seqs[sequence]
     start, end = seq.start, seq.start + seq.length
     n_act = len(env.names)
+    none = n_act  # "no prediction yet"
     ks = [int(k) for k in env.fixed_k]
-    dets = [int(d) for d in env.det_index]
-    # V[t][p] for t in start..end, p in 0..n_act (n_act: "no prediction yet")
+    dets = [int(d) for d in env.det_index] + [-1]
+    two = env.extrapolation != "hold"  # does the prediction before the latest matter?
+    n_q = n_act + 1 if two else 1
     width = end - start + 1
-    value = np.zeros((width, n_act + 1))
-    choice = np.zeros((width, n_act + 1), np.int64)
+    value = np.full((width, n_act + 1, n_q), -np.inf)
+    choice = np.zeros((width, n_act + 1, n_q), np.int64)
+
+    def row_of(t: int, p: int) -> int:
+        return -1 if p == none else t - ks[p] - 1
+
     for t in range(end - 1, start - 1, -1):
         for p in range(n_act + 1):
-            if p == n_act:
-                if t != start:
+            prow = row_of(t, p)
+            if (p == none) != (t == start) or (p != none and prow < start):
+                continue
+            for qi in range(n_q):
+                q = qi if two else none
+                qrow = row_of(prow, q) if p != none else -1
+                if two and (
+                    (p == none and q != none)
+                    or (p != none and (q == none) != (prow == start))
+                    or (q != none and qrow < start)
+                ):
                     continue
-                pdet, prow = -1, -1
-            else:
-                prow = t - ks[p] - 1
-                if prow < start:
-                    continue
-                pdet = dets[p]
-            best, arg = -np.inf, 0
-            for a in range(n_act):
-                k = min(ks[a], end - t - 1)
-                if env.accounting == "paper":
-                    r = env._ap(dets[a], t, t) + sum(
-                        env._ap(pdet, prow, t + i) for i in range(1, k + 1)
-                    )
-                elif ks[a] > end - t - 1:  # the result would come after the sequence ends
-                    r = sum(env._ap(pdet, prow, t + i) for i in range(k + 1))
-                else:
-                    r = sum(env._ap(pdet, prow, t + i) for i in range(k)) + env._ap(
-                        dets[a], t, t + k
-                    )
-                nxt = t + k + 1
-                v = r + (value[nxt - start, a] if nxt < end else 0.0)
-                if v > best:
-                    best, arg = v, a
-            value[t - start, p], choice[t - start, p] = best, arg
-    actions, t, p = [], start, n_act
+                pdet, qdet = dets[p], dets[q]
+                # the latest prediction carried to frames t, t+1, ... (the same for every action)
+                held = [
+                    env.credit_ap(pdet, prow, qdet, qrow, t + i)
+                    for i in range(min(max(ks), end - t - 1) + 1)
+                ]
+                best, arg = -np.inf, 0
+                for a in range(n_act):
+                    k = min(ks[a], end - t - 1)
+                    if env.accounting == "paper":
+                        r = env.credit_ap(dets[a], t, pdet, prow, t) + sum(held[1 : k + 1])
+                    elif ks[a] > end - t - 1:  # the result would come after the sequence ends
+                        r = sum(held[: k + 1])
+                    else:
+                        r = sum(held[:k]) + env.credit_ap(dets[a], t, pdet, prow, t + k)
+                    nxt = t + k + 1
+                    v = r + (value[nxt - start, a, p if two else 0] if nxt < end else 0.0)
+                    if v > best:
+                        best, arg = v, a
+                value[t - start, p, qi], choice[t - start, p, qi] = best, arg
+    actions, t, p, qi = [], start, none, (none if two else 0)
     while t < end:
-        a = int(choice[t - start, p])
+        a = int(choice[t - start, p, qi])
         actions.append(a)
-        t, p = t + min(ks[a], end - t - 1) + 1, a
-    return float(value[0, n_act]), actions, seq.length
+        t, p, qi = t + min(ks[a], end - t - 1) + 1, a, (p if two else 0)
+    return float(value[0, none, none if two else 0]), actions, seq.length
 
 
 class OnnxPolicy:

@@ -90,6 +90,39 @@ def test_rewards_follow_equation_1_and_streaming(toy):
         assert sorted(c.row for c in env.credits) == list(range(6))  # each frame credited once
 
 
+def test_constant_velocity_follows_the_moving_box():
+    """Streaming, the exact detector at frames 0 and 3: frame 5 gets frame 3's prediction
+    two frames late. The box moves 4 px a frame, so constant velocity (estimated from the
+    predictions of frames 0 and 3) puts it exactly on the object; holding falls short."""
+    frames, exact = [], []
+    for i in range(6):
+        box = np.array([[10 + 4 * i, 10, 50 + 4 * i, 40]], np.float32)
+        frames.append(Frame("s", i, i / 10, GroundTruth(box, [0])))
+        exact.append(Detections(box, [0.9], [0]))
+    ds = Dataset(ClassList(("car",)), (Sequence("s", 10.0, tuple(frames), 128, 48),))
+    table = PredictionTable.build(
+        ds,
+        [
+            PredictionSet("slow", "rgb", {"s": tuple(exact)}),
+            PredictionSet("fast", "rgb", {"s": tuple(exact)}),
+        ],
+        max_age=3,
+        images=False,
+    )
+    rewards = {}
+    for method in ("hold", "constant-velocity"):
+        env = BuffetEnv(
+            table, _profile(), observation="raster84", accounting="streaming", extrapolation=method
+        )
+        env.reset()
+        rewards[method] = [env.step(0)[1] for _ in range(2)]
+    hold, cv = rewards["hold"], rewards["constant-velocity"]
+    assert cv[0] == pytest.approx(hold[0], abs=1e-12)  # one prediction only: nothing to move
+    late = frame_ap(frames[5].gt, exact[3], "coco")  # held two frames: 8 px behind
+    assert late < 0.8
+    assert hold[1] - cv[1] == pytest.approx(late - 1.0, abs=1e-12)
+
+
 def test_blocking_is_cut_at_the_end_and_mean_ap(toy):
     table, _, _ = toy
     env = BuffetEnv(table, _profile(slow_ms=450.0), observation="raster84")

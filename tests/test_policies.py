@@ -30,10 +30,17 @@ def _play(env, actions):
     return total, i
 
 
+@pytest.mark.parametrize("extrapolation", ["hold", "constant-velocity"])
 @pytest.mark.parametrize("accounting", ["paper", "streaming"])
-def test_oracle_equals_brute_force(toy, accounting):  # noqa: F811
+def test_oracle_equals_brute_force(toy, accounting, extrapolation):  # noqa: F811
     table, _, _ = toy
-    env = BuffetEnv(table, _profile(), accounting=accounting, observation="raster84")
+    env = BuffetEnv(
+        table,
+        _profile(),
+        accounting=accounting,
+        observation="raster84",
+        extrapolation=extrapolation,
+    )
     best = -1.0
     for actions in itertools.product([0, 1], repeat=6):
         total, _ = _play(env, list(actions))
@@ -98,7 +105,7 @@ def test_evaluate_table_and_cli(toy, tmp_path, capsys):  # noqa: F811
     assert (
         (tmp_path / "res" / "results.md")
         .read_text()
-        .startswith("Mean per-frame AP (paper accounting)")
+        .startswith("Mean per-frame AP (paper accounting, hold extrapolation)")
     )
     assert np.isfinite(
         float((tmp_path / "res" / "results.csv").read_text().splitlines()[1].split(",")[1])

@@ -285,6 +285,7 @@ def train(
             "observation": env.observation_kind,
             "setting": env.setting_name,
             "accounting": env.accounting,
+            "extrapolation": env.extrapolation,
             "channels": channels,
             "support": [float(z[0]), float(z[-1])],
         }

@@ -58,6 +58,7 @@ def export_policy(
         "normalisation": "uint8 in, divided by 255 inside the graph",
         "setting": meta["setting"],
         "accounting": meta["accounting"],
+        "extrapolation": meta.get("extrapolation", "hold"),
         "support": meta["support"],
     }
     entry = proto.metadata_props.add()
