@@ -204,31 +204,53 @@ class BuffetEnv(_Base):
             return float(self._cache[det, pred_row, age])
         return self.table.ap(det, pred_row, row, self.s)
 
+    def _needs_cv(self, det: int, pred_row: int, det0: int, row: int) -> bool:
+        return not (self.extrapolation == "hold" or det < 0 or det0 < 0 or row == pred_row)
+
     def credit_ap(self, det: int, pred_row: int, det0: int, pred_row0: int, row: int) -> float:
         """AP on ``row`` of the latest prediction (``det`` on ``pred_row``) carried forward
         by the env's extrapolation, ``(det0, pred_row0)`` being the prediction before it
         (-1: none)."""
-        if self.extrapolation == "hold" or det < 0 or det0 < 0 or row == pred_row:
+        if not self._needs_cv(det, pred_row, det0, row):
             return self._ap(det, pred_row, row)
         key = (det, pred_row, det0, pred_row0, row)
         value = self._cv_memo.get(key)
         if value is None:
-            if self._table_sizes is None:
-                self._table_sizes = [self._image_size(s) for s in self.table.sequences]
-            t = self.table
-            moved = constant_velocity(
-                t.prediction(det0, pred_row0),
-                pred_row0,
-                t.prediction(det, pred_row),
-                pred_row,
-                row,
-                self._table_sizes[int(self._row_seq[row])],
-            )
-            value = float(frame_ap_settings([t.gt(row)], [moved], [t.thresholds[self.s]])[0, 0])
-            if len(self._cv_memo) >= CV_MEMO:
-                self._cv_memo.clear()
-            self._cv_memo[key] = value
+            self.prefetch([key])
+            value = self._cv_memo[key]
         return value
+
+    def prefetch(self, keys: Sequence[tuple[int, int, int, int, int]], chunk: int = 4096) -> None:
+        """Compute the constant-velocity APs of many :meth:`credit_ap` argument tuples in
+        batches and remember them (hold needs nothing: it reads the table's cache)."""
+        todo = list(
+            dict.fromkeys(
+                k for k in keys if self._needs_cv(k[0], k[1], k[2], k[4]) and k not in self._cv_memo
+            )
+        )
+        if not todo:
+            return
+        if self._table_sizes is None:
+            self._table_sizes = [self._image_size(s) for s in self.table.sequences]
+        t = self.table
+        if len(self._cv_memo) + len(todo) > CV_MEMO:
+            self._cv_memo.clear()
+        for i in range(0, len(todo), chunk):
+            part = todo[i : i + chunk]
+            moved = [
+                constant_velocity(
+                    t.prediction(d0, g0),
+                    g0,
+                    t.prediction(d, g),
+                    g,
+                    row,
+                    self._table_sizes[int(self._row_seq[row])],
+                )
+                for d, g, d0, g0, row in part
+            ]
+            gts = [t.gt(k[4]) for k in part]
+            values = frame_ap_settings(gts, moved, [t.thresholds[self.s]])[0]
+            self._cv_memo.update(zip(part, values.tolist(), strict=True))
 
     def _obs(self) -> npt.NDArray[np.uint8]:
         return self.observe(self.key())

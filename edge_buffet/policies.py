@@ -129,40 +129,52 @@ def oracle(env: Any, sequence: int) -> tuple[float, list[int], int]:
     def row_of(t: int, p: int) -> int:
         return -1 if p == none else t - ks[p] - 1
 
-    for t in range(end - 1, start - 1, -1):
-        for p in range(n_act + 1):
-            prow = row_of(t, p)
-            if (p == none) != (t == start) or (p != none and prow < start):
-                continue
-            for qi in range(n_q):
-                q = qi if two else none
-                qrow = row_of(prow, q) if p != none else -1
-                if two and (
-                    (p == none and q != none)
-                    or (p != none and (q == none) != (prow == start))
-                    or (q != none and qrow < start)
-                ):
+    def sweep(credit: Any) -> None:
+        for t in range(end - 1, start - 1, -1):
+            for p in range(n_act + 1):
+                prow = row_of(t, p)
+                if (p == none) != (t == start) or (p != none and prow < start):
                     continue
-                pdet, qdet = dets[p], dets[q]
-                # the latest prediction carried to frames t, t+1, ... (the same for every action)
-                held = [
-                    env.credit_ap(pdet, prow, qdet, qrow, t + i)
-                    for i in range(min(max(ks), end - t - 1) + 1)
-                ]
-                best, arg = -np.inf, 0
-                for a in range(n_act):
-                    k = min(ks[a], end - t - 1)
-                    if env.accounting == "paper":
-                        r = env.credit_ap(dets[a], t, pdet, prow, t) + sum(held[1 : k + 1])
-                    elif ks[a] > end - t - 1:  # the result would come after the sequence ends
-                        r = sum(held[: k + 1])
-                    else:
-                        r = sum(held[:k]) + env.credit_ap(dets[a], t, pdet, prow, t + k)
-                    nxt = t + k + 1
-                    v = r + (value[nxt - start, a, p if two else 0] if nxt < end else 0.0)
-                    if v > best:
-                        best, arg = v, a
-                value[t - start, p, qi], choice[t - start, p, qi] = best, arg
+                for qi in range(n_q):
+                    q = qi if two else none
+                    qrow = row_of(prow, q) if p != none else -1
+                    if two and (
+                        (p == none and q != none)
+                        or (p != none and (q == none) != (prow == start))
+                        or (q != none and qrow < start)
+                    ):
+                        continue
+                    pdet, qdet = dets[p], dets[q]
+                    # the latest prediction carried to frames t, t+1, ... (the same for every action)
+                    held = [
+                        credit(pdet, prow, qdet, qrow, t + i)
+                        for i in range(min(max(ks), end - t - 1) + 1)
+                    ]
+                    best, arg = -np.inf, 0
+                    for a in range(n_act):
+                        k = min(ks[a], end - t - 1)
+                        if env.accounting == "paper":
+                            r = credit(dets[a], t, pdet, prow, t) + sum(held[1 : k + 1])
+                        elif ks[a] > end - t - 1:  # the result would come after the sequence ends
+                            r = sum(held[: k + 1])
+                        else:
+                            r = sum(held[:k]) + credit(dets[a], t, pdet, prow, t + k)
+                        nxt = t + k + 1
+                        v = r + (value[nxt - start, a, p if two else 0] if nxt < end else 0.0)
+                        if v > best:
+                            best, arg = v, a
+                    value[t - start, p, qi], choice[t - start, p, qi] = best, arg
+
+    if two:  # one batch for every AP the sweep needs, instead of one AP at a time
+        keys: list[tuple[int, ...]] = []
+
+        def record(*key: int) -> float:
+            keys.append(key)
+            return 0.0
+
+        sweep(record)
+        env.prefetch(keys)
+    sweep(env.credit_ap)
     actions, t, p, qi = [], start, none, (none if two else 0)
     while t < end:
         a = int(choice[t - start, p, qi])
