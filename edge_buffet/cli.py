@@ -412,6 +412,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     )
     if args.out is not None:
         write_results(res, args.out)
+        if not args.no_plots:
+            from edge_buffet.plots import write_plots
+
+            try:
+                write_plots(res, table, args.out)
+            except InputError as exc:  # matplotlib missing: the tables are still written
+                print(f"note: no plots ({exc})", file=sys.stderr)
     print(json.dumps(res, indent=2) if args.json else format_results(res))
     return 0
 
@@ -807,7 +814,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy", type=Path, action="append", default=[], help="a learned policy (ONNX); repeat"
     )
     p.add_argument("--sequences", type=_csv, help="evaluate on these sequences only (default all)")
-    p.add_argument("--out", type=Path, help="write results.json, results.csv and results.md here")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="write results.json, .csv and .md here, and the plots ap.png, usage.png and "
+        "timeline.png (with matplotlib)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="with --out: tables only")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_evaluate)
 

@@ -31,6 +31,19 @@ from edge_buffet.table import PredictionTable
 LIGHTING_THRESHOLDS = np.linspace(0, 255, 10)
 
 
+def _schedules(env: BuffetEnv, plans: Sequence[Sequence[int]]) -> dict[str, list[list[int]]]:
+    """Per sequence, [frame in the sequence, action, frames it covers] of each decision."""
+    out: dict[str, list[list[int]]] = {}
+    for seq, actions in zip(env.seqs, plans, strict=True):
+        t, end, rows = seq.start, seq.start + seq.length, []
+        for a in actions:
+            k = min(env.blocked(int(a)), end - t - 1)
+            rows.append([t - seq.start, int(a), k + 1])
+            t += k + 1
+        out[seq.name] = rows
+    return out
+
+
 def evaluate(
     table: PredictionTable,
     profile: LatencyProfile,
@@ -59,6 +72,8 @@ def evaluate(
         "settings": list(table.settings),
         "rows": {},
     }
+    #: per policy and sequence: [frame, action, frames covered] of every decision
+    schedules: dict[str, dict[str, list[list[int]]]] = {}
     for s in table.settings:
         env = BuffetEnv(
             table,
@@ -88,8 +103,11 @@ def evaluate(
             best = int(np.argmax(scores))
             res["lighting heuristic (tuned on this data)"] = scores[best]
             out.setdefault("lighting_threshold", {})[s] = float(LIGHTING_THRESHOLDS[best])
+            _, _, plan = run_policy(env, LightingPolicy(dark, bright, LIGHTING_THRESHOLDS[best]))
+            schedules[f"lighting heuristic ({s})"] = _schedules(env, plan)
         totals = [oracle(env, q) for q in range(len(env.seqs))]
         res["oracle (hindsight bound)"] = sum(t[0] for t in totals) / sum(t[2] for t in totals)
+        schedules[f"oracle ({s})"] = _schedules(env, [t[1] for t in totals])
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
     best_single = {s: max(out["rows"][n][s] for n in names) for s in table.settings}
@@ -111,8 +129,9 @@ def evaluate(
             extrapolation=extrapolation,
             sequences=sequences,
         )
-        value, counts, _ = run_policy(env, pol)
+        value, counts, plan = run_policy(env, pol)
         label = f"learned {pol.name} ({s})"
+        schedules[label] = _schedules(env, plan)
         out["rows"].setdefault(label, {})[s] = float(value)
         gap = out["rows"]["oracle (hindsight bound)"][s] - best_single[s]
         out.setdefault("learned", {})[label] = {
@@ -123,6 +142,7 @@ def evaluate(
             },
             "gap_closed": float((value - best_single[s]) / gap) if gap > 0 else float("nan"),
         }
+    out["schedules"] = schedules
     return out
 
 
@@ -141,7 +161,8 @@ def format_results(res: dict[str, Any]) -> str:
 
 
 def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
-    """results.json, results.csv and results.md in ``out``."""
+    """results.json, results.csv, results.md and schedules.json (every decision of the
+    learned, lighting and oracle schedules, compact) in ``out``."""
     import json
 
     from edge_buffet.fileio import atomic_write
@@ -149,9 +170,11 @@ def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = res["settings"]
-    paths = [out / "results.json", out / "results.csv", out / "results.md"]
+    paths = [out / "results.json", out / "results.csv", out / "results.md", out / "schedules.json"]
     with atomic_write(paths[0]) as fh:
-        json.dump(res, fh, indent=2)
+        json.dump({k: v for k, v in res.items() if k != "schedules"}, fh, indent=2)
+    with atomic_write(paths[3]) as fh:
+        json.dump(res.get("schedules", {}), fh, separators=(",", ":"))
     with atomic_write(paths[1]) as fh:
         fh.write("policy," + ",".join(settings) + "\n")
         for name, vals in res["rows"].items():

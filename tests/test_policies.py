@@ -1,4 +1,5 @@
 import itertools
+import json
 
 import numpy as np
 import pytest
@@ -110,3 +111,13 @@ def test_evaluate_table_and_cli(toy, tmp_path, capsys):  # noqa: F811
     assert np.isfinite(
         float((tmp_path / "res" / "results.csv").read_text().splitlines()[1].split(",")[1])
     )
+    # the oracle's decisions, each with the frames it covers, tile the sequence exactly
+    schedules = json.loads((tmp_path / "res" / "schedules.json").read_text())
+    plan = schedules["oracle (AP@0.5:0.95)"]["s"]
+    assert [frame for frame, _, _ in plan] == list(np.cumsum([0] + [c for *_, c in plan])[:-1])
+    assert sum(c for *_, c in plan) == 6
+    assert "schedules" not in json.loads((tmp_path / "res" / "results.json").read_text())
+    for name in ("ap.png", "timeline.png"):
+        data = (tmp_path / "res" / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000
+    assert not (tmp_path / "res" / "usage.png").exists()  # no learned policy, no usage plot
