@@ -4,10 +4,12 @@
 
 1. BuffetEnv steps per second with a random policy (one core), for the raster84
    observation on a KITTI table and the rgb84 observation on a synthetic table.
-2. Rainbow updates per second (batch 32, C51 double Q, torch with 1 thread) on the
-   rgb84 shape (3 x 84 x 84), and acting (one forward pass) per second.
-3. The projected wall time of the paper's configuration: 300k steps, 75k updates
-   (one per 4 steps after 20k), i.e. steps / act-and-step rate + updates / update rate.
+2. Rainbow updates per second (batch 32, C51 double Q, fused Adam) on the rgb84 shape
+   (3 x 84 x 84) with 1 and 2 torch threads, float32 and bf16 autocast, side by side;
+   acting (one forward pass, 1 thread) per second.
+3. The projected wall time of the paper's configuration for each of those: 300k steps,
+   70k updates (one per 4 steps after 20k), i.e. steps / act-and-step rate + updates /
+   update rate.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import torch
 from edge_buffet.data.synth import preset, with_overrides, write_dataset
 from edge_buffet.env import BuffetEnv
 from edge_buffet.profiles import load_profile, parse_profile
-from edge_buffet.rl.agent import QNetwork, update
+from edge_buffet.rl.agent import QNetwork, RainbowConfig, make_optimizer, update
 from edge_buffet.rl.math import support
 from edge_buffet.table import PredictionTable, build_from_kitti
 
@@ -76,36 +78,52 @@ def main() -> None:
         f"\nenv steps/s, random policy: raster84 on KITTI {sps_k:,.0f}; rgb84 on synthetic {sps_s:,.0f} (target 50,000)"
     )
 
-    z = support(0, 400, 51)
-    net, target = QNetwork(3, 4, 51), QNetwork(3, 4, 51)
-    opt = torch.optim.Adam(net.parameters(), lr=6.25e-5, eps=1.5e-4)
-    obs = torch.randint(0, 256, (32, 3, 84, 84), dtype=torch.uint8)
-    batch = (obs, torch.randint(0, 4, (32,)), torch.rand(32) * 4, torch.full((32,), 0.99**3), obs)
-    for _ in range(3):
-        update(net, target, opt, z, *batch)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < args.seconds:
-        update(net, target, opt, z, *batch)
-        n += 1
-    ups = n / (time.perf_counter() - t0)
-    one = obs[:1]
+    rates = {}
+    for threads, precision in ((1, "float32"), (1, "bf16"), (2, "float32"), (2, "bf16")):
+        rates[threads, precision] = updates_per_s(threads, precision, args.seconds)
+    torch.set_num_threads(1)
+    net = QNetwork(3, 4, 51)
+    one = torch.randint(0, 256, (1, 3, 84, 84), dtype=torch.uint8)
     n, t0 = 0, time.perf_counter()
     with torch.no_grad():
         while time.perf_counter() - t0 < args.seconds / 2:
             net(one)
             n += 1
     acts = n / (time.perf_counter() - t0)
-    print(f"agent: {ups:.1f} updates/s (batch 32), {acts:.0f} greedy actions/s")
+    print(f"agent: greedy actions/s (1 thread): {acts:.0f}")
     steps, updates = 300_000, (300_000 - 20_000) // 4
-    act_steps = (
-        steps * 0.5
-    )  # epsilon decays linearly from 1 to 0.01: about half the steps are greedy
-    total = steps / sps_s + act_steps / acts + updates / ups
+    act_steps = steps * 0.5  # epsilon decays linearly from 1 to 0.01: about half are greedy
     print(
-        f"projected paper run (300k steps, {updates:,} updates): {total / 60:.1f} min "
-        f"(updates {updates / ups / 60:.1f} min, acting {act_steps / acts / 60:.1f} min, env {steps / sps_s / 60:.1f} min); "
-        f"target 45 min: {'met' if total <= 45 * 60 else 'NOT met'}"
+        f"\nRainbow updates (batch 32, fused Adam) and the projected paper run ({updates:,} updates):"
     )
+    print("threads  precision  updates/s  projected min  target 45 min")
+    for (threads, precision), ups in rates.items():
+        total = steps / sps_s + act_steps / acts + updates / ups
+        verdict = "met" if total <= 45 * 60 else "NOT met"
+        print(f"{threads:>7}  {precision:<9}  {ups:>9.1f}  {total / 60:>13.1f}  {verdict}")
+    print(
+        f"(acting {act_steps / acts / 60:.1f} min and env {steps / sps_s / 60:.1f} min of each total; "
+        f"bf16 runs the network passes under CPU bfloat16 autocast)"
+    )
+
+
+def updates_per_s(threads: int, precision: str, seconds: float) -> float:
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    cfg = RainbowConfig(threads=threads, precision=precision)
+    z = support(0, 400, 51)
+    net, target = QNetwork(3, 4, 51), QNetwork(3, 4, 51)
+    opt = make_optimizer(net, cfg)
+    obs = torch.randint(0, 256, (32, 3, 84, 84), dtype=torch.uint8)
+    batch = (obs, torch.randint(0, 4, (32,)), torch.rand(32) * 4, torch.full((32,), 0.99**3), obs)
+    bf16 = precision == "bf16"
+    for _ in range(3):
+        update(net, target, opt, z, *batch, bf16=bf16)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        update(net, target, opt, z, *batch, bf16=bf16)
+        n += 1
+    return n / (time.perf_counter() - t0)
 
 
 def _as_dets(gt):  # a perfect detector: ground truth as detections

@@ -459,7 +459,13 @@ def _train_agent(args: argparse.Namespace) -> int:
 
     table = PredictionTable.load(args.table)
     profile = load_profile(args.profile)
-    cfg = RainbowConfig.from_file(args.config, steps=args.steps, seed=args.seed)
+    cfg = RainbowConfig.from_file(
+        args.config,
+        steps=args.steps,
+        seed=args.seed,
+        threads=args.threads,
+        precision=args.precision,
+    )
     if args.steps is not None and args.config is None:
         # a shorter run keeps the paper's schedule in proportion
         scale = args.steps / 300_000
@@ -749,6 +755,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="YAML of agent settings (see RainbowConfig)")
     p.add_argument("--steps", type=int, help="environment steps (default 300000, the paper's)")
     p.add_argument("--seed", type=int)
+    p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.add_argument(
+        "--precision",
+        choices=["float32", "bf16"],
+        help="network passes of the updates (default float32; bf16 is faster with AMX)",
+    )
     p.add_argument("--detectors", type=_csv, help="the buffet: a subset of the table's detectors")
     p.add_argument("--observation", choices=["rgb84", "raster84", "both"], default="rgb84")
     p.add_argument("--accounting", choices=["paper", "streaming"], default="paper")

@@ -11,7 +11,15 @@ from test_env import _profile, toy  # noqa: E402, F401  (fixture)
 from edge_buffet.env import BuffetEnv  # noqa: E402
 from edge_buffet.errors import InputError  # noqa: E402
 from edge_buffet.policies import OnnxPolicy  # noqa: E402
-from edge_buffet.rl.agent import QNetwork, RainbowConfig, Replay, train, update, value_support  # noqa: E402
+from edge_buffet.rl.agent import (  # noqa: E402
+    QNetwork,
+    RainbowConfig,
+    Replay,
+    make_optimizer,
+    train,
+    update,
+    value_support,
+)
 from edge_buffet.rl.export import export_policy  # noqa: E402
 from edge_buffet.rl.math import nstep, project, support  # noqa: E402
 
@@ -55,7 +63,8 @@ def test_nstep_hand_computed():
     assert nstep(np.array([4.0]), np.array([True]), 0.9) == (4.0, 0.0, 1)
 
 
-def test_network_shapes_and_update_learns_a_fixed_target():
+@pytest.mark.parametrize("precision", ["float32", "bf16"])
+def test_network_shapes_and_update_learns_a_fixed_target(precision):
     torch.manual_seed(0)
     net, target = QNetwork(3, 2, 11), QNetwork(3, 2, 11)
     target.load_state_dict(net.state_dict())
@@ -64,9 +73,9 @@ def test_network_shapes_and_update_learns_a_fixed_target():
     assert logp.shape == (8, 2, 11)
     torch.testing.assert_close(logp.exp().sum(-1), torch.ones(8, 2))
     z = support(0, 10, 11)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    opt = make_optimizer(net, RainbowConfig(lr=1e-3, precision=precision))
     args = (obs, torch.zeros(8, dtype=torch.long), torch.full((8,), 3.0), torch.zeros(8), obs)
-    losses = [update(net, target, opt, z, *args) for _ in range(30)]
+    losses = [update(net, target, opt, z, *args, bf16=precision == "bf16") for _ in range(30)]
     assert losses[-1] < 0.3 * losses[0]  # learns that action 0 returns exactly 3
     q = (net(obs).exp() * z).sum(-1)[:, 0]
     assert float((q - 3).abs().max()) < 0.5
@@ -146,6 +155,9 @@ def test_config_file_and_overrides(tmp_path):
     with pytest.raises(
         InputError, match=r"unknown agent setting 'stepz' \(did you mean 'steps'\?\)"
     ):
+        RainbowConfig.from_file(path)
+    path.write_text("precision: fp16\n")
+    with pytest.raises(InputError, match="precision must be float32 or bf16, got 'fp16'"):
         RainbowConfig.from_file(path)
 
 

@@ -58,6 +58,16 @@ class RainbowConfig:
     seed: int = 0
     threads: int = 1
     """torch threads: 1 is fastest for this small net on 2 cores"""
+    precision: str = "float32"
+    """network passes of the updates: float32 (bit-reproducible on one machine) or bf16
+    (CPU bfloat16 autocast, faster where oneDNN has AMX; distributions, loss and Adam
+    stay float32)"""
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("float32", "bf16"):
+            raise InputError(f"precision must be float32 or bf16, got {self.precision!r}")
+        if self.threads < 1:
+            raise InputError(f"threads must be >= 1, got {self.threads}")
 
     @classmethod
     def from_file(cls, path: str | Path | None, **overrides: Any) -> RainbowConfig:
@@ -194,6 +204,12 @@ class Replay:
             self.truncated[(self.pos - 1) % self.capacity] = True
 
 
+def make_optimizer(net: nn.Module, cfg: RainbowConfig) -> torch.optim.Adam:
+    """Adam with the paper's settings; the fused kernel (one pass over each parameter
+    instead of a dozen) makes an update about 1.4x faster on CPU (bench/bench_rl.py)."""
+    return torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
+
+
 def value_support(env: Any, cfg: RainbowConfig) -> torch.Tensor:
     k_max = int(max(env.fixed_k)) if env.fixed_k is not None else 30
     return support(0.0, (1 + k_max) / (1 - cfg.gamma), cfg.atoms)
@@ -213,13 +229,22 @@ def update(
     returns: torch.Tensor,
     discounts: torch.Tensor,
     next_obs: torch.Tensor,
+    bf16: bool = False,
 ) -> float:
-    """One C51 double-Q update; returns the mean cross-entropy loss."""
+    """One C51 double-Q update; returns the mean cross-entropy loss.
+
+    ``bf16`` runs the three network passes under CPU bfloat16 autocast (oneDNN uses AMX
+    where the CPU has it); the distributions, projection, loss and Adam stay float32."""
+
+    def run(model: QNetwork, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+            return model(x).float()
+
     with torch.no_grad():
-        next_a = (net(next_obs).exp() * z).sum(-1).argmax(1)  # double Q: online net picks
-        next_p = target(next_obs).exp()[torch.arange(len(next_a)), next_a]  # target net values
+        next_a = (run(net, next_obs).exp() * z).sum(-1).argmax(1)  # double Q: online net picks
+        next_p = run(target, next_obs).exp()[torch.arange(len(next_a)), next_a]  # target values
         m = project(next_p, returns, discounts, z)
-    logp = net(obs)[torch.arange(len(actions)), actions]
+    logp = run(net, obs)[torch.arange(len(actions)), actions]
     loss = -(m * logp).sum(-1).mean()
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -264,7 +289,7 @@ def train(
     net = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
     target = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
     target.load_state_dict(net.state_dict())
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+    opt = make_optimizer(net, cfg)
     replay = Replay(min(cfg.buffer, max(cfg.steps, cfg.batch_size + cfg.n_step + 1)))
     step, best, episode = 0, -1.0, 0
     last = out / "last.pt"
@@ -372,6 +397,7 @@ def train(
                     torch.from_numpy(rets).float(),
                     torch.from_numpy(discs).float(),
                     _batch_obs(env, boot),
+                    bf16=cfg.precision == "bf16",
                 )
                 losses.append(loss)
             if step % cfg.target_every == 0:
