@@ -91,6 +91,25 @@ def test_export_parity_and_runtime(tmp_path, arch):
     assert len(out) > 0 and out.xyxy[:, 2].max() <= 320 and out.labels.max() <= 2
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("arch", ["resnet50-fpn", "fbnet-fpn"])
+def test_paper_detectors_export_with_parity(tmp_path, arch):
+    """The paper's full-size detectors (random init: no weights download here) export and
+    match PyTorch eager, on a small input to keep CI time in check."""
+    torch.manual_seed(0)
+    model = build_detector(arch, 3, (128, 224), score_threshold=0.0)
+    path = tmp_path / f"{arch}.onnx"
+    export_detector(model, path, ["car", "pedestrian", "cyclist"], "rgb", (128, 224))
+    frame = np.random.default_rng(1).integers(0, 256, (128, 224, 3), dtype=np.uint8)
+    report = parity(model, path, [frame])
+    assert report.ok, report.summary()
+    assert report.boxes > 0
+    det = OnnxDetector(path, score_threshold=0.0)
+    out = det.detect(np.repeat(np.repeat(frame, 2, axis=0), 2, axis=1))
+    assert det.modality == "rgb" and len(out) > 0
+    assert out.xyxy[:, 2].max() <= 448 and out.xyxy[:, 3].max() <= 256
+
+
 def test_load_checkpoint_rejects_other_files(tmp_path):
     bad = tmp_path / "x.pt"
     bad.write_bytes(b"nope")
