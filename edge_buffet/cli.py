@@ -527,6 +527,89 @@ def _export_policy(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------ parser
 
 
+DEMO_DIR = Path(__file__).parent / "assets" / "demo"
+POLICY_HELP_CLI = (
+    "a policy ONNX file, or single:NAME, random[:SEED], alternating, "
+    "lighting:DARK,BRIGHT[,THRESHOLD] (default: the demo policy, else the lighting heuristic)"
+)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from edge_buffet.classes import ClassList
+    from edge_buffet.detectors import build_portfolio
+    from edge_buffet.detectors.recorded import RecordedDetector
+    from edge_buffet.portfolio import load_portfolio
+    from edge_buffet.profiles import load_profile
+    from edge_buffet.runtime import format_summary, make_policy, open_source, run
+    from edge_buffet.runtime.sources import SynthStreamSource
+
+    clock, _, clock_profile = args.clock.partition(":")
+    if clock not in ("wall", "device"):
+        raise InputError(f"--clock {args.clock}: use wall or device[:PROFILE]")
+    profile = load_profile(clock_profile or args.profile)
+    table = None
+    if args.table is not None:
+        from edge_buffet.table import PredictionTable
+
+        table = PredictionTable.load(args.table)
+    demo = args.source is None and table is None
+    if demo:  # the bundled demo: a synthetic day-to-night stream, both modalities
+        from edge_buffet.data import synth
+
+        config = synth.with_overrides(synth.preset("stream", args.seed), frames=args.frames or 600)
+        source: Any = SynthStreamSource(config)
+    else:
+        source = open_source(args.source, args.fps, args.sequence, table)
+    if table is not None and args.portfolio is None:
+        detectors: list[Any] = [RecordedDetector(table, n) for n in table.detector_names]
+        classes = table.classes
+    else:
+        portfolio = load_portfolio(args.portfolio or DEMO_DIR / "portfolio.yaml")
+        portfolio.check_profile(profile)
+        detectors = build_portfolio(portfolio, args.providers, table=table)
+        classes = ClassList(portfolio.classes) if portfolio.classes else source.info.classes
+    names = [d.name for d in detectors]
+    policy = args.policy
+    if policy is None:
+        demo_policy = DEMO_DIR / "policy.onnx"
+        policy = (
+            str(demo_policy)
+            if args.portfolio is None and table is None and demo_policy.is_file()
+            else "lighting:fbnet-lidar,resnet50-fpn-rgb"
+            if {"fbnet-lidar", "resnet50-fpn-rgb"} <= set(names)
+            else f"single:{names[0]}"
+        )
+    choice = make_policy(policy, names, args.seed)
+    doc = run(
+        source,
+        detectors,
+        choice,
+        profile,
+        args.out,
+        clock=clock,
+        latency_mode=args.latency_mode,
+        seed=args.seed,
+        extrapolation=args.extrapolate,
+        fps=args.fps,
+        realtime=args.realtime,
+        timeout_ms=args.timeout_ms,
+        cooldown=args.cooldown,
+        mot=args.mot,
+        coco=args.coco,
+        video=args.video,
+        console=not args.quiet,
+        class_names=classes.names if classes is not None else None,
+        limit=None if demo else args.frames,
+    )
+    doc["policy"] = policy
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(format_summary(doc))
+        print(f"policy {policy}; outputs in {args.out}/ (frames.jsonl, summary.json)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="edge-buffet",
@@ -798,6 +881,62 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--which", choices=["best", "last"], default="best")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(handler=_export_policy)
+
+    # run
+    p = sub.add_parser(
+        "run",
+        help="run the buffet on a video stream (no arguments: the bundled demo)",
+        description="Schedule a detector buffet over a stream in real time: one decision whenever "
+        "the device is free, one output per frame (the latest prediction carried forward). "
+        "With no arguments: the bundled demo (a synthetic day-to-night stream with RGB and lidar, "
+        "the demo portfolio and policy, the Jetson AGX Xavier profile on a simulated device clock).",
+    )
+    p.add_argument(
+        "--source",
+        help="video file, camera (0, /dev/video0), RTSP/HTTP URL, image folder, or a data set "
+        "(folder with annotations.json, COCO-style JSON, KITTI tracking root)",
+    )
+    p.add_argument("--sequence", help="data set or table sequence (default: the first)")
+    p.add_argument("--table", type=Path, help="prediction table: replay its detectors' outputs")
+    p.add_argument("--portfolio", type=Path, help="portfolio YAML (default: the demo buffet)")
+    p.add_argument("--policy", help=POLICY_HELP_CLI)
+    p.add_argument(
+        "--profile", default="jetson-agx-xavier", help="latency profile (default jetson-agx-xavier)"
+    )
+    p.add_argument(
+        "--clock",
+        default="device",
+        help="device[:PROFILE] (simulated device: profile latencies, seeded; default) or wall "
+        "(real inference times on this machine)",
+    )
+    p.add_argument("--latency-mode", choices=["quantile", "mean", "sampled"], default="quantile")
+    p.add_argument(
+        "--extrapolate",
+        choices=["hold", "constant-velocity"],
+        default="hold",
+        help="how the latest prediction is carried to the frames in between (default hold)",
+    )
+    p.add_argument("--fps", type=float, help="frame rate (default: the source's)")
+    p.add_argument("--frames", type=int, help="stop after N frames (demo default 600)")
+    p.add_argument("--realtime", action="store_true", help="device clock: pace at the frame rate")
+    p.add_argument("--timeout-ms", type=float, help="detector timeout (default 5x its p99)")
+    p.add_argument(
+        "--cooldown", type=int, default=50, help="frames a faulty detector stays masked (50)"
+    )
+    p.add_argument("--providers", type=_csv, default=["cpu"], help="ONNX Runtime providers")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("edge-buffet-out"),
+        help="output folder (default ./edge-buffet-out): frames.jsonl, summary.json",
+    )
+    p.add_argument("--mot", type=Path, help="also write MOT-challenge txt here")
+    p.add_argument("--coco", type=Path, help="also write COCO results JSON here")
+    p.add_argument("--video", type=Path, help="also write an annotated video (mp4) here")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no live console line")
+    p.set_defaults(handler=_run)
 
     # evaluate
     p = sub.add_parser(

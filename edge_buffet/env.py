@@ -38,6 +38,7 @@ import numpy.typing as npt
 from edge_buffet.errors import InputError, suggest
 from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
 from edge_buffet.metrics import frame_ap_settings
+from edge_buffet.observe import OBSERVATIONS, raster_cells
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.table import OBS_SIZE, PredictionTable
 
@@ -69,7 +70,6 @@ class _Box:
 
 
 ACCOUNTINGS = ("paper", "streaming")
-OBSERVATIONS = ("rgb84", "raster84", "both")
 #: constant-velocity AP values remembered at most (then the memo starts afresh)
 CV_MEMO = 1_000_000
 
@@ -292,13 +292,7 @@ class BuffetEnv(_Base):
             if len(box_row)
             else np.zeros((0, 4), np.float32)
         )
-        b = np.clip(xyxy / np.maximum(wh, 1) * OBS_SIZE, 0, OBS_SIZE)
-        x1, y1 = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)
-        x2, y2 = (
-            np.maximum(np.ceil(b[:, 2]).astype(int), x1 + 1),
-            np.maximum(np.ceil(b[:, 3]).astype(int), y1 + 1),
-        )
-        vals = np.clip(np.round(scores * 255), 1, 255).astype(int)
+        x1, y1, x2, y2, vals = raster_cells(xyxy, wh, scores)
         items: list[tuple[int, int, int, int, int, int]] = []
         for r in range(self.table.num_frames):
             a, e = int(rows.offsets[r]), int(rows.offsets[r + 1])

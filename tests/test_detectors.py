@@ -236,3 +236,11 @@ def test_table_from_running_a_portfolio(tmp_path, monkeypatch, capsys):
     assert PredictionTable.load(out).sequences[0].name == "train-000"
     assert main(["table", "build", "--out", str(out)]) == 2
     assert "either --from kitti|coco or --portfolio" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("setting", ["fast", "balanced", "accurate"])
+def test_hog_on_images_smaller_than_its_window(setting):
+    # OpenCV's detectMultiScale segfaults below 64 x 128; the detector pads such frames
+    det = OpenCvHogDetector("hog", setting=setting)
+    img = np.random.default_rng(0).integers(0, 256, (96, 160, 3)).astype(np.uint8)
+    assert len(det.detect(img)) == 0 and len(det.detect(img[:40, :30])) == 0

@@ -17,6 +17,8 @@ from edge_buffet.detections import Detections
 from edge_buffet.detectors.base import Image, LabelMap, frame_image
 from edge_buffet.errors import InputError, suggest
 
+#: the people detector's window (width, height)
+WINDOW = (64, 128)
 SETTINGS = {
     "fast": {"win_stride": 16, "scale": 1.2},
     "balanced": {"win_stride": 8, "scale": 1.1},
@@ -69,6 +71,11 @@ class OpenCvHogDetector:
                 img, (self.max_width, round(img.shape[0] * scale)), interpolation=cv2.INTER_AREA
             )
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        # OpenCV's detectMultiScale crashes (segfault) on images smaller than its 64 x 128
+        # window: pad them at the bottom and right (boxes keep their coordinates)
+        short_h, short_w = max(0, WINDOW[1] - gray.shape[0]), max(0, WINDOW[0] - gray.shape[1])
+        if short_h or short_w:
+            gray = cv2.copyMakeBorder(gray, 0, short_h, 0, short_w, cv2.BORDER_CONSTANT, value=0)
         s = int(self.setting["win_stride"])
         rects, weights = self._hog.detectMultiScale(
             gray, winStride=(s, s), padding=(8, 8), scale=self.setting["scale"]

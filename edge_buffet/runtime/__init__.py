@@ -1,0 +1,326 @@
+"""``edge-buffet run``: the buffet on a live stream (runtime dependencies only, no torch).
+
+:func:`make_policy` turns a ``--policy`` value into a policy, :func:`credits` says which
+prediction every frame got under both accountings, :func:`summarize` scores a run, and
+:func:`run` wires a source, a portfolio, a policy, a profile and the outputs together.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge_buffet.detections import Detections
+from edge_buffet.errors import InputError, suggest
+from edge_buffet.extrapolate import extrapolate
+from edge_buffet.runtime.scheduler import Decision, FrameOutput, Prediction, Runtime
+from edge_buffet.runtime.sources import Capture, Source, open_source, paced
+
+__all__ = [
+    "Capture",
+    "Decision",
+    "FrameOutput",
+    "Prediction",
+    "Runtime",
+    "Source",
+    "credits",
+    "make_policy",
+    "open_source",
+    "run",
+    "summarize",
+]
+
+POLICY_HELP = (
+    "a policy ONNX file, or single:NAME, random[:SEED], alternating, "
+    "lighting:DARK,BRIGHT[,THRESHOLD]"
+)
+
+
+@dataclass
+class PolicyChoice:
+    policy: Any
+    observation: str  # what the policy looks at: rgb84, raster84, both or none
+    #: actions in preference order for an observation (masking takes the next one)
+    rank: Any = None
+
+
+def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
+    """A policy from ``--policy``: an exported ONNX policy or a baseline by name."""
+    from edge_buffet.policies import (
+        AlternatingPolicy,
+        LightingPolicy,
+        OnnxPolicy,
+        RandomPolicy,
+        SinglePolicy,
+    )
+
+    names = list(names)
+    kind, _, arg = spec.partition(":")
+
+    def index(name: str) -> int:
+        if name not in names:
+            raise InputError(
+                f"--policy {spec}: no detector {name!r} in the buffet{suggest(name, names)}; "
+                f"detectors: {', '.join(names)}"
+            )
+        return names.index(name)
+
+    if spec.endswith(".onnx") or Path(spec).is_file():
+        pol = OnnxPolicy(spec, names)
+
+        def rank(obs: Any, info: dict[str, Any], allowed: np.ndarray) -> list[int]:
+            q = pol.q_values(obs)
+            return [int(a) for a in np.argsort(-q, kind="stable")]
+
+        return PolicyChoice(pol, pol.observation, rank)
+    if kind == "single" and arg:
+        return PolicyChoice(SinglePolicy(index(arg), arg), "none")
+    if kind == "random":
+        return PolicyChoice(RandomPolicy(range(len(names)), int(arg) if arg else seed), "none")
+    if kind == "alternating" and not arg:
+        return PolicyChoice(AlternatingPolicy(range(len(names))), "none")
+    if kind == "lighting" and arg:
+        parts = arg.split(",")
+        if len(parts) not in (2, 3):
+            raise InputError(f"--policy {spec}: use lighting:DARK,BRIGHT[,THRESHOLD]")
+        threshold = float(parts[2]) if len(parts) == 3 else 85.0
+        return PolicyChoice(LightingPolicy(index(parts[0]), index(parts[1]), threshold), "none")
+    raise InputError(f"unknown --policy {spec!r}: use {POLICY_HELP}")
+
+
+# ---------------------------------------------------------------------------- scoring
+
+
+def credits(rt: Runtime) -> dict[str, list[tuple[Prediction | None, Prediction | None]]]:
+    """Per output frame and accounting, (latest prediction, the one before it) it was
+    credited with. ``streaming`` is what was emitted; ``paper`` (eq. 1) gives a decision
+    frame its own prediction and the frames after it the previous decision's."""
+    done = [d for d in rt.decisions if d.result is not None]
+    streaming: list[tuple[Prediction | None, Prediction | None]] = []
+    paper: list[tuple[Prediction | None, Prediction | None]] = []
+    history: list[Prediction] = []  # predictions in the order they became available
+    by_frame = {d.frame: d for d in done}
+    prior: list[Prediction] = []  # successful decisions before the current one
+    current: Decision | None = None
+    for out in rt.outputs:
+        if out.source is not None and (not history or history[-1] is not out.source):
+            history.append(out.source)
+        streaming.append((out.source, history[-2] if len(history) > 1 else None))
+        d = by_frame.get(out.frame)
+        if d is not None:
+            if current is not None and current.result is not None:
+                prior.append(current.result)
+            current = d
+            assert d.result is not None
+            paper.append((d.result, prior[-1] if prior else None))
+        else:
+            paper.append((prior[-1] if prior else None, prior[-2] if len(prior) > 1 else None))
+    return {"streaming": streaming, "paper": paper}
+
+
+def _dets(rt: Runtime, frame: int, size: tuple[float, float], pair: Any) -> Detections:
+    latest, before = pair
+    if latest is None:
+        return Detections.empty()
+    if before is None or rt.extrapolation == "hold":
+        return latest.dets
+    return extrapolate(
+        rt.extrapolation, before.dets, before.frame, latest.dets, latest.frame, frame, size
+    )
+
+
+def summarize(rt: Runtime, source: Source, gts: list[Any], sizes: list[Any]) -> dict[str, Any]:
+    """The run's summary: counts, usage, overheads, faults, and per-frame AP in both
+    accountings when the source has ground truth."""
+    usage = np.bincount([d.action for d in rt.decisions], minlength=len(rt.names))
+
+    def pct(values: Sequence[float]) -> dict[str, float]:
+        if not values:
+            return {}
+        p50, p99 = np.percentile(values, [50, 99])
+        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+
+    doc: dict[str, Any] = {
+        "source": source.info.name,
+        "clock": rt.clock,
+        "profile": rt.profile.name,
+        "latency_mode": rt.latency.mode,
+        "fps": rt.fps,
+        "extrapolation": rt.extrapolation,
+        "detectors": rt.names,
+        "frames": rt.stats.frames + source.counter.dropped + source.counter.unreadable,
+        "outputs": rt.stats.frames,
+        "dropped": source.counter.dropped,
+        "unreadable": source.counter.unreadable,
+        "deadline_misses": rt.stats.deadline_misses,
+        "decisions": len(rt.decisions),
+        "usage": {
+            n: round(float(u / max(1, usage.sum())), 4)
+            for n, u in zip(rt.names, usage, strict=True)
+        },
+        "policy_ms": pct(rt.stats.policy_ms),
+        "scheduler_ms": pct(rt.stats.overhead_ms),
+        "detector_ms": {n: pct(v) for n, v in rt.stats.latency_ms.items()},
+        "faults": dict(rt.stats.faults),
+    }
+    if gts and all(g is not None for g in gts) and len(gts) == len(rt.outputs):
+        from edge_buffet.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
+
+        thresholds = [iou_thresholds(v) for v in PAPER_SETTINGS.values()]
+        ap: dict[str, dict[str, float]] = {}
+        for accounting, pairs in credits(rt).items():
+            preds = [
+                _dets(rt, o.frame, size, pair)
+                for o, size, pair in zip(rt.outputs, sizes, pairs, strict=True)
+            ]
+            values = frame_ap_settings(gts, preds, thresholds).mean(axis=1)
+            ap[accounting] = {
+                s: round(float(v), 6) for s, v in zip(PAPER_SETTINGS, values, strict=True)
+            }
+        doc["frame_ap"] = ap
+    return doc
+
+
+def format_summary(doc: dict[str, Any]) -> str:
+    lines = [
+        f"{doc['outputs']} outputs for {doc['frames']} frames of {doc['source']} "
+        f"({doc['clock']} clock, profile {doc['profile']}, {doc['extrapolation']} extrapolation)",
+        f"decisions {doc['decisions']}; usage "
+        + ", ".join(f"{n} {100 * u:.0f}%" for n, u in doc["usage"].items()),
+        f"dropped {doc['dropped']}, unreadable {doc['unreadable']}, deadline misses "
+        f"{doc['deadline_misses']}, faults {sum(doc['faults'].values())}"
+        + (
+            f" ({', '.join(f'{k} {v}' for k, v in doc['faults'].items())})" if doc["faults"] else ""
+        ),
+    ]
+    if doc["policy_ms"]:
+        lines.append(
+            f"policy {doc['policy_ms']['p50']:.2f} / {doc['policy_ms']['p99']:.2f} ms, "
+            f"scheduler {doc['scheduler_ms']['p50']:.2f} / {doc['scheduler_ms']['p99']:.2f} ms "
+            "per frame (p50 / p99)"
+        )
+    for accounting, vals in doc.get("frame_ap", {}).items():
+        lines.append(
+            f"mean per-frame AP, {accounting} accounting: "
+            + ", ".join(f"{s} {v:.3f}" for s, v in vals.items())
+        )
+    return "\n".join(lines)
+
+
+# -------------------------------------------------------------------------------- run
+
+
+def run(
+    source: Source,
+    detectors: Sequence[Any],
+    choice: PolicyChoice,
+    profile: Any,
+    out_dir: Path,
+    *,
+    clock: str = "device",
+    latency_mode: str = "quantile",
+    seed: int = 0,
+    extrapolation: str = "hold",
+    fps: float | None = None,
+    realtime: bool = False,
+    timeout_ms: float | None = None,
+    cooldown: int = 50,
+    mot: Path | None = None,
+    coco: Path | None = None,
+    video: Path | None = None,
+    console: bool = True,
+    class_names: tuple[str, ...] | None = None,
+    classes: int | None = None,
+    limit: int | None = None,
+) -> dict[str, Any]:
+    """Run the buffet over ``source``; writes ``out_dir``/frames.jsonl and summary.json
+    (plus the optional outputs) and returns the summary."""
+    from edge_buffet.fileio import atomic_write, check_writable
+    from edge_buffet.runtime.outputs import CocoSink, ConsoleSink, JsonlSink, MotSink, VideoSink
+
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create output folder {out_dir}: {exc.strerror}") from None
+    check_writable(out_dir / "summary.json")
+    rate = fps or source.info.fps
+    names = class_names or (source.info.classes.names if source.info.classes else None)
+    sinks: list[Any] = [JsonlSink(out_dir / "frames.jsonl", names)]
+    if mot:
+        sinks.append(MotSink(mot))
+    if coco:
+        sinks.append(CocoSink(coco))
+    if video:
+        sinks.append(VideoSink(video, rate))
+    if console:
+        sinks.append(ConsoleSink())
+    n_classes = classes or (len(names) if names else 1)
+    rt = Runtime(
+        detectors,
+        choice.policy,
+        profile,
+        rate,
+        clock=clock,
+        latency_mode=latency_mode,
+        seed=seed,
+        extrapolation=extrapolation,
+        observation=choice.observation,
+        classes=n_classes,
+        timeout_ms=timeout_ms,
+        cooldown=cooldown,
+        realtime=realtime,
+        sinks=sinks,
+        rank=choice.rank,
+    )
+    gts: list[Any] = []
+    sizes: list[Any] = []
+
+    def frames() -> Any:
+        it = iter(source)
+        if limit:
+            import itertools
+
+            it = itertools.islice(it, limit)
+        if clock == "wall" and not source.info.live:
+            it = paced(it, rate, source.counter)
+        for cap in it:
+            gts.append(cap.gt)
+            sizes.append(cap.size)
+            yield cap
+
+    previous = {}
+
+    def stop(signum: int, _frame: Any) -> None:
+        rt.stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, stop)
+        except ValueError:  # not the main thread: no signal handling
+            pass
+    start = time.perf_counter()
+    try:
+        rt.run(frames())
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        source.close()
+    doc = summarize(rt, source, gts, sizes)
+    doc["wall_s"] = round(time.perf_counter() - start, 3)
+    doc["stopped_early"] = rt._stop.is_set()
+    with atomic_write(out_dir / "summary.json") as fh:
+        json.dump(doc, fh, indent=2)
+    return doc
+
+
+def _print(doc: dict[str, Any]) -> None:  # pragma: no cover - CLI sugar
+    print(format_summary(doc), file=sys.stdout)

@@ -1,0 +1,456 @@
+"""The real-time scheduler: one decision whenever the device is free, one output per frame.
+
+Timeline (the streaming accounting of :mod:`edge_buffet.env`): a detector dispatched on
+frame t that blocks k frames is ready by frame t+k's deadline (the arrival of frame
+t+k+1), so frames t .. t+k-1 are answered with the latest earlier prediction carried
+forward (:mod:`edge_buffet.extrapolate`), frame t+k with the new one, and the device is
+free again for a decision on frame t+k+1. With ``clock="device"`` k comes from a latency
+profile (:class:`~edge_buffet.profiles.LatencyModel`, the same draws as ``BuffetEnv``),
+whatever the detector really took here; with ``clock="wall"`` a worker thread runs the
+detector and the result is used from the first deadline it beats.
+
+The paper's accounting (eq. 1) credits a decision frame with its own prediction even when
+it came late; those credits are kept too (``paper`` fields), so a run can be scored both
+ways. One thread (the caller's) owns every piece of scheduler state; workers only run
+``detect`` and hand the result back through a queue.
+
+Faults never cost a frame its output: a detector that raises, returns non-finite or
+malformed boxes, or overruns its timeout is marked unhealthy and masked for a cool-down
+(the policy's next choice is taken); the latest prediction keeps being carried forward.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from edge_buffet.detections import Detections
+from edge_buffet.errors import InputError
+from edge_buffet.extrapolate import check_extrapolation, extrapolate
+from edge_buffet.observe import build_observation
+from edge_buffet.profiles import LatencyModel, LatencyProfile
+from edge_buffet.runtime.sources import Capture
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A detector's result: made by action ``action`` on frame ``frame``."""
+
+    action: int
+    frame: int
+    dets: Detections
+
+
+@dataclass
+class FrameOutput:
+    """What one frame was answered with, at its deadline."""
+
+    frame: int
+    capture_time: float
+    emit_time: float
+    dets: Detections
+    #: the prediction carried (None: none yet), its age, whether it was moved/held
+    source: Prediction | None
+    decision: int | None  # action dispatched on this frame, if any
+    blocked: int | None
+    late: bool  # emitted after its deadline (wall clock)
+
+    @property
+    def age(self) -> int | None:
+        return None if self.source is None else self.frame - self.source.frame
+
+
+@dataclass
+class Decision:
+    frame: int
+    action: int
+    blocked: int
+    latency_ms: float
+    policy_ms: float
+    result: Prediction | None = None
+    error: str | None = None
+    #: frame from which the result is used (streaming); None if it never is
+    used_from: int | None = None
+
+
+@dataclass
+class Stats:
+    frames: int = 0
+    dropped: int = 0
+    unreadable: int = 0
+    deadline_misses: int = 0
+    faults: dict[str, int] = field(default_factory=dict)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    overhead_ms: list[float] = field(default_factory=list)
+    policy_ms: list[float] = field(default_factory=list)
+    latency_ms: dict[str, list[float]] = field(default_factory=dict)
+
+
+class Health:
+    """Per-action health: unhealthy actions are masked until their cool-down ends."""
+
+    def __init__(self, n: int, cooldown: int) -> None:
+        self.until = np.full(n, -1, np.int64)
+        self.cooldown = cooldown
+
+    def fail(self, action: int, frame: int) -> None:
+        self.until[action] = frame + self.cooldown
+
+    def ok(self, frame: int) -> np.ndarray:
+        return self.until < frame
+
+
+class Worker:
+    """One thread that runs one detection at a time (the device) and queues the result."""
+
+    def __init__(self) -> None:
+        self.jobs: queue.Queue[Any] = queue.Queue(maxsize=1)
+        self.results: queue.Queue[tuple[int, Any, float]] = queue.Queue()
+        self.thread = threading.Thread(target=self._loop, daemon=True, name="edge-buffet-worker")
+        self.thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            ticket, fn = job
+            t0 = time.perf_counter()
+            try:
+                out: Any = fn()
+            except Exception as exc:  # any detector failure is a fault, not a crash
+                out = exc
+            self.results.put((ticket, out, (time.perf_counter() - t0) * 1e3))
+
+    def submit(self, ticket: int, fn: Callable[[], Any]) -> None:
+        self.jobs.put((ticket, fn))
+
+    def stop(self) -> None:
+        try:
+            self.jobs.put_nowait(None)
+        except queue.Full:  # a hung job holds the slot: the daemon thread is abandoned
+            pass
+
+
+def check_detections(dets: Any, size: tuple[float, float] | None) -> Detections:
+    """A detector's output, or ValueError saying what is wrong with it."""
+    if not isinstance(dets, Detections):
+        raise ValueError(f"returned {type(dets).__name__}, not Detections")
+    if len(dets) and size is not None:
+        w, h = size
+        if (dets.xyxy[:, 2] > w * 4 + 1).any() or (dets.xyxy[:, 3] > h * 4 + 1).any():
+            raise ValueError("returned boxes far outside the image")
+    return dets
+
+
+class Runtime:
+    """Schedules a buffet over a stream of captures (see the module docstring)."""
+
+    def __init__(
+        self,
+        detectors: Sequence[Any],
+        policy: Any,
+        profile: LatencyProfile,
+        fps: float,
+        *,
+        clock: str = "device",
+        latency_mode: str = "quantile",
+        quantile: float = 0.99,
+        seed: int = 0,
+        extrapolation: str = "hold",
+        observation: str = "raster84",
+        classes: int = 1,
+        timeout_ms: float | None = None,
+        cooldown: int = 50,
+        realtime: bool = False,
+        sinks: Iterable[Any] = (),
+        rank: Callable[[Any, dict[str, Any], np.ndarray], list[int]] | None = None,
+    ) -> None:
+        if clock not in ("device", "wall"):
+            raise InputError(f"unknown clock {clock!r}; use device or wall")
+        self.detectors = list(detectors)
+        self.names = [d.name for d in self.detectors]
+        profile.require(self.names)
+        self.policy, self.profile, self.fps = policy, profile, float(fps)
+        self.clock, self.realtime = clock, realtime
+        self.latency = LatencyModel(profile, self.fps, latency_mode, quantile, seed=seed)
+        self.extrapolation = check_extrapolation(extrapolation)
+        self.observation, self.classes = observation, classes
+        self.sinks = list(sinks)
+        self.rank = rank
+        self.health = Health(len(self.detectors), cooldown)
+        if timeout_ms is None:  # a multiple of the profile's p99; on the device clock the
+            # detector runs on this machine, whose speed the profile does not describe
+            p99 = max(profile.timing(n).quantile(0.99) for n in self.names)
+            timeout_ms = 5 * p99 if clock == "wall" else max(30_000.0, 5 * p99)
+        self.timeout_s = timeout_ms / 1e3
+        self.stats = Stats()
+        self.decisions: list[Decision] = []
+        self.outputs: list[FrameOutput] = []
+        self.keep_outputs = True
+        self._worker: Worker | None = None
+        self._ticket = 0
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------ helpers
+
+    def stop(self) -> None:
+        """Ask the loop to finish after the current frame (signal handlers call this)."""
+        self._stop.set()
+
+    def _choose(self, cap: Capture, latest: Prediction | None) -> tuple[int, float]:
+        t0 = time.perf_counter()
+        allowed = self.health.ok(cap.index) & np.array(
+            [d.modality in cap.images or cap.frame is not None for d in self.detectors]
+        )
+        if not allowed.any():
+            return -1, (time.perf_counter() - t0) * 1e3
+        size = cap.size
+        age = 0 if latest is None else cap.index - latest.frame
+        obs = None
+        if self.observation != "none":
+            obs = build_observation(
+                self.observation,
+                cap.images.get("rgb"),
+                None if latest is None else latest.dets,
+                size,
+                self.classes,
+                age,
+            )
+        rgb = cap.images.get("rgb")
+        info = {
+            "row": cap.index,
+            "mean_pixel": float(rgb.mean()) if rgb is not None else cap.mean_pixel,
+        }
+        if self.rank is not None:
+            order = self.rank(obs, info, allowed)
+        else:
+            order = [int(self.policy.act(obs, info))]
+        order += [a for a in range(len(self.detectors)) if a not in order]
+        action = next(a for a in order if allowed[a])
+        return action, (time.perf_counter() - t0) * 1e3
+
+    def _fault(self, action: int, frame: int, kind: str, detail: str) -> None:
+        self.health.fail(action, frame)
+        self.stats.faults[kind] = self.stats.faults.get(kind, 0) + 1
+        event = {
+            "frame": frame,
+            "detector": self.names[action],
+            "fault": kind,
+            "detail": detail,
+            "masked_until": int(self.health.until[action]),
+        }
+        self.stats.events.append(event)
+        for s in self.sinks:
+            if hasattr(s, "event"):
+                s.event(event)
+
+    def _run_detector(self, action: int, cap: Capture) -> Callable[[], Detections]:
+        det = self.detectors[action]
+        target: Any = cap.images.get(det.modality)
+        if target is None:
+            target = cap.frame
+        size = cap.size
+
+        def job() -> Detections:
+            return check_detections(det.detect(target), size)
+
+        return job
+
+    def _dispatch_sync(self, action: int, cap: Capture) -> tuple[Detections | None, str, float]:
+        """Device clock: run the detection now (on the worker, under the timeout)."""
+        if self._worker is None:
+            self._worker = Worker()
+        self._ticket += 1
+        self._worker.submit(self._ticket, self._run_detector(action, cap))
+        try:
+            _, out, ms = self._worker.results.get(timeout=self.timeout_s)
+        except queue.Empty:
+            self._worker.stop()
+            self._worker = None  # abandoned: a fresh worker takes the next job
+            return None, "timeout", self.timeout_s * 1e3
+        if isinstance(out, Exception):
+            kind = "malformed" if isinstance(out, ValueError) else "raised"
+            return (
+                None,
+                f"{kind}: {str(out).splitlines()[0] if str(out) else type(out).__name__}",
+                ms,
+            )
+        return out, "", ms
+
+    # --------------------------------------------------------------------- loop
+
+    def run(self, captures: Iterable[Capture]) -> None:
+        """Process every capture; returns when the source ends or :meth:`stop` is called."""
+        for s in self.sinks:
+            if hasattr(s, "start"):
+                s.start(self)
+        try:
+            if self.clock == "device":
+                self._run_device(captures)
+            else:
+                self._run_wall(captures)
+        finally:
+            if self._worker is not None:
+                self._worker.stop()
+                self._worker = None
+            for s in self.sinks:
+                if hasattr(s, "close"):
+                    s.close(self)
+
+    def _emit(
+        self,
+        cap: Capture,
+        latest: Prediction | None,
+        before: Prediction | None,
+        decision: Decision | None,
+        emit_time: float,
+        late: bool = False,
+    ) -> None:
+        if latest is None:
+            dets = Detections.empty()
+        elif self.extrapolation == "hold" or before is None:
+            dets = latest.dets
+        else:
+            dets = extrapolate(
+                self.extrapolation,
+                before.dets,
+                before.frame,
+                latest.dets,
+                latest.frame,
+                cap.index,
+                cap.size,
+            )
+        out = FrameOutput(
+            cap.index,
+            cap.capture_time,
+            emit_time,
+            dets,
+            latest,
+            None if decision is None else decision.action,
+            None if decision is None else decision.blocked,
+            late,
+        )
+        self.stats.frames += 1
+        self.stats.deadline_misses += int(late)
+        if self.keep_outputs:
+            self.outputs.append(out)
+        for s in self.sinks:
+            s.frame(self, out, cap)
+
+    def _decide(self, cap: Capture, latest: Prediction | None) -> Decision | None:
+        action, policy_ms = self._choose(cap, latest)
+        self.stats.policy_ms.append(policy_ms)
+        if action < 0:
+            return None
+        name = self.names[action]
+        k = self.latency.blocked_frames(name) if self.clock == "device" else 0
+        d = Decision(cap.index, action, k, 0.0, policy_ms)
+        self.decisions.append(d)
+        return d
+
+    def _run_device(self, captures: Iterable[Capture]) -> None:
+        latest: Prediction | None = None
+        before: Prediction | None = None
+        pending: Decision | None = None  # dispatched, result not yet usable
+        t_start = time.perf_counter()
+        first_time: float | None = None
+        for cap in captures:
+            t0 = time.perf_counter()
+            if first_time is None:
+                first_time = cap.capture_time
+            made = None
+            if pending is None:
+                made = self._decide(cap, latest)
+                if made is not None:
+                    dets, error, ms = self._dispatch_sync(made.action, cap)
+                    made.latency_ms = ms
+                    self.stats.latency_ms.setdefault(self.names[made.action], []).append(ms)
+                    if error:
+                        made.error = error
+                        self._fault(made.action, cap.index, error.split(":")[0], error)
+                    else:
+                        assert dets is not None
+                        made.result = Prediction(made.action, cap.index, dets)
+                        pending = made
+            if pending is not None and pending.frame + pending.blocked == cap.index:
+                pending.used_from = cap.index
+                assert pending.result is not None
+                before, latest = latest, pending.result
+                pending = None
+            self.stats.overhead_ms.append(
+                (time.perf_counter() - t0) * 1e3 - (made.latency_ms if made else 0.0)
+            )
+            if self.realtime:
+                wait = (
+                    (cap.capture_time - first_time) + 1 / self.fps - (time.perf_counter() - t_start)
+                )
+                if wait > 0:
+                    time.sleep(wait)
+            self._emit(cap, latest, before, made, cap.capture_time + 1 / self.fps)
+            if self._stop.is_set():
+                break
+
+    def _run_wall(self, captures: Iterable[Capture]) -> None:
+        latest: Prediction | None = None
+        before: Prediction | None = None
+        pending: Decision | None = None
+        started = 0.0
+        self._worker = Worker()
+        period = 1 / self.fps
+        for cap in captures:
+            t0 = time.perf_counter()
+            arrival = time.monotonic()
+            deadline = arrival + period
+            made = None
+            if pending is None:
+                made = self._decide(cap, latest)
+                if made is not None:
+                    self._ticket += 1
+                    self._worker.submit(self._ticket, self._run_detector(made.action, cap))
+                    pending, started = made, time.monotonic()
+            self.stats.overhead_ms.append((time.perf_counter() - t0) * 1e3)
+            if pending is not None:  # wait for the result until this frame's deadline
+                try:
+                    _, out, ms = self._worker.results.get(
+                        timeout=max(0.0, deadline - time.monotonic())
+                    )
+                except queue.Empty:
+                    out = None
+                    if time.monotonic() - started > self.timeout_s:
+                        self._fault(pending.action, cap.index, "timeout", "timeout")
+                        self._worker.stop()
+                        self._worker = Worker()
+                        pending = None
+                if out is not None and pending is not None:
+                    pending.latency_ms = ms
+                    pending.blocked = cap.index - pending.frame
+                    self.stats.latency_ms.setdefault(self.names[pending.action], []).append(ms)
+                    if isinstance(out, Exception):
+                        kind = "malformed" if isinstance(out, ValueError) else "raised"
+                        pending.error = f"{kind}: {out}"
+                        self._fault(pending.action, cap.index, kind, pending.error)
+                    else:
+                        pending.result = Prediction(pending.action, pending.frame, out)
+                        pending.used_from = cap.index
+                        before, latest = latest, pending.result
+                    pending = None
+            now = time.monotonic()
+            late = now > deadline + 0.5 * period
+            self._emit(cap, latest, before, made, time.time(), late)
+            if self._stop.is_set():
+                break
+        if pending is not None:  # drain: the paper accounting still credits its own frame
+            try:
+                _, out, ms = self._worker.results.get(timeout=self.timeout_s)
+            except queue.Empty:
+                out = None
+            if out is not None and not isinstance(out, Exception):
+                pending.result = Prediction(pending.action, pending.frame, out)
+                pending.latency_ms = ms

@@ -1,0 +1,3 @@
+"""Stands in for torch in tests that prove the runtime never imports it."""
+
+raise ImportError("torch blocked: the runtime must not import torch")

@@ -1,0 +1,417 @@
+"""The real-time runtime: equivalence with BuffetEnv, outputs, sources, faults, signals."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from cli_helpers import run as cli
+
+from edge_buffet.classes import ClassList
+from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
+from edge_buffet.detections import Detections, GroundTruth
+from edge_buffet.detectors.recorded import RecordedDetector
+from edge_buffet.env import BuffetEnv, play
+from edge_buffet.profiles import parse_profile, profile_to_doc
+from edge_buffet.runtime import Runtime, credits, make_policy, summarize
+from edge_buffet.runtime.sources import TableSource, redact
+from edge_buffet.table import PredictionTable
+
+KITTI = Path(__file__).parent / "data" / "kitti-tracking"
+NAMES = ("fast", "mid", "slow")
+
+
+def _profile(sampled: bool = False):
+    def timing(ms):
+        return (
+            {"samples_ms": list(np.linspace(ms * 0.6, ms * 1.6, 9))}
+            if sampled
+            else {"samples_ms": [ms]}
+        )
+
+    return parse_profile(
+        {
+            "device": {"name": "toy", "provenance": {"type": "recorded", "source": "test"}},
+            "detectors": {"fast": timing(60.0), "mid": timing(180.0), "slow": timing(330.0)},
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def table():
+    """3 sequences of moving boxes; three detectors of different quality and speed."""
+    rng = np.random.default_rng(4)
+    seqs, sets = [], {n: {} for n in NAMES}
+    for s in range(3):
+        frames, preds = [], {n: [] for n in NAMES}
+        n = 23 + 5 * s
+        start = rng.uniform(0, 200, (3, 2))
+        vel = rng.uniform(-6, 6, (3, 2))
+        for i in range(n):
+            xy = start + vel * i
+            boxes = np.concatenate([xy, xy + 40], axis=1).astype(np.float32)
+            frames.append(Frame(f"s{s}", i, i / 10, GroundTruth(boxes, [0, 1, 0])))
+            for j, name in enumerate(NAMES):
+                noise = rng.normal(0, 1 + 4 * (2 - j), boxes.shape).astype(np.float32)
+                keep = rng.random(3) > 0.15 * (2 - j)
+                b = np.clip(boxes + noise, 0, None)
+                b[:, 2:] = np.maximum(b[:, 2:], b[:, :2] + 1)
+                preds[name].append(
+                    Detections(b[keep], rng.uniform(0.3, 1, keep.sum()), np.array([0, 1, 0])[keep])
+                )
+        seqs.append(Sequence(f"s{s}", 10.0, tuple(frames), 320, 240))
+        for name in NAMES:
+            sets[name][f"s{s}"] = tuple(preds[name])
+    ds = Dataset(ClassList(("car", "pedestrian")), tuple(seqs))
+    psets = [PredictionSet(n, "rgb", sets[n]) for n in NAMES]
+    return PredictionTable.build(ds, psets, max_age=4, images=False)
+
+
+def _runtime(table, profile, policy_spec, mode, extrapolation, seed=0):
+    detectors = [RecordedDetector(table, n) for n in table.detector_names]
+    choice = make_policy(policy_spec, table.detector_names, seed)
+    return Runtime(
+        detectors,
+        choice.policy,
+        profile,
+        10.0,
+        clock="device",
+        latency_mode=mode,
+        seed=seed,
+        extrapolation=extrapolation,
+        observation=choice.observation,
+        classes=2,
+        rank=choice.rank,
+    )
+
+
+@pytest.mark.parametrize("extrapolation", ["hold", "constant-velocity"])
+@pytest.mark.parametrize("mode", ["quantile", "sampled"])
+@pytest.mark.parametrize("policy", ["random:3", "alternating", "single:mid"])
+def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapolation):
+    profile = _profile(sampled=mode == "sampled")
+    env = {
+        acc: BuffetEnv(
+            table,
+            profile,
+            setting="AP@0.5:0.95",
+            accounting=acc,
+            observation="raster84",
+            extrapolation=extrapolation,
+            latency_mode=mode,
+            record=True,
+        )
+        for acc in ("paper", "streaming")
+    }
+    # one runtime over every sequence in turn, as the env plays them: the policy and the
+    # latency draws carry over from one sequence to the next in both
+    rt = _runtime(table, profile, policy, mode, extrapolation)
+    per_seq = []
+    for seq in table.sequences:
+        rt.outputs, rt.decisions = [], []
+        rt.run(TableSource(table, seq.name))
+        per_seq.append((credits(rt), list(rt.decisions), list(rt.outputs)))
+    for acc, e in env.items():
+        policy_again = make_policy(policy, table.detector_names, 0).policy
+        got_credits = []
+        reset = e.reset
+
+        def keep_and_reset(*a, e=e, got=got_credits, reset=reset, **kw):
+            if e.credits:
+                got.append(list(e.credits))
+            return reset(*a, **kw)
+
+        e.reset = keep_and_reset
+        ap, _, schedules = play(e, policy_again.act)
+        got_credits.append(list(e.credits))
+        total = 0.0
+        for seq, (cr, decisions, outputs), env_credits, actions in zip(
+            table.sequences, per_seq, got_credits, schedules, strict=True
+        ):
+            assert [d.action for d in decisions] == actions  # same choices
+            env_frames = sorted(env_credits, key=lambda c: c.row)
+            assert [c.row - seq.start for c in env_frames] == [o.frame for o in outputs]
+            for c, (latest, _) in zip(env_frames, cr[acc], strict=True):
+                want = (c.detector, c.pred_row - seq.start) if c.detector >= 0 else (-1, -1)
+                have = (latest.action, latest.frame) if latest else (-1, -1)
+                assert have == want, (acc, seq.name, c)
+            total += sum(c.ap for c in env_credits)
+        # and the same AP: the runtime's own scoring of what it emitted / was credited
+        assert ap == pytest.approx(total / table.num_frames, abs=1e-12)
+    # the streaming credits are exactly what the runtime emitted, frame by frame
+    for cr, _, outputs in per_seq:
+        assert [p[0] for p in cr["streaming"]] == [o.source for o in outputs]
+
+
+def test_summary_scores_both_accountings_like_the_env(table):
+    profile = _profile()
+    rt = _runtime(table, profile, "alternating", "quantile", "hold")
+    src = TableSource(table, "s1")
+    gts, sizes = [], []
+
+    def caps():
+        for c in src:
+            gts.append(c.gt)
+            sizes.append(c.size)
+            yield c
+
+    rt.run(caps())
+    doc = summarize(rt, src, gts, sizes)
+    for acc in ("paper", "streaming"):
+        env = BuffetEnv(table, profile, accounting=acc, observation="raster84", sequences=["s1"])
+        ap, _, _ = play(env, make_policy("alternating", NAMES).policy.act)
+        assert doc["frame_ap"][acc]["AP@0.5:0.95"] == pytest.approx(ap, abs=1e-6)
+    assert doc["outputs"] == doc["frames"] == 28
+    assert sum(doc["usage"].values()) == pytest.approx(1.0, abs=1e-3)
+
+
+class Flaky:
+    """A detector that misbehaves on chosen calls: raise, NaN, wrong type, hang."""
+
+    def __init__(self, inner, faults):
+        self.inner, self.faults, self.calls = inner, faults, 0
+        self.name, self.modality, self.classes = inner.name, inner.modality, inner.classes
+
+    def detect(self, frame):
+        self.calls += 1
+        fault = self.faults.get(self.calls)
+        if fault == "raise":
+            raise RuntimeError("boom")
+        if fault == "nan":
+            return Detections(np.full((1, 4), np.nan), [0.5], [0])  # raises ValueError
+        if fault == "type":
+            return [[0, 0, 1, 1]]
+        if fault == "hang":
+            time.sleep(3)
+        return self.inner.detect(frame)
+
+
+def test_faults_mask_the_detector_and_every_frame_still_gets_its_output(table):
+    profile = _profile()
+    inner = [RecordedDetector(table, n) for n in NAMES]
+    flaky = Flaky(inner[0], {2: "raise", 4: "nan", 6: "type", 8: "hang"})
+    rt = Runtime(
+        [flaky, inner[1], inner[2]],
+        make_policy("single:fast", NAMES).policy,
+        profile,
+        10.0,
+        observation="none",
+        timeout_ms=300,
+        cooldown=2,
+    )
+    rt.run(TableSource(table, "s2"))
+    assert len(rt.outputs) == 33 and [o.frame for o in rt.outputs] == list(range(33))
+    assert rt.stats.faults == {"raised": 1, "malformed": 2, "timeout": 1}
+    # while 'fast' is masked the policy's next choice runs instead, then 'fast' recovers
+    failed = {e["frame"] for e in rt.stats.events}
+    for f in failed:
+        after = [d for d in rt.decisions if f < d.frame <= f + 2]
+        assert after and all(d.action != 0 for d in after)
+    assert rt.decisions[-1].action == 0
+
+
+def _write_video(path, frames=30, size=(160, 96)):
+    import cv2
+
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 10.0, size)
+    for i in range(frames):
+        img = np.full((size[1], size[0], 3), 40 + (6 * i) % 200, np.uint8)
+        cv2.rectangle(img, (10 + (3 * i) % 100, 20), (50 + (3 * i) % 100, 80), (255, 255, 255), -1)
+        writer.write(img)
+    writer.release()
+
+
+def _hog_buffet(tmp_path, modality="rgb"):
+    doc = {
+        "schema": "edge-buffet-portfolio/1",
+        "classes": ["car", "pedestrian", "cyclist"],
+        "detectors": [
+            {
+                "name": "hog-fast",
+                "modality": modality,
+                "kind": "opencv-hog",
+                "options": {"setting": "fast"},
+            },
+            {
+                "name": "hog-accurate",
+                "modality": modality,
+                "kind": "opencv-hog",
+                "options": {"setting": "accurate"},
+            },
+        ],
+    }
+    (tmp_path / "buffet.yaml").write_text(yaml.safe_dump(doc))
+    prof = parse_profile(
+        {
+            "device": {"name": "cpu-test", "provenance": {"type": "recorded", "source": "test"}},
+            "detectors": {
+                "hog-fast": {"samples_ms": [60.0]},
+                "hog-accurate": {"samples_ms": [250.0]},
+            },
+        }
+    )
+    (tmp_path / "prof.yaml").write_text(yaml.safe_dump(profile_to_doc(prof)))
+    return tmp_path / "buffet.yaml", tmp_path / "prof.yaml"
+
+
+def test_video_file_on_the_wall_clock_with_all_outputs(tmp_path):
+    video = tmp_path / "in.avi"
+    _write_video(video)
+    buffet, prof = _hog_buffet(tmp_path)
+    out = tmp_path / "out"
+    code = cli(
+        f"run --source {video} --portfolio {buffet} --profile {prof} --clock wall --policy "
+        f"alternating --out {out} --mot {tmp_path}/m.txt --coco {tmp_path}/c.json "
+        f"--video {tmp_path}/v.mp4 --quiet --fps 20"
+    )
+    assert code == 0
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    frames = [x for x in lines if x["type"] == "frame"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(frames) + summary["dropped"] == 30  # each frame answered once, or dropped
+    assert summary["dropped"] <= 3  # 20 fps of small frames: the CPU keeps up
+    assert [x["frame"] for x in frames] == sorted({x["frame"] for x in frames})
+    assert summary["outputs"] == len(frames) and summary["clock"] == "wall"
+    assert summary["decisions"] >= 2 and set(summary["usage"]) == {"hog-fast", "hog-accurate"}
+    assert json.loads((tmp_path / "c.json").read_text()) is not None
+    assert (tmp_path / "v.mp4").stat().st_size > 1000
+    for x in frames:
+        assert x["emit_time"] >= 0 and len(x["boxes"]) == len(x["scores"]) == len(x["labels"])
+
+
+def test_image_folder_of_real_kitti_frames_with_hog(tmp_path, capsys):
+    buffet, prof = _hog_buffet(tmp_path)
+    out = tmp_path / "out"
+    code = cli(
+        f"run --source {KITTI}/image_02/0001 --portfolio {buffet} --profile {prof} "
+        f"--policy single:hog-accurate --out {out} --quiet --json"
+    )
+    assert code == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["outputs"] == 3 and doc["usage"]["hog-accurate"] == 1.0
+    frames = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    # hog-accurate blocks ceil(250 / 100) - 1 = 2 frames: frame 2 gets frame 0's boxes
+    assert [f["pred_frame"] for f in frames if f["type"] == "frame"] == [None, None, 0]
+
+
+def test_startup_errors_are_one_line_before_the_first_frame(tmp_path, capsys):
+    buffet, prof = _hog_buffet(tmp_path)
+    assert cli(f"run --source {tmp_path}/none.mp4 --out {tmp_path}/o") == 2
+    assert "source not found" in capsys.readouterr().err
+    code = cli(
+        f"run --source {KITTI}/image_02/0001 --portfolio {buffet} --profile jetson-agx-xavier "
+        f"--out {tmp_path}/o"
+    )
+    assert code == 2 and "has no timing in profile" in capsys.readouterr().err
+    code = cli(
+        f"run --source {KITTI}/image_02/0001 --portfolio {buffet} --profile {prof} "
+        f"--policy single:hog --out {tmp_path}/o"
+    )
+    assert code == 2 and "did you mean" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "frames.jsonl").exists()
+    assert redact("rtsp://admin:secret@cam.local/1") == "rtsp://admin:***@cam.local/1"
+
+
+def _env_without_torch():
+    env = dict(os.environ)
+    blocker = Path(__file__).parent / "data" / "no_torch"
+    env["PYTHONPATH"] = os.pathsep.join([str(blocker), env.get("PYTHONPATH", "")])
+    return env
+
+
+def test_bundled_demo_runs_without_torch(tmp_path):
+    out = tmp_path / "demo"
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "edge_buffet",
+            "run",
+            "--frames",
+            "25",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        env=_env_without_torch(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    assert "torch blocked" not in res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outputs"] == 25 and summary["profile"] == "jetson-agx-xavier"
+    assert set(summary["frame_ap"]) == {"paper", "streaming"}
+
+
+def test_sigint_mid_run_keeps_every_line_and_writes_the_summary(tmp_path):
+    video = tmp_path / "in.avi"
+    _write_video(video, frames=200)
+    buffet, prof = _hog_buffet(tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "edge_buffet",
+            "run",
+            "--source",
+            str(video),
+            "--portfolio",
+            str(buffet),
+            "--profile",
+            str(prof),
+            "--clock",
+            "wall",
+            "--out",
+            str(out),
+            "--quiet",
+            "--policy",
+            "single:hog-fast",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    path = out / "frames.jsonl"
+    deadline = time.time() + 60
+    while time.time() < deadline and (not path.exists() or path.stat().st_size < 2000):
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    lines = path.read_text().splitlines()
+    docs = [json.loads(x) for x in lines]  # every line complete
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stopped_early"] and 0 < summary["outputs"] < 200
+    assert summary["outputs"] == sum(d["type"] == "frame" for d in docs)
+
+
+def test_live_raster_observation_equals_the_env_observation(table):
+    from edge_buffet.observe import build_observation
+
+    env = BuffetEnv(table, _profile(), observation="raster84")
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        seq_i = int(rng.integers(len(table.sequences)))
+        seq = table.sequences[seq_i]
+        prow = seq.start + int(rng.integers(seq.length - 3))
+        row = prow + int(rng.integers(0, 3))
+        det = int(rng.integers(-1, 3))
+        key = (row, det, prow if det >= 0 else -1, seq_i)
+        live = build_observation(
+            "raster84",
+            None,
+            table.prediction(det, prow) if det >= 0 else None,
+            (float(seq.width), float(seq.height)),
+            len(table.classes),
+            row - prow,
+        )
+        np.testing.assert_array_equal(live, env.observe(key))
