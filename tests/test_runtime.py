@@ -19,7 +19,7 @@ from edge_buffet.detections import Detections, GroundTruth
 from edge_buffet.detectors.recorded import RecordedDetector
 from edge_buffet.env import BuffetEnv, play
 from edge_buffet.profiles import parse_profile, profile_to_doc
-from edge_buffet.runtime import Runtime, credits, make_policy, summarize
+from edge_buffet.runtime import Runtime, Scorer, make_policy, summarize
 from edge_buffet.runtime.sources import TableSource, redact
 from edge_buffet.table import PredictionTable
 
@@ -73,7 +73,7 @@ def table():
     return PredictionTable.build(ds, psets, max_age=4, images=False)
 
 
-def _runtime(table, profile, policy_spec, mode, extrapolation, seed=0):
+def _runtime(table, profile, policy_spec, mode, extrapolation, seed=0, sinks=()):
     detectors = [RecordedDetector(table, n) for n in table.detector_names]
     choice = make_policy(policy_spec, table.detector_names, seed)
     return Runtime(
@@ -88,6 +88,8 @@ def _runtime(table, profile, policy_spec, mode, extrapolation, seed=0):
         observation=choice.observation,
         classes=2,
         rank=choice.rank,
+        sinks=sinks,
+        keep_outputs=True,
     )
 
 
@@ -114,9 +116,12 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
     rt = _runtime(table, profile, policy, mode, extrapolation)
     per_seq = []
     for seq in table.sequences:
-        rt.outputs, rt.decisions = [], []
+        scorer = Scorer(extrapolation, record=True)
+        rt.outputs, rt.sinks = [], [scorer]
+        rt.decisions.clear()
         rt.run(TableSource(table, seq.name))
-        per_seq.append((credits(rt), list(rt.decisions), list(rt.outputs)))
+        cr = {a: sorted(r, key=lambda x: x[0]) for a, r in scorer.records.items()}
+        per_seq.append((cr, list(rt.decisions), list(rt.outputs)))
     for acc, e in env.items():
         policy_again = make_policy(policy, table.detector_names, 0).policy
         got_credits = []
@@ -137,7 +142,7 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
             assert [d.action for d in decisions] == actions  # same choices
             env_frames = sorted(env_credits, key=lambda c: c.row)
             assert [c.row - seq.start for c in env_frames] == [o.frame for o in outputs]
-            for c, (latest, _) in zip(env_frames, cr[acc], strict=True):
+            for c, (_, latest, _) in zip(env_frames, cr[acc], strict=True):
                 want = (c.detector, c.pred_row - seq.start) if c.detector >= 0 else (-1, -1)
                 have = (latest.action, latest.frame) if latest else (-1, -1)
                 assert have == want, (acc, seq.name, c)
@@ -146,23 +151,16 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
         assert ap == pytest.approx(total / table.num_frames, abs=1e-12)
     # the streaming credits are exactly what the runtime emitted, frame by frame
     for cr, _, outputs in per_seq:
-        assert [p[0] for p in cr["streaming"]] == [o.source for o in outputs]
+        assert [p[1] for p in cr["streaming"]] == [o.source for o in outputs]
 
 
 def test_summary_scores_both_accountings_like_the_env(table):
     profile = _profile()
-    rt = _runtime(table, profile, "alternating", "quantile", "hold")
+    scorer = Scorer("hold")
+    rt = _runtime(table, profile, "alternating", "quantile", "hold", sinks=[scorer])
     src = TableSource(table, "s1")
-    gts, sizes = [], []
-
-    def caps():
-        for c in src:
-            gts.append(c.gt)
-            sizes.append(c.size)
-            yield c
-
-    rt.run(caps())
-    doc = summarize(rt, src, gts, sizes)
+    rt.run(src)
+    doc = summarize(rt, src, scorer)
     for acc in ("paper", "streaming"):
         env = BuffetEnv(table, profile, accounting=acc, observation="raster84", sequences=["s1"])
         ap, _, _ = play(env, make_policy("alternating", NAMES).policy.act)
@@ -204,6 +202,7 @@ def test_faults_mask_the_detector_and_every_frame_still_gets_its_output(table):
         observation="none",
         timeout_ms=300,
         cooldown=2,
+        keep_outputs=True,
     )
     rt.run(TableSource(table, "s2"))
     assert len(rt.outputs) == 33 and [o.frame for o in rt.outputs] == list(range(33))

@@ -1,7 +1,7 @@
 """``edge-buffet run``: the buffet on a live stream (runtime dependencies only, no torch).
 
-:func:`make_policy` turns a ``--policy`` value into a policy, :func:`credits` says which
-prediction every frame got under both accountings, :func:`summarize` scores a run, and
+:func:`make_policy` turns a ``--policy`` value into a policy, :func:`summarize` reports a
+run (its per-frame AP from :class:`~edge_buffet.runtime.score.Scorer`), and
 :func:`run` wires a source, a portfolio, a policy, a profile and the outputs together.
 """
 
@@ -18,10 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.detections import Detections
 from edge_buffet.errors import InputError, suggest
-from edge_buffet.extrapolate import extrapolate
 from edge_buffet.runtime.scheduler import Decision, FrameOutput, Prediction, Runtime
+from edge_buffet.runtime.score import Scorer
 from edge_buffet.runtime.sources import Capture, Source, open_source, paced
 
 __all__ = [
@@ -30,8 +29,8 @@ __all__ = [
     "FrameOutput",
     "Prediction",
     "Runtime",
+    "Scorer",
     "Source",
-    "credits",
     "make_policy",
     "open_source",
     "run",
@@ -96,56 +95,18 @@ def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
     raise InputError(f"unknown --policy {spec!r}: use {POLICY_HELP}")
 
 
-# ---------------------------------------------------------------------------- scoring
+# ---------------------------------------------------------------------------- summary
 
 
-def credits(rt: Runtime) -> dict[str, list[tuple[Prediction | None, Prediction | None]]]:
-    """Per output frame and accounting, (latest prediction, the one before it) it was
-    credited with. ``streaming`` is what was emitted; ``paper`` (eq. 1) gives a decision
-    frame its own prediction and the frames after it the previous decision's."""
-    done = [d for d in rt.decisions if d.result is not None]
-    streaming: list[tuple[Prediction | None, Prediction | None]] = []
-    paper: list[tuple[Prediction | None, Prediction | None]] = []
-    history: list[Prediction] = []  # predictions in the order they became available
-    by_frame = {d.frame: d for d in done}
-    prior: list[Prediction] = []  # successful decisions before the current one
-    current: Decision | None = None
-    for out in rt.outputs:
-        if out.source is not None and (not history or history[-1] is not out.source):
-            history.append(out.source)
-        streaming.append((out.source, history[-2] if len(history) > 1 else None))
-        d = by_frame.get(out.frame)
-        if d is not None:
-            if current is not None and current.result is not None:
-                prior.append(current.result)
-            current = d
-            assert d.result is not None
-            paper.append((d.result, prior[-1] if prior else None))
-        else:
-            paper.append((prior[-1] if prior else None, prior[-2] if len(prior) > 1 else None))
-    return {"streaming": streaming, "paper": paper}
-
-
-def _dets(rt: Runtime, frame: int, size: tuple[float, float], pair: Any) -> Detections:
-    latest, before = pair
-    if latest is None:
-        return Detections.empty()
-    if before is None or rt.extrapolation == "hold":
-        return latest.dets
-    return extrapolate(
-        rt.extrapolation, before.dets, before.frame, latest.dets, latest.frame, frame, size
-    )
-
-
-def summarize(rt: Runtime, source: Source, gts: list[Any], sizes: list[Any]) -> dict[str, Any]:
+def summarize(rt: Runtime, source: Source, scorer: Scorer | None = None) -> dict[str, Any]:
     """The run's summary: counts, usage, overheads, faults, and per-frame AP in both
-    accountings when the source has ground truth."""
-    usage = np.bincount([d.action for d in rt.decisions], minlength=len(rt.names))
+    accountings when the source has ground truth (from ``scorer``)."""
+    usage = np.array([rt.stats.usage.get(i, 0) for i in range(len(rt.names))])
 
-    def pct(values: Sequence[float]) -> dict[str, float]:
+    def pct(values: Any) -> dict[str, float]:
         if not values:
             return {}
-        p50, p99 = np.percentile(values, [50, 99])
+        p50, p99 = np.percentile(np.asarray(values), [50, 99])
         return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
 
     doc: dict[str, Any] = {
@@ -161,7 +122,7 @@ def summarize(rt: Runtime, source: Source, gts: list[Any], sizes: list[Any]) -> 
         "dropped": source.counter.dropped,
         "unreadable": source.counter.unreadable,
         "deadline_misses": rt.stats.deadline_misses,
-        "decisions": len(rt.decisions),
+        "decisions": rt.stats.decisions,
         "usage": {
             n: round(float(u / max(1, usage.sum())), 4)
             for n, u in zip(rt.names, usage, strict=True)
@@ -171,20 +132,8 @@ def summarize(rt: Runtime, source: Source, gts: list[Any], sizes: list[Any]) -> 
         "detector_ms": {n: pct(v) for n, v in rt.stats.latency_ms.items()},
         "faults": dict(rt.stats.faults),
     }
-    if gts and all(g is not None for g in gts) and len(gts) == len(rt.outputs):
-        from edge_buffet.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
-
-        thresholds = [iou_thresholds(v) for v in PAPER_SETTINGS.values()]
-        ap: dict[str, dict[str, float]] = {}
-        for accounting, pairs in credits(rt).items():
-            preds = [
-                _dets(rt, o.frame, size, pair)
-                for o, size, pair in zip(rt.outputs, sizes, pairs, strict=True)
-            ]
-            values = frame_ap_settings(gts, preds, thresholds).mean(axis=1)
-            ap[accounting] = {
-                s: round(float(v), 6) for s, v in zip(PAPER_SETTINGS, values, strict=True)
-            }
+    ap = scorer.result() if scorer is not None else None
+    if ap is not None:
         doc["frame_ap"] = ap
     return doc
 
@@ -263,6 +212,8 @@ def run(
         sinks.append(VideoSink(video, rate))
     if console:
         sinks.append(ConsoleSink())
+    scorer = Scorer(extrapolation)
+    sinks.append(scorer)
     n_classes = classes or (len(names) if names else 1)
     rt = Runtime(
         detectors,
@@ -281,8 +232,7 @@ def run(
         sinks=sinks,
         rank=choice.rank,
     )
-    gts: list[Any] = []
-    sizes: list[Any] = []
+    rt.counter = source.counter
 
     def frames() -> Any:
         it = iter(source)
@@ -292,10 +242,7 @@ def run(
             it = itertools.islice(it, limit)
         if clock == "wall" and not source.info.live:
             it = paced(it, rate, source.counter)
-        for cap in it:
-            gts.append(cap.gt)
-            sizes.append(cap.size)
-            yield cap
+        yield from it
 
     previous = {}
 
@@ -314,7 +261,7 @@ def run(
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         source.close()
-    doc = summarize(rt, source, gts, sizes)
+    doc = summarize(rt, source, scorer)
     doc["wall_s"] = round(time.perf_counter() - start, 3)
     doc["stopped_early"] = rt._stop.is_set()
     with atomic_write(out_dir / "summary.json") as fh:

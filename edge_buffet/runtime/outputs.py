@@ -179,7 +179,7 @@ class ConsoleSink:
         if now - self.last < self.every:
             return
         self.last = now
-        usage = np.bincount([d.action for d in rt.decisions], minlength=len(rt.names))
+        usage = np.array([rt.stats.usage.get(i, 0) for i in range(len(rt.names))])
         share = " ".join(
             f"{n} {100 * u / max(1, usage.sum()):.0f}%"
             for n, u in zip(rt.names, usage, strict=True)
@@ -187,7 +187,7 @@ class ConsoleSink:
         lat = [v for vs in rt.stats.latency_ms.values() for v in vs]
         p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
         self.stream.write(
-            f"\r{self.n} frames  {self.n / (now - self.t0):.1f} fps  dropped {rt.stats.dropped}  "
+            f"\r{self.n} frames  {self.n / (now - self.t0):.1f} fps  dropped {rt.counter.dropped if rt.counter else 0}  "
             f"latency p50 {p50:.0f} ms p99 {p99:.0f} ms  {share}   "
         )
         self.stream.flush()

@@ -24,6 +24,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -79,17 +80,28 @@ class Decision:
     used_from: int | None = None
 
 
+#: timings kept for percentiles (the latest ones): memory stays flat on endless streams
+KEEP = 100_000
+
+
+def _recent() -> deque[float]:
+    return deque(maxlen=KEEP)
+
+
 @dataclass
 class Stats:
     frames: int = 0
-    dropped: int = 0
-    unreadable: int = 0
     deadline_misses: int = 0
+    decisions: int = 0
+    usage: dict[int, int] = field(default_factory=dict)
     faults: dict[str, int] = field(default_factory=dict)
-    events: list[dict[str, Any]] = field(default_factory=list)
-    overhead_ms: list[float] = field(default_factory=list)
-    policy_ms: list[float] = field(default_factory=list)
-    latency_ms: dict[str, list[float]] = field(default_factory=dict)
+    events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=1000))
+    overhead_ms: deque[float] = field(default_factory=_recent)
+    policy_ms: deque[float] = field(default_factory=_recent)
+    latency_ms: dict[str, deque[float]] = field(default_factory=dict)
+
+    def latency(self, name: str, ms: float) -> None:
+        self.latency_ms.setdefault(name, _recent()).append(ms)
 
 
 class Health:
@@ -171,6 +183,7 @@ class Runtime:
         realtime: bool = False,
         sinks: Iterable[Any] = (),
         rank: Callable[[Any, dict[str, Any], np.ndarray], list[int]] | None = None,
+        keep_outputs: bool = False,
     ) -> None:
         if clock not in ("device", "wall"):
             raise InputError(f"unknown clock {clock!r}; use device or wall")
@@ -191,9 +204,11 @@ class Runtime:
             timeout_ms = 5 * p99 if clock == "wall" else max(30_000.0, 5 * p99)
         self.timeout_s = timeout_ms / 1e3
         self.stats = Stats()
-        self.decisions: list[Decision] = []
+        #: the latest decisions (all of them with ``keep_outputs``)
+        self.decisions: deque[Decision] = deque(maxlen=None if keep_outputs else 64)
         self.outputs: list[FrameOutput] = []
-        self.keep_outputs = True
+        self.keep_outputs = keep_outputs
+        self.counter: Any = None  # the source's skipped-frame counter, when run() sets it
         self._worker: Worker | None = None
         self._ticket = 0
         self._stop = threading.Event()
@@ -353,6 +368,8 @@ class Runtime:
         k = self.latency.blocked_frames(name) if self.clock == "device" else 0
         d = Decision(cap.index, action, k, 0.0, policy_ms)
         self.decisions.append(d)
+        self.stats.decisions += 1
+        self.stats.usage[action] = self.stats.usage.get(action, 0) + 1
         return d
 
     def _run_device(self, captures: Iterable[Capture]) -> None:
@@ -371,7 +388,7 @@ class Runtime:
                 if made is not None:
                     dets, error, ms = self._dispatch_sync(made.action, cap)
                     made.latency_ms = ms
-                    self.stats.latency_ms.setdefault(self.names[made.action], []).append(ms)
+                    self.stats.latency(self.names[made.action], ms)
                     if error:
                         made.error = error
                         self._fault(made.action, cap.index, error.split(":")[0], error)
@@ -431,7 +448,7 @@ class Runtime:
                 if out is not None and pending is not None:
                     pending.latency_ms = ms
                     pending.blocked = cap.index - pending.frame
-                    self.stats.latency_ms.setdefault(self.names[pending.action], []).append(ms)
+                    self.stats.latency(self.names[pending.action], ms)
                     if isinstance(out, Exception):
                         kind = "malformed" if isinstance(out, ValueError) else "raised"
                         pending.error = f"{kind}: {out}"

@@ -1,0 +1,123 @@
+"""Scoring a run as it goes: per-frame AP in both accountings, in bounded memory.
+
+``streaming`` scores what each frame was answered with. ``paper`` (eq. 1) credits a
+decision frame with its own prediction, however late it came, and the other frames with
+the previous decision's prediction (carried forward from it, with the one before it for
+constant velocity). A decision frame waits for its result; everything else is scored in
+batches as frames come, so a run of any length keeps only a few hundred frames.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from edge_buffet.detections import Detections
+from edge_buffet.extrapolate import extrapolate
+from edge_buffet.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
+
+ACCOUNTINGS = ("paper", "streaming")
+BATCH = 256
+
+
+class Scorer:
+    """A runtime sink; ``record`` keeps every frame's (frame, latest, before) credits."""
+
+    def __init__(self, extrapolation: str, record: bool = False) -> None:
+        self.extrapolation = extrapolation
+        self.thresholds = [iou_thresholds(v) for v in PAPER_SETTINGS.values()]
+        self.sums = {a: np.zeros(len(self.thresholds)) for a in ACCOUNTINGS}
+        self.count = dict.fromkeys(ACCOUNTINGS, 0)
+        self.buf: dict[str, list[tuple[Any, Detections]]] = {a: [] for a in ACCOUNTINGS}
+        self.record = record
+        self.records: dict[str, list[tuple[int, Any, Any]]] = {a: [] for a in ACCOUNTINGS}
+        self.scored = True  # False once a frame without ground truth arrives
+        self._history: list[Any] = []  # the last two predictions that became available
+        self._prior: list[Any] = []  # results of the last two decisions before the current
+        self._current: Any = None  # the current decision (its result: the next prior)
+        self._waiting: tuple[Any, ...] | None = None  # (frame, gt, size, decision)
+
+    def _dets(self, frame: int, size: Any, latest: Any, before: Any) -> Detections:
+        if latest is None:
+            return Detections.empty()
+        if before is None or self.extrapolation == "hold":
+            return latest.dets
+        return extrapolate(
+            self.extrapolation, before.dets, before.frame, latest.dets, latest.frame, frame, size
+        )
+
+    def _credit(self, acc: str, frame: int, gt: Any, size: Any, latest: Any, before: Any) -> None:
+        if self.record:
+            self.records[acc].append((frame, latest, before))
+        if gt is None:
+            self.scored = False
+            return
+        self.buf[acc].append((gt, self._dets(frame, size, latest, before)))
+        if len(self.buf[acc]) >= BATCH:
+            self._flush(acc)
+
+    def _flush(self, acc: str) -> None:
+        if not self.buf[acc]:
+            return
+        gts, preds = zip(*self.buf[acc], strict=True)
+        self.sums[acc] += frame_ap_settings(list(gts), list(preds), self.thresholds).sum(axis=1)
+        self.count[acc] += len(gts)
+        self.buf[acc] = []
+
+    def _resolve(self, final: bool = False) -> None:
+        """Score the waiting decision frame once its result (or its failure) is known."""
+        if self._waiting is None:
+            return
+        frame, gt, size, d = self._waiting
+        if d.result is not None:
+            self._credit("paper", frame, gt, size, d.result, self._p(1))
+        elif d.error is not None or final:  # no result: the frame keeps the older one
+            if self._current is d:
+                self._current = None
+            self._credit("paper", frame, gt, size, self._p(1), self._p(2))
+        else:
+            return
+        self._waiting = None
+
+    def _p(self, back: int) -> Any:
+        return self._prior[-back] if len(self._prior) >= back else None
+
+    # ------------------------------------------------------------------ sink API
+
+    def frame(self, rt: Any, out: Any, cap: Any) -> None:
+        gt, size = cap.gt, cap.size
+        h = self._history
+        if out.source is not None and (not h or h[-1] is not out.source):
+            h.append(out.source)
+            del h[:-2]
+        self._credit("streaming", out.frame, gt, size, out.source, h[-2] if len(h) > 1 else None)
+        self._resolve()
+        if out.decision is not None and rt.decisions and rt.decisions[-1].frame == out.frame:
+            d = rt.decisions[-1]
+            if d.error is None:
+                if self._current is not None and self._current.result is not None:
+                    self._prior.append(self._current.result)
+                    del self._prior[:-2]
+                self._current = d
+                self._waiting = (out.frame, gt, size, d)
+                self._resolve()
+                return
+        self._credit("paper", out.frame, gt, size, self._p(1), self._p(2))
+
+    def close(self, rt: Any) -> None:
+        self._resolve(final=True)
+        for acc in ACCOUNTINGS:
+            self._flush(acc)
+
+    def result(self) -> dict[str, dict[str, float]] | None:
+        """Mean per-frame AP per accounting and setting (None without ground truth)."""
+        if not self.scored or not self.count["streaming"]:
+            return None
+        return {
+            acc: {
+                s: round(float(v / max(1, self.count[acc])), 6)
+                for s, v in zip(PAPER_SETTINGS, self.sums[acc], strict=True)
+            }
+            for acc in ACCOUNTINGS
+        }
