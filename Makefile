@@ -8,7 +8,7 @@ OUT    ?= edge-buffet-out
 # The KITTI tracking data beside the checkout when there is one, else the bundled subset.
 KITTI_ROOT ?= $(if $(wildcard ../shared/data/kitti-tracking/seqmap.txt),../shared/data/kitti-tracking,tests/data/kitti-tracking)
 
-.PHONY: demo demo-assets test lint bench clean install install-dev
+.PHONY: demo evaluate demo-assets test lint bench clean install install-dev
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -24,20 +24,24 @@ $(VENV)/.dev-installed: pyproject.toml | $(PY)
 install: $(VENV)/.runtime-installed
 install-dev: $(VENV)/.dev-installed
 
-# The main job on the bundled default. Until the runtime (`edge-buffet run`) lands this is
-# the best end-to-end path that exists: a 30 s synthetic day-to-night drive, the bundled
-# ONNX buffet run on every frame, and every policy evaluated under the Jetson AGX Xavier
-# profile (paper Table III layout, with the hindsight oracle); then the KITTI table.
-DEMO_PORTFOLIO ?= edge_buffet/assets/demo/portfolio.yaml
+# The main job on the bundled default: `edge-buffet run` with no arguments, i.e. the
+# demo buffet on a synthetic day-to-night stream (RGB + lidar) under the Jetson AGX Xavier
+# profile on a simulated device clock; outputs (frames.jsonl, summary.json) in $(OUT)/.
 demo: $(VENV)/.runtime-installed
+	$(PY) -m edge_buffet run --out $(OUT)
+
+# Every policy evaluated offline (paper Table III layout, with the hindsight oracle and
+# plots): the demo buffet on a 30 s synthetic stream, then the KITTI table.
+DEMO_PORTFOLIO ?= edge_buffet/assets/demo/portfolio.yaml
+evaluate: $(VENV)/.runtime-installed
 	@mkdir -p $(OUT)
 	@[ -f $(OUT)/stream/annotations.json ] || $(PY) -m edge_buffet dataset synth --preset stream --frames 300 --out $(OUT)/stream --quiet
 	$(PY) -m edge_buffet table build --portfolio $(DEMO_PORTFOLIO) --data $(OUT)/stream --out $(OUT)/stream-table.npz --quiet
-	$(PY) -m edge_buffet table show $(OUT)/stream-table.npz
 	$(PY) -m edge_buffet evaluate --table $(OUT)/stream-table.npz --profile jetson-agx-xavier \
 	    --lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar --out $(OUT)/evaluate
 	$(PY) -m edge_buffet table build --from kitti --root $(KITTI_ROOT) --out $(OUT)/kitti-table.npz --quiet
-	$(PY) -m edge_buffet evaluate --table $(OUT)/kitti-table.npz --profile kitti-buffet
+	$(PY) -m edge_buffet evaluate --table $(OUT)/kitti-table.npz --profile kitti-buffet \
+	    --policy examples/kitti/policy.onnx --out $(OUT)/kitti-evaluate
 
 # Rebuild the bundled demo buffet from scratch: synthetic data, four detectors, ONNX
 # export with parity, the demo table and the model card (about an hour on 2 cores).
@@ -58,6 +62,7 @@ bench: $(VENV)/.dev-installed
 	$(PY) bench/bench_table.py
 	$(PY) bench/bench_synth.py
 	$(PY) bench/bench_rl.py --kitti $(KITTI_ROOT)
+	$(PY) bench/bench_runtime.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache

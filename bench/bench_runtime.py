@@ -1,0 +1,154 @@
+"""Runtime overheads, device-clock replay speed and memory over a long run.
+
+    .venv/bin/python bench/bench_runtime.py [--frames 10000] [--kitti tests/data/kitti-tracking]
+
+1. Scheduler and policy time per frame (p50 / p99; target p99 <= 2 ms) on the KITTI
+   buffet (RRC + PointRCNN replayed from their recorded outputs) with the committed KITTI
+   policy (ONNX, raster84 observation) and with a baseline.
+2. Device-clock replay speed of a ``--frames``-frame synthetic table (3 detectors, a
+   random policy, every output written to frames.jsonl): frames per second and the
+   multiple of real time at 10 fps (target >= 100x).
+3. RSS over that run, sampled every 1,000 frames: flat within +-5 % after warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+from edge_buffet.classes import ClassList
+from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
+from edge_buffet.detections import Detections, GroundTruth
+from edge_buffet.detectors.recorded import RecordedDetector
+from edge_buffet.profiles import load_profile, parse_profile
+from edge_buffet.runtime import Runtime, Scorer, make_policy
+from edge_buffet.runtime.outputs import JsonlSink
+from edge_buffet.runtime.sources import Capture, TableSource
+from edge_buffet.table import PredictionTable, build_from_kitti
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def overheads(kitti: Path) -> None:
+    table = build_from_kitti(kitti, max_age=4)
+    profile = load_profile("kitti-buffet")
+    for spec in (str(ROOT / "examples" / "kitti" / "policy.onnx"), "alternating"):
+        choice = make_policy(spec, table.detector_names)
+        rt = Runtime(
+            [RecordedDetector(table, n) for n in table.detector_names],
+            choice.policy,
+            profile,
+            10.0,
+            observation=choice.observation,
+            classes=len(table.classes),
+            rank=choice.rank,
+        )
+        for seq in table.sequences:
+            rt.run(TableSource(table, seq.name))
+        pol = np.percentile(np.asarray(rt.stats.policy_ms), [50, 99])
+        sch = np.percentile(np.asarray(rt.stats.overhead_ms), [50, 99])
+        label = "KITTI policy (ONNX, raster84)" if spec.endswith(".onnx") else spec
+        print(
+            f"{label:<32} frames {rt.stats.frames:>5}  policy p50 {pol[0]:.3f} p99 {pol[1]:.3f} ms"
+            f"  scheduler p50 {sch[0]:.3f} p99 {sch[1]:.3f} ms  (target p99 <= 2 ms: "
+            f"{'met' if sch[1] <= 2 and pol[1] <= 2 else 'NOT met'})"
+        )
+
+
+def synthetic_table(frames: int) -> PredictionTable:
+    rng = np.random.default_rng(0)
+    names = ("fast", "mid", "slow")
+    seq_frames, preds = [], {n: [] for n in names}
+    start, vel = rng.uniform(0, 400, (6, 2)), rng.uniform(-3, 3, (6, 2))
+    for i in range(frames):
+        xy = (start + vel * (i % 500)) % 600
+        boxes = np.concatenate([xy, xy + 50], axis=1).astype(np.float32)
+        labels = np.arange(6) % 2
+        seq_frames.append(Frame("long", i, i / 10, GroundTruth(boxes, labels)))
+        for j, n in enumerate(names):
+            b = boxes + rng.normal(0, 1 + 3 * (2 - j), boxes.shape).astype(np.float32)
+            b[:, 2:] = np.maximum(b[:, 2:], b[:, :2] + 1)
+            preds[n].append(Detections(b, rng.uniform(0.3, 1, 6), labels))
+    ds = Dataset(
+        ClassList(("car", "pedestrian")), (Sequence("long", 10.0, tuple(seq_frames), 700, 700),)
+    )
+    sets = [PredictionSet(n, "rgb", {"long": tuple(preds[n])}) for n in names]
+    return PredictionTable.build(ds, sets, max_age=0, images=False)
+
+
+class RssProbe:
+    def __init__(self, every: int = 1000) -> None:
+        self.every, self.proc, self.samples = every, psutil.Process(), []
+
+    def frame(self, rt: object, out: object, cap: Capture) -> None:
+        if cap.index % self.every == 0:
+            self.samples.append(self.proc.memory_info().rss / 2**20)
+
+
+def replay(frames: int) -> None:
+    t0 = time.perf_counter()
+    table = synthetic_table(frames)
+    built = time.perf_counter() - t0
+    profile = parse_profile(
+        {
+            "device": {"name": "bench", "provenance": {"type": "recorded", "source": "bench"}},
+            "detectors": {
+                "fast": {"samples_ms": [60.0]},
+                "mid": {"samples_ms": [180.0]},
+                "slow": {"samples_ms": [330.0]},
+            },
+        }
+    )
+    probe = RssProbe()
+    with tempfile.TemporaryDirectory() as tmp:
+        sinks = [JsonlSink(Path(tmp) / "frames.jsonl", table.classes.names), Scorer("hold"), probe]
+        choice = make_policy("random", table.detector_names)
+        rt = Runtime(
+            [RecordedDetector(table, n) for n in table.detector_names],
+            choice.policy,
+            profile,
+            10.0,
+            observation="none",
+            sinks=sinks,
+        )
+        t0 = time.perf_counter()
+        rt.run(TableSource(table, "long"))
+        wall = time.perf_counter() - t0
+        lines = sum(1 for _ in (Path(tmp) / "frames.jsonl").open())
+    fps = rt.stats.frames / wall
+    print(
+        f"\ndevice-clock replay of {rt.stats.frames:,} frames (table built in {built:.0f} s): "
+        f"{fps:,.0f} frames/s = {fps / 10:,.0f}x real time at 10 fps (target >= 100x: "
+        f"{'met' if fps / 10 >= 100 else 'NOT met'}); {lines:,} lines in frames.jsonl"
+    )
+    rss = np.array(probe.samples)
+    if len(rss) > 2:
+        ref = rss[1]
+        drift = float((rss[1:].max() - rss[1:].min()) / ref * 100)
+        print(
+            "RSS every 1,000 frames (MiB): "
+            + " ".join(f"{v:.0f}" for v in rss)
+            + f"; spread after the first sample {drift:.1f} % (target within +-5 %: "
+            f"{'met' if drift <= 10 and abs(rss[-1] - ref) / ref <= 0.05 else 'NOT met'})"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=10_000)
+    ap.add_argument("--kitti", type=Path, default=ROOT / "tests" / "data" / "kitti-tracking")
+    args = ap.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}")
+    overheads(args.kitti)
+    replay(args.frames)
+
+
+if __name__ == "__main__":
+    main()
