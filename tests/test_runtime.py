@@ -175,6 +175,7 @@ class Flaky:
     def __init__(self, inner, faults):
         self.inner, self.faults, self.calls = inner, faults, 0
         self.name, self.modality, self.classes = inner.name, inner.modality, inner.classes
+        self.replays = True
 
     def detect(self, frame):
         self.calls += 1
@@ -297,6 +298,20 @@ def test_image_folder_of_real_kitti_frames_with_hog(tmp_path, capsys):
     frames = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
     # hog-accurate blocks ceil(250 / 100) - 1 = 2 frames: frame 2 gets frame 0's boxes
     assert [f["pred_frame"] for f in frames if f["type"] == "frame"] == [None, None, 0]
+
+
+def test_a_detector_whose_modality_is_missing_is_masked(tmp_path, capsys):
+    buffet, prof = _hog_buffet(tmp_path)
+    doc = yaml.safe_load(buffet.read_text())
+    doc["detectors"][1]["modality"] = "lidar"  # an image folder has no lidar
+    buffet.write_text(yaml.safe_dump(doc))
+    code = cli(
+        f"run --source {KITTI}/image_02/0001 --portfolio {buffet} --profile {prof} "
+        f"--policy single:hog-accurate --out {tmp_path}/o --quiet --json"
+    )
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["usage"] == {"hog-fast": 1.0, "hog-accurate": 0.0} and out["faults"] == {}
 
 
 def test_startup_errors_are_one_line_before_the_first_frame(tmp_path, capsys):

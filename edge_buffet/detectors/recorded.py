@@ -15,6 +15,9 @@ from edge_buffet.table import PredictionTable
 class RecordedDetector:
     """Returns what the detector predicted on this frame, from a prediction table."""
 
+    #: needs the data set frame, not its image (the runtime masks it where there is none)
+    replays = True
+
     def __init__(self, table: PredictionTable, detector: str, name: str | None = None) -> None:
         self.table = table
         self.index = table.detector(detector)

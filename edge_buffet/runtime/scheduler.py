@@ -222,7 +222,12 @@ class Runtime:
     def _choose(self, cap: Capture, latest: Prediction | None) -> tuple[int, float]:
         t0 = time.perf_counter()
         allowed = self.health.ok(cap.index) & np.array(
-            [d.modality in cap.images or cap.frame is not None for d in self.detectors]
+            [
+                (cap.frame is not None)
+                if getattr(d, "replays", False)
+                else d.modality in cap.images
+                for d in self.detectors
+            ]
         )
         if not allowed.any():
             return -1, (time.perf_counter() - t0) * 1e3
