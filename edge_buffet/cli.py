@@ -560,6 +560,16 @@ def _run(args: argparse.Namespace) -> int:
         source: Any = SynthStreamSource(config)
     else:
         source = open_source(args.source, args.fps, args.sequence, table)
+    if args.modality_source:
+        from edge_buffet.runtime.sources import MergedSource
+
+        extra = {}
+        for item in args.modality_source:
+            modality, sep, spec = item.partition("=")
+            if not sep or not modality or not spec:
+                raise InputError(f"--modality-source {item!r}: use MODALITY=SOURCE, e.g. lidar=DIR")
+            extra[modality] = open_source(spec, args.fps, modality=modality)
+        source = MergedSource(source, extra)
     if table is not None and args.portfolio is None:
         detectors: list[Any] = [RecordedDetector(table, n) for n in table.detector_names]
         classes = table.classes
@@ -895,6 +905,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--source",
         help="video file, camera (0, /dev/video0), RTSP/HTTP URL, image folder, or a data set "
         "(folder with annotations.json, COCO-style JSON, KITTI tracking root)",
+    )
+    p.add_argument(
+        "--modality-source",
+        action="append",
+        default=[],
+        metavar="MODALITY=SOURCE",
+        help="a second source for one modality, paired frame by frame (e.g. lidar=DIR); repeat",
     )
     p.add_argument("--sequence", help="data set or table sequence (default: the first)")
     p.add_argument("--table", type=Path, help="prediction table: replay its detectors' outputs")

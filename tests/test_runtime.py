@@ -312,6 +312,15 @@ def test_a_detector_whose_modality_is_missing_is_masked(tmp_path, capsys):
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert out["usage"] == {"hog-fast": 1.0, "hog-accurate": 0.0} and out["faults"] == {}
+    # a second source gives the frames that modality (here: the same images, paired)
+    code = cli(
+        f"run --source {KITTI}/image_02/0001 --modality-source lidar={KITTI}/image_02/0001 "
+        f"--portfolio {buffet} --profile {prof} --policy single:hog-accurate --out {tmp_path}/o "
+        "--quiet --json"
+    )
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["usage"] == {"hog-fast": 0.0, "hog-accurate": 1.0} and out["outputs"] == 3
 
 
 def test_startup_errors_are_one_line_before_the_first_frame(tmp_path, capsys):

@@ -282,6 +282,42 @@ class VideoSource(Source):
         self.cap.release()
 
 
+class MergedSource(Source):
+    """A primary source plus one source per extra modality (e.g. projected lidar images
+    in a folder beside an RGB video), paired frame by frame; ends with the shortest."""
+
+    def __init__(self, primary: Source, extra: dict[str, Source]) -> None:
+        super().__init__()
+        self.primary, self.extra = primary, extra
+        self.counter = primary.counter
+        info = primary.info
+        self.info = SourceInfo(
+            info.name + "".join(f" + {m}:{s.info.name}" for m, s in extra.items()),
+            info.fps,
+            info.live,
+            tuple(sorted(set(info.modalities) | set(extra))),
+            info.classes,
+            info.frames,
+        )
+
+    def __iter__(self) -> Iterator[Capture]:
+        others = {m: iter(s) for m, s in self.extra.items()}
+        for cap in self.primary:
+            for m, it in others.items():
+                nxt = next(it, None)
+                if nxt is None:
+                    return
+                img = next(iter(nxt.images.values()), None)
+                if img is not None:
+                    cap.images[m] = img
+            yield cap
+
+    def close(self) -> None:
+        self.primary.close()
+        for s in self.extra.values():
+            s.close()
+
+
 def _newest_first(
     read: Callable[[], np.ndarray | None],
     make: Callable[[int, np.ndarray, float], Capture],
