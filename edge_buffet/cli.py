@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from edge_buffet import __version__
-from edge_buffet.errors import InputError
+from edge_buffet.errors import InputError, suggest
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -407,7 +407,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         args.without,
         lighting,
         policies=args.policy,
-        sequences=args.sequences,
+        sequences=_expand_sequences(table, args.sequences) if args.sequences else None,
         extrapolation=args.extrapolate,
     )
     if args.out is not None:
@@ -423,21 +423,28 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _expand_sequences(table: Any, items: list[str]) -> list[str]:
+    """Sequence names from names or prefixes ending in ``*``, in table order per item."""
+    names = [s.name for s in table.sequences]
+    out: list[str] = []
+    for it in items:
+        hit = [n for n in names if n == it or (it.endswith("*") and n.startswith(it[:-1]))]
+        if not hit:
+            raise InputError(
+                f"no sequence {it!r} in the table (a name, or a prefix ending in *)"
+                f"{suggest(it, names)}"
+            )
+        out += [n for n in hit if n not in out]
+    return out
+
+
 def _split_sequences(
     table: Any, train: list[str] | None, val: list[str] | None
 ) -> tuple[list[str], list[str]]:
     names = [s.name for s in table.sequences]
 
     def expand(items: list[str]) -> list[str]:
-        out = []
-        for it in items:
-            hit = [n for n in names if n == it or (it.endswith("*") and n.startswith(it[:-1]))]
-            if not hit:
-                raise InputError(
-                    f"no sequence {it!r} in the table (a name, or a prefix ending in *)"
-                )
-            out += [n for n in hit if n not in out]
-        return out
+        return _expand_sequences(table, items)
 
     val_names = expand(val) if val else []
     train_names = expand(train) if train else [n for n in names if n not in val_names]
@@ -981,7 +988,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--policy", type=Path, action="append", default=[], help="a learned policy (ONNX); repeat"
     )
-    p.add_argument("--sequences", type=_csv, help="evaluate on these sequences only (default all)")
+    p.add_argument(
+        "--sequences",
+        type=_csv,
+        help="evaluate on these sequences only: names or prefixes ending in * (default all)",
+    )
     p.add_argument(
         "--out",
         type=Path,
