@@ -438,3 +438,44 @@ def test_live_raster_observation_equals_the_env_observation(table):
             row - prow,
         )
         np.testing.assert_array_equal(live, env.observe(key))
+
+
+class Slow:
+    def __init__(self, inner, seconds):
+        self.inner, self.seconds, self.replays = inner, seconds, True
+        self.name, self.modality, self.classes = inner.name, inner.modality, inner.classes
+
+    def detect(self, frame):
+        time.sleep(self.seconds)
+        return self.inner.detect(frame)
+
+
+def test_wall_clock_uses_results_from_the_first_deadline_they_beat(table, tmp_path):
+    from edge_buffet.runtime.outputs import JsonlSink
+
+    scorer = Scorer("hold", record=True)
+    inner = [RecordedDetector(table, n) for n in NAMES]
+    rt = Runtime(
+        [Slow(inner[0], 0.0), inner[1], Slow(inner[2], 0.25)],
+        make_policy("single:slow", NAMES).policy,
+        _profile(),
+        10.0,
+        clock="wall",
+        observation="none",
+        sinks=[JsonlSink(tmp_path / "f.jsonl", ("car", "pedestrian")), scorer],
+        keep_outputs=True,
+    )
+    rt.run(TableSource(table, "s0"))
+    assert [o.frame for o in rt.outputs] == list(range(23))
+    done = [d for d in rt.decisions if d.used_from is not None]
+    assert len(done) >= 4
+    for d in done:  # 0.25 s at 10 fps: ready by the deadline of frame t+2 (or t+3 if busy)
+        assert d.blocked in (2, 3) and d.used_from == d.frame + d.blocked
+        assert rt.outputs[d.used_from].source is d.result
+    paper = {f: latest for f, latest, _ in scorer.records["paper"]}
+    for d in done:
+        assert paper[d.frame] is d.result  # the paper credits the decision frame itself
+    lines = [json.loads(x) for x in (tmp_path / "f.jsonl").read_text().splitlines()]
+    late = [x for x in lines if x["type"] == "late"]
+    assert [x["frame"] for x in late][: len(done)] == [d.frame for d in done]
+    assert scorer.result() is not None
