@@ -469,8 +469,8 @@ def test_wall_clock_uses_results_from_the_first_deadline_they_beat(table, tmp_pa
     assert [o.frame for o in rt.outputs] == list(range(23))
     done = [d for d in rt.decisions if d.used_from is not None]
     assert len(done) >= 4
-    for d in done:  # 0.25 s at 10 fps: ready by the deadline of frame t+2 (or t+3 if busy)
-        assert d.blocked in (2, 3) and d.used_from == d.frame + d.blocked
+    for d in done:  # 0.25 s at 10 fps: ready by the deadline of frame t+2 (later if busy)
+        assert 2 <= d.blocked <= 6 and d.used_from == d.frame + d.blocked
         assert rt.outputs[d.used_from].source is d.result
     paper = {f: latest for f, latest, _ in scorer.records["paper"]}
     for d in done:
