@@ -26,6 +26,7 @@ or -1), ``obs`` (K, 3, 84, 84) uint8, ``gt_offsets``/``gt_xyxy``/``gt_labels``/
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 from collections.abc import Callable, Iterable, Mapping
 from collections.abc import Sequence as Seq
@@ -580,20 +581,22 @@ def build_from_portfolio(
             raise InputError(f"{path}: no sequence has split {', '.join(sorted(wanted))}")
     detectors = build_portfolio(spec, providers=providers)
     names = [d.name for d in detectors]
+    buffet = _buffet_digest(spec)
     work = Path(work_dir) if work_dir is not None else None
     if work is not None:
         work.mkdir(parents=True, exist_ok=True)
     per_det: list[dict[str, tuple[Detections, ...]]] = [{} for _ in detectors]
     wrap = progress or (lambda it, total, desc: it)
     for seq in seqs:
-        cached = _load_partial(work, seq.name, names, len(seq))
+        digest = _sequence_digest(seq, buffet)
+        cached = _load_partial(work, seq.name, names, len(seq), digest)
         if cached is None:
             rows: list[list[Detections]] = [[] for _ in detectors]
             for frame in wrap(seq.frames, len(seq), f"{seq.name}"):
                 for k, det in enumerate(detectors):
                     rows[k].append(det.detect(frame))
             cached = [tuple(r) for r in rows]
-            _save_partial(work, seq.name, names, cached)
+            _save_partial(work, seq.name, names, cached, digest)
         for k in range(len(detectors)):
             per_det[k][seq.name] = cached[k]
     subset = _Dataset(dataset.classes, tuple(seqs), dataset.source)
@@ -603,16 +606,44 @@ def build_from_portfolio(
     )
 
 
+def _buffet_digest(spec: Any) -> str:
+    """What the detectors' outputs depend on: each spec and its model file's bytes."""
+    h = hashlib.sha256()
+    for d in spec.detectors:
+        h.update(json.dumps([d.name, d.modality, d.kind, dict(d.options)], sort_keys=True).encode())
+        if d.model is not None and Path(d.model).is_file():
+            h.update(hashlib.sha256(Path(d.model).read_bytes()).digest())
+    return h.hexdigest()
+
+
+def _sequence_digest(seq: Any, buffet: str) -> str:
+    """The buffet's digest and every image file of the sequence (path, size, mtime): a
+    partial result is reused only for the same models on the same files."""
+    h = hashlib.sha256(buffet.encode())
+    for f in seq.frames:
+        for m, p in sorted(f.image_paths.items()):
+            st = Path(p).stat() if Path(p).is_file() else None
+            h.update(json.dumps([m, str(p), st and st.st_size, st and st.st_mtime_ns]).encode())
+    return h.hexdigest()
+
+
 def _partial_path(work: Path, seq: str) -> Path:
     return work / f"{seq}.npz"
 
 
 def _save_partial(
-    work: Path | None, seq: str, names: list[str], preds: list[tuple[Detections, ...]]
+    work: Path | None,
+    seq: str,
+    names: list[str],
+    preds: list[tuple[Detections, ...]],
+    digest: str,
 ) -> None:
     if work is None:
         return
-    arrays: dict[str, np.ndarray] = {"names": np.frombuffer(json.dumps(names).encode(), np.uint8)}
+    arrays: dict[str, np.ndarray] = {
+        "names": np.frombuffer(json.dumps(names).encode(), np.uint8),
+        "digest": np.frombuffer(digest.encode(), np.uint8),
+    }
     for k, p in enumerate(preds):
         rows = _pack_dets(list(p))
         arrays[f"d{k}_offsets"] = rows.offsets
@@ -622,13 +653,15 @@ def _save_partial(
 
 
 def _load_partial(
-    work: Path | None, seq: str, names: list[str], n: int
+    work: Path | None, seq: str, names: list[str], n: int, digest: str
 ) -> list[tuple[Detections, ...]] | None:
     if work is None or not _partial_path(work, seq).is_file():
         return None
     with np.load(_partial_path(work, seq), allow_pickle=False) as z:
         if json.loads(bytes(z["names"]).decode()) != names:
             return None  # made with another portfolio: run again
+        if "digest" not in z or bytes(z["digest"]).decode() != digest:
+            return None  # other model files or other frames under the same names: run again
         out = []
         for k in range(len(names)):
             rows = _Ragged(

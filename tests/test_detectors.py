@@ -211,6 +211,19 @@ def test_table_from_running_a_portfolio(tmp_path, monkeypatch, capsys):
     again = build_from_portfolio(tmp_path / "buffet.yaml", data, ["test"], work, max_age=2)
     np.testing.assert_array_equal(again.ap_cache, table.ap_cache)
     assert calls == []
+    # but not when the frames under those names changed (a regenerated data set), nor
+    # when a model file did: stale predictions would be scored against new ground truth
+    import shutil
+
+    shutil.rmtree(data)
+    write_dataset(preset("tiny", seed=3), data)
+    build_from_portfolio(tmp_path / "buffet.yaml", data, ["test"], work, max_age=2)
+    assert len(calls) == 12
+    fake_detector(tmp_path / "fake.onnx", size=(96, 160))
+    build_from_portfolio(tmp_path / "buffet.yaml", data, ["test"], work, max_age=2)
+    assert len(calls) == 24
+    build_from_portfolio(tmp_path / "buffet.yaml", data, ["test"], work, max_age=2)
+    assert len(calls) == 24  # same inputs again: reused
     monkeypatch.undo()
     out = tmp_path / "t.npz"
     assert (
