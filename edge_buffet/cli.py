@@ -855,7 +855,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="YAML of agent settings (see RainbowConfig)")
     p.add_argument("--steps", type=int, help="environment steps (default 300000, the paper's)")
     p.add_argument("--seed", type=int)
-    p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.add_argument("--threads", type=int, help="torch threads (default 2)")
     p.add_argument(
         "--precision",
         choices=["float32", "bf16"],

@@ -56,8 +56,9 @@ class RainbowConfig:
     eval_every: int = 25_000
     """steps between evaluations on the validation sequences"""
     seed: int = 0
-    threads: int = 1
-    """torch threads: 1 is fastest for this small net on 2 cores"""
+    threads: int = 2
+    """torch threads for the updates: 2 is 1.5x faster than 1 on the 2-core development VM
+    (bench/bench_rl.py); use 1 when two runs share the two cores"""
     precision: str = "float32"
     """network passes of the updates: float32 (bit-reproducible on one machine) or bf16
     (CPU bfloat16 autocast, faster where oneDNN has AMX; distributions, loss and Adam
