@@ -57,10 +57,14 @@ def build_observation(
     image_size: tuple[float, float],
     classes: int,
     age: int,
+    rgb84: U8 | None = None,
 ) -> U8:
-    """The observation of ``kind`` for a live frame (``rgb``: H x W x 3, or None)."""
+    """The observation of ``kind`` for a live frame (``rgb``: H x W x 3, or None;
+    ``rgb84``: its 84x84 observation when already made, e.g. by a prediction table)."""
     parts = []
-    if kind in ("rgb84", "both"):
+    if kind in ("rgb84", "both") and rgb84 is not None:
+        parts.append(rgb84)
+    elif kind in ("rgb84", "both"):
         if rgb is None:
             from edge_buffet.errors import InputError
 

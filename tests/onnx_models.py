@@ -106,3 +106,58 @@ def fake_detector(
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
     return path
+
+
+def fake_policy(
+    path: Path,
+    actions: list[str],
+    observation: str = "rgb84",
+    channels: int = 3,
+    threshold: float = 127.5,
+) -> Path:
+    """A "policy" on the first channel's mean m (0..255): Q = [2 t - m, 0, ..., m], so
+    frames darker than t pick the first action and brighter ones the last; with
+    edge_buffet_policy metadata."""
+    import json
+
+    n = len(actions)
+    w = np.zeros((1, n), np.float32)
+    w[0, 0], w[0, -1] = -1.0, 1.0
+    b = np.zeros(n, np.float32)
+    b[0] = 2 * threshold
+    x = helper.make_tensor_value_info("observation", TensorProto.UINT8, [1, channels, 84, 84])
+    q = helper.make_tensor_value_info("q", TensorProto.FLOAT, [1, n])
+    nodes = [
+        helper.make_node("Cast", ["observation"], ["f"], to=TensorProto.FLOAT),
+        helper.make_node("Slice", ["f", "s0", "s1", "ax"], ["first"]),
+        helper.make_node("ReduceMean", ["first"], ["m"], keepdims=0, axes=[1, 2, 3]),
+        helper.make_node("Unsqueeze", ["m", "ax"], ["m2"]),
+        helper.make_node("MatMul", ["m2", "w"], ["wm"]),
+        helper.make_node("Add", ["wm", "b"], ["q"]),
+    ]
+    inits = [
+        numpy_helper.from_array(w, "w"),
+        numpy_helper.from_array(b, "b"),
+        numpy_helper.from_array(np.array([0], np.int64), "s0"),
+        numpy_helper.from_array(np.array([1], np.int64), "s1"),
+        numpy_helper.from_array(np.array([1], np.int64), "ax"),
+    ]
+    graph = helper.make_graph(nodes, "fake_policy", [x], [q], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    doc = {
+        "format": "edge-buffet-policy/1",
+        "actions": actions,
+        "observation": observation,
+        "channels": channels,
+        "normalisation": "uint8 in",
+        "setting": "AP@0.5:0.95",
+        "accounting": "paper",
+        "extrapolation": "hold",
+        "support": [0.0, 400.0],
+    }
+    entry = model.metadata_props.add()
+    entry.key, entry.value = "edge_buffet_policy", json.dumps(doc)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path

@@ -479,3 +479,56 @@ def test_wall_clock_uses_results_from_the_first_deadline_they_beat(table, tmp_pa
     late = [x for x in lines if x["type"] == "late"]
     assert [x["frame"] for x in late][: len(done)] == [d.frame for d in done]
     assert scorer.result() is not None
+
+
+def test_rgb84_policy_sees_the_frame_and_refuses_a_source_without_rgb(tmp_path, capsys):
+    from onnx_models import fake_policy
+
+    from edge_buffet.data.synth import preset, write_dataset
+
+    ds = write_dataset(preset("tiny", seed=1), tmp_path / "data")  # day -> night, dusk fog
+
+    def perfect(s):
+        return tuple(
+            Detections(
+                f.gt.xyxy[~f.gt.ignore],
+                np.ones(int((~f.gt.ignore).sum())),
+                f.gt.labels[~f.gt.ignore],
+            )
+            for f in s
+        )
+
+    sets = [PredictionSet(n, "rgb", {s.name: perfect(s) for s in ds}) for n in NAMES]
+    table = PredictionTable.build(ds, sets, max_age=2)
+    seq = table.sequences[0]
+    means = [table.observation(r)[0].mean() for r in range(seq.start, seq.start + seq.length)]
+    threshold = float(np.median(means))
+    policy = fake_policy(tmp_path / "p.onnx", list(NAMES), threshold=threshold)
+    choice = make_policy(str(policy), NAMES)
+    assert choice.observation == "rgb84"
+    rt = Runtime(
+        [RecordedDetector(table, n) for n in NAMES],
+        choice.policy,
+        _profile(),
+        10.0,
+        observation=choice.observation,
+        classes=3,
+        rank=choice.rank,
+        keep_outputs=True,
+    )
+    rt.run(TableSource(table, seq.name))
+    for d in rt.decisions:  # the table's own 84x84 frame decides: dark -> fast, bright -> slow
+        bright = table.observation(seq.start + d.frame)[0].mean() > threshold
+        assert d.action == (2 if bright else 0)
+    assert {d.action for d in rt.decisions} == {0, 2}  # the drive goes from day to night
+    from edge_buffet.table import build_from_kitti
+
+    build_from_kitti(KITTI, max_age=0).save(tmp_path / "k.npz")
+    kitti_policy = fake_policy(tmp_path / "k.onnx", ["pointrcnn", "rrc"])
+    code = cli(
+        f"run --table {tmp_path}/k.npz --profile kitti-buffet --policy {kitti_policy} "
+        f"--out {tmp_path}/o --quiet"
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "the policy looks at the RGB frame (rgb84)" in err
+    assert not (tmp_path / "o" / "frames.jsonl").exists()

@@ -201,6 +201,13 @@ def run(
     except OSError as exc:
         raise InputError(f"cannot create output folder {out_dir}: {exc.strerror}") from None
     check_writable(out_dir / "summary.json")
+    if choice.observation in ("rgb84", "both") and not (
+        {"rgb", "rgb84"} & set(source.info.modalities)
+    ):
+        raise InputError(
+            f"the policy looks at the RGB frame ({choice.observation}), the source "
+            f"{source.info.name} has none (modalities: {', '.join(source.info.modalities) or 'none'})"
+        )
     rate = fps or source.info.fps
     names = class_names or (source.info.classes.names if source.info.classes else None)
     sinks: list[Any] = [JsonlSink(out_dir / "frames.jsonl", names)]

@@ -242,6 +242,7 @@ class Runtime:
                 size,
                 self.classes,
                 age,
+                cap.rgb84,
             )
         rgb = cap.images.get("rgb")
         info = {

@@ -43,6 +43,8 @@ class Capture:
     width: float = 0.0
     height: float = 0.0
     mean_pixel: float = float("nan")
+    #: the frame's 84x84 RGB observation when the source has it ready (tables)
+    rgb84: np.ndarray | None = None
 
     @property
     def size(self) -> tuple[float, float]:
@@ -146,7 +148,15 @@ class TableSource(Source):
         super().__init__()
         seq = table.sequence(sequence) if sequence else table.sequences[0]
         self.table, self.seq = table, seq
-        self.info = SourceInfo(f"table:{seq.name}", seq.fps, False, (), table.classes, seq.length)
+        has_obs = bool((table.obs_index[seq.start : seq.start + seq.length] >= 0).all())
+        self.info = SourceInfo(
+            f"table:{seq.name}",
+            seq.fps,
+            False,
+            ("rgb84",) if has_obs else (),
+            table.classes,
+            seq.length,
+        )
 
     def __iter__(self) -> Iterator[Capture]:
         t, s = self.table, self.seq
@@ -163,6 +173,7 @@ class TableSource(Source):
                 float(s.width or 0),
                 float(s.height or 0),
                 float(t.mean_pixel[row]),
+                t.observation(row),
             )
 
 
