@@ -286,18 +286,26 @@ def test_video_file_on_the_wall_clock_with_all_outputs(tmp_path):
 
 
 def test_image_folder_of_real_kitti_frames_with_hog(tmp_path, capsys):
+    import shutil
+
     buffet, prof = _hog_buffet(tmp_path)
+    frames = tmp_path / "frames"
+    shutil.copytree(KITTI / "image_02" / "0001", frames)
+    (frames / "000000_bad.png").write_bytes(b"not a png")  # sorts second: skipped, counted
     out = tmp_path / "out"
     code = cli(
-        f"run --source {KITTI}/image_02/0001 --portfolio {buffet} --profile {prof} "
+        f"run --source {frames} --portfolio {buffet} --profile {prof} "
         f"--policy single:hog-accurate --out {out} --quiet --json"
     )
     assert code == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["outputs"] == 3 and doc["usage"]["hog-accurate"] == 1.0
+    assert doc["unreadable"] == 1 and doc["frames"] == 4
     frames = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
-    # hog-accurate blocks ceil(250 / 100) - 1 = 2 frames: frame 2 gets frame 0's boxes
-    assert [f["pred_frame"] for f in frames if f["type"] == "frame"] == [None, None, 0]
+    # the bad file is frame 0 (skipped); hog-accurate blocks ceil(250 / 100) - 1 = 2 frames,
+    # so frame 3 gets the boxes of frame 1
+    got = [(f["frame"], f["pred_frame"]) for f in frames if f["type"] == "frame"]
+    assert got == [(1, None), (2, None), (3, 1)]
 
 
 def test_a_detector_whose_modality_is_missing_is_masked(tmp_path, capsys):

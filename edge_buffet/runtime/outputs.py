@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections import deque
 from pathlib import Path
 from typing import IO, Any
 
@@ -137,6 +138,7 @@ class VideoSink:
         self.path = check_writable(path)
         self.fps = fps
         self.writer: Any = None
+        self.stamps: deque[float] = deque(maxlen=30)  # output times: the fps of the run
 
     def frame(self, rt: Any, out: Any, cap: Any) -> None:
         import cv2
@@ -151,7 +153,11 @@ class VideoSink:
         colour = self.COLOURS[(src.action if src else 0) % len(self.COLOURS)][::-1]
         for x1, y1, x2, y2 in out.dets.xyxy.astype(int):
             cv2.rectangle(canvas, (x1, y1), (x2, y2), colour, 1)
+        now = time.perf_counter()
+        self.stamps.append(now)
+        fps = (len(self.stamps) - 1) / max(1e-9, now - self.stamps[0])
         label = "no prediction yet" if src is None else f"{rt.names[src.action]}  age {out.age}"
+        label += f"  {fps:.1f} fps" if len(self.stamps) > 1 else ""
         cv2.putText(canvas, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
         if self.writer is None:
             h, w = canvas.shape[:2]
