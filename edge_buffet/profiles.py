@@ -512,9 +512,10 @@ def parse_profile(doc: Any, path: Path | str = "<profile>") -> LatencyProfile:
 
 def profile_search_path() -> list[Path]:
     """Where profile names are looked up: ``$EDGE_BUFFET_PROFILE_PATH`` (os.pathsep-separated),
-    ``./profiles``, then the ``profiles/`` folder of this source tree."""
+    ``./profiles``, then the profiles that ship with the package (``edge_buffet/assets/
+    profiles``, which the source tree's ``profiles/`` links to)."""
     dirs = [Path(p) for p in os.environ.get("EDGE_BUFFET_PROFILE_PATH", "").split(os.pathsep) if p]
-    dirs += [Path.cwd() / "profiles", Path(__file__).resolve().parents[1] / "profiles"]
+    dirs += [Path.cwd() / "profiles", Path(__file__).resolve().parent / "assets" / "profiles"]
     seen, out = set(), []
     for d in dirs:
         key = d.resolve() if d.exists() else d
