@@ -272,7 +272,7 @@ def calibrate(
         provenance = Provenance(
             type="measured",
             source="edge-buffet calibrate",
-            date=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            date=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             fingerprint=device_fingerprint(),
             assumed=(),
             incomplete=result.incomplete,

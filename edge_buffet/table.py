@@ -175,7 +175,7 @@ class PredictionTable:
             empty_ap=np.array([1.0 if g.num_evaluated == 0 else 0.0 for g in gts]),
             meta={
                 "source": source or dataset.source,
-                "built": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+                "built": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             },
         )
         seq_of = table.sequence_of_rows()

@@ -2,11 +2,11 @@
 runtime dependencies only, a non-root user, the entrypoint."""
 
 import re
-import tomllib
 from pathlib import Path
 
 import pytest
 
+tomllib = pytest.importorskip("tomllib")  # Python 3.11+
 ROOT = Path(__file__).resolve().parent.parent
 
 
