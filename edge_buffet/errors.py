@@ -13,7 +13,16 @@ from pathlib import Path
 
 
 class InputError(ValueError):
-    """Bad input from the user: the message names the file or value at fault."""
+    """Bad input from the user: the message names the file or value at fault.
+
+    The message is kept to one line: text from elsewhere (a YAML parser's report, an
+    exception's own message) is joined with "; " where it had line breaks."""
+
+    def __init__(self, message: object = "") -> None:
+        text = str(message)
+        if "\n" in text:
+            text = "; ".join(" ".join(part.split()) for part in text.splitlines() if part.strip())
+        super().__init__(text)
 
 
 def suggest(word: str, choices: Iterable[str]) -> str:

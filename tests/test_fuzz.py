@@ -1,0 +1,222 @@
+"""Fuzzing the parsers: any input gives a valid object or the one-line InputError, never
+another exception, and never a half-written output file."""
+
+import json
+import os
+import string
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from edge_buffet.data.coco import read_coco_dataset, read_coco_results
+from edge_buffet.data.kitti import read_kitti_detections, read_kitti_tracking
+from edge_buffet.detectors.metadata import parse_metadata
+from edge_buffet.errors import InputError
+from edge_buffet.portfolio import parse_portfolio
+from edge_buffet.profiles import parse_profile
+
+FUZZ = settings(
+    max_examples=int(os.environ.get("FUZZ_EXAMPLES", "100")),
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
+
+# JSON-like values, nested a little
+scalars = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-5, 2000),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(string.printable, max_size=12),
+)
+values = st.recursive(
+    scalars,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=10), inner, max_size=4)
+    ),
+    max_leaves=20,
+)
+
+
+def _one_line(exc: InputError) -> None:
+    assert str(exc) and "\n" not in str(exc).strip()
+
+
+def _keys(*names):
+    """Mappings built from the schema's own keys, so the parser gets past the first check."""
+    return st.dictionaries(st.sampled_from(names), values, max_size=len(names))
+
+
+@FUZZ
+@given(
+    lines=st.lists(
+        st.one_of(
+            st.text(string.printable, max_size=60),
+            st.lists(
+                st.one_of(
+                    st.integers(-3, 30).map(str),
+                    st.sampled_from(["Car", "Pedestrian", "Cyclist", "DontCare", "Van", "x"]),
+                    st.floats(-50, 2000, allow_nan=False).map(lambda v: f"{v:.2f}"),
+                ),
+                min_size=10,
+                max_size=18,
+            ).map(" ".join),
+        ),
+        max_size=6,
+    )
+)
+def test_kitti_labels_and_detections(tmp_path, lines):
+    import tempfile
+
+    root = Path(tempfile.mkdtemp(dir=tmp_path))
+    (root / "label_02").mkdir(parents=True)
+    (root / "label_02" / "0000.txt").write_text("\n".join(lines))
+    det = root / "detections" / "rrc" / "Car"
+    det.mkdir(parents=True)
+    (det / "0000.txt").write_text("\n".join(s.replace(" ", ",") for s in lines))
+    try:
+        ds = read_kitti_tracking(root)
+        read_kitti_detections(root, "rrc", ds)
+    except InputError as exc:
+        _one_line(exc)
+
+
+@FUZZ
+@given(
+    doc=st.one_of(
+        values,
+        st.fixed_dictionaries(
+            {
+                "categories": st.one_of(values, st.lists(_keys("id", "name"), max_size=3)),
+                "videos": st.one_of(values, st.lists(_keys("id", "name", "fps"), max_size=3)),
+                "images": st.one_of(
+                    values,
+                    st.lists(
+                        _keys("id", "video_id", "frame_index", "file_name", "width", "height"),
+                        max_size=3,
+                    ),
+                ),
+                "annotations": st.one_of(
+                    values,
+                    st.lists(_keys("id", "image_id", "category_id", "bbox", "iscrowd"), max_size=3),
+                ),
+            }
+        ),
+    ),
+    results=values,
+)
+def test_coco_dataset_and_results(tmp_path, doc, results):
+    gt, res = tmp_path / "gt.json", tmp_path / "res.json"
+    gt.write_text(json.dumps(doc, allow_nan=True))
+    res.write_text(json.dumps(results, allow_nan=True))
+    try:
+        ds = read_coco_dataset(gt)
+    except InputError as exc:
+        _one_line(exc)
+        return
+    try:
+        read_coco_results(res, ds, "pred")
+    except InputError as exc:
+        _one_line(exc)
+
+
+@FUZZ
+@given(
+    doc=st.one_of(
+        values,
+        st.fixed_dictionaries(
+            {
+                "device": st.one_of(values, _keys("name", "provenance", "fingerprint")),
+                "detectors": st.one_of(
+                    values,
+                    st.dictionaries(
+                        st.sampled_from(["a", "b"]),
+                        st.one_of(values, _keys("samples_ms", "summary", "end_to_end")),
+                        max_size=2,
+                    ),
+                ),
+            }
+        ),
+    )
+)
+def test_profile_documents(doc):
+    try:
+        prof = parse_profile(doc)
+    except InputError as exc:
+        _one_line(exc)
+        return
+    for name in prof.detectors:
+        assert prof.timing(name).quantile(0.99) >= 0
+
+
+@FUZZ
+@given(
+    doc=st.one_of(
+        values,
+        st.fixed_dictionaries(
+            {
+                "classes": values,
+                "detectors": st.one_of(
+                    values,
+                    st.lists(
+                        _keys("name", "modality", "kind", "model", "classes", "options"),
+                        max_size=3,
+                    ),
+                ),
+            }
+        ),
+    )
+)
+def test_portfolio_documents(tmp_path, doc):
+    try:
+        parse_portfolio(doc, tmp_path / "buffet.yaml")
+    except InputError as exc:
+        _one_line(exc)
+
+
+@FUZZ
+@given(
+    text=st.one_of(
+        st.text(max_size=40),
+        values.map(json.dumps),
+        _keys("format", "classes", "modality", "input", "output", "label_offset").map(json.dumps),
+    )
+)
+def test_onnx_metadata(text):
+    try:
+        parse_metadata(text, "model.onnx")
+    except InputError as exc:
+        _one_line(exc)
+
+
+@FUZZ
+@given(text=st.text(max_size=80))
+def test_yaml_files_through_the_loaders(tmp_path, text):
+    """Raw text (often not YAML at all) given as a profile or a portfolio file."""
+    from edge_buffet.portfolio import load_portfolio
+    from edge_buffet.profiles import load_profile
+
+    path = tmp_path / "x.yaml"
+    path.write_text(text)
+    for load in (load_profile, load_portfolio):
+        try:
+            load(path)
+        except InputError as exc:
+            _one_line(exc)
+
+
+def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    """Outputs go through atomic_write: an error midway leaves the old file untouched."""
+    from edge_buffet.fileio import atomic_write
+
+    target = tmp_path / "out.json"
+    target.write_text("old")
+    with pytest.raises(RuntimeError), atomic_write(target) as fh:
+        fh.write("half")
+        raise RuntimeError("disk full")
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+    assert yaml.safe_load(Path(target).read_text()) == "old"
