@@ -18,8 +18,10 @@ def check_writable(path: str | Path) -> Path:
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise InputError(f"output {path} is a folder, not a file")
+    if parent.exists() and not parent.is_dir():
+        raise InputError(f"cannot write {path}: {parent} is a file, not a folder")
     if not parent.is_dir():
-        raise InputError(f"output directory does not exist: {parent}")
+        raise InputError(f"output directory does not exist: {parent} (for {path.name})")
     if not os.access(parent, os.W_OK):
         raise InputError(f"output directory is not writable: {parent}")
     return path

@@ -540,3 +540,51 @@ def test_rgb84_policy_sees_the_frame_and_refuses_a_source_without_rgb(tmp_path, 
     err = capsys.readouterr().err
     assert code == 2 and "the policy looks at the RGB frame (rgb84)" in err
     assert not (tmp_path / "o" / "frames.jsonl").exists()
+
+
+def test_an_output_folder_that_cannot_be_made_fails_before_the_first_frame(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file, not a folder")
+    code = cli(f"run --frames 5 --out {blocker}/out --quiet")
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "cannot create output folder" in err and str(blocker) in err
+    buffet, prof = _hog_buffet(tmp_path)
+    code = cli(
+        f"run --source {KITTI}/image_02/0001 --portfolio {buffet} --profile {prof} "
+        f"--out {tmp_path}/o --mot {blocker}/m.txt --quiet"
+    )
+    assert code == 2 and "m.txt" in capsys.readouterr().err
+
+
+def test_sigterm_mid_run_flushes_and_exits_0(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "edge_buffet",
+            "run",
+            "--frames",
+            "2000",
+            "--realtime",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    path = out / "frames.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not path.exists() or path.stat().st_size < 3000):
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    docs = [json.loads(x) for x in path.read_text().splitlines()]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stopped_early"] and summary["outputs"] == sum(
+        d["type"] == "frame" for d in docs
+    )
