@@ -588,3 +588,49 @@ def test_sigterm_mid_run_flushes_and_exits_0(tmp_path):
     assert summary["stopped_early"] and summary["outputs"] == sum(
         d["type"] == "frame" for d in docs
     )
+
+
+def test_soak_short_run_emits_every_frame_in_flat_memory(tmp_path):
+    """bench/bench_runtime.py does 10k frames; here 3k: exactly one output line per frame
+    and no memory growth after warm-up."""
+    import psutil
+
+    from edge_buffet.runtime.outputs import JsonlSink
+
+    rng = np.random.default_rng(0)
+    n = 3000
+    frames, preds = [], {k: [] for k in NAMES}
+    for i in range(n):
+        boxes = np.array([[10 + i % 50, 10, 60 + i % 50, 60]], np.float32)
+        frames.append(Frame("long", i, i / 10, GroundTruth(boxes, [0])))
+        for k in NAMES:
+            preds[k].append(
+                Detections(boxes + rng.normal(0, 2, (1, 4)).astype(np.float32), [0.9], [0])
+            )
+    ds = Dataset(ClassList(("car",)), (Sequence("long", 10.0, tuple(frames), 200, 100),))
+    table = PredictionTable.build(
+        ds,
+        [PredictionSet(k, "rgb", {"long": tuple(preds[k])}) for k in NAMES],
+        max_age=0,
+        images=False,
+    )
+    proc, rss = psutil.Process(), []
+
+    class Probe:
+        def frame(self, rt, out, cap):
+            if cap.index % 500 == 0:
+                rss.append(proc.memory_info().rss)
+
+    rt = Runtime(
+        [RecordedDetector(table, k) for k in NAMES],
+        make_policy("random", NAMES).policy,
+        _profile(),
+        10.0,
+        observation="none",
+        sinks=[JsonlSink(tmp_path / "f.jsonl", ("car",)), Scorer("hold"), Probe()],
+    )
+    rt.run(TableSource(table, "long"))
+    lines = [json.loads(x) for x in (tmp_path / "f.jsonl").read_text().splitlines()]
+    assert [x["frame"] for x in lines if x["type"] == "frame"] == list(range(n))
+    assert rt.stats.frames == n and len(rt.outputs) == 0  # nothing kept per frame
+    assert max(rss[1:]) - rss[1] < 0.05 * rss[1]
