@@ -171,3 +171,19 @@ def test_runtime_modules_import_without_torch():
     assert r.returncode == 0, r.stderr
     count, torch_loaded = r.stdout.split()
     assert int(count) >= 8 and torch_loaded == "False"
+
+
+@pytest.mark.skipif(sys.version_info[:2] != (3, 11), reason="argparse's layout is Python 3.11's")
+def test_cli_reference_is_current(monkeypatch):
+    import importlib.util
+
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location(
+        "cli_reference", root / "export" / "cli_reference.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    monkeypatch.setenv("COLUMNS", "100")
+    assert (root / "docs" / "CLI.md").read_text() == mod.render(), (
+        "docs/CLI.md is out of date: run python export/cli_reference.py"
+    )
