@@ -57,12 +57,9 @@ lint: $(VENV)/.dev-installed
 test: lint
 	$(VENV)/bin/pytest
 
+# every benchmark, side by side in one run, into bench/REPORT.md
 bench: $(VENV)/.dev-installed
-	$(PY) bench/bench_ap.py --kitti $(KITTI_ROOT)
-	$(PY) bench/bench_table.py
-	$(PY) bench/bench_synth.py
-	$(PY) bench/bench_rl.py --kitti $(KITTI_ROOT)
-	$(PY) bench/bench_runtime.py
+	$(PY) bench/report.py --kitti $(KITTI_ROOT)
 
 clean:
 	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache
