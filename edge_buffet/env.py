@@ -40,7 +40,7 @@ from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
 from edge_buffet.metrics import frame_ap_settings
 from edge_buffet.observe import OBSERVATIONS, raster_cells
 from edge_buffet.profiles import LatencyModel, LatencyProfile
-from edge_buffet.table import OBS_SIZE, PredictionTable
+from edge_buffet.table import OBS_SIZE, PredictionTable, image_size
 
 try:  # training uses gymnasium; evaluation and the runtime work without it
     import gymnasium as gym
@@ -185,16 +185,7 @@ class BuffetEnv(_Base):
     # ---------------------------------------------------------------- helpers
 
     def _image_size(self, seq: Any) -> tuple[float, float]:
-        if seq.width and seq.height:
-            return float(seq.width), float(seq.height)
-        a, b = (
-            int(self.table.gt_rows.offsets[seq.start]),
-            int(self.table.gt_rows.offsets[seq.start + seq.length]),
-        )
-        boxes = self.table.gt_rows.fields["xyxy"][a:b]
-        if boxes.size == 0:
-            return 1242.0, 375.0  # KITTI's image size when nothing else tells
-        return float(max(boxes[:, 2].max(), 1.0)), float(max(boxes[:, 3].max(), 1.0))
+        return image_size(self.table, seq)
 
     def _ap(self, det: int, pred_row: int, row: int) -> float:
         if det < 0:

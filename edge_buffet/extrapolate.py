@@ -7,8 +7,9 @@ Two extrapolators, chosen by name everywhere (env, evaluate, runtime):
   estimated from the two latest predictions. Boxes are matched greedily by IoU (highest
   first, same class, IoU >= ``min_iou``); a matched box's four coordinates each move at
   their own rate per frame, so a box that grows as an object comes closer keeps growing.
-  A box without a match, or either prediction being empty, is held. Moved boxes are
-  clipped to the image when its size is known, and boxes that leave it are dropped.
+  A box without a match, or either prediction being empty, is held as it is. Moved boxes
+  are clipped to the image when its size is known, and moved boxes that leave it (or
+  shrink to nothing) are dropped.
 
 Both are pure functions of (older prediction, its frame, latest prediction, its frame,
 target frame); frames are indices, so velocities are in pixels per frame.
@@ -79,13 +80,15 @@ def constant_velocity(
         return newer
     velocity = (moved[has] - older.xyxy[match[has]].astype(np.float64)) / span
     moved[has] += velocity * ahead
-    # a box whose sides crossed (it shrank through zero size) is gone; so is one that left
-    # the image
+    # a moved box is clipped to the image; one that shrank through zero size or left the
+    # image is gone. Held boxes stay exactly as they were.
     if image_size is not None:
         w, h = image_size
-        np.clip(moved[:, 0::2], 0.0, w, out=moved[:, 0::2])
-        np.clip(moved[:, 1::2], 0.0, h, out=moved[:, 1::2])
-    keep = (moved[:, 2] > moved[:, 0]) & (moved[:, 3] > moved[:, 1])
+        rows = moved[has]
+        np.clip(rows[:, 0::2], 0.0, w, out=rows[:, 0::2])
+        np.clip(rows[:, 1::2], 0.0, h, out=rows[:, 1::2])
+        moved[has] = rows
+    keep = ~has | ((moved[:, 2] > moved[:, 0]) & (moved[:, 3] > moved[:, 1]))
     return Detections(moved[keep].astype(np.float32), newer.scores[keep], newer.labels[keep])
 
 

@@ -447,6 +447,21 @@ class PredictionTable:
             raise InputError(f"{path}: array shapes do not match the table's {n} frames")
 
 
+def image_size(table: PredictionTable, seq: SequenceInfo) -> tuple[float, float]:
+    """A sequence's image size: as recorded, else the extent of its ground-truth boxes
+    (KITTI labels without images), else KITTI's 1242 x 375."""
+    if seq.width and seq.height:
+        return float(seq.width), float(seq.height)
+    a, b = (
+        int(table.gt_rows.offsets[seq.start]),
+        int(table.gt_rows.offsets[seq.start + seq.length]),
+    )
+    boxes = table.gt_rows.fields["xyxy"][a:b]
+    if boxes.size == 0:
+        return 1242.0, 375.0
+    return float(max(boxes[:, 2].max(), 1.0)), float(max(boxes[:, 3].max(), 1.0))
+
+
 def observation(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
     """The paper's state: the RGB frame downsampled to 84x84, uint8, channels first."""
     import cv2

@@ -70,3 +70,10 @@ def test_unknown_extrapolation_is_a_clear_error():
         check_extrapolation("constant")
     with pytest.raises(InputError, match="hold, constant-velocity"):
         extrapolate("linear", None, 0, _det([[0, 0, 1, 1]]), 1, 2)
+
+
+def test_held_boxes_are_left_as_they_are():
+    older = _det([[0, 0, 20, 20]])
+    newer = _det([[10, 0, 30, 20], [35, 0, 60, 20]])  # the second has no match: held
+    out = constant_velocity(older, 0, newer, 1, 2, image_size=(40, 30))
+    np.testing.assert_allclose(out.xyxy, [[20, 0, 40, 20], [35, 0, 60, 20]])

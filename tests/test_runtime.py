@@ -634,3 +634,57 @@ def test_soak_short_run_emits_every_frame_in_flat_memory(tmp_path):
     assert [x["frame"] for x in lines if x["type"] == "frame"] == list(range(n))
     assert rt.stats.frames == n and len(rt.outputs) == 0  # nothing kept per frame
     assert max(rss[1:]) - rss[1] < 0.05 * rss[1]
+
+
+def test_skipped_frame_numbers_do_not_stall_the_device_clock(table):
+    """Frame t+k may never come (unreadable, dropped): the result is used from the next
+    frame that does, and decisions go on."""
+    rt = _runtime(table, _profile(), "single:slow", "quantile", "hold")
+    caps = [c for c in TableSource(table, "s0") if c.index not in (3, 4, 11)]
+    rt.run(caps)
+    frames = [d.frame for d in rt.decisions]
+    # slow blocks 3: frame 0's result is due at 3, used at 5 (3 and 4 never came); the
+    # next decision is on 6; its result at 9, the next decision on 10 (11 never comes)
+    assert frames[:3] == [0, 6, 10] and len(frames) >= 5
+    assert rt.decisions[0].used_from == 5 and rt.decisions[1].used_from == 9
+    assert all(d.used_from is not None for d in list(rt.decisions)[:-1])
+
+
+def test_a_failed_decision_frame_keeps_the_latest_prediction_in_both_accountings(table):
+    inner = [RecordedDetector(table, n) for n in NAMES]
+    flaky = Flaky(inner[0], {2: "raise"})
+    scorer = Scorer("hold", record=True)
+    rt = Runtime(
+        [flaky, inner[1], inner[2]],
+        make_policy("single:fast", NAMES).policy,
+        _profile(),
+        10.0,
+        observation="none",
+        cooldown=0,
+        sinks=[scorer],
+        keep_outputs=True,
+    )
+    rt.run(TableSource(table, "s0"))
+    paper = {f: latest for f, latest, _ in scorer.records["paper"]}
+    stream = {f: latest for f, latest, _ in scorer.records["streaming"]}
+    assert rt.decisions[1].error and rt.decisions[1].frame == 1
+    assert paper[1] is rt.decisions[0].result and stream[1] is rt.decisions[0].result
+    assert paper[2] is rt.decisions[2].result  # and the next decision counts again
+    assert len(scorer.records["paper"]) == len(scorer.records["streaming"]) == 23
+
+
+def test_merged_source_pairs_by_frame_number(tmp_path):
+    import shutil
+
+    from edge_buffet.runtime.sources import ImageFolderSource, MergedSource
+
+    rgb, lidar = tmp_path / "rgb", tmp_path / "lidar"
+    shutil.copytree(KITTI / "image_02" / "0001", rgb)
+    shutil.copytree(KITTI / "image_02" / "0001", lidar)
+    (lidar / "000015.png").write_bytes(b"broken")  # the lidar side loses frame 1
+    src = MergedSource(
+        ImageFolderSource(rgb), {"lidar": ImageFolderSource(lidar, modality="lidar")}
+    )
+    caps = list(src)
+    assert [sorted(c.images) for c in caps] == [["lidar", "rgb"], ["rgb"], ["lidar", "rgb"]]
+    assert src.counter.unreadable == 1

@@ -254,6 +254,8 @@ def run(
     previous = {}
 
     def stop(signum: int, _frame: Any) -> None:
+        if rt._stop.is_set():  # a second signal: the run is stuck somewhere; stop now
+            raise KeyboardInterrupt
         rt.stop()
 
     for sig in (signal.SIGINT, signal.SIGTERM):

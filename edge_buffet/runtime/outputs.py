@@ -10,7 +10,9 @@ that frame's deadline (the paper's accounting credits the frame with it), and
 
 from __future__ import annotations
 
+import itertools
 import json
+import os
 import sys
 import time
 from collections import deque
@@ -102,31 +104,38 @@ class MotSink:
 
 
 class CocoSink:
-    """COCO results JSON (image_id = frame index, category_id = class index + 1), written
-    at the end, atomically."""
+    """COCO results JSON (image_id = frame index, category_id = class index + 1), streamed
+    to a temporary file beside the target and renamed into place at the end."""
 
     def __init__(self, path: Path) -> None:
+        import tempfile
+
         self.path = check_writable(path)
-        self.rows: list[dict[str, Any]] = []
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent
+        )
+        self.tmp = Path(tmp)
+        self.fh: IO[str] = os.fdopen(fd, "w", encoding="utf-8")
+        self.fh.write("[")
+        self.first = True
 
     def frame(self, rt: Any, out: Any, cap: Any) -> None:
         for (x1, y1, x2, y2), s, lab in zip(
             out.dets.xyxy, out.dets.scores, out.dets.labels, strict=True
         ):
-            self.rows.append(
-                {
-                    "image_id": int(out.frame),
-                    "category_id": int(lab) + 1,
-                    "bbox": [round(float(v), 2) for v in (x1, y1, x2 - x1, y2 - y1)],
-                    "score": round(float(s), 5),
-                }
-            )
+            row = {
+                "image_id": int(out.frame),
+                "category_id": int(lab) + 1,
+                "bbox": [round(float(v), 2) for v in (x1, y1, x2 - x1, y2 - y1)],
+                "score": round(float(s), 5),
+            }
+            self.fh.write(("" if self.first else ",") + json.dumps(row, separators=(",", ":")))
+            self.first = False
 
     def close(self, rt: Any) -> None:
-        from edge_buffet.fileio import atomic_write
-
-        with atomic_write(self.path) as fh:
-            json.dump(self.rows, fh)
+        self.fh.write("]\n")
+        self.fh.close()
+        os.replace(self.tmp, self.path)
 
 
 class VideoSink:
@@ -190,7 +199,9 @@ class ConsoleSink:
             f"{n} {100 * u / max(1, usage.sum()):.0f}%"
             for n, u in zip(rt.names, usage, strict=True)
         )
-        lat = [v for vs in rt.stats.latency_ms.values() for v in vs]
+        lat = [
+            v for vs in rt.stats.latency_ms.values() for v in itertools.islice(reversed(vs), 200)
+        ]
         p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
         self.stream.write(
             f"\r{self.n} frames  {self.n / (now - self.t0):.1f} fps  dropped {rt.counter.dropped if rt.counter else 0}  "

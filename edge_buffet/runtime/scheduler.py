@@ -39,6 +39,13 @@ from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.runtime.sources import Capture
 
 
+def _fault_kind(exc: BaseException) -> str:
+    """``malformed`` for output that failed validation, ``raised`` for anything else."""
+    if isinstance(exc, ValueError) and not isinstance(exc, InputError):
+        return "malformed"
+    return "raised"
+
+
 @dataclass(frozen=True)
 class Prediction:
     """A detector's result: made by action ``action`` on frame ``frame``."""
@@ -144,10 +151,16 @@ class Worker:
         self.jobs.put((ticket, fn))
 
     def stop(self) -> None:
+        """Let the thread end after its current job (a hung job keeps it alive; it is a
+        daemon, and the runtime masks that detector while it lives)."""
         try:
             self.jobs.put_nowait(None)
-        except queue.Full:  # a hung job holds the slot: the daemon thread is abandoned
+        except queue.Full:
             pass
+
+    @property
+    def busy(self) -> bool:
+        return self.thread.is_alive()
 
 
 def check_detections(dets: Any, size: tuple[float, float] | None) -> Detections:
@@ -209,6 +222,8 @@ class Runtime:
         self.outputs: list[FrameOutput] = []
         self.keep_outputs = keep_outputs
         self.counter: Any = None  # the source's skipped-frame counter, when run() sets it
+        #: workers abandoned with a hung detection, by action: masked while they live
+        self._hung: dict[int, Worker] = {}
         self._worker: Worker | None = None
         self._ticket = 0
         self._stop = threading.Event()
@@ -294,6 +309,7 @@ class Runtime:
             _, out, ms = self._worker.results.get(timeout=self.timeout_s)
         except queue.Empty:
             self._worker.stop()
+            self._hung[action] = self._worker
             self._worker = None  # abandoned: a fresh worker takes the next job
             return None, "timeout", self.timeout_s * 1e3
         if isinstance(out, Exception):
@@ -402,7 +418,8 @@ class Runtime:
                         assert dets is not None
                         made.result = Prediction(made.action, cap.index, dets)
                         pending = made
-            if pending is not None and pending.frame + pending.blocked == cap.index:
+            # >=: a frame number the source skipped (unreadable, dropped) must not stall it
+            if pending is not None and pending.frame + pending.blocked <= cap.index:
                 pending.used_from = cap.index
                 assert pending.result is not None
                 before, latest = latest, pending.result
@@ -421,16 +438,22 @@ class Runtime:
                 break
 
     def _run_wall(self, captures: Iterable[Capture]) -> None:
+        """Deadlines and emit times are seconds since the run started, the base of the
+        sources' capture times (paced files, live readers); a frame is ``late`` when it is
+        answered more than half a period after its deadline."""
         latest: Prediction | None = None
         before: Prediction | None = None
         pending: Decision | None = None
         started = 0.0
         self._worker = Worker()
         period = 1 / self.fps
+        t0 = time.monotonic()
         for cap in captures:
-            t0 = time.perf_counter()
-            arrival = time.monotonic()
-            deadline = arrival + period
+            early = t0 + cap.capture_time - time.monotonic()
+            if early > 0:  # a source that is not paced: a frame is not there before its time
+                time.sleep(early)
+            tick = time.perf_counter()
+            deadline = t0 + max(cap.capture_time, time.monotonic() - t0 - period) + period
             made = None
             if pending is None:
                 made = self._decide(cap, latest)
@@ -438,7 +461,7 @@ class Runtime:
                     self._ticket += 1
                     self._worker.submit(self._ticket, self._run_detector(made.action, cap))
                     pending, started = made, time.monotonic()
-            self.stats.overhead_ms.append((time.perf_counter() - t0) * 1e3)
+            self.stats.overhead_ms.append((time.perf_counter() - tick) * 1e3)
             if pending is not None:  # wait for the result until this frame's deadline
                 try:
                     _, out, ms = self._worker.results.get(
@@ -447,8 +470,12 @@ class Runtime:
                 except queue.Empty:
                     out = None
                     if time.monotonic() - started > self.timeout_s:
+                        pending.error = "timeout"
+                        pending.latency_ms = self.timeout_s * 1e3
+                        self.stats.latency(self.names[pending.action], pending.latency_ms)
                         self._fault(pending.action, cap.index, "timeout", "timeout")
                         self._worker.stop()
+                        self._hung[pending.action] = self._worker
                         self._worker = Worker()
                         pending = None
                 if out is not None and pending is not None:
@@ -456,8 +483,9 @@ class Runtime:
                     pending.blocked = cap.index - pending.frame
                     self.stats.latency(self.names[pending.action], ms)
                     if isinstance(out, Exception):
-                        kind = "malformed" if isinstance(out, ValueError) else "raised"
-                        pending.error = f"{kind}: {out}"
+                        kind = _fault_kind(out)
+                        detail = str(out).splitlines()[0] if str(out) else type(out).__name__
+                        pending.error = f"{kind}: {detail}"
                         self._fault(pending.action, cap.index, kind, pending.error)
                     else:
                         pending.result = Prediction(pending.action, pending.frame, out)
@@ -465,8 +493,7 @@ class Runtime:
                         before, latest = latest, pending.result
                     pending = None
             now = time.monotonic()
-            late = now > deadline + 0.5 * period
-            self._emit(cap, latest, before, made, time.time(), late)
+            self._emit(cap, latest, before, made, now - t0, now > deadline + 0.5 * period)
             if self._stop.is_set():
                 break
         if pending is not None:  # drain: the paper accounting still credits its own frame
@@ -477,3 +504,5 @@ class Runtime:
             if out is not None and not isinstance(out, Exception):
                 pending.result = Prediction(pending.action, pending.frame, out)
                 pending.latency_ms = ms
+            else:
+                pending.error = pending.error or "unfinished"

@@ -37,6 +37,7 @@ class Scorer:
         self._prior: list[Any] = []  # results of the last two decisions before the current
         self._current: Any = None  # the current decision (its result: the next prior)
         self._waiting: tuple[Any, ...] | None = None  # (frame, gt, size, decision)
+        self._undo: tuple[Any, list[Any]] = (None, [])  # state before the waiting decision
 
     def _dets(self, frame: int, size: Any, latest: Any, before: Any) -> Detections:
         if latest is None:
@@ -72,13 +73,20 @@ class Scorer:
         frame, gt, size, d = self._waiting
         if d.result is not None:
             self._credit("paper", frame, gt, size, d.result, self._p(1))
-        elif d.error is not None or final:  # no result: the frame keeps the older one
+        elif d.error is not None or final:  # no result: undo it, the frame keeps the latest
             if self._current is d:
-                self._current = None
-            self._credit("paper", frame, gt, size, self._p(1), self._p(2))
+                self._current, self._prior = self._undo
+            self._credit("paper", frame, gt, size, *self._latest())
         else:
             return
         self._waiting = None
+
+    def _latest(self) -> tuple[Any, Any]:
+        """The newest successful result and the one before it (a failed decision's frame
+        keeps what was there)."""
+        if self._current is not None and self._current.result is not None:
+            return self._current.result, self._p(1)
+        return self._p(1), self._p(2)
 
     def _p(self, back: int) -> Any:
         return self._prior[-back] if len(self._prior) >= back else None
@@ -95,14 +103,18 @@ class Scorer:
         self._resolve()
         if out.decision is not None and rt.decisions and rt.decisions[-1].frame == out.frame:
             d = rt.decisions[-1]
-            if d.error is None:
-                if self._current is not None and self._current.result is not None:
-                    self._prior.append(self._current.result)
-                    del self._prior[:-2]
-                self._current = d
-                self._waiting = (out.frame, gt, size, d)
-                self._resolve()
+            self._resolve(final=True)  # a decision before this one must not go unscored
+            if d.error is not None:  # failed at once: the frame keeps the latest result
+                self._credit("paper", out.frame, gt, size, *self._latest())
                 return
+            self._undo = (self._current, list(self._prior))
+            if self._current is not None and self._current.result is not None:
+                self._prior.append(self._current.result)
+                del self._prior[:-2]
+            self._current = d
+            self._waiting = (out.frame, gt, size, d)
+            self._resolve()
+            return
         self._credit("paper", out.frame, gt, size, self._p(1), self._p(2))
 
     def close(self, rt: Any) -> None:

@@ -13,6 +13,7 @@ import re
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,7 +72,7 @@ class Counter:
     def __init__(self) -> None:
         self.dropped = 0
         self.unreadable = 0
-        self.errors: list[str] = []
+        self.errors: deque[str] = deque(maxlen=100)  # the latest messages
 
     def bad(self, message: str) -> None:
         self.unreadable += 1
@@ -159,7 +160,10 @@ class TableSource(Source):
         )
 
     def __iter__(self) -> Iterator[Capture]:
+        from edge_buffet.table import image_size
+
         t, s = self.table, self.seq
+        w, h = image_size(t, s)  # the env's size, so observations and clipping agree
         for i, row in enumerate(range(s.start, s.start + s.length)):
             gt = t.gt(row)
             f = Frame(s.name, int(t.frame_index[row]), float(i / s.fps), gt)
@@ -170,8 +174,8 @@ class TableSource(Source):
                 gt,
                 f,
                 s.name,
-                float(s.width or 0),
-                float(s.height or 0),
+                w,
+                h,
                 float(t.mean_pixel[row]),
                 t.observation(row),
             )
@@ -300,7 +304,6 @@ class MergedSource(Source):
     def __init__(self, primary: Source, extra: dict[str, Source]) -> None:
         super().__init__()
         self.primary, self.extra = primary, extra
-        self.counter = primary.counter
         info = primary.info
         self.info = SourceInfo(
             info.name + "".join(f" + {m}:{s.info.name}" for m, s in extra.items()),
@@ -312,15 +315,28 @@ class MergedSource(Source):
         )
 
     def __iter__(self) -> Iterator[Capture]:
+        """Pairs by frame number: a frame one side skipped (unreadable) is not paired with
+        the other side's next frame; it just lacks that modality."""
         others = {m: iter(s) for m, s in self.extra.items()}
+        ahead: dict[str, Capture | None] = dict.fromkeys(others)
+        seen_dropped = 0
         for cap in self.primary:
+            self.counter.dropped += self.primary.counter.dropped - seen_dropped  # live drops
+            seen_dropped = self.primary.counter.dropped
             for m, it in others.items():
-                nxt = next(it, None)
-                if nxt is None:
-                    return
-                img = next(iter(nxt.images.values()), None)
-                if img is not None:
-                    cap.images[m] = img
+                nxt = ahead[m]
+                while nxt is None or nxt.index < cap.index:
+                    nxt = next(it, None)
+                    if nxt is None:
+                        return
+                ahead[m] = nxt
+                if nxt.index == cap.index:
+                    img = next(iter(nxt.images.values()), None)
+                    if img is not None:
+                        cap.images[m] = img
+            self.counter.unreadable = self.primary.counter.unreadable + sum(
+                s.counter.unreadable for s in self.extra.values()
+            )
             yield cap
 
     def close(self) -> None:
@@ -335,27 +351,33 @@ def _newest_first(
     counter: Counter,
 ) -> Iterator[Capture]:
     """Live sources: a reader thread keeps only the newest frame; overwritten ones count
-    as dropped, so nothing queues up when the consumer falls behind."""
+    as dropped, so nothing queues up when the consumer falls behind. The reader owns the
+    capture while it runs; it is joined before the source may be closed."""
     slot: list[tuple[int, np.ndarray, float] | None] = [None]
     cond = threading.Condition()
     done = threading.Event()
+    failure: list[BaseException] = []
 
     def reader() -> None:
         i = 0
         t0 = time.monotonic()
-        while not done.is_set():
-            img = read()
-            if img is None:
-                break
+        try:
+            while not done.is_set():
+                img = read()
+                if img is None:
+                    break
+                with cond:
+                    if slot[0] is not None:
+                        counter.dropped += 1
+                    slot[0] = (i, img, time.monotonic() - t0)
+                    cond.notify()
+                i += 1
+        except Exception as exc:  # a decoder error ends the stream, it does not hang it
+            failure.append(exc)
+        finally:
+            done.set()
             with cond:
-                if slot[0] is not None:
-                    counter.dropped += 1
-                slot[0] = (i, img, time.monotonic() - t0)
                 cond.notify()
-            i += 1
-        done.set()
-        with cond:
-            cond.notify()
 
     thread = threading.Thread(target=reader, daemon=True, name="edge-buffet-reader")
     thread.start()
@@ -366,10 +388,13 @@ def _newest_first(
                     cond.wait(0.5)
                 item, slot[0] = slot[0], None
             if item is None:
+                if failure:
+                    counter.bad(f"the stream failed: {str(failure[0]).splitlines()[0]}")
                 return
             yield make(*item)
     finally:
         done.set()
+        thread.join(timeout=5.0)
 
 
 def paced(captures: Iterator[Capture], fps: float, counter: Counter) -> Iterator[Capture]:
