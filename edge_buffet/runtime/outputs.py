@@ -185,6 +185,7 @@ class ConsoleSink:
 
     def __init__(self, every: float = 2.0, stream: IO[str] = sys.stderr) -> None:
         self.every, self.stream = every, stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
         self.t0 = self.last = time.perf_counter()
         self.n = 0
 
@@ -203,12 +204,13 @@ class ConsoleSink:
             v for vs in rt.stats.latency_ms.values() for v in itertools.islice(reversed(vs), 200)
         ]
         p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
+        head, tail = ("\r", "") if self.tty else ("", "\n")  # a log file gets whole lines
         self.stream.write(
-            f"\r{self.n} frames  {self.n / (now - self.t0):.1f} fps  dropped {rt.counter.dropped if rt.counter else 0}  "
-            f"latency p50 {p50:.0f} ms p99 {p99:.0f} ms  {share}   "
+            f"{head}{self.n} frames  {self.n / (now - self.t0):.1f} fps  dropped {rt.counter.dropped if rt.counter else 0}  "
+            f"latency p50 {p50:.0f} ms p99 {p99:.0f} ms  {share}   {tail}"
         )
         self.stream.flush()
 
     def close(self, rt: Any) -> None:
-        if self.n:
+        if self.n and self.tty:
             self.stream.write("\n")
