@@ -74,6 +74,8 @@ def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
 
     if spec.endswith(".onnx") or Path(spec).is_file():
         pol = OnnxPolicy(spec, names)
+        channels = int(pol.meta.get("channels", 3))
+        pol.q_values(np.zeros((channels, 84, 84), np.uint8))  # warm up before the first frame
 
         def rank(obs: Any, info: dict[str, Any], allowed: np.ndarray) -> list[int]:
             q = pol.q_values(obs)
