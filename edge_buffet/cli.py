@@ -443,11 +443,10 @@ def _split_sequences(
 ) -> tuple[list[str], list[str]]:
     names = [s.name for s in table.sequences]
 
-    def expand(items: list[str]) -> list[str]:
-        return _expand_sequences(table, items)
-
-    val_names = expand(val) if val else []
-    train_names = expand(train) if train else [n for n in names if n not in val_names]
+    val_names = _expand_sequences(table, val) if val else []
+    train_names = (
+        _expand_sequences(table, train) if train else [n for n in names if n not in val_names]
+    )
     if set(train_names) & set(val_names):
         raise InputError(
             f"sequences in both training and validation: {sorted(set(train_names) & set(val_names))}"

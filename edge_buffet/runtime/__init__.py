@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import signal
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -278,7 +277,3 @@ def run(
     with atomic_write(out_dir / "summary.json") as fh:
         json.dump(doc, fh, indent=2)
     return doc
-
-
-def _print(doc: dict[str, Any]) -> None:  # pragma: no cover - CLI sugar
-    print(format_summary(doc), file=sys.stdout)

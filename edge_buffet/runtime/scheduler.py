@@ -39,11 +39,30 @@ from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.runtime.sources import Capture
 
 
-def _fault_kind(exc: BaseException) -> str:
-    """``malformed`` for output that failed validation, ``raised`` for anything else."""
-    if isinstance(exc, ValueError) and not isinstance(exc, InputError):
-        return "malformed"
-    return "raised"
+def describe_fault(exc: BaseException) -> tuple[str, str]:
+    """(kind, message) of a failed detection: ``malformed`` for output that failed
+    validation, ``raised`` for anything else; the message is its first line."""
+    kind = (
+        "malformed" if isinstance(exc, ValueError) and not isinstance(exc, InputError) else "raised"
+    )
+    detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return kind, f"{kind}: {detail}"
+
+
+def carry(
+    method: str,
+    latest: Prediction | None,
+    before: Prediction | None,
+    frame: int,
+    size: tuple[float, float],
+) -> Detections:
+    """What ``frame`` is answered with: the latest prediction carried forward by
+    ``method`` (``before`` sets the velocity), or nothing before the first one."""
+    if latest is None:
+        return Detections.empty()
+    if method == "hold" or before is None:
+        return latest.dets
+    return extrapolate(method, before.dets, before.frame, latest.dets, latest.frame, frame, size)
 
 
 @dataclass(frozen=True)
@@ -260,10 +279,10 @@ class Runtime:
                 cap.rgb84,
             )
         rgb = cap.images.get("rgb")
-        info = {
-            "row": cap.index,
-            "mean_pixel": float(rgb.mean()) if rgb is not None else cap.mean_pixel,
-        }
+        mean = cap.mean_pixel  # the sources compute it from the RGB frame they read
+        if not np.isfinite(mean) and rgb is not None:  # RGB from a second source
+            mean = float(rgb.mean())
+        info = {"row": cap.index, "mean_pixel": mean}
         if self.rank is not None:
             order = self.rank(obs, info, allowed)
         else:
@@ -313,12 +332,7 @@ class Runtime:
             self._worker = None  # abandoned: a fresh worker takes the next job
             return None, "timeout", self.timeout_s * 1e3
         if isinstance(out, Exception):
-            kind = "malformed" if isinstance(out, ValueError) else "raised"
-            return (
-                None,
-                f"{kind}: {str(out).splitlines()[0] if str(out) else type(out).__name__}",
-                ms,
-            )
+            return None, describe_fault(out)[1], ms
         return out, "", ms
 
     # --------------------------------------------------------------------- loop
@@ -350,20 +364,7 @@ class Runtime:
         emit_time: float,
         late: bool = False,
     ) -> None:
-        if latest is None:
-            dets = Detections.empty()
-        elif self.extrapolation == "hold" or before is None:
-            dets = latest.dets
-        else:
-            dets = extrapolate(
-                self.extrapolation,
-                before.dets,
-                before.frame,
-                latest.dets,
-                latest.frame,
-                cap.index,
-                cap.size,
-            )
+        dets = carry(self.extrapolation, latest, before, cap.index, cap.size)
         out = FrameOutput(
             cap.index,
             cap.capture_time,
@@ -483,9 +484,7 @@ class Runtime:
                     pending.blocked = cap.index - pending.frame
                     self.stats.latency(self.names[pending.action], ms)
                     if isinstance(out, Exception):
-                        kind = _fault_kind(out)
-                        detail = str(out).splitlines()[0] if str(out) else type(out).__name__
-                        pending.error = f"{kind}: {detail}"
+                        kind, pending.error = describe_fault(out)
                         self._fault(pending.action, cap.index, kind, pending.error)
                     else:
                         pending.result = Prediction(pending.action, pending.frame, out)

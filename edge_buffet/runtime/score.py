@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from edge_buffet.detections import Detections
-from edge_buffet.extrapolate import extrapolate
 from edge_buffet.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
+from edge_buffet.runtime.scheduler import carry
 
 ACCOUNTINGS = ("paper", "streaming")
 BATCH = 256
@@ -39,22 +39,13 @@ class Scorer:
         self._waiting: tuple[Any, ...] | None = None  # (frame, gt, size, decision)
         self._undo: tuple[Any, list[Any]] = (None, [])  # state before the waiting decision
 
-    def _dets(self, frame: int, size: Any, latest: Any, before: Any) -> Detections:
-        if latest is None:
-            return Detections.empty()
-        if before is None or self.extrapolation == "hold":
-            return latest.dets
-        return extrapolate(
-            self.extrapolation, before.dets, before.frame, latest.dets, latest.frame, frame, size
-        )
-
     def _credit(self, acc: str, frame: int, gt: Any, size: Any, latest: Any, before: Any) -> None:
         if self.record:
             self.records[acc].append((frame, latest, before))
         if gt is None:
             self.scored = False
             return
-        self.buf[acc].append((gt, self._dets(frame, size, latest, before)))
+        self.buf[acc].append((gt, carry(self.extrapolation, latest, before, frame, size)))
         if len(self.buf[acc]) >= BATCH:
             self._flush(acc)
 

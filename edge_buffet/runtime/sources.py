@@ -80,6 +80,11 @@ class Counter:
         print(f"edge-buffet: skipped frame: {message}", file=sys.stderr)
 
 
+def _brightness(modality: str, img: np.ndarray) -> float:
+    """The mean pixel value the lighting heuristic reads: of RGB frames only."""
+    return float(img.mean()) if modality == "rgb" else float("nan")
+
+
 def redact(uri: str) -> str:
     """A stream URL without its password (``rtsp://user:***@host/...``)."""
     return re.sub(r"(://[^:/@]+):[^@/]*@", r"\1:***@", uri)
@@ -241,7 +246,7 @@ class ImageFolderSource(Source):
                 {self.modality: img},
                 width=float(img.shape[1]),
                 height=float(img.shape[0]),
-                mean_pixel=float(img.mean()),
+                mean_pixel=_brightness(self.modality, img),
             )
 
 
@@ -281,7 +286,7 @@ class VideoSource(Source):
             {self.modality: img},
             width=float(img.shape[1]),
             height=float(img.shape[0]),
-            mean_pixel=float(img.mean()),
+            mean_pixel=_brightness(self.modality, img),
         )
 
     def __iter__(self) -> Iterator[Capture]:
