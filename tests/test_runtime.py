@@ -382,45 +382,34 @@ def test_bundled_demo_runs_without_torch(tmp_path):
     assert set(summary["frame_ap"]) == {"paper", "streaming"}
 
 
-def test_sigint_mid_run_keeps_every_line_and_writes_the_summary(tmp_path):
-    video = tmp_path / "in.avi"
-    _write_video(video, frames=200)
-    buffet, prof = _hog_buffet(tmp_path)
-    out = tmp_path / "out"
+def _interrupt(args, out, sig, min_bytes, wait_s):
+    """Start `edge-buffet run ARGS --out OUT --quiet`, wait until frames.jsonl holds
+    ``min_bytes``, send ``sig``; returns the frames.jsonl lines (each parsed, so each
+    complete) and the summary, after checking the run exited 0."""
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "edge_buffet",
-            "run",
-            "--source",
-            str(video),
-            "--portfolio",
-            str(buffet),
-            "--profile",
-            str(prof),
-            "--clock",
-            "wall",
-            "--out",
-            str(out),
-            "--quiet",
-            "--policy",
-            "single:hog-fast",
-        ],
+        [sys.executable, "-m", "edge_buffet", "run", *args, "--out", str(out), "--quiet"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     path = out / "frames.jsonl"
-    deadline = time.time() + 60
-    while time.time() < deadline and (not path.exists() or path.stat().st_size < 2000):
+    deadline = time.time() + wait_s
+    while time.time() < deadline and (not path.exists() or path.stat().st_size < min_bytes):
         time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
-    lines = path.read_text().splitlines()
-    docs = [json.loads(x) for x in lines]  # every line complete
-    summary = json.loads((out / "summary.json").read_text())
+    docs = [json.loads(x) for x in path.read_text().splitlines()]
+    return docs, json.loads((out / "summary.json").read_text())
+
+
+def test_sigint_mid_run_keeps_every_line_and_writes_the_summary(tmp_path):
+    video = tmp_path / "in.avi"
+    _write_video(video, frames=200)
+    buffet, prof = _hog_buffet(tmp_path)
+    args = ["--source", str(video), "--portfolio", str(buffet), "--profile", str(prof)]
+    args += ["--clock", "wall", "--policy", "single:hog-fast"]
+    docs, summary = _interrupt(args, tmp_path / "out", signal.SIGINT, 2000, 60)
     assert summary["stopped_early"] and 0 < summary["outputs"] < 200
     assert summary["outputs"] == sum(d["type"] == "frame" for d in docs)
 
@@ -558,33 +547,8 @@ def test_an_output_folder_that_cannot_be_made_fails_before_the_first_frame(tmp_p
 
 
 def test_sigterm_mid_run_flushes_and_exits_0(tmp_path):
-    out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "edge_buffet",
-            "run",
-            "--frames",
-            "2000",
-            "--realtime",
-            "--out",
-            str(out),
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    path = out / "frames.jsonl"
-    deadline = time.time() + 120
-    while time.time() < deadline and (not path.exists() or path.stat().st_size < 3000):
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 0, err
-    docs = [json.loads(x) for x in path.read_text().splitlines()]
-    summary = json.loads((out / "summary.json").read_text())
+    args = ["--frames", "2000", "--realtime"]
+    docs, summary = _interrupt(args, tmp_path / "out", signal.SIGTERM, 3000, 120)
     assert summary["stopped_early"] and summary["outputs"] == sum(
         d["type"] == "frame" for d in docs
     )
