@@ -327,6 +327,8 @@ def _detector_train(args: argparse.Namespace) -> int:
         lr=args.lr,
         optimizer=args.optimizer,
         warmup_iters=args.warmup,
+        schedule=args.schedule,
+        roi_samples=args.roi_samples,
         max_iters=args.max_iters,
         seed=args.seed,
         threads=args.threads,
@@ -818,6 +820,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--optimizer", choices=["adamw", "sgd"], default="adamw")
     p.add_argument("--warmup", type=int, default=100, help="linear warm-up iterations")
+    p.add_argument(
+        "--schedule",
+        choices=["constant", "cosine"],
+        default="constant",
+        help="learning rate after warm-up (cosine: decays to 0 at the last iteration)",
+    )
+    p.add_argument(
+        "--roi-samples",
+        type=int,
+        default=512,
+        help="proposals per image in the box head's loss (default 512; fewer is faster on CPU)",
+    )
     p.add_argument("--max-iters", type=int, default=0, help="stop after N iterations (0: no limit)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)

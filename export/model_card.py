@@ -53,7 +53,7 @@ def main() -> None:
         [light[(t.sequences[int(seq_of[r])].name, int(t.frame_index[r]))] for r in rows]
     )
 
-    table1, by_light, info = [], [], []
+    table1, by_light, info, recipe = [], [], [], []
     coco = t.setting("AP@0.5:0.95")
     for name, (run, arch, modality) in MODELS.items():
         d = t.detector(name)
@@ -85,6 +85,18 @@ def main() -> None:
                 f"{seconds / 60:.1f}",
             ]
         )
+        a = state["args"]
+        recipe.append(
+            [
+                name,
+                f"{a['lr']:g}",
+                a.get("schedule", "constant"),
+                a.get("roi_samples", 512),
+                a["batch_size"],
+                a["threads"],
+            ]
+        )
+    train_min = sum(float(row[-1]) for row in info)
     counts = {lv: int((lights == lv).sum()) for lv in LIGHTS}
     # the order the buffet is meant to have, checked on these numbers
     day = {row[0]: row[1 + LIGHTS.index("day")] for row in by_light}
@@ -118,7 +130,8 @@ def main() -> None:
         "for the paper's ResNet-50-FPN and FBNet models, whose Jetson AGX Xavier timings",
         "(`profiles/jetson-agx-xavier.yaml`) they borrow by name.",
         "",
-        "Rebuild all of it with `make demo-assets` (about two hours on that VM).",
+        f"Rebuild all of it with `make demo-assets`: on that VM its four trainings took {train_min:.0f}",
+        "minutes, and the data, the exports and the table about 5 more.",
         "",
         "## Models",
         "",
@@ -138,15 +151,24 @@ def main() -> None:
         "```",
         "",
         "Training command (per model): `edge-buffet detector train --arch ARCH --modality M",
-        "--data build/demo-data --split detector-train --max-iters N --batch-size 4 --lr 1e-3",
-        "--warmup 100 --seed 0` (AdamW, weight decay 0.05, horizontal flips; brightness and",
-        "contrast jitter for RGB), N = 1000, except 2500 for the big RGB model: from random",
-        "initialisation it learns slowest, and at 1000 iterations it was behind the big lidar",
-        "model even by day (0.207 vs 0.288 per-frame AP@0.5:0.95 on the test split's daylight",
-        "frames). Its 2500 iterations ran as 1000 (2 threads) resumed to 2500 (1 thread) while",
-        "other jobs shared the CPU; `make demo-assets` runs them in one go. It takes more than",
-        "the 20 minutes a demo detector was meant to take. Ground-truth boxes marked ignore are",
-        "not training targets.",
+        "--data build/demo-data --split detector-train --max-iters N --batch-size 4 --lr LR",
+        "--warmup 100 --schedule S --roi-samples R --seed 0` (AdamW, weight decay 0.05,",
+        "horizontal flips; brightness and contrast jitter for RGB), with these settings (read",
+        "from each checkpoint):",
+        "",
+        "```",
+        format_rows(
+            ["portfolio name", "lr", "schedule", "roi samples", "batch", "threads"], recipe
+        ),
+        "```",
+        "",
+        "The big RGB model learns slowest from random initialisation: with the others' recipe",
+        "(1000 iterations, constant rate 1e-3, 512 RoI samples) it was behind the big lidar model",
+        "even by day (0.207 vs 0.288 per-frame AP@0.5:0.95 on the test split's daylight frames).",
+        "It gets 2000 iterations with a cosine-decayed rate from 2e-3 and 128 sampled proposals",
+        "per image instead of 512: on this CPU, RoIAlign's backward pass was half of an",
+        "iteration, and the smaller sample cut an iteration from 0.76 s to 0.44 s. Ground-truth",
+        "boxes marked ignore are not training targets.",
         "",
         f"## Accuracy on the test split ({len(test)} sequences, {rows.size} frames)",
         "",

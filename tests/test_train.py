@@ -10,7 +10,13 @@ torch = pytest.importorskip("torch")
 from edge_buffet.data.synth import preset, write_dataset  # noqa: E402
 from edge_buffet.detectors.onnx import OnnxDetector  # noqa: E402
 from edge_buffet.errors import InputError  # noqa: E402
-from edge_buffet.train.detector import TrainArgs, load_checkpoint, load_training_data, train  # noqa: E402
+from edge_buffet.train.detector import (  # noqa: E402
+    TrainArgs,
+    learning_rate,
+    load_checkpoint,
+    load_training_data,
+    train,
+)
 from edge_buffet.train.export import export_detector, parity  # noqa: E402
 from edge_buffet.train.zoo import ARCHS, build_detector, count_parameters  # noqa: E402
 
@@ -58,6 +64,34 @@ def test_training_reduces_the_loss_and_resumes(tiny, tmp_path):
     ]
     with pytest.raises(InputError, match="no checkpoint"):
         train(TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path / "empty")), resume=True)
+
+
+def test_learning_rate_warms_up_then_follows_the_schedule():
+    args = TrainArgs("fbnet-fpn-lite", "rgb", "d", "o", lr=2e-3, warmup_iters=100)
+    assert learning_rate(args, 0, 1100) == pytest.approx(2e-5)
+    assert learning_rate(args, 49, 1100) == pytest.approx(1e-3)
+    assert learning_rate(args, 700, 1100) == 2e-3  # constant after warm-up
+    args.schedule = "cosine"
+    assert learning_rate(args, 49, 1100) == pytest.approx(1e-3)  # same warm-up
+    assert learning_rate(args, 100, 1100) == pytest.approx(2e-3)
+    assert learning_rate(args, 600, 1100) == pytest.approx(1e-3)  # half way: cos(pi/2)
+    assert learning_rate(args, 850, 1100) == pytest.approx(1e-3 * (1 - 0.5**0.5))
+    assert learning_rate(args, 1100, 1100) == pytest.approx(0.0)
+
+
+def test_training_options_are_checked_and_applied(tiny, tmp_path):
+    base = dict(epochs=1, batch_size=2, threads=1, max_iters=2)
+    with pytest.raises(InputError, match="schedule must be constant or cosine"):
+        train(TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path / "a"), schedule="step"))
+    with pytest.raises(InputError, match="roi_samples must be >= 1"):
+        train(TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path / "b"), roi_samples=0))
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    args = TrainArgs(
+        "fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path / "c"), roi_samples=32, **base
+    )
+    assert train(args)["iteration"] == 2
+    _, state = load_checkpoint(tmp_path / "c" / "checkpoint.pt")
+    assert state["args"]["roi_samples"] == 32 and state["args"]["schedule"] == "constant"
 
 
 def test_folds_split_by_sequence(tiny, tmp_path):

@@ -53,6 +53,12 @@ class TrainArgs:
     optimizer: str = "adamw"
     """adamw or sgd (momentum 0.9)"""
     warmup_iters: int = 100
+    schedule: str = "constant"
+    """learning rate after warm-up: constant, or cosine (decays to 0 at the last iteration,
+    ``max_iters`` or else ``epochs`` full epochs)"""
+    roi_samples: int = 512
+    """proposals per image sampled for the box head's loss (torchvision's default 512);
+    fewer is faster on a CPU, where RoIAlign's backward pass dominates an iteration"""
     max_iters: int = 0
     """stop after this many iterations in total (0: no limit), for smoke tests"""
     seed: int = 0
@@ -152,6 +158,16 @@ def evaluate(model: torch.nn.Module, frames: Sequence[Frame], modality: str) -> 
     }
 
 
+def learning_rate(args: TrainArgs, iteration: int, total: int) -> float:
+    """The rate of 0-based ``iteration`` of ``total``: linear warm-up, then the schedule."""
+    warm = min(1.0, (iteration + 1) / max(1, args.warmup_iters))
+    if args.schedule == "constant" or iteration < args.warmup_iters:
+        return args.lr * warm
+    span = max(1, total - args.warmup_iters)
+    done = min(1.0, (iteration - args.warmup_iters) / span)
+    return args.lr * 0.5 * (1.0 + math.cos(math.pi * done))
+
+
 def train(
     args: TrainArgs,
     resume: bool = False,
@@ -160,6 +176,10 @@ def train(
     """Train; returns the final record (epoch, iteration, losses, validation AP)."""
     from edge_buffet.train.zoo import build_detector
 
+    if args.schedule not in ("constant", "cosine"):
+        raise InputError(f"schedule must be constant or cosine, got {args.schedule!r}")
+    if args.roi_samples < 1:
+        raise InputError(f"roi_samples must be >= 1, got {args.roi_samples}")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
@@ -171,6 +191,7 @@ def train(
         raise InputError(f"{args.data}: no training frames")
     h, w = train_frames[0].image(args.modality).shape[:2]
     model = build_detector(args.arch, len(dataset.classes), (h, w))
+    model.roi_heads.fg_bg_sampler.batch_size_per_image = args.roi_samples
     params = [p for p in model.parameters() if p.requires_grad]
     if args.optimizer == "adamw":
         opt: torch.optim.Optimizer = torch.optim.AdamW(
@@ -194,6 +215,7 @@ def train(
     model.to(device).train()
     photometric = args.modality == "rgb"
     per_epoch = math.ceil(len(train_frames) / args.batch_size)
+    total = args.max_iters or per_epoch * args.epochs
     record: dict[str, Any] = {}
     log = out / "log.jsonl"
     val = val_frames
@@ -214,9 +236,8 @@ def train(
             ]
             images = [x.to(device) for x, _ in items]
             targets = [{k: v.to(device) for k, v in t.items()} for _, t in items]
-            warm = min(1.0, (iteration + 1) / max(1, args.warmup_iters))
             for g in opt.param_groups:
-                g["lr"] = args.lr * warm
+                g["lr"] = learning_rate(args, iteration, total)
             with torch.autocast("cuda", enabled=use_amp):
                 loss_dict = model(images, targets)
                 loss = sum(loss_dict.values())
