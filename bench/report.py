@@ -16,7 +16,14 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-BENCHES = ["bench_ap.py", "bench_table.py", "bench_synth.py", "bench_rl.py", "bench_runtime.py"]
+BENCHES = [
+    "bench_ap.py",
+    "bench_table.py",
+    "bench_synth.py",
+    "bench_rl.py",
+    "bench_runtime.py",
+    "bench_latency.py",
+]
 
 
 def fingerprint() -> list[str]:
