@@ -447,6 +447,10 @@ class PredictionTable:
             raise InputError(f"{path}: array shapes do not match the table's {n} frames")
 
 
+#: (width, height) when nothing else tells: KITTI's camera image
+FALLBACK_IMAGE_SIZE = (1242.0, 375.0)
+
+
 def image_size(table: PredictionTable, seq: SequenceInfo) -> tuple[float, float]:
     """A sequence's image size: as recorded, else the extent of its ground-truth boxes
     (KITTI labels without images), else KITTI's 1242 x 375."""
@@ -458,7 +462,7 @@ def image_size(table: PredictionTable, seq: SequenceInfo) -> tuple[float, float]
     )
     boxes = table.gt_rows.fields["xyxy"][a:b]
     if boxes.size == 0:
-        return 1242.0, 375.0
+        return FALLBACK_IMAGE_SIZE
     return float(max(boxes[:, 2].max(), 1.0)), float(max(boxes[:, 3].max(), 1.0))
 
 

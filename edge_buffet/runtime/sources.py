@@ -25,6 +25,7 @@ from edge_buffet.classes import ClassList
 from edge_buffet.data.types import Frame
 from edge_buffet.detections import GroundTruth
 from edge_buffet.errors import InputError
+from edge_buffet.table import FALLBACK_IMAGE_SIZE
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -53,7 +54,7 @@ class Capture:
             return self.width, self.height
         for img in self.images.values():
             return float(img.shape[1]), float(img.shape[0])
-        return 1242.0, 375.0  # KITTI's image size when nothing else tells
+        return FALLBACK_IMAGE_SIZE
 
 
 @dataclass
