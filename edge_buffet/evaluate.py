@@ -184,15 +184,48 @@ def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
                 + "\n"
             )
     with atomic_write(paths[2]) as fh:
-        fh.write(
-            f"Mean per-frame AP ({res['accounting']} accounting, "
-            f"{res.get('extrapolation', 'hold')} extrapolation)\n\n"
-        )
-        fh.write("| policy | " + " | ".join(settings) + " |\n|---|" + "---|" * len(settings) + "\n")
-        for name, vals in res["rows"].items():
-            fh.write(
-                f"| {name} | "
-                + " | ".join(f"{vals[s]:.3f}" if s in vals else "-" for s in settings)
-                + " |\n"
-            )
+        fh.write(markdown_results(res))
     return paths
+
+
+def _md_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---|" * (len(head) - 1)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def markdown_results(res: dict[str, Any]) -> str:
+    """results.md: the AP table (paper Table III, or Table V for a subset of detectors),
+    then each learned policy's detector usage and gap closed (Table IV)."""
+    settings = res["settings"]
+    text = (
+        f"Mean per-frame AP ({res['accounting']} accounting, "
+        f"{res.get('extrapolation', 'hold')} extrapolation)\n\n"
+        f"Detectors: {', '.join(res['detectors'])}\n\n"
+    )
+    text += _md_table(
+        ["policy", *settings],
+        [
+            [name, *(f"{vals[s]:.3f}" if s in vals else "-" for s in settings)]
+            for name, vals in res["rows"].items()
+        ],
+    )
+    learned = res.get("learned", {})
+    if learned:
+        text += "\nDetector usage of the learned policies, share of decisions (paper Table IV)\n\n"
+        text += _md_table(
+            ["policy", *res["detectors"], "gap closed"],
+            [
+                [
+                    label,
+                    *(f"{100 * info['usage'].get(d, 0.0):.1f} %" for d in res["detectors"]),
+                    f"{100 * info['gap_closed']:.0f} %",
+                ]
+                for label, info in learned.items()
+            ],
+        )
+        text += (
+            "\nGap closed: (learned - best single detector) / (oracle - best single detector), "
+            "at the policy's own IoU setting.\n"
+        )
+    return text

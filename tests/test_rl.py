@@ -140,6 +140,15 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
         (info["ap"] - res["best_single"]["AP@0.5:0.95"])
         / (oracle_ap - res["best_single"]["AP@0.5:0.95"])
     )
+    from edge_buffet.evaluate import write_results
+
+    write_results(res, tmp_path / "eval")
+    md = (tmp_path / "eval" / "results.md").read_text().splitlines()
+    assert "Detectors: fast, slow" in md and "| policy | fast | slow | gap closed |" in md
+    # the policy's second row is in the usage table
+    row = [line for line in md if line.startswith(f"| {label} |")][-1].split(" | ")
+    assert float(row[1].rstrip(" %")) == pytest.approx(100 * info["usage"]["fast"], abs=0.05)
+    assert float(row[3].rstrip(" %|")) == pytest.approx(100 * info["gap_closed"], abs=0.5)
     with pytest.raises(InputError, match="the policy chooses among"):
         OnnxPolicy(tmp_path / "policy.onnx", ["slow", "fast"])
     with pytest.raises(InputError, match="no checkpoint"):
