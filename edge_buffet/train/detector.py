@@ -190,8 +190,7 @@ def train(
     if not train_frames:
         raise InputError(f"{args.data}: no training frames")
     h, w = train_frames[0].image(args.modality).shape[:2]
-    model = build_detector(args.arch, len(dataset.classes), (h, w))
-    model.roi_heads.fg_bg_sampler.batch_size_per_image = args.roi_samples
+    model = build_detector(args.arch, len(dataset.classes), (h, w), roi_samples=args.roi_samples)
     params = [p for p in model.parameters() if p.requires_grad]
     if args.optimizer == "adamw":
         opt: torch.optim.Optimizer = torch.optim.AdamW(

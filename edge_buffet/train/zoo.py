@@ -99,11 +99,14 @@ def build_detector(
     image_size: tuple[int, int] = (288, 480),
     score_threshold: float = 0.05,
     detections_per_img: int = 100,
+    roi_samples: int = 512,
 ) -> FasterRCNN:
     """A random-init Faster R-CNN of ``arch`` for ``num_classes`` classes (+ background).
 
     ``image_size`` (H, W) is the size the model runs at: torchvision's transform is set
     so that frames of that size are not rescaled (its default upscales to 800 px).
+    ``roi_samples`` is the proposals per image sampled for the box head's loss (training
+    only; torchvision's default 512).
     """
     if arch not in ARCHS:
         raise InputError(
@@ -155,6 +158,7 @@ def build_detector(
         rpn_post_nms_top_n_train=cfg.proposals_train,
         box_score_thresh=score_threshold,
         box_detections_per_img=detections_per_img,
+        box_batch_size_per_image=roi_samples,
     )
     return model
 
