@@ -25,7 +25,7 @@ from edge_buffet.policies import (
     run_policy,
 )
 from edge_buffet.profiles import LatencyProfile
-from edge_buffet.report import format_rows
+from edge_buffet.report import format_rows, markdown_table
 from edge_buffet.table import PredictionTable
 
 LIGHTING_THRESHOLDS = np.linspace(0, 255, 10)
@@ -188,12 +188,6 @@ def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
     return paths
 
 
-def _md_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(head) + " |", "|---|" + "---|" * (len(head) - 1)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
-
-
 def markdown_results(res: dict[str, Any]) -> str:
     """results.md: the AP table (paper Table III, or Table V for a subset of detectors),
     then each learned policy's detector usage and gap closed (Table IV)."""
@@ -203,7 +197,7 @@ def markdown_results(res: dict[str, Any]) -> str:
         f"{res.get('extrapolation', 'hold')} extrapolation)\n\n"
         f"Detectors: {', '.join(res['detectors'])}\n\n"
     )
-    text += _md_table(
+    text += markdown_table(
         ["policy", *settings],
         [
             [name, *(f"{vals[s]:.3f}" if s in vals else "-" for s in settings)]
@@ -213,7 +207,7 @@ def markdown_results(res: dict[str, Any]) -> str:
     learned = res.get("learned", {})
     if learned:
         text += "\nDetector usage of the learned policies, share of decisions (paper Table IV)\n\n"
-        text += _md_table(
+        text += markdown_table(
             ["policy", *res["detectors"], "gap closed"],
             [
                 [

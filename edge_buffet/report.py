@@ -25,6 +25,13 @@ def format_rows(header: Sequence[str], rows: Sequence[Sequence[Any]], digits: in
     return "\n".join(out)
 
 
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub-flavoured markdown table of already formatted cells."""
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
 def _cell(value: Any, digits: int = 3) -> str:
     if isinstance(value, float):
         return "nan" if value != value else f"{value:.{digits}f}"
