@@ -21,7 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from edge_buffet.profiles import LatencyProfile, load_profile
+from edge_buffet.profiles import LatencyProfile, Timing, load_profile
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "edge_buffet" / "assets" / "demo"
@@ -59,23 +59,26 @@ def table(title: str, measured: LatencyProfile, reference: LatencyProfile) -> No
         f"  {'model':<22}{'input':>10}{'mean':>9}{'p50':>9}{'p99':>9}{'e2e p50':>9}"
         f"{'blocks@10fps':>14}{'Xavier mean':>13}{'Xavier blocks':>15}"
     )
-    names = list(measured.detectors) + (["policy"] if measured.policy is not None else [])
-    for name in names:
-        t = measured.timing(name) if name != "policy" else measured.policy
-        assert t is not None
+    # (name, timing here, timing on the Xavier, blocked frames here and there)
+    rows: list[tuple[str, Timing, Timing | None, object, object]] = [
+        (
+            name,
+            t,
+            reference.detectors.get(name),
+            measured.blocked_frames(name, FPS),
+            reference.blocked_frames(name, FPS) if name in reference.detectors else "-",
+        )
+        for name, t in measured.detectors.items()
+    ]
+    if measured.policy is not None:  # the policy blocks nothing by itself
+        rows.append(("policy", measured.policy, reference.policy, "-", "-"))
+    for name, t, ref, block, ref_block in rows:
         size = "x".join(map(str, t.input_size)) if t.input_size else "-"
         e2e = f"{t.end_to_end.p50:9.1f}" if t.end_to_end is not None else f"{'-':>9}"
-        ref = reference.detectors.get(name) if name != "policy" else reference.policy
         ref_mean = f"{ref.mean():13.1f}" if ref is not None else f"{'-':>13}"
-        ref_block = (
-            f"{reference.blocked_frames(name, FPS):>15}"
-            if ref is not None and name != "policy"
-            else f"{'-':>15}"
-        )
-        block = f"{measured.blocked_frames(name, FPS):>14}" if name != "policy" else f"{'-':>14}"
         print(
             f"  {name:<22}{size:>10}{t.summary.mean:9.1f}{t.summary.p50:9.1f}{t.summary.p99:9.1f}"
-            f"{e2e}{block}{ref_mean}{ref_block}"
+            f"{e2e}{block:>14}{ref_mean}{ref_block:>15}"
         )
     print("  (ms; e2e: pre-processing of a frame + model + decoding)")
 
