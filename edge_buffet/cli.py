@@ -509,6 +509,10 @@ def _train_agent(args: argparse.Namespace) -> int:
         progress=_progress(not args.quiet),
         meta=meta,
     )
+    if record.get("new_steps") == 0:
+        print(
+            f"{args.out}: already trained to step {record['step']} (--steps {args.steps}); nothing to do"
+        )
     print(
         f"step {record.get('step')}: validation mean per-frame AP {record.get('eval_ap', float('nan')):.4f} "
         f"(best {record.get('best', float('nan')):.4f}), usage {record.get('usage')}; run in {args.out}"

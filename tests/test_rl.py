@@ -121,6 +121,13 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     cfg.steps = 400
     rec2 = train(env, val, cfg, tmp_path / "run", resume=True)
     assert rec2["step"] == 400 and len((tmp_path / "run" / "log.csv").read_text().splitlines()) == 5
+    assert rec2["new_steps"] == 100
+    # resuming a finished run trains nothing and reports its last evaluation (not an empty record)
+    rec3 = train(env, val, cfg, tmp_path / "run", resume=True)
+    assert rec3["new_steps"] == 0 and rec3["step"] == 400 and rec3["best"] == rec2["best"]
+    assert rec3["eval_ap"] == pytest.approx(rec2["eval_ap"], abs=1e-6)
+    assert rec3["usage"] == rec2["usage"]
+    assert len((tmp_path / "run" / "log.csv").read_text().splitlines()) == 5
     res = export_policy(tmp_path / "run" / "best.pt", tmp_path / "policy.onnx")
     assert (
         res["argmax_equal"] and res["relative_diff"] <= 1e-5 and res["actions"] == ["fast", "slow"]

@@ -18,7 +18,7 @@ import csv
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -270,6 +270,28 @@ def evaluate_greedy(env: Any, act: Callable[[np.ndarray], int]) -> tuple[float, 
     return ap, counts
 
 
+def _last_record(log_path: Path, names: Sequence[str], best: float) -> dict[str, Any]:
+    """The summary of a resumed run's latest logged evaluation (what a finished run returns)."""
+    try:
+        with log_path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError:
+        return {}
+    if not rows:
+        return {}
+    row = rows[-1]
+    try:
+        return {
+            "step": int(row["step"]),
+            "eval_ap": float(row["eval_ap"]),
+            "best": best,
+            "usage": [int(row[f"use_{n}"]) for n in names],
+            "steps_per_s": float(row["steps_per_s"]),
+        }
+    except (KeyError, TypeError, ValueError):
+        return {}
+
+
 def train(
     env: Any,
     val_env: Any,
@@ -358,7 +380,7 @@ def train(
     if progress is not None:
         bar = progress(range(step, cfg.steps), cfg.steps - step, "steps")
         bar = iter(bar)
-    record: dict[str, Any] = {}
+    record: dict[str, Any] = _last_record(log_path, env.names, best) if resume else {}
     try:
         while step < cfg.steps:
             eps = max(
@@ -433,6 +455,8 @@ def train(
                     bar.set_postfix(eps=f"{eps:.2f}", ap=f"{ap:.3f}")
     finally:
         log_fh.close()
+    if record:
+        record["new_steps"] = step - s0
     return record
 
 
