@@ -93,6 +93,27 @@ def _table_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _table_merge(args: argparse.Namespace) -> int:
+    from edge_buffet.fileio import check_writable
+    from edge_buffet.table import PredictionTable, merge
+
+    check_writable(args.out)
+    if args.prefix and len(args.prefix) != len(args.tables):
+        raise InputError(
+            f"--prefix given {len(args.prefix)} times for {len(args.tables)} tables: "
+            "give one per table, in order ('' for none)"
+        )
+    tables = [PredictionTable.load(path) for path in args.tables]
+    tab = merge(tables, args.prefix or None, [str(path) for path in args.tables])
+    tab.save(args.out)
+    if not args.quiet:
+        print(
+            f"wrote {args.out}: {len(tab.sequences)} sequences, {tab.num_frames} frames "
+            f"from {len(tables)} tables, detectors {', '.join(tab.detector_names)}"
+        )
+    return 0
+
+
 def _table_show(args: argparse.Namespace) -> int:
     from edge_buffet.report import format_table_summary
     from edge_buffet.table import PredictionTable
@@ -697,6 +718,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="table file to write (.npz)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
     p.set_defaults(handler=_table_build)
+
+    p = tsub.add_parser(
+        "merge",
+        help="join prediction tables of the same buffet into one",
+        description=(
+            "Join tables built with the same detectors, classes, IoU settings and max age "
+            "(e.g. two recording sessions) into one table holding all their sequences."
+        ),
+    )
+    p.add_argument("tables", type=Path, nargs="+", help="prediction tables (.npz), in order")
+    p.add_argument(
+        "--prefix",
+        action="append",
+        metavar="TEXT",
+        help="put TEXT before the sequence names of a table (repeat once per table, in order; "
+        "'' for none): needed when tables share sequence names",
+    )
+    p.add_argument("--out", type=Path, required=True, help="table file to write (.npz)")
+    p.add_argument("--quiet", action="store_true", help="no summary line")
+    p.set_defaults(handler=_table_merge)
 
     p = tsub.add_parser(
         "show",

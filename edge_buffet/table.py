@@ -30,7 +30,7 @@ import hashlib
 import json
 from collections.abc import Callable, Iterable, Mapping
 from collections.abc import Sequence as Seq
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -472,6 +472,102 @@ def observation(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
 
     small = cv2.resize(rgb, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(small.transpose(2, 0, 1))
+
+
+def merge(
+    tables: Seq[PredictionTable],
+    prefixes: Seq[str] | None = None,
+    labels: Seq[str] | None = None,
+) -> PredictionTable:
+    """One table holding every sequence of ``tables``, in order.
+
+    The tables must agree on classes, detectors (names, modalities, order), IoU settings
+    and ``max_age``. ``prefixes`` (one per table) are put before that table's sequence
+    names, so tables whose sequences share names (two recordings numbered alike) can be
+    merged; the result's names must be unique. ``labels`` name the tables in errors.
+    """
+    if not tables:
+        raise InputError("merge needs at least one prediction table")
+    labels = list(labels) if labels is not None else [f"table {i + 1}" for i in range(len(tables))]
+    prefixes = list(prefixes) if prefixes is not None else [""] * len(tables)
+    if len(prefixes) != len(tables) or len(labels) != len(tables):
+        raise InputError(
+            f"merge: {len(tables)} tables but {len(prefixes)} prefixes and {len(labels)} labels"
+        )
+    first, label0 = tables[0], labels[0]
+    for t, label in zip(tables[1:], labels[1:], strict=True):
+        checks = (
+            ("classes", first.classes.to_json(), t.classes.to_json()),
+            (
+                "detectors",
+                [(d.name, d.modality) for d in first.detectors],
+                [(d.name, d.modality) for d in t.detectors],
+            ),
+            (
+                "IoU settings",
+                [(n, th.tolist()) for n, th in zip(first.settings, first.thresholds, strict=True)],
+                [(n, th.tolist()) for n, th in zip(t.settings, t.thresholds, strict=True)],
+            ),
+            ("max_age", first.max_age, t.max_age),
+        )
+        for what, a, b in checks:
+            if a != b:
+                raise InputError(f"cannot merge {label} into {label0}: {what} differ ({b} vs {a})")
+    seqs: list[SequenceInfo] = []
+    seen: dict[str, str] = {}
+    base = 0  # first row of the table in the merged one
+    for t, prefix, label in zip(tables, prefixes, labels, strict=True):
+        for s in t.sequences:
+            name = prefix + s.name
+            if name in seen:
+                raise InputError(
+                    f"sequence {name!r} is in both {seen[name]} and {label}; "
+                    "give the tables name prefixes (--prefix)"
+                )
+            seen[name] = label
+            seqs.append(replace(s, name=name, start=base + s.start))
+        base += t.num_frames
+    obs_shift = np.cumsum([0] + [t.obs.shape[0] for t in tables[:-1]])
+    obs_index = np.concatenate(
+        [
+            np.where(t.obs_index >= 0, t.obs_index + int(b), -1)
+            for t, b in zip(tables, obs_shift, strict=True)
+        ]
+    ).astype(np.int64)
+    sources = [str(t.meta.get("source", "")) or lab for t, lab in zip(tables, labels, strict=True)]
+    return PredictionTable(
+        classes=first.classes,
+        sequences=tuple(seqs),
+        detectors=first.detectors,
+        settings=first.settings,
+        thresholds=first.thresholds,
+        frame_index=np.concatenate([t.frame_index for t in tables]),
+        timestamp=np.concatenate([t.timestamp for t in tables]),
+        mean_pixel=np.concatenate([t.mean_pixel for t in tables]),
+        obs_index=obs_index,
+        obs=np.concatenate([t.obs for t in tables]),
+        gt_rows=_concat_ragged([t.gt_rows for t in tables]),
+        pred_rows=tuple(
+            _concat_ragged([t.pred_rows[d] for t in tables]) for d in range(len(first.detectors))
+        ),
+        ap_cache=np.concatenate([t.ap_cache for t in tables], axis=2),
+        empty_ap=np.concatenate([t.empty_ap for t in tables]),
+        meta={
+            "source": "merged: " + " + ".join(sources),
+            "built": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        },
+    )
+
+
+def _concat_ragged(parts: Seq[_Ragged]) -> _Ragged:
+    shifts = np.cumsum([0] + [int(p.offsets[-1]) for p in parts[:-1]])
+    offsets = np.concatenate(
+        [np.zeros(1, np.int64)]
+        + [p.offsets[1:] + int(b) for p, b in zip(parts, shifts, strict=True)]
+    ).astype(np.int64)
+    return _Ragged(
+        offsets, {k: np.concatenate([p.fields[k] for p in parts]) for k in parts[0].fields}
+    )
 
 
 def _offsets(lengths: list[int]) -> npt.NDArray[np.int64]:

@@ -51,6 +51,52 @@ def test_build_show_and_json(tmp_path, capsys):
     assert "Mean per-frame AP" in text and "AP@0.5:0.95" in text and "pointrcnn" in text
 
 
+def test_table_merge_command(tmp_path, capsys):
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    assert (
+        run(
+            f"table build --from kitti --root {KITTI} --out {a} --sequences 0003 --max-age 2 --quiet"
+        )
+        == 0
+    )
+    assert (
+        run(
+            f"table build --from kitti --root {KITTI} --out {b} --sequences 0001 --max-age 2 --quiet"
+        )
+        == 0
+    )
+    out = tmp_path / "ab.npz"
+    assert main(["table", "merge", str(a), str(b), "--prefix", "x-", "--out", str(out)]) == 2
+    assert "--prefix given 1 times for 2 tables" in capsys.readouterr().err and not out.exists()
+    assert (
+        main(
+            [
+                "table",
+                "merge",
+                str(a),
+                str(b),
+                str(a),
+                "--prefix",
+                "",
+                "--prefix",
+                "",
+                "--prefix",
+                "again-",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    assert "3 sequences, 735 frames from 3 tables" in capsys.readouterr().out
+    main(["table", "show", str(out), "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert [s["name"] for s in summary["sequences"]] == ["0003", "0001", "again-0003"]
+    assert main(["table", "merge", str(a), str(a), "--out", str(tmp_path / "aa.npz")]) == 2
+    assert "sequence '0003' is in both" in capsys.readouterr().err
+    assert not (tmp_path / "aa.npz").exists()
+
+
 def test_export_then_build_from_coco_gives_same_ap(tmp_path, capsys):
     coco = tmp_path / "coco"
     assert run(f"dataset export --root {KITTI} --out {coco} --sequences 0003") == 0

@@ -8,7 +8,13 @@ from edge_buffet import ClassList, Detections, GroundTruth
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.errors import InputError
 from edge_buffet.metrics import frame_ap
-from edge_buffet.table import PredictionTable, build_from_kitti, observation, parse_prediction_spec
+from edge_buffet.table import (
+    PredictionTable,
+    build_from_kitti,
+    merge,
+    observation,
+    parse_prediction_spec,
+)
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 
@@ -180,3 +186,51 @@ def test_prediction_spec():
     assert parse_prediction_spec("p=x.json:lidar") == ("p", Path("x.json"), "lidar")
     with pytest.raises(InputError, match="NAME=FILE"):
         parse_prediction_spec("x.json")
+
+
+def test_merge_keeps_every_row_of_every_table(kitti_table, tmp_path):
+    part = build_from_kitti(KITTI, ["0003"], max_age=4)
+    m = merge([kitti_table, part], ["", "b-"])
+    assert [s.name for s in m.sequences] == ["0001", "0003", "b-0003"]
+    assert [s.start for s in m.sequences] == [0, 447, 591] and m.num_frames == 735
+    m.save(tmp_path / "m.npz")
+    m = PredictionTable.load(tmp_path / "m.npz")
+    assert m.meta["source"].startswith("merged: ") and m.max_age == 4
+    # the second table's rows are the merged table's rows 591.., with everything they hold
+    for i in range(part.num_frames):
+        j = 591 + i
+        assert m.frame_index[j] == part.frame_index[i] and m.timestamp[j] == part.timestamp[i]
+        np.testing.assert_array_equal(m.gt(j).xyxy, part.gt(i).xyxy)
+        np.testing.assert_array_equal(m.gt(j).track_ids, part.gt(i).track_ids)
+        for d in ("rrc", "pointrcnn"):
+            np.testing.assert_array_equal(m.prediction(d, j).scores, part.prediction(d, i).scores)
+    np.testing.assert_array_equal(m.ap_cache[:, :, 591:], part.ap_cache)
+    np.testing.assert_array_equal(m.ap_cache[:, :, :591], kitti_table.ap_cache)
+    np.testing.assert_array_equal(m.empty_ap[591:], part.empty_ap)
+    # observations: the first table's three frames with images, then none from 0003
+    assert (m.obs_index >= 0).sum() == 3 and m.obs.shape[0] == 3
+    merged_obs = m.observation(10)
+    assert merged_obs is not None and (merged_obs == kitti_table.observation(10)).all()
+    # a second copy of the first table: its observations point at its own images
+    m2 = merge([kitti_table, kitti_table], ["a-", "b-"])
+    assert m2.obs.shape[0] == 6 and m2.obs_index[591 + 10] == 3
+    # stale predictions are scored within their own sequence, past the cache too
+    row = m.sequence("b-0003").start
+    assert m.ap("rrc", row, row + 9) == pytest.approx(part.ap("rrc", 0, 9))
+
+
+def test_merge_errors(kitti_table):
+    with pytest.raises(InputError, match=r"sequence '0001' is in both a\.npz and b\.npz.*--prefix"):
+        merge([kitti_table, kitti_table], labels=["a.npz", "b.npz"])
+    with pytest.raises(InputError, match=r"cannot merge b\.npz into a\.npz: detectors differ"):
+        merge(
+            [kitti_table, build_from_kitti(KITTI, detectors=["rrc"], max_age=4)],
+            ["", "x"],
+            ["a.npz", "b.npz"],
+        )
+    with pytest.raises(InputError, match="max_age differ"):
+        merge([kitti_table, build_from_kitti(KITTI, max_age=2)], ["", "x"])
+    with pytest.raises(InputError, match="2 tables but 1 prefixes"):
+        merge([kitti_table, kitti_table], ["a"])
+    with pytest.raises(InputError, match="at least one"):
+        merge([])
