@@ -87,7 +87,8 @@ def _usage(plt: Any, res: dict[str, Any], path: Path) -> Path:
     ax.set_xlim(0, 100)
     ax.set_xlabel("decisions (%)")
     ax.set_title("detector usage of the learned policies")
-    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.08), ncol=len(detectors), fontsize=8)
+    # beside the bars, so it covers neither them nor the title however many policies there are
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
     return _save(plt, fig, path)
 
 
