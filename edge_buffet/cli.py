@@ -494,6 +494,7 @@ def _train_agent(args: argparse.Namespace) -> int:
         seed=args.seed,
         threads=args.threads,
         precision=args.precision,
+        support=args.support,
     )
     if args.steps is not None and args.config is None:
         # a shorter run keeps the paper's schedule in proportion
@@ -918,6 +919,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--precision",
         choices=["float32", "bf16"],
         help="network passes of the updates (default float32; bf16 is faster with AMX)",
+    )
+    p.add_argument(
+        "--support",
+        choices=["reward", "frames"],
+        help="C51 value support's upper end: (1 + k_max) / (1 - gamma) (reward, default), "
+        "or that capped at the longest training sequence's frame count (frames)",
     )
     p.add_argument("--detectors", type=_csv, help="the buffet: a subset of the table's detectors")
     p.add_argument("--observation", choices=["rgb84", "raster84", "both"], default="rgb84")

@@ -1,5 +1,7 @@
 """Rainbow math (hand-computed), the update, training with resume, and policy export."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -97,6 +99,13 @@ def test_value_support_from_reward_scale(toy):  # noqa: F811
     env = BuffetEnv(table, _profile(), observation="raster84")  # slow blocks 2 frames: rewards <= 3
     z = value_support(env, RainbowConfig())
     assert float(z[0]) == 0.0 and float(z[-1]) == pytest.approx(3 / 0.01)
+    # capped at the longest sequence: no return exceeds one AP of 1 per frame
+    longest = max(s.length for s in env.seqs)
+    assert longest < 300
+    z = value_support(env, RainbowConfig(support="frames"))
+    assert float(z[-1]) == pytest.approx(longest) and z.numel() == 51
+    with pytest.raises(InputError, match="support must be reward or frames"):
+        RainbowConfig(support="episode")
 
 
 def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
@@ -160,6 +169,8 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
         OnnxPolicy(tmp_path / "policy.onnx", ["slow", "fast"])
     with pytest.raises(InputError, match="no checkpoint"):
         train(env, val, cfg, tmp_path / "other", resume=True)
+    with pytest.raises(InputError, match=r"trained with the value support \[0, 300\]"):
+        train(env, val, dataclasses.replace(cfg, support="frames"), tmp_path / "run", resume=True)
 
 
 def test_config_file_and_overrides(tmp_path):

@@ -59,6 +59,11 @@ class RainbowConfig:
     threads: int = 2
     """torch threads for the updates: 2 is 1.5x faster than 1 on the 2-core development VM
     (bench/bench_rl.py); use 1 when two runs share the two cores"""
+    support: str = "reward"
+    """upper end of the C51 value support: ``reward`` = (1 + k_max) / (1 - gamma), the most a
+    discounted run of decisions can earn when every covered frame scores AP 1; ``frames``
+    = that, capped at the longest training sequence's frame count (each frame's AP counts
+    once, so no return is larger): a finer support where sequences are short"""
     precision: str = "float32"
     """network passes of the updates: float32 (bit-reproducible on one machine) or bf16
     (CPU bfloat16 autocast, faster where oneDNN has AMX; distributions, loss and Adam
@@ -67,6 +72,8 @@ class RainbowConfig:
     def __post_init__(self) -> None:
         if self.precision not in ("float32", "bf16"):
             raise InputError(f"precision must be float32 or bf16, got {self.precision!r}")
+        if self.support not in ("reward", "frames"):
+            raise InputError(f"support must be reward or frames, got {self.support!r}")
         if self.threads < 1:
             raise InputError(f"threads must be >= 1, got {self.threads}")
 
@@ -212,8 +219,13 @@ def make_optimizer(net: nn.Module, cfg: RainbowConfig) -> torch.optim.Adam:
 
 
 def value_support(env: Any, cfg: RainbowConfig) -> torch.Tensor:
+    """Rewards are not clipped: per-frame AP in [0, 1], summed over the 1 + k frames a
+    decision covers; the support's upper end follows ``cfg.support``."""
     k_max = int(max(env.fixed_k)) if env.fixed_k is not None else 30
-    return support(0.0, (1 + k_max) / (1 - cfg.gamma), cfg.atoms)
+    v_max = (1 + k_max) / (1 - cfg.gamma)
+    if cfg.support == "frames":
+        v_max = min(v_max, float(max(s.length for s in env.seqs)))
+    return support(0.0, v_max, cfg.atoms)
 
 
 def _batch_obs(env: Any, keys: np.ndarray) -> torch.Tensor:
@@ -320,6 +332,12 @@ def train(
         if not last.is_file():
             raise InputError(f"--resume: no checkpoint at {last}")
         st = torch.load(last, map_location="cpu", weights_only=True)
+        if st["z"].shape != z.shape or not torch.allclose(st["z"], z):
+            raise InputError(
+                f"--resume: {last} was trained with the value support [0, {float(st['z'][-1]):g}] "
+                f"over {st['z'].numel()} atoms; these settings give [0, {float(z[-1]):g}] over "
+                f"{z.numel()} (same support, atoms, gamma, sequences and profile needed)"
+            )
         net.load_state_dict(st["net"])
         target.load_state_dict(st["target"])
         opt.load_state_dict(st["opt"])
