@@ -495,6 +495,7 @@ def _train_agent(args: argparse.Namespace) -> int:
         threads=args.threads,
         precision=args.precision,
         support=args.support,
+        discount=args.discount,
     )
     if args.steps is not None and args.config is None:
         # a shorter run keeps the paper's schedule in proportion
@@ -919,6 +920,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--precision",
         choices=["float32", "bf16"],
         help="network passes of the updates (default float32; bf16 is faster with AMX)",
+    )
+    p.add_argument(
+        "--discount",
+        choices=["decision", "frame"],
+        help="gamma once per decision (the paper, default) or per frame a decision spans "
+        "(semi-MDP: a detector that blocks k frames is discounted gamma ** (k + 1))",
     )
     p.add_argument(
         "--support",

@@ -63,6 +63,12 @@ def test_nstep_hand_computed():
     )
     assert nstep(np.array([1.0, 2, 3]), np.array([False, True, False]), 0.5) == (2.0, 0.0, 2)
     assert nstep(np.array([4.0]), np.array([True]), 0.9) == (4.0, 0.0, 1)
+    # semi-MDP discount: the second decision spans 4 frames (it blocked 3)
+    assert nstep(np.array([1.0, 2, 3]), np.zeros(3, bool), 0.5, frames=np.array([1, 4, 1])) == (
+        1 + 0.5 * 2 + 0.5**5 * 3,
+        0.5**6,
+        3,
+    )
 
 
 @pytest.mark.parametrize("precision", ["float32", "bf16"])
@@ -106,6 +112,11 @@ def test_value_support_from_reward_scale(toy):  # noqa: F811
     assert float(z[-1]) == pytest.approx(longest) and z.numel() == 51
     with pytest.raises(InputError, match="support must be reward or frames"):
         RainbowConfig(support="episode")
+    # per-frame discount: a frame f is discounted at least gamma ** (f - k_max)
+    z = value_support(env, RainbowConfig(discount="frame"))
+    assert float(z[-1]) == pytest.approx(0.99**-2 / 0.01)
+    with pytest.raises(InputError, match="discount must be decision or frame"):
+        RainbowConfig(discount="time")
 
 
 def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
@@ -171,6 +182,8 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
         train(env, val, cfg, tmp_path / "other", resume=True)
     with pytest.raises(InputError, match=r"trained with the value support \[0, 300\]"):
         train(env, val, dataclasses.replace(cfg, support="frames"), tmp_path / "run", resume=True)
+    with pytest.raises(InputError, match="trained with discount 'decision'"):
+        train(env, val, dataclasses.replace(cfg, discount="frame"), tmp_path / "run", resume=True)
 
 
 def test_config_file_and_overrides(tmp_path):
@@ -210,6 +223,7 @@ def test_rgb84_training_bootstraps_terminal_states_safely(toy, tmp_path):  # noq
         update_every=1,
         batch_size=16,
         hidden=16,
+        discount="frame",
     )
     assert (
         train(env, BuffetEnv(with_images, _profile(), observation="rgb84"), cfg, tmp_path / "r")[
@@ -217,6 +231,21 @@ def test_rgb84_training_bootstraps_terminal_states_safely(toy, tmp_path):  # noq
         ]
         == 200
     )
+
+
+def test_replay_discounts_by_the_frames_a_decision_spans():
+    rb = Replay(10)
+    for i in range(6):
+        rb.add((i, -1, -1, 0), 0, 1.0, False, (i + 1, 0, i, 0), frames=2)
+    _, rets, discs, _ = rb.sample(np.random.default_rng(0), 8, 3, 0.5, per_frame=True)
+    np.testing.assert_allclose(rets, 1 + 0.25 + 0.0625)
+    np.testing.assert_allclose(discs, 0.5**6)
+    _, rets, discs, _ = rb.sample(np.random.default_rng(0), 8, 3, 0.5)  # per decision
+    np.testing.assert_allclose(rets, 1.75)
+    np.testing.assert_allclose(discs, 0.125)
+    other = Replay(10)
+    other.load(rb.state())
+    assert other.frames[:6].tolist() == [2] * 6
 
 
 def test_replay_cut_at_a_resume():

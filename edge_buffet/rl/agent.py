@@ -59,6 +59,10 @@ class RainbowConfig:
     threads: int = 2
     """torch threads for the updates: 2 is 1.5x faster than 1 on the 2-core development VM
     (bench/bench_rl.py); use 1 when two runs share the two cores"""
+    discount: str = "decision"
+    """``decision``: gamma once per decision (the paper's Rainbow); ``frame``: gamma to the
+    power of the frames a decision spans (1 + its blocked frames), the semi-MDP discount,
+    so a detector that blocks k frames does not skip k discount steps"""
     support: str = "reward"
     """upper end of the C51 value support: ``reward`` = (1 + k_max) / (1 - gamma), the most a
     discounted run of decisions can earn when every covered frame scores AP 1; ``frames``
@@ -72,6 +76,8 @@ class RainbowConfig:
     def __post_init__(self) -> None:
         if self.precision not in ("float32", "bf16"):
             raise InputError(f"precision must be float32 or bf16, got {self.precision!r}")
+        if self.discount not in ("decision", "frame"):
+            raise InputError(f"discount must be decision or frame, got {self.discount!r}")
         if self.support not in ("reward", "frames"):
             raise InputError(f"support must be reward or frames, got {self.support!r}")
         if self.threads < 1:
@@ -148,6 +154,7 @@ class Replay:
         self.actions = np.zeros(capacity, np.int64)
         self.rewards = np.zeros(capacity, np.float64)
         self.dones = np.zeros(capacity, bool)
+        self.frames = np.ones(capacity, np.int32)  # frames each decision spans
         self.truncated = np.zeros(capacity, bool)
         self.next_keys = np.zeros((capacity, 4), np.int32)
         self.size = 0
@@ -160,9 +167,11 @@ class Replay:
         reward: float,
         done: bool,
         next_key: tuple[int, ...],
+        frames: int = 1,
     ) -> None:
         i = self.pos
         self.truncated[i] = False
+        self.frames[i] = frames
         self.keys[i], self.actions[i], self.rewards[i], self.dones[i], self.next_keys[i] = (
             key,
             action,
@@ -174,9 +183,10 @@ class Replay:
         self.size = min(self.size + 1, self.capacity)
 
     def sample(
-        self, rng: np.random.Generator, batch: int, n: int, gamma: float
+        self, rng: np.random.Generator, batch: int, n: int, gamma: float, per_frame: bool = False
     ) -> tuple[np.ndarray, ...]:
-        """Indices with their n-step return, bootstrap discount and bootstrap key."""
+        """Indices with their n-step return, bootstrap discount and bootstrap key
+        (``per_frame``: each transition discounted by gamma ** the frames it spans)."""
         idx = rng.integers(0, self.size - n + 1, batch)
         idx = (
             idx + (self.pos if self.size == self.capacity else 0)
@@ -184,7 +194,13 @@ class Replay:
         rets, discs, boot = np.zeros(batch), np.zeros(batch), np.zeros((batch, 4), np.int32)
         for j, i in enumerate(idx):
             span = [(i + m) % self.capacity for m in range(n)]
-            r, d, used = nstep(self.rewards[span], self.dones[span], gamma, self.truncated[span])
+            r, d, used = nstep(
+                self.rewards[span],
+                self.dones[span],
+                gamma,
+                self.truncated[span],
+                self.frames[span] if per_frame else None,
+            )
             rets[j], discs[j], boot[j] = r, d, self.next_keys[span[used - 1]]
         return idx, rets, discs, boot
 
@@ -195,6 +211,7 @@ class Replay:
             "rewards": torch.from_numpy(self.rewards[: self.size].copy()),
             "dones": torch.from_numpy(self.dones[: self.size].copy()),
             "next_keys": torch.from_numpy(self.next_keys[: self.size].copy()),
+            "frames": torch.from_numpy(self.frames[: self.size].copy()),
             "pos": self.pos,
         }
 
@@ -206,6 +223,7 @@ class Replay:
             st["rewards"].numpy(),
         )
         self.dones[:n], self.next_keys[:n] = st["dones"].numpy(), st["next_keys"].numpy()
+        self.frames[:n] = st["frames"].numpy() if "frames" in st else 1  # older checkpoints
         self.size, self.pos = n, int(st["pos"])
         # the episode running at the save does not continue after a resume: cut it there
         if n:
@@ -222,7 +240,11 @@ def value_support(env: Any, cfg: RainbowConfig) -> torch.Tensor:
     """Rewards are not clipped: per-frame AP in [0, 1], summed over the 1 + k frames a
     decision covers; the support's upper end follows ``cfg.support``."""
     k_max = int(max(env.fixed_k)) if env.fixed_k is not None else 30
-    v_max = (1 + k_max) / (1 - cfg.gamma)
+    if cfg.discount == "frame":
+        # a frame f scores once, discounted from its decision's frame (>= f - k_max)
+        v_max = cfg.gamma**-k_max / (1 - cfg.gamma)
+    else:
+        v_max = (1 + k_max) / (1 - cfg.gamma)
     if cfg.support == "frames":
         v_max = min(v_max, float(max(s.length for s in env.seqs)))
     return support(0.0, v_max, cfg.atoms)
@@ -332,6 +354,12 @@ def train(
         if not last.is_file():
             raise InputError(f"--resume: no checkpoint at {last}")
         st = torch.load(last, map_location="cpu", weights_only=True)
+        saved = dict(st.get("config") or {})
+        if saved.get("discount", "decision") != cfg.discount:
+            raise InputError(
+                f"--resume: {last} was trained with discount {saved.get('discount', 'decision')!r}, "
+                f"this run asks for {cfg.discount!r}"
+            )
         if st["z"].shape != z.shape or not torch.allclose(st["z"], z):
             raise InputError(
                 f"--resume: {last} was trained with the value support [0, {float(st['z'][-1]):g}] "
@@ -410,11 +438,11 @@ def train(
             else:
                 with torch.no_grad():
                     a = int((net(torch.from_numpy(obs[None])).exp() * z).sum(-1).argmax(1))
-            obs, r, done, _, _ = env.step(a)
+            obs, r, done, _, info = env.step(a)
             # a terminal transition is never bootstrapped; past the sequence end there is no
             # frame to observe, so it keeps its own (valid) key
             next_key = env.key() if not done else key
-            replay.add(key, a, r, done, next_key)
+            replay.add(key, a, r, done, next_key, int(info.get("frames", 1)))
             step += 1
             if bar is not None:
                 next(bar, None)
@@ -427,7 +455,9 @@ def train(
                 and step % cfg.update_every == 0
                 and replay.size > cfg.batch_size + cfg.n_step
             ):
-                idx, rets, discs, boot = replay.sample(rng, cfg.batch_size, cfg.n_step, cfg.gamma)
+                idx, rets, discs, boot = replay.sample(
+                    rng, cfg.batch_size, cfg.n_step, cfg.gamma, cfg.discount == "frame"
+                )
                 loss = update(
                     net,
                     target,

@@ -45,16 +45,19 @@ def nstep(
     dones: npt.NDArray[np.bool_],
     gamma: float,
     truncated: npt.NDArray[np.bool_] | None = None,
+    frames: npt.NDArray[np.integer] | None = None,
 ) -> tuple[float, float, int]:
     """(return, bootstrap discount, steps used) for the next len(rewards) transitions.
 
     A ``done`` transition ends the episode (no bootstrap: discount 0); a ``truncated`` one
     (the stream was cut there, e.g. by a resume) stops the sum but still bootstraps from it.
+    ``frames``: how many frames each transition spans; the discount after it is then
+    gamma ** frames instead of gamma (the semi-MDP discount).
     """
     total, discount = 0.0, 1.0
     for i, (r, d) in enumerate(zip(rewards, dones, strict=True)):
         total += discount * float(r)
-        discount *= gamma
+        discount *= gamma if frames is None else gamma ** int(frames[i])
         if d:
             return total, 0.0, i + 1
         if truncated is not None and truncated[i]:
