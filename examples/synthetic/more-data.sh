@@ -8,6 +8,7 @@
 #
 #   bash examples/synthetic/more-data.sh                     # AP@0.5:0.95, 300k steps
 #   SUPPORT=frames TAG=moredata-frames bash examples/synthetic/more-data.sh   # finer C51 support
+#   DISCOUNT=frame STEPS=150000 TAG=moredata-perframe bash examples/synthetic/more-data.sh
 #   SETTINGS="coco 0.5 0.7" bash examples/synthetic/more-data.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -22,6 +23,7 @@ STEPS=${STEPS:-300000}
 SETTINGS=${SETTINGS:-coco}
 THREADS=${THREADS:-2}
 SUPPORT=${SUPPORT:-reward}
+DISCOUNT=${DISCOUNT:-decision}
 TAG=${TAG:-moredata}
 OUT=examples/synthetic/results-$TAG
 [ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' (or export/demo_card.sh) first" >&2; exit 2; }
@@ -39,7 +41,8 @@ for iou in $SETTINGS; do
   [ -f "$run/last.pt" ] && resume=(--resume)
   $PY -m edge_buffet train --table "$MERGED" --profile jetson-agx-xavier --iou "$iou" \
       --observation rgb84 --train-sequences 'policy-train-*,s1-detector-train-*,s1-policy-train-*' \
-      --val-sequences 's1-test-*' --steps "$STEPS" --threads "$THREADS" --support "$SUPPORT" --seed 0 \
+      --val-sequences 's1-test-*' --steps "$STEPS" --threads "$THREADS" --support "$SUPPORT" \
+      --discount "$DISCOUNT" --seed 0 \
       --out "$run" --quiet "${resume[@]}"
   mkdir -p "$POLICIES"
   $PY -m edge_buffet export policy --run "$run" --out "$POLICIES/policy-$TAG-$iou.onnx"

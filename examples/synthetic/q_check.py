@@ -3,8 +3,8 @@
 Runs each policy greedily over a table's sequences (its own IoU setting, accounting,
 extrapolation and observation, from its metadata; Xavier profile unless told otherwise)
 and prints, over its decisions, the mean Q-value of the chosen detector beside the mean
-discounted return that followed (gamma 0.99, the agent's default). A ratio well above 1
-means the values are overestimated.
+discounted return that followed (gamma 0.99, the agent's default; ``--discount frame``
+for policies trained with it). A ratio well above 1 means the values are overestimated.
 
     .venv/bin/python examples/synthetic/q_check.py --table build/demo-table.npz \\
         --sequences test- build/synthetic-runs/policies/policy-4models-coco.onnx ...
@@ -23,7 +23,7 @@ from edge_buffet.table import PredictionTable
 
 
 def check(
-    table: PredictionTable, profile: str, prefix: str, path: str, gamma: float
+    table: PredictionTable, profile: str, prefix: str, path: str, gamma: float, per_frame: bool
 ) -> tuple[int, float, float]:
     """(decisions, mean Q of the chosen action, mean discounted return that followed)."""
     policy = OnnxPolicy(path)
@@ -42,16 +42,17 @@ def check(
     returns: list[float] = []
     for _ in seqs:
         obs, _ = env.reset()
-        done, rewards = False, []
+        done, rewards, spans = False, [], []
         while not done:
             q = policy.q_values(obs)
             a = int(q.argmax())
             qs.append(float(q[a]))
-            obs, r, done, _, _ = env.step(a)
+            obs, r, done, _, info = env.step(a)
             rewards.append(float(r))
+            spans.append(int(info["frames"]) if per_frame else 1)
         g, tail = 0.0, []
-        for r in reversed(rewards):
-            g = r + gamma * g
+        for r, span in zip(reversed(rewards), reversed(spans), strict=True):
+            g = r + gamma**span * g
             tail.append(g)
         returns += tail[::-1]
     return len(qs), float(np.mean(qs)), float(np.mean(returns))
@@ -63,13 +64,16 @@ def main() -> None:
     ap.add_argument("--profile", default="jetson-agx-xavier")
     ap.add_argument("--sequences", default="test-", help="sequence name prefix")
     ap.add_argument("--gamma", type=float, default=0.99)
+    ap.add_argument("--discount", choices=["decision", "frame"], default="decision")
     ap.add_argument("policies", nargs="+")
     args = ap.parse_args()
     table = PredictionTable.load(args.table)
     print("| policy | decisions | mean Q (chosen) | mean return | ratio |")
     print("|---|---|---|---|---|")
     for path in args.policies:
-        n, q, g = check(table, args.profile, args.sequences, path, args.gamma)
+        n, q, g = check(
+            table, args.profile, args.sequences, path, args.gamma, args.discount == "frame"
+        )
         print(f"| {path.rsplit('/', 1)[-1]} | {n} | {q:.2f} | {g:.2f} | {q / g:.2f} |")
 
 
