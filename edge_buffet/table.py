@@ -527,11 +527,11 @@ def merge(
             seen[name] = label
             seqs.append(replace(s, name=name, start=base + s.start))
         base += t.num_frames
-    obs_shift = np.cumsum([0] + [t.obs.shape[0] for t in tables[:-1]])
+    obs_shift = _offsets([t.obs.shape[0] for t in tables])
     obs_index = np.concatenate(
         [
             np.where(t.obs_index >= 0, t.obs_index + int(b), -1)
-            for t, b in zip(tables, obs_shift, strict=True)
+            for t, b in zip(tables, obs_shift[:-1], strict=True)
         ]
     ).astype(np.int64)
     sources = [str(t.meta.get("source", "")) or lab for t, lab in zip(tables, labels, strict=True)]
@@ -560,11 +560,10 @@ def merge(
 
 
 def _concat_ragged(parts: Seq[_Ragged]) -> _Ragged:
-    shifts = np.cumsum([0] + [int(p.offsets[-1]) for p in parts[:-1]])
+    shifts = _offsets([int(p.offsets[-1]) for p in parts])
     offsets = np.concatenate(
-        [np.zeros(1, np.int64)]
-        + [p.offsets[1:] + int(b) for p, b in zip(parts, shifts, strict=True)]
-    ).astype(np.int64)
+        [shifts[:1]] + [p.offsets[1:] + b for p, b in zip(parts, shifts[:-1], strict=True)]
+    )
     return _Ragged(
         offsets, {k: np.concatenate([p.fields[k] for p in parts]) for k in parts[0].fields}
     )
