@@ -25,7 +25,6 @@ THREADS=${THREADS:-2}
 SUPPORT=${SUPPORT:-reward}
 DISCOUNT=${DISCOUNT:-decision}
 TAG=${TAG:-moredata}
-OUT=examples/synthetic/results-$TAG
 [ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' (or export/demo_card.sh) first" >&2; exit 2; }
 [ -f "$DATA1/annotations.json" ] ||
   $PY -m edge_buffet dataset synth --preset demo --seed 1 --out "$DATA1" --quiet
@@ -34,19 +33,8 @@ OUT=examples/synthetic/results-$TAG
       --data "$DATA1" --out "$TABLE1" --quiet
 [ -f "$MERGED" ] ||
   $PY -m edge_buffet table merge "$TABLE" "$TABLE1" --prefix '' --prefix s1- --out "$MERGED"
-policies=()
-for iou in $SETTINGS; do
-  run="$RUNS/$TAG-$iou"
-  resume=()
-  [ -f "$run/last.pt" ] && resume=(--resume)
-  $PY -m edge_buffet train --table "$MERGED" --profile jetson-agx-xavier --iou "$iou" \
-      --observation rgb84 --train-sequences 'policy-train-*,s1-detector-train-*,s1-policy-train-*' \
-      --val-sequences 's1-test-*' --steps "$STEPS" --threads "$THREADS" --support "$SUPPORT" \
-      --discount "$DISCOUNT" --seed 0 \
-      --out "$run" --quiet "${resume[@]}"
-  mkdir -p "$POLICIES"
-  $PY -m edge_buffet export policy --run "$run" --out "$POLICIES/policy-$TAG-$iou.onnx"
-  policies+=(--policy "$POLICIES/policy-$TAG-$iou.onnx")
-done
-$PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
-    --lighting fbnet-lidar,resnet50-fpn-rgb "${policies[@]}" --out "$OUT"
+# train, export and evaluate as run.sh does, on the merged table's sequences
+EVAL_TABLE="$TABLE" TABLE="$MERGED" TAG="$TAG" SETTINGS="$SETTINGS" STEPS="$STEPS" \
+  THREADS="$THREADS" SUPPORT="$SUPPORT" DISCOUNT="$DISCOUNT" RUNS="$RUNS" POLICIES="$POLICIES" \
+  TRAIN_SEQUENCES='policy-train-*,s1-detector-train-*,s1-policy-train-*' \
+  VAL_SEQUENCES='s1-test-*' PY="$PY" bash examples/synthetic/run.sh
