@@ -46,7 +46,7 @@ def test_class_mapping_follows_kitti_evaluation(dataset):
     assert int(((labels == ped) & ~ignore).sum()) == by_type.get("Pedestrian", 0)
     assert int((labels == ANY_CLASS).sum()) == by_type["DontCare"]
     assert (ignore[labels == ANY_CLASS]).all()
-    dropped = sum(by_type.get(t, 0) for t in ("Truck", "Cyclist", "Tram", "Misc"))
+    dropped = sum(by_type.get(t, 0) for t in ("Truck", "Cyclist", "Tram", "Misc", "Person"))
     assert len(labels) == len(lines) - dropped
 
 
@@ -117,10 +117,66 @@ def test_sequence_selection_accepts_numbers(tmp_path):
     assert [s.name for s in ds] == ["0000"]
 
 
+#: every object type of the KITTI tracking training labels -> what the devkit makes of it
+ALL_TYPES = {
+    "Car": "car",
+    "Van": "car ignore",
+    "Truck": "dropped",
+    "Pedestrian": "pedestrian",
+    "Person_sitting": "pedestrian ignore",
+    "Person": "dropped",
+    "Cyclist": "dropped",
+    "Tram": "dropped",
+    "Misc": "dropped",
+    "DontCare": "ignore for every class",
+}
+
+
+def test_every_tracking_label_type_is_read_as_the_devkit_does(tmp_path):
+    # one box per type, all in frame 1, told apart by x1 (= 10 * position) and track id
+    lines = [
+        f"1 {i} {kind} 0 0 -1 {10 * i} 5 {10 * i + 8} 30 1 1 1 1 1 1 1\n"
+        for i, kind in enumerate(ALL_TYPES)
+    ]
+    root = _root(tmp_path, "".join(lines), seqmap="0000 empty 000000 000003\n")
+    seq = read_kitti_tracking(root).sequence("0000")
+    assert len(seq) == 3 and len(seq[0].gt) == 0 and len(seq[2].gt) == 0
+    gt = seq[1].gt
+    names = {KITTI_CLASSES.label("car"): "car", KITTI_CLASSES.label("pedestrian"): "pedestrian"}
+    got = {}
+    for x1, label, ignore, track in zip(
+        gt.xyxy[:, 0].tolist(),
+        gt.labels.tolist(),
+        gt.ignore.tolist(),
+        gt.track_ids.tolist(),
+        strict=True,
+    ):
+        kind = list(ALL_TYPES)[track]
+        assert x1 == 10 * track
+        if label == ANY_CLASS:
+            assert ignore
+            got[kind] = "ignore for every class"
+        else:
+            got[kind] = names[label] + (" ignore" if ignore else "")
+    expected = {k: v for k, v in ALL_TYPES.items() if v != "dropped"}
+    assert got == expected
+    assert len(gt) == 5  # Car, Van, Pedestrian, Person_sitting, DontCare
+
+
 @pytest.mark.parametrize(
     ("labels", "seqmap", "message"),
     [
         ("0 1 Car 0 0 -1 10 10 50\n", None, r"0000.txt:1: expected 17 fields"),
+        (
+            "0 1 Car 0 0 -1 10 10 50 40 1 1 1 1 1 1 1\n0 2 Person 0 0 -1 10 10 50\n",
+            None,
+            r"0000.txt:2: expected 17 fields",
+        ),
+        (
+            "0 1 Persn 0 0 -1 10 10 50 40 1 1 1 1 1 1 1\n",
+            None,
+            r"0000.txt:1: unknown object type 'Persn' \(did you mean 'Person'\?\)",
+        ),
         (
             "0 1 Carr 0 0 -1 10 10 50 40 1 1 1 1 1 1 1\n",
             None,

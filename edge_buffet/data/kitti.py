@@ -7,10 +7,20 @@ Layout under a root (the shipped subset or the full KITTI tracking training set)
     image_02/SEQ/FRAME.png          camera images (optional; used when present)
     detections/NAME/CLASS/SEQ.txt   recorded outputs of detector NAME for CLASS (Car, Pedestrian)
 
-Classes as KITTI's own evaluation treats them: ``car`` (Car; Van is an ignore box of
-class car) and ``pedestrian`` (Pedestrian; Person_sitting is an ignore box of class
-pedestrian). DontCare is an ignore region for every class. Truck, Cyclist, Tram and Misc
-are not evaluated and are dropped.
+Classes as KITTI's own tracking devkit (``evaluate_tracking.py``) treats the object types
+of the tracking training labels:
+
+* ``Car`` is ground truth of class ``car``; ``Van``, its neighbouring class, is an ignore
+  box of class car (matching it is neither a true nor a false positive);
+* ``Pedestrian`` is ground truth of class ``pedestrian``; ``Person_sitting`` is an ignore
+  box of class pedestrian;
+* ``DontCare`` is an ignore region for every class;
+* ``Truck``, ``Tram``, ``Misc``, ``Cyclist`` and ``Person`` (in the tracking labels, e.g.
+  sequences 0012 and 0017) are not evaluated and are dropped: neither ground truth nor
+  ignore.
+
+Any other type string (a typo such as ``Carr``) is an error naming file, line and the
+closest known type, as is a malformed line.
 
 Detection files, one line per box, in any of these formats (detected per file):
 
@@ -47,7 +57,9 @@ _GT_TYPES: dict[str, tuple[str | None, bool]] = {
     "Person_sitting": ("pedestrian", True),
     "DontCare": (None, True),
 }
-_ALL_TYPES = (*_GT_TYPES, "Truck", "Cyclist", "Tram", "Misc")
+#: types of the tracking training labels that the devkit does not evaluate
+_DROPPED_TYPES = ("Truck", "Tram", "Misc", "Cyclist", "Person")
+_ALL_TYPES = (*_GT_TYPES, *_DROPPED_TYPES)
 #: detection class folder -> class name
 _DET_DIRS = {"Car": "car", "Pedestrian": "pedestrian"}
 #: PointRCNN-style type ids
