@@ -23,8 +23,14 @@ Rules, as ``COCOeval`` applies them:
   one non-ignored ground-truth box *in that frame*, of the class AP averaged over the IoU
   thresholds of the setting. Detections of classes without ground truth in the frame do
   not lower it (``COCOeval`` marks those classes -1 and leaves them out of the mean).
-* A frame with no non-ignored ground truth at all scores 1.0 when the prediction is empty
-  and 0.0 otherwise (paper, §IV-E), whatever the classes of the predicted boxes.
+* **Empty frames**: a frame with no non-ignored ground truth at all scores, per IoU
+  threshold t, 1.0 when no detection survives COCO's ignore matching at t and 0.0
+  otherwise, averaged over the setting's thresholds like the AP. A detection survives
+  unless it is among the top ``max_dets`` of its class and matched at t to an ignore
+  region of its class (or an all-class one), crowd IoU >= t: pycocotools' ``dtIgnore``
+  must be true for every detection of every class. Without ignore regions this is the
+  paper's rule (§IV-E): 1.0 for the empty prediction, 0.0 for any other, whatever the
+  classes of the predicted boxes.
 
 IoU settings: ``"coco"`` is 0.50:0.95 in steps of 0.05 (``COCOeval``'s own thresholds),
 a float is one threshold used as given, a sequence of floats is averaged over.
@@ -378,12 +384,41 @@ def _frame_ap_chunk(
         for s, c in enumerate(cols):
             sums[s, idx] += _mean_last(ap_t[:, c])
         n_cls[idx] += 1
-    no_gt = n_cls == 0
-    empty = np.array([len(p) == 0 for p in preds], bool)
     with np.errstate(divide="ignore", invalid="ignore"):
         ap = sums / np.maximum(n_cls, 1)
-    ap[:, no_gt] = np.where(empty[no_gt], 1.0, 0.0)
+    no_gt = np.flatnonzero(n_cls == 0).tolist()
+    if no_gt:
+        ap[:, no_gt] = _empty_frame_scores(
+            [gts[b] for b in no_gt], [preds[b] for b in no_gt], thresholds, cols, max_dets
+        )
     return ap
+
+
+def _empty_frame_scores(
+    gts: Sequence[GroundTruth],
+    preds: Sequence[Detections],
+    thresholds: F64,
+    cols: list[np.ndarray],
+    max_dets: int,
+) -> F64:
+    """Scores of frames without non-ignored ground truth, (S, B).
+
+    Per threshold 1.0 when every detection (top ``max_dets`` per class) is ignored by
+    COCO's matching, i.e. lies in an ignore region of its class, else 0.0; each setting
+    averages over its columns of ``thresholds``.
+    """
+    B = len(gts)
+    clear = np.ones((B, thresholds.size), bool)  # no surviving detection at threshold t
+    labels = [np.unique(p.labels) for p in preds]
+    classes = np.unique(np.concatenate(labels)) if B else np.zeros(0, np.int64)
+    for cls in classes.tolist():
+        rows = [b for b in range(B) if np.any(labels[b] == cls)]
+        m = _match_class(
+            [gts[b] for b in rows], [preds[b] for b in rows], int(cls), thresholds, max_dets
+        )
+        clear[rows] &= (m.dt_ignore | ~m.dt_valid[:, None, :]).all(axis=-1)
+    score = clear.astype(np.float64)
+    return np.stack([_mean_last(score[:, c]) for c in cols]) if cols else np.zeros((0, B))
 
 
 # ---------------------------------------------------------------------------- per dataset

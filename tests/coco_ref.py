@@ -60,8 +60,8 @@ def build_coco(
     return gt, dt
 
 
-def coco_eval(gt: COCO, dt: COCO | None, img_ids: list[int], thresholds: np.ndarray) -> float:
-    """COCOeval's AP (areaRng all, maxDets 100) averaged over ``thresholds``; -1 when undefined."""
+def _evaluate(gt: COCO, dt: COCO | None, img_ids: list[int], thresholds: np.ndarray) -> COCOeval:
+    """COCOeval (areaRng all, maxDets 100) over ``img_ids``, evaluated and accumulated."""
     if dt is None:
         dt = COCO()
         dt.dataset = {
@@ -80,16 +80,43 @@ def coco_eval(gt: COCO, dt: COCO | None, img_ids: list[int], thresholds: np.ndar
     with contextlib.redirect_stdout(io.StringIO()):
         ev.evaluate()
         ev.accumulate()
+    return ev
+
+
+def _mean_ap(ev: COCOeval) -> float:
     s = ev.eval["precision"][:, :, :, 0, 0]
     return float(np.mean(s[s > -1])) if (s > -1).any() else -1.0
+
+
+def coco_eval(gt: COCO, dt: COCO | None, img_ids: list[int], thresholds: np.ndarray) -> float:
+    """COCOeval's AP (areaRng all, maxDets 100) averaged over ``thresholds``; -1 when undefined."""
+    return _mean_ap(_evaluate(gt, dt, img_ids, thresholds))
+
+
+def empty_frame_score(ev: COCOeval) -> float:
+    """The empty-frame rule from pycocotools' own matching of one image without non-ignored
+    ground truth: per threshold 1 when every detection of every category (top maxDets,
+    areaRng all) has ``dtIgnore`` set, else 0; the mean over the thresholds."""
+    clear = np.ones(len(ev.params.iouThrs), bool)
+    for e in ev.evalImgs:
+        if e is None or e["aRng"] != ev.params.areaRng[0] or e["maxDet"] != ev.params.maxDets[-1]:
+            continue
+        dt_ignore = np.asarray(e["dtIgnore"], bool).reshape(clear.size, -1)  # (T, D)
+        clear &= dt_ignore.all(axis=1)
+    return float(np.mean(clear.astype(np.float64)))
+
+
+def coco_frame_ap(gt: COCO, dt: COCO | None, img_id: int, thresholds: np.ndarray) -> float:
+    """The paper's per-frame AP of image ``img_id``: COCOeval's AP restricted to it, or the
+    empty-frame rule (:func:`empty_frame_score`) when it has no non-ignored ground truth."""
+    ev = _evaluate(gt, dt, [img_id], thresholds)
+    ap = _mean_ap(ev)
+    return empty_frame_score(ev) if ap == -1.0 else ap
 
 
 def reference_frame_ap(
     gt: GroundTruth, pred: Detections, num_classes: int, thresholds: np.ndarray
 ) -> float:
-    """The paper's per-frame AP from pycocotools (with its no-ground-truth rule)."""
+    """The paper's per-frame AP from pycocotools (with the empty-frame rule from dtIgnore)."""
     cg, cd = build_coco([gt], [pred], num_classes)
-    ap = coco_eval(cg, cd, [1], thresholds)
-    if ap == -1.0:
-        return 1.0 if len(pred) == 0 else 0.0
-    return ap
+    return coco_frame_ap(cg, cd, 1, thresholds)

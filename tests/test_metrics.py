@@ -52,10 +52,29 @@ def test_hand_computed_precision_envelope():
 def test_frames_without_ground_truth():
     assert frame_ap(GroundTruth.empty(), Detections.empty()) == 1.0
     assert frame_ap(GroundTruth.empty(), dets([A], [0.1])) == 0.0
-    # only ignore regions: no box that counts, so any prediction scores 0 (paper rule)
     only_ignored = gt([A], [ANY_CLASS], [True])
     assert frame_ap(only_ignored, Detections.empty()) == 1.0
-    assert frame_ap(only_ignored, dets([A], [0.9])) == 0.0
+    # a detection outside the region survives the ignore matching: paper rule, 0
+    assert frame_ap(only_ignored, dets([B], [0.9])) == 0.0
+    assert frame_ap(only_ignored, dets([A, B], [0.9, 0.1], [0, 1])) == 0.0
+
+
+def test_empty_frame_excuses_detections_in_ignore_regions():
+    dont_care = gt([A], [ANY_CLASS], [True])
+    assert frame_ap(dont_care, dets([A, [10, 10, 50, 50]], [0.9, 0.5], [0, 1])) == 1.0
+    # a class's own ignore region (KITTI Van for car) excuses only that class
+    van = gt([A], [0], [True])
+    assert frame_ap(van, dets([[10, 10, 50, 50]], [0.9], [0])) == 1.0
+    assert frame_ap(van, dets([[10, 10, 50, 50]], [0.9], [1])) == 0.0
+    # half inside (crowd IoU 0.5): excused at 0.5 only, averaged over thresholds
+    half = dets([[0, 0, 100, 200]], [0.9])
+    many = frame_ap_settings([dont_care], [half], [0.7, 0.5, "coco", [0.5, 0.7]])
+    np.testing.assert_allclose(many[:, 0], [0.0, 1.0, 0.1, 0.5], atol=1e-12, rtol=0)
+    # detections cut by max_dets do not count
+    inside = [[i % 90, 0, i % 90 + 10, 10] for i in range(100)]
+    pred = dets([*inside, B], [0.9] * 100 + [0.1])
+    assert frame_ap(dont_care, pred, 0.5) == 1.0
+    assert frame_ap(dont_care, pred, 0.5, max_dets=101) == 0.0
 
 
 def test_ignore_region_absorbs_detections():
@@ -142,6 +161,53 @@ def test_frame_ap_matches_pycocotools(frame, thr):
     assert abs(frame_ap(truth, pred, thr) - ref) <= 1e-9
 
 
+@st.composite
+def empty_frames(draw):
+    """Frames with ignore regions only (or none) and detections, some inside the regions."""
+    n_gt = draw(st.integers(0, 4))
+    g_boxes = [draw(box) for _ in range(n_gt)]
+    g_labels = [draw(st.integers(-1, 2)) for _ in range(n_gt)]
+    d_boxes, d_labels = [], []
+    near = draw(st.sampled_from([0.0, 0.5, 1.0])) if g_boxes else 0.0  # share near regions
+    jitter = draw(st.sampled_from([0, 1, 3]))
+    for _ in range(draw(st.integers(0, 8))):
+        if draw(st.floats(0, 1)) < near:  # inside (or around) a region, often of its class
+            b, lab = draw(st.sampled_from(list(zip(g_boxes, g_labels, strict=True))))
+            w, h = b[2] - b[0], b[3] - b[1]
+            f = draw(st.lists(st.floats(0, 1, width=32), min_size=4, max_size=4))
+            j = draw(st.lists(st.integers(-jitter, jitter), min_size=4, max_size=4))
+            x1, y1 = b[0] + f[0] * w / 2 + j[0], b[1] + f[1] * h / 2 + j[1]
+            x2, y2 = b[2] - f[2] * w / 2 + j[2], b[3] - f[3] * h / 2 + j[3]
+            d_boxes.append([x1, y1, max(x1, x2), max(y1, y2)])
+            own = lab >= 0 and draw(st.integers(0, 3)) > 0
+            d_labels.append(lab if own else draw(st.integers(0, 2)))
+        else:
+            d_boxes.append(draw(box))
+            d_labels.append(draw(st.integers(0, 2)))
+    return (
+        gt(g_boxes, g_labels, [True] * n_gt),
+        dets(d_boxes, [draw(score) for _ in d_boxes], d_labels),
+    )
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(frame=empty_frames(), thr=st.sampled_from(["coco", 0.5, 0.7, 0.0, 1.0, [0.3, 0.6, 0.9]]))
+def test_empty_frame_rule_matches_pycocotools_dt_ignore(frame, thr):
+    truth, pred = frame
+    ref = reference_frame_ap(truth, pred, 3, iou_thresholds(thr))
+    assert abs(frame_ap(truth, pred, thr) - ref) <= 1e-9
+
+
+@settings(max_examples=40, deadline=None)
+@given(batch=st.lists(empty_frames() | frames(), min_size=1, max_size=12))
+def test_empty_frame_rule_in_batches_and_settings(batch):
+    gts, preds = [b[0] for b in batch], [b[1] for b in batch]
+    many = frame_ap_settings(gts, preds, [0.7, 0.5, "coco"])
+    for s, thr in enumerate([0.7, 0.5, "coco"]):
+        singles = [frame_ap(g, p, thr) for g, p in zip(gts, preds, strict=True)]
+        np.testing.assert_array_equal(many[s], singles)
+
+
 @settings(max_examples=40, deadline=None)
 @given(batch=st.lists(frames(), min_size=1, max_size=12))
 def test_dataset_ap_and_batch_match_pycocotools(batch):
@@ -181,6 +247,19 @@ def test_kitti_per_frame_ap_matches_pycocotools(kitti_pairs, name):
             worst = max(worst, abs(mine[s, j] - ref))
     assert worst <= 1e-9
     assert 0.3 < mine.mean() < 1.0  # real detectors: far from trivial either way
+
+
+@pytest.mark.parametrize("name", ["rrc", "pointrcnn"])
+def test_kitti_empty_frames_match_pycocotools(kitti_pairs, name):
+    gts, preds = kitti_pairs[name]
+    rows = [i for i, g in enumerate(gts) if g.num_evaluated == 0]
+    assert len(rows) >= 10 and all(len(preds[i]) > 0 for i in rows)
+    mine = frame_ap_settings([gts[i] for i in rows], [preds[i] for i in rows], [0.7, 0.5, "coco"])
+    for s, thr in enumerate([0.7, 0.5, "coco"]):
+        ref = [reference_frame_ap(gts[i], preds[i], 2, iou_thresholds(thr)) for i in rows]
+        np.testing.assert_allclose(mine[s], ref, atol=1e-9, rtol=0)
+    if name == "rrc":  # its boxes in DontCare regions are excused, mostly at every threshold
+        assert (mine[1] == 1.0).sum() > len(rows) // 2
 
 
 @pytest.mark.parametrize("name", ["rrc", "pointrcnn"])
