@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from coco_ref import build_coco, coco_eval
+from coco_ref import build_coco, coco_frame_ap
 
 from edge_buffet import Detections, GroundTruth
 from edge_buffet.metrics import COCO_IOU_THRESHOLDS, frame_ap, frame_ap_batch
@@ -58,8 +58,7 @@ def pycocotools_loop(gts, preds, num_classes: int) -> tuple[float, np.ndarray]:
     out = np.empty(len(gts))
     t0 = time.perf_counter()
     for i in range(len(gts)):
-        ap = coco_eval(cg, cd, [i + 1], COCO_IOU_THRESHOLDS)
-        out[i] = ap if ap != -1.0 else (1.0 if len(preds[i]) == 0 else 0.0)
+        out[i] = coco_frame_ap(cg, cd, i + 1, COCO_IOU_THRESHOLDS)
     return time.perf_counter() - t0, out
 
 
