@@ -461,9 +461,17 @@ def _expand_sequences(table: Any, items: list[str]) -> list[str]:
     return out
 
 
+#: with no --val-sequences, every VAL_EVERY-th training sequence validates instead
+VAL_EVERY = 5
+
+
 def _split_sequences(
     table: Any, train: list[str] | None, val: list[str] | None
-) -> tuple[list[str], list[str]]:
+) -> tuple[list[str], list[str], str]:
+    """Training and validation sequences, never overlapping, and a line saying how they
+    were chosen. Without ``val``, every :data:`VAL_EVERY`-th of the training sequences (at
+    least one, the last) is held out: a checkpoint is never picked on the frames it learned
+    from."""
     names = [s.name for s in table.sequences]
 
     val_names = _expand_sequences(table, val) if val else []
@@ -474,9 +482,23 @@ def _split_sequences(
         raise InputError(
             f"sequences in both training and validation: {sorted(set(train_names) & set(val_names))}"
         )
+    how = "as given"
+    if not val_names:
+        if len(train_names) < 2:
+            raise InputError(
+                f"validation needs a sequence that training does not use; the table offers only "
+                f"{train_names} for training: name --val-sequences, or build a table with more "
+                "sequences"
+            )
+        val_names = train_names[VAL_EVERY - 1 :: VAL_EVERY] or train_names[-1:]
+        train_names = [n for n in train_names if n not in val_names]
+        how = (
+            f"held out every {VAL_EVERY}th training sequence (at least one); "
+            "name --val-sequences to choose"
+        )
     if not train_names:
         raise InputError("no training sequences left")
-    return train_names, val_names or train_names
+    return train_names, val_names, how
 
 
 def _train_agent(args: argparse.Namespace) -> int:
@@ -507,7 +529,12 @@ def _train_agent(args: argparse.Namespace) -> int:
             target_every=max(100, int(8_000 * scale)),
             eval_every=max(500, args.steps // 12),
         )
-    train_seqs, val_seqs = _split_sequences(table, args.train_sequences, args.val_sequences)
+    train_seqs, val_seqs, how = _split_sequences(table, args.train_sequences, args.val_sequences)
+    if not args.quiet:
+        print(
+            f"training on {len(train_seqs)} sequences, validating on {', '.join(val_seqs)} ({how})",
+            file=sys.stderr,
+        )
     kw = dict(
         detectors=args.detectors,
         setting=args.iou,
@@ -522,6 +549,7 @@ def _train_agent(args: argparse.Namespace) -> int:
         "profile": profile.name,
         "train_sequences": train_seqs,
         "val_sequences": val_seqs,
+        "val_split": how,
     }
     record = train(
         env,
@@ -924,8 +952,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--discount",
         choices=["decision", "frame"],
-        help="gamma once per decision (the paper, default) or per frame a decision spans "
-        "(semi-MDP: a detector that blocks k frames is discounted gamma ** (k + 1))",
+        help="per frame a decision spans (default; semi-MDP: a detector that blocks k frames "
+        "is discounted gamma ** (k + 1), so every frame's AP counts alike, the paper's goal) or "
+        "once per decision (the literal Rainbow, biased toward slow detectors)",
     )
     p.add_argument(
         "--support",
@@ -948,7 +977,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="names or prefixes ending in * (default: all but validation)",
     )
     p.add_argument(
-        "--val-sequences", type=_csv, help="validation sequences (default: the training ones)"
+        "--val-sequences",
+        type=_csv,
+        help="validation sequences, never trained on (default: every 5th training sequence)",
     )
     p.add_argument("--resume", action="store_true")
     p.add_argument("--quiet", action="store_true")

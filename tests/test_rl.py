@@ -103,12 +103,12 @@ def test_replay_nstep_sampling():
 def test_value_support_from_reward_scale(toy):  # noqa: F811
     table, _, _ = toy
     env = BuffetEnv(table, _profile(), observation="raster84")  # slow blocks 2 frames: rewards <= 3
-    z = value_support(env, RainbowConfig())
+    z = value_support(env, RainbowConfig(discount="decision"))
     assert float(z[0]) == 0.0 and float(z[-1]) == pytest.approx(3 / 0.01)
     # capped at the longest sequence: no return exceeds one AP of 1 per frame
     longest = max(s.length for s in env.seqs)
     assert longest < 300
-    z = value_support(env, RainbowConfig(support="frames"))
+    z = value_support(env, RainbowConfig(support="frames", discount="decision"))
     assert float(z[-1]) == pytest.approx(longest) and z.numel() == 51
     with pytest.raises(InputError, match="support must be reward or frames"):
         RainbowConfig(support="episode")
@@ -180,10 +180,12 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
         OnnxPolicy(tmp_path / "policy.onnx", ["slow", "fast"])
     with pytest.raises(InputError, match="no checkpoint"):
         train(env, val, cfg, tmp_path / "other", resume=True)
-    with pytest.raises(InputError, match=r"trained with the value support \[0, 300\]"):
+    with pytest.raises(InputError, match=r"trained with the value support \[0, 102.03\]"):
         train(env, val, dataclasses.replace(cfg, support="frames"), tmp_path / "run", resume=True)
-    with pytest.raises(InputError, match="trained with discount 'decision'"):
-        train(env, val, dataclasses.replace(cfg, discount="frame"), tmp_path / "run", resume=True)
+    with pytest.raises(InputError, match="trained with discount 'frame'"):
+        train(
+            env, val, dataclasses.replace(cfg, discount="decision"), tmp_path / "run", resume=True
+        )
 
 
 def test_config_file_and_overrides(tmp_path):
@@ -260,3 +262,49 @@ def test_replay_cut_at_a_resume():
     assert rets.max() < 5.0 + 1e-9 and not np.any(
         (rets > 2.5) & (rets < 5.0)
     )  # never sums across the cut
+
+
+def _discounted_single_returns(steps: int = 400, gamma: float = 0.99) -> dict[str, list[float]]:
+    """(undiscounted, frame-discounted, decision-discounted) return of always-fast and
+    always-slow on a hand-made table: one box drifting 1 px a frame, both detectors exact
+    on their own frame, 'slow' blocking 2 frames (its held boxes lag 1-2 px)."""
+    from edge_buffet import ClassList, Detections, GroundTruth
+    from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
+    from edge_buffet.table import PredictionTable
+
+    frames, exact = [], []
+    for i in range(steps):
+        box = np.array([[10 + i * 0.5, 10, 30 + i * 0.5, 30]], np.float32)
+        frames.append(Frame("s", i, i / 10, GroundTruth(box, [0])))
+        exact.append(Detections(box, [0.9], [0]))
+    ds = Dataset(ClassList(("car",)), (Sequence("s", 10.0, tuple(frames), 400, 48),))
+    sets = [PredictionSet(n, "rgb", {"s": tuple(exact)}) for n in ("fast", "slow")]
+    table = PredictionTable.build(ds, sets, max_age=3, images=False)
+    env = BuffetEnv(table, _profile(), observation="raster84")
+    out = {}
+    for action, name in enumerate(env.names):
+        env.reset()
+        rewards, spans, done = [], [], False
+        while not done:
+            _, r, done, _, info = env.step(action)
+            rewards.append(r)
+            spans.append(info["frames"])
+        r_, d_ = np.array(rewards), np.zeros(len(rewards), bool)
+        out[name] = [
+            float(r_.sum()),
+            nstep(r_, d_, gamma, frames=np.array(spans))[0],
+            nstep(r_, d_, gamma)[0],
+        ]
+    return out
+
+
+def test_frame_discount_ranks_slow_and_fast_as_the_undiscounted_return_does():
+    """The paper's goal is the undiscounted sum of per-frame AP. Discounting once per
+    decision pays a detector that blocks k frames a bonus (gamma - gamma ** (k + 1)) * V and
+    ranks it first although it earns less; gamma ** frames (the default) does not."""
+    ret = _discounted_single_returns()
+    fast, slow = ret["fast"], ret["slow"]
+    assert fast[0] > slow[0] + 10  # the slow detector's held boxes lag: it earns less
+    assert fast[1] > slow[1]  # frame discount: same order
+    assert slow[2] > fast[2] * 1.5  # decision discount: the opposite order, by far
+    assert RainbowConfig().discount == "frame"

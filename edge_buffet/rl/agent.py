@@ -59,10 +59,13 @@ class RainbowConfig:
     threads: int = 2
     """torch threads for the updates: 2 is 1.5x faster than 1 on the 2-core development VM
     (bench/bench_rl.py); use 1 when two runs share the two cores"""
-    discount: str = "decision"
-    """``decision``: gamma once per decision (the paper's Rainbow); ``frame``: gamma to the
-    power of the frames a decision spans (1 + its blocked frames), the semi-MDP discount,
-    so a detector that blocks k frames does not skip k discount steps"""
+    discount: str = "frame"
+    """``frame`` (default): gamma to the power of the frames a decision spans (1 + its
+    blocked frames), the semi-MDP discount: every frame is discounted once, so as gamma -> 1
+    the objective is the paper's goal, the undiscounted sum of per-frame AP, and a detector
+    that blocks k frames does not skip k discount steps; ``decision``: gamma once per
+    decision, the literal Rainbow of the paper, which pays a slow detector a continuation
+    bonus of (gamma - gamma ** (k + 1)) * V and so biases the agent toward it"""
     support: str = "reward"
     """upper end of the C51 value support: ``reward`` = (1 + k_max) / (1 - gamma), the most a
     discounted run of decisions can earn when every covered frame scores AP 1; ``frames``
