@@ -38,7 +38,7 @@ import numpy.typing as npt
 from edge_buffet.errors import InputError, suggest
 from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
 from edge_buffet.metrics import frame_ap_settings
-from edge_buffet.observe import OBSERVATIONS, raster_cells
+from edge_buffet.observe import DecisionState, parse_observation, raster_cells, state_planes
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.table import OBS_SIZE, PredictionTable, image_size
 
@@ -104,12 +104,14 @@ class BuffetEnv(_Base):
         fps: float | None = None,
         shuffle: bool = False,
         record: bool = False,
+        age_scale: float | None = None,
     ) -> None:
         if gym is not None:
             super().__init__()
+        self.obs_spec = parse_observation(observation)
+        observation = self.obs_spec.name
         for value, allowed, what in (
             (accounting, ACCOUNTINGS, "accounting"),
-            (observation, OBSERVATIONS, "observation"),
             (extrapolation, EXTRAPOLATIONS, "extrapolation"),
         ):
             if value not in allowed:
@@ -148,17 +150,26 @@ class BuffetEnv(_Base):
             else np.array([self.latency.blocked_frames(n) for n in names])
         )
         if (
-            observation in ("rgb84", "both")
+            self.obs_spec.needs_images
             and (table.obs_index[np.concatenate([s.rows for s in seqs])] < 0).any()
         ):
             raise InputError(
-                "observation rgb84 needs an image for every frame; this table has frames without one "
-                "(use observation='raster84')"
+                f"observation {observation} needs an image for every frame; this table has frames "
+                "without one (use raster84, with the features prev, age and boxes at most)"
             )
         self.classes = len(table.classes)
-        channels = {"rgb84": 3, "raster84": self.classes + 1, "both": 3 + self.classes + 1}[
-            observation
-        ]
+        channels = self.obs_spec.channels(self.classes, len(names))
+        quantile_k = LatencyModel(profile, self.fps, "quantile", quantile)
+        #: the age feature's scale: the buffet's largest blocked frames + 1 (a policy's own
+        #: value when it is evaluated)
+        self.age_scale = (
+            float(age_scale)
+            if age_scale is not None
+            else 1.0 + max(quantile_k.blocked_frames(n) for n in names)
+        )
+        #: table detector index -> action (-1: not in this buffet)
+        self._action_of = np.full(len(table.detector_names), -1, np.int64)
+        self._action_of[self.det_index] = np.arange(len(names))
         self.action_space: Any = gym.spaces.Discrete(len(names)) if gym else _Discrete(len(names))
         self.obs_shape = (channels, OBS_SIZE, OBS_SIZE)
         self.observation_space: Any = (
@@ -255,13 +266,33 @@ class BuffetEnv(_Base):
         """The observation for a :meth:`key` (a new array)."""
         row, det, prow, seq = key
         parts = []
-        if self.observation_kind in ("rgb84", "both"):
+        base = self.obs_spec.base
+        if base in ("rgb84", "both"):
             obs = self.table.observation(row)
             assert obs is not None
             parts.append(obs)
-        if self.observation_kind in ("raster84", "both"):
+        if base in ("raster84", "both"):
             parts.append(self._raster(row, det, prow, seq))
+        if self.obs_spec.features:
+            parts.append(state_planes(self.obs_spec, self.decision_state(key)))
         return np.concatenate(parts) if len(parts) > 1 else parts[0].copy()
+
+    def decision_state(self, key: tuple[int, int, int, int]) -> DecisionState:
+        """What the decision-state features of :meth:`key` are made of."""
+        row, det, prow, _ = key
+        t = self.table
+        has = det >= 0
+        offsets = t.pred_rows[det].offsets if has else None
+        return DecisionState(
+            actions=len(self.names),
+            age_scale=self.age_scale,
+            prev_action=int(self._action_of[det]) if has else -1,
+            age=row - prow if has else 0,
+            boxes=int(offsets[prow + 1] - offsets[prow]) if offsets is not None else 0,
+            mean_pixel=float(t.mean_pixel[row]),
+            rgb84=t.observation(row),
+            prev_rgb84=t.observation(prow) if has else None,
+        )
 
     def _raster_boxes(
         self, det: int

@@ -4,10 +4,29 @@
 * ``raster84``: the latest available prediction drawn on 84x84 cells, one channel per
   class holding the box score (x255, at least 1; the highest score wins overlaps), plus a
   channel of its age in frames (255: no prediction yet);
-* ``both``: the two, concatenated.
+* ``both``: the two, concatenated;
+* ``none``: no image part (only decision-state planes, below).
+
+**Decision state** (issue 14): any of these may follow the base kind, joined with ``+``
+(``raster84+prev+age+boxes``, ``rgb84+prev+age+boxes+bright+motion``; ``+state`` is all
+five, ``+state-noimage`` the three that need no image). Each is one or more 84x84 uint8
+planes after the base channels, in this order, made by :func:`state_planes` for the env,
+the evaluation and the runtime alike:
+
+* ``prev``: the action of the latest prediction, one-hot over the buffet (255 / 0; all 0
+  before the first prediction);
+* ``age``: that prediction's age in frames over ``age_scale`` (the buffet's largest
+  blocked frames + 1), clipped to [0, 1], x255 (255 before the first prediction);
+* ``boxes``: its number of boxes x 8, clipped to 255 (saturates at 32 boxes);
+* ``bright``: the frame's mean pixel value (0..255) - needs images;
+* ``motion``: |this frame - the latest prediction's frame|, the 84x84 RGB observations'
+  absolute difference averaged over the colour channels (0 before the first prediction)
+  - needs images.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -16,7 +35,114 @@ from edge_buffet.detections import Detections
 from edge_buffet.table import OBS_SIZE, observation
 
 OBSERVATIONS = ("rgb84", "raster84", "both")
+BASES = (*OBSERVATIONS, "none")
+FEATURES = ("prev", "age", "boxes", "bright", "motion")
+#: the features that need the frame's image
+IMAGE_FEATURES = ("bright", "motion")
+ALIASES = {"state": FEATURES, "state-noimage": ("prev", "age", "boxes")}
+BOX_SCALE = 8
 U8 = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """A parsed observation kind: the base image part and the decision-state features."""
+
+    base: str
+    features: tuple[str, ...]
+
+    @property
+    def name(self) -> str:
+        return "+".join((self.base, *self.features))
+
+    @property
+    def needs_images(self) -> bool:
+        return self.base in ("rgb84", "both") or any(f in IMAGE_FEATURES for f in self.features)
+
+    def channels(self, classes: int, actions: int) -> int:
+        base = {"rgb84": 3, "raster84": classes + 1, "both": 3 + classes + 1, "none": 0}[self.base]
+        return base + sum(actions if f == "prev" else 1 for f in self.features)
+
+
+def parse_observation(kind: str) -> ObservationSpec:
+    """``BASE[+FEATURE...]`` (see the module docstring); features in canonical order."""
+    from edge_buffet.errors import InputError, suggest
+
+    base, *rest = str(kind).split("+")
+    if base not in BASES:
+        raise InputError(
+            f"unknown observation {kind!r}{suggest(base, BASES)}; use {', '.join(BASES)}"
+        )
+    feats: list[str] = []
+    for f in rest:
+        expanded = ALIASES.get(f, (f,))
+        for e in expanded:
+            if e not in FEATURES:
+                raise InputError(
+                    f"unknown decision-state feature {f!r} in observation {kind!r}"
+                    f"{suggest(f, (*FEATURES, *ALIASES))}; use {', '.join((*FEATURES, *ALIASES))}"
+                )
+            if e not in feats:
+                feats.append(e)
+    if base == "none" and not feats:
+        raise InputError(f"observation {kind!r} has nothing to observe: add features (none+state)")
+    return ObservationSpec(base, tuple(f for f in FEATURES if f in feats))
+
+
+@dataclass(frozen=True)
+class DecisionState:
+    """What the decision-state features are made of, at one decision frame."""
+
+    actions: int  # the buffet's size
+    age_scale: float  # the buffet's largest blocked frames + 1
+    prev_action: int = -1  # action of the latest prediction (-1: none yet)
+    age: int = 0  # its age in frames
+    boxes: int = 0  # its number of boxes
+    mean_pixel: float = float("nan")  # this frame's mean pixel value
+    rgb84: U8 | None = None  # this frame's 84x84 RGB observation
+    prev_rgb84: U8 | None = None  # the latest prediction's frame's
+
+
+def state_values(spec: ObservationSpec, st: DecisionState) -> U8:
+    """The features as one uint8 value each (``prev``: one per action; ``motion``: the
+    mean of its plane), in plane order: the learnability probe's input."""
+    return state_planes(spec, st).mean(axis=(1, 2)).round().astype(np.uint8)
+
+
+def state_planes(spec: ObservationSpec, st: DecisionState) -> U8:
+    """The decision-state planes of ``spec`` (F, 84, 84), uint8."""
+    from edge_buffet.errors import InputError
+
+    planes: list[np.ndarray] = []
+    none = st.prev_action < 0
+    for f in spec.features:
+        if f == "prev":
+            onehot = np.zeros((st.actions, OBS_SIZE, OBS_SIZE), np.uint8)
+            if not none:
+                onehot[st.prev_action] = 255
+            planes.append(onehot)
+        elif f == "age":
+            v = 255 if none else round(255 * min(1.0, max(0, st.age) / max(st.age_scale, 1e-9)))
+            planes.append(np.full((1, OBS_SIZE, OBS_SIZE), v, np.uint8))
+        elif f == "boxes":
+            v = 0 if none else min(255, BOX_SCALE * max(0, st.boxes))
+            planes.append(np.full((1, OBS_SIZE, OBS_SIZE), v, np.uint8))
+        elif f == "bright":
+            if not np.isfinite(st.mean_pixel):
+                raise InputError("decision-state feature 'bright' needs the frame's image")
+            v = int(np.clip(round(st.mean_pixel), 0, 255))
+            planes.append(np.full((1, OBS_SIZE, OBS_SIZE), v, np.uint8))
+        elif f == "motion":
+            if st.rgb84 is None:
+                raise InputError("decision-state feature 'motion' needs the frame's image")
+            if none or st.prev_rgb84 is None:
+                planes.append(np.zeros((1, OBS_SIZE, OBS_SIZE), np.uint8))
+            else:
+                diff = np.abs(st.rgb84.astype(np.int16) - st.prev_rgb84.astype(np.int16))
+                planes.append(np.round(diff.mean(axis=0))[None].astype(np.uint8))
+    if not planes:
+        return np.zeros((0, OBS_SIZE, OBS_SIZE), np.uint8)
+    return np.concatenate(planes)
 
 
 def raster_cells(
@@ -58,18 +184,25 @@ def build_observation(
     classes: int,
     age: int,
     rgb84: U8 | None = None,
+    state: DecisionState | None = None,
 ) -> U8:
     """The observation of ``kind`` for a live frame (``rgb``: H x W x 3, or None;
-    ``rgb84``: its 84x84 observation when already made, e.g. by a prediction table)."""
+    ``rgb84``: its 84x84 observation when already made, e.g. by a prediction table;
+    ``state``: what the decision-state features are made of, needed when ``kind`` has any)."""
+    spec = parse_observation(kind)
     parts = []
-    if kind in ("rgb84", "both") and rgb84 is not None:
+    if spec.base in ("rgb84", "both") and rgb84 is not None:
         parts.append(rgb84)
-    elif kind in ("rgb84", "both"):
+    elif spec.base in ("rgb84", "both"):
         if rgb is None:
             from edge_buffet.errors import InputError
 
             raise InputError(f"observation {kind} needs the frame's RGB image")
         parts.append(observation(rgb))
-    if kind in ("raster84", "both"):
+    if spec.base in ("raster84", "both"):
         parts.append(raster84(latest, image_size, classes, age))
+    if spec.features:
+        if state is None:
+            raise ValueError(f"observation {kind} needs the decision state")
+        parts.append(state_planes(spec, state))
     return np.concatenate(parts) if len(parts) > 1 else parts[0]

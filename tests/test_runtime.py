@@ -652,3 +652,150 @@ def test_merged_source_pairs_by_frame_number(tmp_path):
     caps = list(src)
     assert [sorted(c.images) for c in caps] == [["lidar", "rgb"], ["rgb"], ["lidar", "rgb"]]
     assert src.counter.unreadable == 1
+
+
+class _Recording:
+    """A policy on every pixel of its observation (a fixed random linear map), which keeps
+    each observation it was shown."""
+
+    name = "recording"
+
+    def __init__(self, channels: int, actions: int, seed: int = 0) -> None:
+        self.w = np.random.default_rng(seed).normal(0, 1, (channels * 84 * 84, actions))
+        self.seen: list[np.ndarray] = []
+
+    def act(self, obs, info=None):
+        self.seen.append(np.array(obs, copy=True))
+        return int(np.argmax(obs.reshape(-1).astype(np.float64) @ self.w))
+
+    def reset(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def image_table(tmp_path_factory):
+    """The tiny synthetic drive (day to night) with images; three detectors of different noise."""
+    from edge_buffet.data.synth import preset, write_dataset
+
+    ds = write_dataset(preset("tiny", seed=2), tmp_path_factory.mktemp("img") / "data")
+    rng = np.random.default_rng(0)
+
+    def noisy(s, sd):
+        out = []
+        for f in s:
+            keep = ~f.gt.ignore
+            b = f.gt.xyxy[keep] + rng.normal(0, sd, (int(keep.sum()), 4)).astype(np.float32)
+            b[:, 2:] = np.maximum(b[:, 2:], b[:, :2] + 1)
+            out.append(Detections(b, rng.uniform(0.3, 1, len(b)), f.gt.labels[keep]))
+        return tuple(out)
+
+    sets = [
+        PredictionSet(n, "rgb", {s.name: noisy(s, sd) for s in ds})
+        for n, sd in zip(NAMES, (6.0, 3.0, 0.5), strict=True)
+    ]
+    return PredictionTable.build(ds, sets, max_age=3)
+
+
+@pytest.mark.parametrize(
+    "kind,images,mode",
+    [
+        ("raster84+prev+age+boxes", False, "quantile"),
+        ("raster84+state-noimage", False, "sampled"),
+        ("none+prev+age+boxes", False, "quantile"),
+        ("rgb84+state", True, "quantile"),
+        ("both+prev+motion", True, "sampled"),
+        ("none+bright+motion+age", True, "quantile"),
+    ],
+)
+def test_decision_state_observations_equal_the_env_at_every_decision(
+    table, image_table, kind, images, mode
+):
+    """The env and the device-clock runtime build the same observation, byte for byte, at
+    every decision, for every decision-state variant, and so take the same actions."""
+    tab = image_table if images else table
+    profile = _profile(sampled=mode == "sampled")
+    env = BuffetEnv(tab, profile, observation=kind, latency_mode=mode, record=True)
+    classes = len(tab.classes)
+    pol_env = _Recording(env.obs_shape[0], len(NAMES))
+    _, _, schedules = play(env, pol_env.act)
+    pol_rt = _Recording(env.obs_shape[0], len(NAMES))
+    rt = Runtime(
+        [RecordedDetector(tab, n) for n in tab.detector_names],
+        pol_rt,
+        profile,
+        10.0,
+        latency_mode=mode,
+        observation=kind,
+        classes=classes,
+        keep_outputs=True,
+    )
+    # slow: 330 ms at 10 Hz blocks 3 frames; sampled, its p99 (up to 528 ms) blocks 5
+    assert rt.age_scale == env.age_scale == (6 if mode == "sampled" else 4)
+    actions = []
+    for seq in tab.sequences:
+        rt.decisions.clear()
+        rt.run(TableSource(tab, seq.name))
+        actions.append([d.action for d in rt.decisions])
+    assert actions == schedules
+    assert len(pol_rt.seen) == len(pol_env.seen) > 10
+    for a, b in zip(pol_env.seen, pol_rt.seen, strict=True):
+        assert a.shape == b.shape == env.obs_shape and a.dtype == b.dtype == np.uint8
+        assert np.array_equal(a, b)
+    assert len({d for s in schedules for d in s}) >= 2  # the random map does switch detectors
+
+
+def test_decision_state_planes_hand_computed_and_bad_variants():
+    from edge_buffet.errors import InputError
+    from edge_buffet.observe import DecisionState, parse_observation, state_planes, state_values
+
+    spec = parse_observation("raster84+boxes+state-noimage")
+    assert spec.name == "raster84+prev+age+boxes"  # canonical order, no repeats
+    assert spec.channels(classes=2, actions=3) == 3 + 3 + 1 + 1
+    rgb = np.full((3, 84, 84), 100, np.uint8)
+    prev = rgb.copy()
+    prev[0] = 40  # the red channel moved by 60: mean |diff| over colours 20
+    st = DecisionState(
+        3, 4.0, prev_action=1, age=3, boxes=5, mean_pixel=99.6, rgb84=rgb, prev_rgb84=prev
+    )
+    full = parse_observation("none+state")
+    assert state_values(full, st).tolist() == [0, 255, 0, 191, 40, 100, 20]  # 255*3/4, 8*5
+    planes = state_planes(full, st)
+    assert planes.shape == (7, 84, 84) and (planes == planes[:, :1, :1]).all()
+    first = DecisionState(3, 4.0, mean_pixel=10.0, rgb84=rgb)  # no prediction yet
+    assert state_values(full, first).tolist() == [0, 0, 0, 255, 0, 10, 0]
+    assert state_values(
+        full, DecisionState(3, 4.0, 0, age=9, boxes=99, mean_pixel=1, rgb84=rgb)
+    ).tolist()[3:5] == [255, 255]
+    for bad, msg in [
+        ("raster42", "unknown observation 'raster42'"),
+        ("raster84+speed", "unknown decision-state feature 'speed'"),
+        ("none", "nothing to observe"),
+    ]:
+        with pytest.raises(InputError, match=msg):
+            parse_observation(bad)
+    with pytest.raises(InputError, match="'bright' needs the frame's image"):
+        state_planes(parse_observation("none+bright"), DecisionState(3, 4.0))
+
+
+def test_a_policy_of_another_state_variant_is_refused_in_one_line(tmp_path, table):
+    from onnx_models import fake_policy
+
+    from edge_buffet.errors import InputError
+
+    path = fake_policy(tmp_path / "p.onnx", list(NAMES), observation="raster84+prev", channels=4)
+    choice = make_policy(str(path), NAMES)
+    with pytest.raises(
+        InputError,
+        match=r"observes 4 channels of raster84\+prev, which for 2 classes and 3 detectors has 6",
+    ):
+        Runtime(
+            [RecordedDetector(table, n) for n in NAMES],
+            choice.policy,
+            _profile(),
+            10.0,
+            observation=choice.observation,
+            classes=2,
+        )
+    bad = fake_policy(tmp_path / "q.onnx", list(NAMES), observation="raster84+speed")
+    with pytest.raises(InputError, match=r"q.onnx: unknown decision-state feature 'speed'"):
+        make_policy(str(bad), NAMES)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from edge_buffet.errors import InputError, suggest
+from edge_buffet.observe import parse_observation
 from edge_buffet.runtime.scheduler import Decision, FrameOutput, Prediction, Runtime
 from edge_buffet.runtime.score import Scorer
 from edge_buffet.runtime.sources import Capture, Source, open_source, paced
@@ -48,6 +49,8 @@ class PolicyChoice:
     observation: str  # what the policy looks at: rgb84, raster84, both or none
     #: actions in preference order for an observation (masking takes the next one)
     rank: Any = None
+    #: the age feature's scale the policy was trained with (None: the buffet's own)
+    age_scale: float | None = None
 
 
 def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
@@ -80,7 +83,8 @@ def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
             q = pol.q_values(obs)
             return [int(a) for a in np.argsort(-q, kind="stable")]
 
-        return PolicyChoice(pol, pol.observation, rank)
+        scale = pol.meta.get("age_scale")
+        return PolicyChoice(pol, pol.observation, rank, None if scale is None else float(scale))
     if kind == "single" and arg:
         return PolicyChoice(SinglePolicy(index(arg), arg), "none")
     if kind == "random":
@@ -202,8 +206,10 @@ def run(
     except OSError as exc:
         raise InputError(f"cannot create output folder {out_dir}: {exc.strerror}") from None
     check_writable(out_dir / "summary.json")
-    if choice.observation in ("rgb84", "both") and not (
-        {"rgb", "rgb84"} & set(source.info.modalities)
+    if (
+        choice.observation != "none"
+        and parse_observation(choice.observation).needs_images
+        and not ({"rgb", "rgb84"} & set(source.info.modalities))
     ):
         raise InputError(
             f"the policy looks at the RGB frame ({choice.observation}), the source "
@@ -239,6 +245,7 @@ def run(
         realtime=realtime,
         sinks=sinks,
         rank=choice.rank,
+        age_scale=choice.age_scale,
     )
     rt.counter = source.counter
 

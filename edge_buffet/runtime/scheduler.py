@@ -34,7 +34,7 @@ import numpy as np
 from edge_buffet.detections import Detections
 from edge_buffet.errors import InputError
 from edge_buffet.extrapolate import check_extrapolation, extrapolate
-from edge_buffet.observe import build_observation
+from edge_buffet.observe import DecisionState, build_observation, observation, parse_observation
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.runtime.sources import Capture
 
@@ -216,6 +216,7 @@ class Runtime:
         sinks: Iterable[Any] = (),
         rank: Callable[[Any, dict[str, Any], np.ndarray], list[int]] | None = None,
         keep_outputs: bool = False,
+        age_scale: float | None = None,
     ) -> None:
         if clock not in ("device", "wall"):
             raise InputError(f"unknown clock {clock!r}; use device or wall")
@@ -227,6 +228,29 @@ class Runtime:
         self.latency = LatencyModel(profile, self.fps, latency_mode, quantile, seed=seed)
         self.extrapolation = check_extrapolation(extrapolation)
         self.observation, self.classes = observation, classes
+        self._spec = parse_observation(observation) if observation != "none" else None
+        want = getattr(policy, "meta", {}).get("channels") if self._spec is not None else None
+        if self._spec is not None and want is not None:
+            have = self._spec.channels(classes, len(self.detectors))
+            if int(want) != have:
+                raise InputError(
+                    f"{getattr(policy, 'path', 'the policy')}: observes {want} channels of "
+                    f"{observation}, which for {classes} classes and {len(self.detectors)} "
+                    f"detectors has {have} (a policy of another buffet or class list)"
+                )
+        #: the age feature's scale: the policy's recorded one, else the buffet's largest
+        #: blocked frames + 1 at the profile's quantile (as BuffetEnv computes it)
+        self.age_scale = (
+            float(age_scale)
+            if age_scale is not None
+            else 1.0
+            + max(
+                LatencyModel(profile, self.fps, "quantile", quantile).blocked_frames(n)
+                for n in self.names
+            )
+        )
+        #: 84x84 RGB of the latest decision frames (the motion feature's reference)
+        self._rgb84_at: dict[int, np.ndarray] = {}
         self.sinks = list(sinks)
         self.rank = rank
         self.health = Health(len(self.detectors), cooldown)
@@ -268,20 +292,40 @@ class Runtime:
         size = cap.size
         age = 0 if latest is None else cap.index - latest.frame
         obs = None
-        if self.observation != "none":
-            obs = build_observation(
-                self.observation,
-                cap.images.get("rgb"),
-                None if latest is None else latest.dets,
-                size,
-                self.classes,
-                age,
-                cap.rgb84,
-            )
         rgb = cap.images.get("rgb")
         mean = cap.mean_pixel  # the sources compute it from the RGB frame they read
         if not np.isfinite(mean) and rgb is not None:  # RGB from a second source
             mean = float(rgb.mean())
+        if self._spec is not None:
+            state = None
+            rgb84 = cap.rgb84
+            if self._spec.features:
+                if rgb84 is None and rgb is not None and self._spec.needs_images:
+                    rgb84 = observation(rgb)
+                if rgb84 is not None and "motion" in self._spec.features:
+                    self._rgb84_at[cap.index] = rgb84
+                    for old in [f for f in self._rgb84_at if f < cap.index - 4 * self.age_scale]:
+                        del self._rgb84_at[old]
+                state = DecisionState(
+                    actions=len(self.detectors),
+                    age_scale=self.age_scale,
+                    prev_action=-1 if latest is None else latest.action,
+                    age=age,
+                    boxes=0 if latest is None else len(latest.dets),
+                    mean_pixel=mean,
+                    rgb84=rgb84,
+                    prev_rgb84=None if latest is None else self._rgb84_at.get(latest.frame),
+                )
+            obs = build_observation(
+                self.observation,
+                rgb,
+                None if latest is None else latest.dets,
+                size,
+                self.classes,
+                age,
+                rgb84,
+                state,
+            )
         info = {"row": cap.index, "mean_pixel": mean}
         if self.rank is not None:
             order = self.rank(obs, info, allowed)
