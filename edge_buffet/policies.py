@@ -15,9 +15,11 @@ no policy can beat it, so it tells how much is left to gain.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from edge_buffet.errors import InputError
 
@@ -103,84 +105,161 @@ def run_policy(env: Any, policy: Policy) -> tuple[float, np.ndarray, list[list[i
     return play(env, policy.act, policy.reset)
 
 
-def oracle(env: Any, sequence: int) -> tuple[float, list[int], int]:
-    """Best total AP for one sequence of ``env`` and the schedule reaching it.
+@dataclass
+class ActionValues:
+    """Every state of one sequence and the value of every action there (see :func:`q_sweep`).
 
-    Dynamic programming over (decision frame t, previous detector p), and with
-    constant-velocity extrapolation also the detector q before p (its boxes set the
+    States are (decision frame t, latest prediction p, the one before it q); ``keys`` are
+    their observation keys (:meth:`BuffetEnv.key`), ``q[i, a]`` the total AP from frame t to
+    the sequence end when action a is taken at state i and the continuation is followed
+    after it, ``index[t - start, p, qi]`` a state's row (-1: not a state), ``value[i]`` the
+    continuation's own value (the max for the oracle)."""
+
+    keys: npt.NDArray[np.int64]  # (N, 4)
+    q: npt.NDArray[np.float64]  # (N, A)
+    value: npt.NDArray[np.float64]  # (N,)
+    index: npt.NDArray[np.int64]  # (width, A + 1, n_q)
+    start: int
+    first: int  # the sequence's start state
+
+
+def q_sweep(env: Any, sequence: int, follow: Any = None) -> ActionValues:
+    """Exact action values of every state of one sequence of ``env``, by dynamic programming.
+
+    ``follow`` is the continuation: None for the best one in hindsight (the oracle, Q*), or
+    an array of one action per state, as laid out by :func:`states` (the exact Q of that
+    policy: policy evaluation). The state is (decision frame t, previous detector p), and
+    with constant-velocity extrapolation also the detector q before p (its boxes set the
     velocity): with blocked frames fixed per detector, the previous prediction's frame is
     t - k_p - 1 and the one before it t - k_p - k_q - 2, so that is the whole state.
-    Returns (total AP, actions, frames).
     """
     if env.fixed_k is None:
-        raise InputError("the oracle needs fixed latencies (latency mode quantile or mean)")
+        raise InputError("exact action values need fixed latencies (latency mode quantile or mean)")
     seq = env.seqs[sequence]
     start, end = seq.start, seq.start + seq.length
     n_act = len(env.names)
     none = n_act  # "no prediction yet"
     ks = [int(k) for k in env.fixed_k]
     dets = [int(d) for d in env.det_index] + [-1]
-    two = env.extrapolation != "hold"  # does the prediction before the latest matter?
+    two = env.extrapolation != "hold"
+    index, keys, pq = _state_index(env, sequence)
+    n = len(keys)
+    q_all = np.zeros((n, n_act))
+    value = np.zeros(n)
+    if follow is not None:
+        follow = np.asarray(follow, np.int64)
+        if follow.shape != (n,):
+            raise ValueError(f"follow needs one action per state ({n}), got {follow.shape}")
+
+    def sweep(credit: Any) -> None:
+        for i in range(n - 1, -1, -1):  # states are ordered by t: successors come later
+            t, _, prow, _ = (int(v) for v in keys[i])
+            p, qq = int(pq[i, 0]), int(pq[i, 1])
+            pdet, qdet = dets[p], dets[qq]
+            qrow = (prow - ks[qq] - 1) if (p != none and qq != none) else -1
+            held = [
+                credit(pdet, prow, qdet, qrow, t + j) for j in range(min(max(ks), end - t - 1) + 1)
+            ]
+            for a in range(n_act):
+                k = min(ks[a], end - t - 1)
+                if env.accounting == "paper":
+                    r = credit(dets[a], t, pdet, prow, t) + sum(held[1 : k + 1])
+                elif ks[a] > end - t - 1:  # the result would come after the sequence ends
+                    r = sum(held[: k + 1])
+                else:
+                    r = sum(held[:k]) + credit(dets[a], t, pdet, prow, t + k)
+                nxt = t + k + 1
+                if nxt < end:
+                    j = int(index[nxt - start, a, p if two else 0])
+                    r += value[j]
+                q_all[i, a] = r
+            value[i] = q_all[i].max() if follow is None else q_all[i, follow[i]]
+
+    if two:  # one batch for every AP the sweep needs, instead of one AP at a time
+        needed: list[tuple[int, ...]] = []
+
+        def record(*key: int) -> float:
+            needed.append(key)
+            return 0.0
+
+        sweep(record)
+        env.prefetch(needed)
+    sweep(env.credit_ap)
+    first = int(index[0, none, none if two else 0])
+    return ActionValues(keys, q_all, value, index, start, first)
+
+
+def _state_index(
+    env: Any, sequence: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """The valid states of one sequence in frame order: their index array, observation keys
+    and (p, q) pairs (q = none without constant-velocity extrapolation)."""
+    seq = env.seqs[sequence]
+    start, end = seq.start, seq.start + seq.length
+    n_act = len(env.names)
+    none = n_act
+    ks = [int(k) for k in env.fixed_k]
+    dets = [int(d) for d in env.det_index] + [-1]
+    two = env.extrapolation != "hold"
     n_q = n_act + 1 if two else 1
-    width = end - start + 1
-    value = np.full((width, n_act + 1, n_q), -np.inf)
-    choice = np.zeros((width, n_act + 1, n_q), np.int64)
+    index = np.full((end - start + 1, n_act + 1, n_q), -1, np.int64)
+    keys: list[tuple[int, int, int, int]] = []
+    pq: list[tuple[int, int]] = []
 
     def row_of(t: int, p: int) -> int:
         return -1 if p == none else t - ks[p] - 1
 
-    def sweep(credit: Any) -> None:
-        for t in range(end - 1, start - 1, -1):
-            for p in range(n_act + 1):
-                prow = row_of(t, p)
-                if (p == none) != (t == start) or (p != none and prow < start):
+    for t in range(start, end):
+        for p in range(n_act + 1):
+            prow = row_of(t, p)
+            if (p == none) != (t == start) or (p != none and prow < start):
+                continue
+            for qi in range(n_q):
+                q = qi if two else none
+                qrow = row_of(prow, q) if p != none else -1
+                if two and (
+                    (p == none and q != none)
+                    or (p != none and (q == none) != (prow == start))
+                    or (q != none and qrow < start)
+                ):
                     continue
-                for qi in range(n_q):
-                    q = qi if two else none
-                    qrow = row_of(prow, q) if p != none else -1
-                    if two and (
-                        (p == none and q != none)
-                        or (p != none and (q == none) != (prow == start))
-                        or (q != none and qrow < start)
-                    ):
-                        continue
-                    pdet, qdet = dets[p], dets[q]
-                    # the latest prediction carried to frames t, t+1, ... (the same for every action)
-                    held = [
-                        credit(pdet, prow, qdet, qrow, t + i)
-                        for i in range(min(max(ks), end - t - 1) + 1)
-                    ]
-                    best, arg = -np.inf, 0
-                    for a in range(n_act):
-                        k = min(ks[a], end - t - 1)
-                        if env.accounting == "paper":
-                            r = credit(dets[a], t, pdet, prow, t) + sum(held[1 : k + 1])
-                        elif ks[a] > end - t - 1:  # the result would come after the sequence ends
-                            r = sum(held[: k + 1])
-                        else:
-                            r = sum(held[:k]) + credit(dets[a], t, pdet, prow, t + k)
-                        nxt = t + k + 1
-                        v = r + (value[nxt - start, a, p if two else 0] if nxt < end else 0.0)
-                        if v > best:
-                            best, arg = v, a
-                    value[t - start, p, qi], choice[t - start, p, qi] = best, arg
+                index[t - start, p, qi] = len(keys)
+                keys.append((t, dets[p], prow, sequence))
+                pq.append((p, q))
+    return index, np.array(keys, np.int64).reshape(-1, 4), np.array(pq, np.int64).reshape(-1, 2)
 
-    if two:  # one batch for every AP the sweep needs, instead of one AP at a time
-        keys: list[tuple[int, ...]] = []
 
-        def record(*key: int) -> float:
-            keys.append(key)
-            return 0.0
+def states(env: Any, sequence: int) -> npt.NDArray[np.int64]:
+    """The observation keys of every state of one sequence, in :func:`q_sweep`'s order."""
+    return _state_index(env, sequence)[1]
 
-        sweep(record)
-        env.prefetch(keys)
-    sweep(env.credit_ap)
-    actions, t, p, qi = [], start, none, (none if two else 0)
+
+def oracle(env: Any, sequence: int) -> tuple[float, list[int], int]:
+    """Best total AP for one sequence of ``env`` and the schedule reaching it
+    (:func:`q_sweep` with the best continuation). Returns (total AP, actions, frames)."""
+    av = q_sweep(env, sequence)
+    actions = [a for _, a in follow_schedule(env, sequence, av, None)]
+    return float(av.value[av.first]), actions, env.seqs[sequence].length
+
+
+def follow_schedule(
+    env: Any, sequence: int, av: ActionValues, follow: Any
+) -> list[tuple[int, int]]:
+    """(state, action) of each decision from the sequence start when ``follow`` (one action
+    per state; None: the greedy one of ``av``) is followed."""
+    seq = env.seqs[sequence]
+    end = seq.start + seq.length
+    ks = [int(k) for k in env.fixed_k]
+    two = env.extrapolation != "hold"
+    n_act = len(env.names)
+    actions: list[tuple[int, int]] = []
+    t, p, qi = seq.start, n_act, (n_act if two else 0)
     while t < end:
-        a = int(choice[t - start, p, qi])
-        actions.append(a)
+        i = int(av.index[t - seq.start, p, qi])
+        a = int(np.argmax(av.q[i])) if follow is None else int(follow[i])
+        actions.append((i, a))
         t, p, qi = t + min(ks[a], end - t - 1) + 1, a, (p if two else 0)
-    return float(value[0, none, none if two else 0]), actions, seq.length
+    return actions
 
 
 class OnnxPolicy:
@@ -207,6 +286,12 @@ class OnnxPolicy:
             self.observation = str(self.meta["observation"])
         except (ValueError, KeyError, TypeError):
             raise InputError(f"{self.path}: malformed edge_buffet_policy metadata") from None
+        from edge_buffet.observe import parse_observation
+
+        try:
+            parse_observation(self.observation)
+        except InputError as exc:
+            raise InputError(f"{self.path}: {exc}") from None
         if detectors is not None and list(detectors) != self.actions:
             raise InputError(
                 f"{self.path}: the policy chooses among {self.actions}, the buffet has {list(detectors)} "
@@ -224,3 +309,48 @@ class OnnxPolicy:
 
     def reset(self) -> None:
         pass
+
+
+def lost_on_validation(meta: dict[str, Any]) -> str | None:
+    """The single detector that beat a policy on the policy's own validation sequences
+    (as recorded in its metadata by ``export policy``), or None."""
+    singles = meta.get("val_singles") or {}
+    val = meta.get("val_ap")
+    if not singles or val is None or meta.get("learner") == "single":
+        return None
+    best = max(singles, key=lambda n: singles[n])
+    return str(best) if float(singles[best]) > float(val) else None
+
+
+def pick_best(paths: Sequence[str | Any], detectors: Sequence[str]) -> tuple[str, float, str]:
+    """``--policy best:A,B,...``: among the policies and the single detectors, the best by
+    the validation AP recorded in the policies' metadata. Returns (a policy path or
+    ``single:NAME``, its validation AP, a line saying what was picked and why)."""
+    from pathlib import Path
+
+    if not paths:
+        raise InputError("--policy best: name at least one policy file (best:A.onnx,B.onnx)")
+    candidates: list[tuple[float, str, str]] = []
+    where: set[tuple[str, ...]] = set()
+    for p in paths:
+        pol = OnnxPolicy(p, detectors)
+        val = pol.meta.get("val_ap")
+        if val is None or not pol.meta.get("val_singles"):
+            raise InputError(
+                f"{p}: no validation record in its metadata (export it again with this "
+                "version's export policy)"
+            )
+        where.add(tuple(pol.meta.get("val_sequences") or ()))
+        candidates.append(
+            (float(val), str(p), f"{Path(p).name} ({pol.meta.get('learner', 'rainbow')})")
+        )
+        for name, ap in pol.meta["val_singles"].items():
+            candidates.append((float(ap), f"single:{name}", f"{name} alone"))
+    if len(where) > 1:
+        raise InputError(
+            "--policy best: the policies were validated on different sequences; their records "
+            f"are not comparable ({' vs '.join(','.join(w) for w in sorted(where))})"
+        )
+    val, spec, label = max(candidates, key=lambda c: c[0])  # first of equals: a policy
+    others = ", ".join(f"{lab} {v:.4f}" for v, sp, lab in dict.fromkeys(candidates) if sp != spec)
+    return spec, val, f"--policy best: {label}, validation AP {val:.4f} (beside {others})"
