@@ -7,7 +7,6 @@ status 2; ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Callable, Iterable, Sequence
@@ -17,7 +16,8 @@ from typing import Any
 import numpy as np
 
 from edge_buffet import __version__
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.errors import InputError
+from edge_buffet.learn import expand_sequences, split_sequences
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -430,8 +430,13 @@ def _evaluate(args: argparse.Namespace) -> int:
         args.without,
         lighting,
         policies=args.policy,
-        sequences=_expand_sequences(table, args.sequences) if args.sequences else None,
+        sequences=expand_sequences(table, args.sequences) if args.sequences else None,
         extrapolation=args.extrapolate,
+        probe_train=(
+            expand_sequences(table, args.probe_train)
+            if args.probe_train
+            else (None if args.no_probe else "rest")
+        ),
     )
     if args.out is not None:
         write_results(res, args.out)
@@ -446,90 +451,15 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _expand_sequences(table: Any, items: list[str]) -> list[str]:
-    """Sequence names from names or prefixes ending in ``*``, in table order per item."""
-    names = [s.name for s in table.sequences]
-    out: list[str] = []
-    for it in items:
-        hit = [n for n in names if n == it or (it.endswith("*") and n.startswith(it[:-1]))]
-        if not hit:
-            raise InputError(
-                f"no sequence {it!r} in the table (a name, or a prefix ending in *)"
-                f"{suggest(it, names)}"
-            )
-        out += [n for n in hit if n not in out]
-    return out
-
-
-#: with no --val-sequences, every VAL_EVERY-th training sequence validates instead
-VAL_EVERY = 5
-
-
-def _split_sequences(
-    table: Any, train: list[str] | None, val: list[str] | None
-) -> tuple[list[str], list[str], str]:
-    """Training and validation sequences, never overlapping, and a line saying how they
-    were chosen. Without ``val``, every :data:`VAL_EVERY`-th of the training sequences (at
-    least one, the last) is held out: a checkpoint is never picked on the frames it learned
-    from."""
-    names = [s.name for s in table.sequences]
-
-    val_names = _expand_sequences(table, val) if val else []
-    train_names = (
-        _expand_sequences(table, train) if train else [n for n in names if n not in val_names]
-    )
-    if set(train_names) & set(val_names):
-        raise InputError(
-            f"sequences in both training and validation: {sorted(set(train_names) & set(val_names))}"
-        )
-    how = "as given"
-    if not val_names:
-        if len(train_names) < 2:
-            raise InputError(
-                f"validation needs a sequence that training does not use; the table offers only "
-                f"{train_names} for training: name --val-sequences, or build a table with more "
-                "sequences"
-            )
-        val_names = train_names[VAL_EVERY - 1 :: VAL_EVERY] or train_names[-1:]
-        train_names = [n for n in train_names if n not in val_names]
-        how = (
-            f"held out every {VAL_EVERY}th training sequence (at least one); "
-            "name --val-sequences to choose"
-        )
-    if not train_names:
-        raise InputError("no training sequences left")
-    return train_names, val_names, how
-
-
 def _train_agent(args: argparse.Namespace) -> int:
     _need_torch()
-    from edge_buffet.env import BuffetEnv
+    from edge_buffet.env import BuffetEnv, play
     from edge_buffet.profiles import load_profile
-    from edge_buffet.rl.agent import RainbowConfig, train
     from edge_buffet.table import PredictionTable
 
     table = PredictionTable.load(args.table)
     profile = load_profile(args.profile)
-    cfg = RainbowConfig.from_file(
-        args.config,
-        steps=args.steps,
-        seed=args.seed,
-        threads=args.threads,
-        precision=args.precision,
-        support=args.support,
-        discount=args.discount,
-    )
-    if args.steps is not None and args.config is None:
-        # a shorter run keeps the paper's schedule in proportion
-        scale = args.steps / 300_000
-        cfg = dataclasses.replace(
-            cfg,
-            eps_steps=args.steps,
-            learning_starts=max(200, int(20_000 * scale)),
-            target_every=max(100, int(8_000 * scale)),
-            eval_every=max(500, args.steps // 12),
-        )
-    train_seqs, val_seqs, how = _split_sequences(table, args.train_sequences, args.val_sequences)
+    train_seqs, val_seqs, how = split_sequences(table, args.train_sequences, args.val_sequences)
     if not args.quiet:
         print(
             f"training on {len(train_seqs)} sequences, validating on {', '.join(val_seqs)} ({how})",
@@ -544,13 +474,73 @@ def _train_agent(args: argparse.Namespace) -> int:
     )
     env = BuffetEnv(table, profile, sequences=train_seqs, shuffle=True, **kw)
     val_env = BuffetEnv(table, profile, sequences=val_seqs, **kw)
+    singles = {n: play(val_env, lambda o, i, a=a: a)[0] for a, n in enumerate(val_env.names)}
     meta = {
         "table": str(args.table),
         "profile": profile.name,
         "train_sequences": train_seqs,
         "val_sequences": val_seqs,
         "val_split": how,
+        "val_singles": singles,
     }
+    if args.learner == "guided":
+        record = _train_guided(args, env, val_env, meta)
+    else:
+        record = _train_rainbow(args, env, val_env, meta)
+    best_single = max(singles, key=lambda n: singles[n])
+    ap = record.get("best", float("nan"))
+    print(
+        f"validation mean per-frame AP {ap:.4f} of the best checkpoint, usage {record.get('usage')}; "
+        f"the best single detector there, {best_single}, scores {singles[best_single]:.4f}; run in {args.out}"
+    )
+    if ap < singles[best_single]:
+        print(
+            f"warning: the policy loses to {best_single} alone on its validation sequences; "
+            f"deploy --policy single:{best_single} (or --policy best:...) instead",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def _train_guided(
+    args: argparse.Namespace, env: Any, val_env: Any, meta: dict[str, Any]
+) -> dict[str, Any]:
+    from edge_buffet.rl.guided import GuidedConfig, train_guided
+
+    if args.resume:
+        raise InputError("--resume is for --learner rainbow (a guided run takes minutes: rerun it)")
+    cfg = GuidedConfig(
+        **{
+            k: v
+            for k, v in {
+                "target": args.target,
+                "rounds": args.rounds,
+                "epochs": args.epochs,
+                "seed": args.seed,
+                "threads": args.threads,
+            }.items()
+            if v is not None
+        }
+    )
+    return train_guided(env, val_env, cfg, args.out, meta=meta, progress=not args.quiet)
+
+
+def _train_rainbow(
+    args: argparse.Namespace, env: Any, val_env: Any, meta: dict[str, Any]
+) -> dict[str, Any]:
+    from edge_buffet.rl.agent import RainbowConfig, train
+
+    cfg = RainbowConfig.from_file(
+        args.config,
+        steps=args.steps,
+        seed=args.seed,
+        threads=args.threads,
+        precision=args.precision,
+        support=args.support,
+        discount=args.discount,
+    )
+    if args.steps is not None and args.config is None:
+        cfg = cfg.scaled(args.steps)
     record = train(
         env,
         val_env,
@@ -568,7 +558,7 @@ def _train_agent(args: argparse.Namespace) -> int:
         f"step {record.get('step')}: validation mean per-frame AP {record.get('eval_ap', float('nan')):.4f} "
         f"(best {record.get('best', float('nan')):.4f}), usage {record.get('usage')}; run in {args.out}"
     )
-    return 0
+    return record
 
 
 def _export_policy(args: argparse.Namespace) -> int:
@@ -578,12 +568,25 @@ def _export_policy(args: argparse.Namespace) -> int:
 
     check_writable(args.out)
     ckpt = args.run / f"{args.which}.pt" if args.run.is_dir() else args.run
-    res = export_policy(ckpt, args.out)
+    res = export_policy(ckpt, args.out, safe=args.safe)
+    if res["learner"] == "single":
+        print(
+            f"wrote {args.out}: the policy lost to {res['single']} on its validation sequences "
+            f"({res['stands_in_for']['val_ap']:.4f} < {res['val_ap']:.4f}), so this file always "
+            f"chooses {res['single']} (--safe); {res['setting']}, observation {res['observation']}"
+        )
+        return 0
     print(
         f"wrote {args.out}: actions {res['actions']}, observation {res['observation']}, {res['setting']}, "
         f"{res['accounting']} accounting; max |Q torch - Q onnx| {res['max_q_diff']:.2e} "
         f"({res['relative_diff']:.1e} of max |Q| {res['max_q']:.1f}), argmax equal"
     )
+    if res["lost_to"]:
+        print(
+            f"warning: {args.out} lost to {res['lost_to']} alone on its validation sequences; "
+            "export with --safe to ship that detector instead",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -592,7 +595,8 @@ def _export_policy(args: argparse.Namespace) -> int:
 
 DEMO_DIR = Path(__file__).parent / "assets" / "demo"
 POLICY_HELP_CLI = (
-    "a policy ONNX file, or single:NAME, random[:SEED], alternating, "
+    "a policy ONNX file, best:A.onnx[,B.onnx...] (the best of them and the single detectors by "
+    "their recorded validation AP), single:NAME, random[:SEED], alternating, "
     "lighting:DARK,BRIGHT[,THRESHOLD] (default: the demo policy, else the lighting heuristic)"
 )
 
@@ -653,6 +657,8 @@ def _run(args: argparse.Namespace) -> int:
             else f"single:{names[0]}"
         )
     choice = make_policy(policy, names, args.seed)
+    if choice.note:
+        print(choice.note, file=sys.stderr)
     doc = run(
         source,
         detectors,
@@ -933,8 +939,10 @@ def build_parser() -> argparse.ArgumentParser:
     # train (the agent)
     p = sub.add_parser(
         "train",
-        help="train the Rainbow agent on a prediction table (needs the train extra)",
-        description="Train the detector-choosing Rainbow agent in BuffetEnv (paper configuration).",
+        help="train a detector-choosing policy on a prediction table (needs the train extra)",
+        description="Train the detector-choosing policy in BuffetEnv: the paper's Rainbow agent "
+        "(default) or the guided learner on the table's exact action values. Validation is "
+        "always on sequences that training does not use.",
     )
     p.add_argument("--table", type=Path, required=True)
     p.add_argument("--profile", required=True, help="profile name or YAML file")
@@ -962,8 +970,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="C51 value support's upper end: (1 + k_max) / (1 - gamma) (reward, default), "
         "or that capped at the longest training sequence's frame count (frames)",
     )
+    p.add_argument(
+        "--learner",
+        choices=["rainbow", "guided"],
+        default="rainbow",
+        help="rainbow: the paper's agent (default); guided: a policy network fitted to the "
+        "table's exact action values (policy iteration from the best single, or the oracle's)",
+    )
+    p.add_argument(
+        "--target",
+        choices=["rollout", "oracle"],
+        help="guided: fit the values of the previous round's policy, starting from the best "
+        "single (rollout, default), or the hindsight oracle's (oracle)",
+    )
+    p.add_argument("--rounds", type=int, help="guided: policy-iteration rounds (default 3)")
+    p.add_argument(
+        "--epochs", type=int, help="guided: passes over the states per round (default 12)"
+    )
     p.add_argument("--detectors", type=_csv, help="the buffet: a subset of the table's detectors")
-    p.add_argument("--observation", choices=["rgb84", "raster84", "both"], default="rgb84")
+    p.add_argument(
+        "--observation",
+        default="rgb84",
+        help="what the policy sees: rgb84 (the paper's), raster84, both or none, each optionally "
+        "with decision-state features: +prev +age +boxes +bright +motion, +state (all five), "
+        "+state-noimage (prev, age, boxes), e.g. raster84+state-noimage (default rgb84)",
+    )
     p.add_argument("--accounting", choices=["paper", "streaming"], default="paper")
     p.add_argument(
         "--extrapolate",
@@ -999,6 +1030,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run", type=Path, required=True, help="run folder (or a checkpoint file)")
     p.add_argument("--which", choices=["best", "last"], default="best")
+    p.add_argument(
+        "--safe",
+        action="store_true",
+        help="if the policy lost to a single detector on its validation sequences, write that "
+        "detector as the policy instead (metadata says so)",
+    )
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(handler=_export_policy)
 
@@ -1089,7 +1126,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--lighting", type=_csv, metavar="DARK,BRIGHT", help="lighting heuristic detectors"
     )
     p.add_argument(
-        "--policy", type=Path, action="append", default=[], help="a learned policy (ONNX); repeat"
+        "--policy",
+        action="append",
+        default=[],
+        help="a learned policy (ONNX), or best:A.onnx,B.onnx (the best of them and the singles by "
+        "recorded validation); repeat",
     )
     p.add_argument(
         "--sequences",
@@ -1104,6 +1145,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-plots", action="store_true", help="with --out: tables only")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--probe-train",
+        type=_csv,
+        help="sequences to fit the learnability probe on (default: the table's sequences "
+        "that are not evaluated; a probe needs at least 2)",
+    )
+    p.add_argument("--no-probe", action="store_true", help="leave out the probe row")
     p.set_defaults(handler=_evaluate)
 
     # dataset

@@ -55,13 +55,18 @@ def evaluate(
     policies: Sequence[str | Path] = (),
     sequences: Sequence[str] | None = None,
     extrapolation: str = "hold",
+    probe_train: Sequence[str] | str | None = None,
 ) -> dict[str, Any]:
     """Results per policy and setting; ``lighting`` = (dark detector, bright detector).
 
     ``policies`` are exported ONNX policies: each is evaluated at its own IoU setting and
     observation (as trained), with its detector usage (paper Table IV) and the share of the
-    gap between the best single detector and the oracle that it closes."""
-    from edge_buffet.policies import OnnxPolicy
+    gap between the best single detector and the oracle that it closes.
+
+    ``probe_train``: the sequences the learnability probe (:func:`edge_buffet.learn.fit_probe`)
+    is fitted on (every fifth of them validates), ``"rest"`` for the table's sequences that
+    are not evaluated, None for no probe row."""
+    from edge_buffet.policies import OnnxPolicy, lost_on_validation, pick_best
 
     names = list(detectors) if detectors else list(table.detector_names)
     has_images = bool(np.isfinite(table.mean_pixel).all())
@@ -105,15 +110,41 @@ def evaluate(
             out.setdefault("lighting_threshold", {})[s] = float(LIGHTING_THRESHOLDS[best])
             _, _, plan = run_policy(env, LightingPolicy(dark, bright, LIGHTING_THRESHOLDS[best]))
             schedules[f"lighting heuristic ({s})"] = _schedules(env, plan)
+        probe = _probe_row(table, profile, names, s, accounting, extrapolation, env, probe_train)
+        if probe is not None:
+            res[probe[0]] = probe[1]
+            out.setdefault("probe", {})[s] = probe[2]
         totals = [oracle(env, q) for q in range(len(env.seqs))]
         res["oracle (hindsight bound)"] = sum(t[0] for t in totals) / sum(t[2] for t in totals)
         schedules[f"oracle ({s})"] = _schedules(env, [t[1] for t in totals])
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
+    if probe_train is not None and "probe" not in out:
+        out.setdefault("notes", []).append(
+            "no probe row: it needs at least 2 training sequences that are not evaluated "
+            "(evaluate a subset with --sequences, or name them with --probe-train)"
+        )
     best_single = {s: max(out["rows"][n][s] for n in names) for s in table.settings}
     out["best_single"] = best_single
     for path in policies:
+        if str(path).startswith("best:"):
+            chosen, _, line = pick_best([a for a in str(path)[5:].split(",") if a], names)
+            out.setdefault("notes", []).append(line)
+            if chosen.startswith("single:"):
+                first = OnnxPolicy(str(path)[5:].split(",")[0], names)
+                s = table.settings[table.setting(first.meta["setting"])]
+                single = chosen.split(":", 1)[1]
+                out["rows"].setdefault(f"best by validation: {single} ({s})", {})[s] = out["rows"][
+                    single
+                ][s]
+                continue
+            path = chosen
         pol = OnnxPolicy(path, names, name=Path(path).stem)
+        loser = lost_on_validation(pol.meta)
+        if loser:
+            out.setdefault("notes", []).append(
+                f"warning: {path} lost to {loser} alone on its own validation sequences"
+            )
         s = table.settings[table.setting(pol.meta["setting"])]
         for what, used in (("accounting", accounting), ("extrapolation", extrapolation)):
             trained = pol.meta.get(what, "hold")
@@ -146,6 +177,45 @@ def evaluate(
     return out
 
 
+def _probe_row(
+    table: PredictionTable,
+    profile: LatencyProfile,
+    names: Sequence[str],
+    setting: str,
+    accounting: str,
+    extrapolation: str,
+    env: BuffetEnv,
+    probe_train: Sequence[str] | str | None,
+) -> tuple[str, float, dict[str, Any]] | None:
+    """The learnability probe's row: fitted on the training sequences, scored on ``env``'s."""
+    from edge_buffet.env import play
+    from edge_buffet.learn import ProbePolicy, fit_probe, probe_spec, split_sequences
+
+    if probe_train is None:
+        return None
+    evaluated = {s.name for s in env.seqs}
+    if isinstance(probe_train, str):
+        probe_train = [s.name for s in table.sequences if s.name not in evaluated]
+    probe_train = [n for n in probe_train if n not in evaluated]
+    if len(probe_train) < 2:
+        return None
+    train, val, _ = split_sequences(table, probe_train, None)
+    kw: dict[str, Any] = dict(accounting=accounting, extrapolation=extrapolation)
+    spec = probe_spec(env)
+    tr = BuffetEnv(table, profile, names, setting, observation=spec, sequences=train, **kw)
+    va = BuffetEnv(table, profile, names, setting, observation=spec, sequences=val, **kw)
+    model, history = fit_probe(tr, va)
+    ap, counts, _ = play(env, ProbePolicy(model, env).act)
+    info = {
+        "features": spec,
+        "train_sequences": train,
+        "val_sequences": val,
+        "val_ap": max(r.val_ap for r in history),
+        "usage": {n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)},
+    }
+    return f"probe (features, fitted on {len(train) + len(val)} other sequences)", float(ap), info
+
+
 def format_results(res: dict[str, Any]) -> str:
     settings = res["settings"]
     rows = [[name, *(vals.get(s, "-") for s in settings)] for name, vals in res["rows"].items()]
@@ -157,6 +227,8 @@ def format_results(res: dict[str, Any]) -> str:
     for label, info in res.get("learned", {}).items():
         usage = ", ".join(f"{n} {100 * u:.0f}%" for n, u in info["usage"].items())
         text += f"\n{label}: usage {usage}; closes {100 * info['gap_closed']:.0f}% of the best-single-to-oracle gap"
+    for note in res.get("notes", []):
+        text += f"\nnote: {note}"
     return text
 
 

@@ -86,6 +86,19 @@ class RainbowConfig:
         if self.threads < 1:
             raise InputError(f"threads must be >= 1, got {self.threads}")
 
+    def scaled(self, steps: int) -> RainbowConfig:
+        """The paper's schedule in proportion for a run of ``steps`` (epsilon over all of
+        them, learning start, target period and evaluations scaled from 300k)."""
+        scale = steps / 300_000
+        return dataclasses.replace(
+            self,
+            steps=steps,
+            eps_steps=steps,
+            learning_starts=max(200, int(20_000 * scale)),
+            target_every=max(100, int(8_000 * scale)),
+            eval_every=max(500, steps // 12),
+        )
+
     @classmethod
     def from_file(cls, path: str | Path | None, **overrides: Any) -> RainbowConfig:
         values: dict[str, Any] = {}
@@ -384,6 +397,7 @@ def train(
             "accounting": env.accounting,
             "extrapolation": env.extrapolation,
             "channels": channels,
+            "age_scale": env.age_scale,
             "support": [float(z[0]), float(z[-1])],
         }
     )

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from edge_buffet.errors import InputError
+from edge_buffet.policies import lost_on_validation
 from edge_buffet.rl.agent import QValues, load_agent
 
 KEY = "edge_buffet_policy"
@@ -25,16 +26,84 @@ FORMAT = "edge-buffet-policy/1"
 Q_TOL = 1e-5
 
 
+def _load_exportable(checkpoint: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The network to export (Q values of a Rainbow agent, or a guided learner's scores)
+    and its metadata."""
+    path = Path(checkpoint)
+    if path.is_file():
+        try:
+            st = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise InputError(
+                f"{path}: not a loadable checkpoint ({str(exc).splitlines()[0]})"
+            ) from None
+        if isinstance(st, dict) and st.get("kind") == "guided":
+            from edge_buffet.rl.guided import load_guided
+
+            net, meta = load_guided(st)
+            return net.eval(), meta
+    agent, z, meta = load_agent(path)
+    if "val_ap" not in meta:  # a Rainbow checkpoint keeps its best validation AP beside
+        st = torch.load(path, map_location="cpu", weights_only=True)
+        meta["val_ap"] = float(st.get("best", float("nan")))
+    return QValues(agent, z).eval(), meta
+
+
+def export_single(out: str | Path, doc: dict[str, Any], action: str) -> dict[str, Any]:
+    """A policy that always chooses ``action``, with the metadata of ``doc`` (the policy it
+    stands in for): what ``export policy --safe`` writes when a policy lost on validation."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    actions = list(doc["actions"])
+    c = int(doc["channels"])
+    q = np.zeros((1, len(actions)), np.float32)
+    q[0, actions.index(action)] = 1.0
+    x = helper.make_tensor_value_info("observation", TensorProto.UINT8, [1, c, 84, 84])
+    y = helper.make_tensor_value_info("q", TensorProto.FLOAT, [1, len(actions)])
+    nodes = [  # q = const + 0 * mean(observation): the graph reads its input
+        helper.make_node("Cast", ["observation"], ["f"], to=TensorProto.FLOAT),
+        helper.make_node("ReduceMean", ["f"], ["m"], keepdims=0),
+        helper.make_node("Mul", ["m", "zero"], ["m0"]),
+        helper.make_node("Add", ["const", "m0"], ["q"]),
+    ]
+    inits = [
+        numpy_helper.from_array(q, "const"),
+        numpy_helper.from_array(np.zeros((), np.float32), "zero"),
+    ]
+    graph = helper.make_graph(nodes, "single_policy", [x], [y], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    single = dict(doc)
+    single.update(
+        {
+            "learner": "single",
+            "single": action,
+            "values": "1 for the chosen detector, 0 for the others",
+            "stands_in_for": {k: doc.get(k) for k in ("learner", "val_ap")},
+            "val_ap": (doc.get("val_singles") or {}).get(action),
+        }
+    )
+    entry = model.metadata_props.add()
+    entry.key, entry.value = KEY, json.dumps(single)
+    onnx.checker.check_model(model)
+    tmp = Path(out).with_suffix(".tmp.onnx")
+    onnx.save(model, str(tmp))
+    tmp.replace(out)
+    return {"path": str(out), **single}
+
+
 def export_policy(
-    checkpoint: str | Path, out: str | Path, samples: int = 16, seed: int = 0
+    checkpoint: str | Path, out: str | Path, samples: int = 16, seed: int = 0, safe: bool = False
 ) -> dict[str, Any]:
-    """Write the ONNX policy and check it against torch on random observations."""
+    """Write the ONNX policy and check it against torch on random observations; with
+    ``safe``, a policy that lost to a single detector on its validation sequences is
+    written as that single (:func:`export_single`) instead."""
     import onnx
 
     from edge_buffet.onnxrt import create_session
 
-    net, z, meta = load_agent(checkpoint)
-    model = QValues(net, z).eval()
+    model, meta = _load_exportable(checkpoint)
     c = int(meta["channels"])
     dummy = torch.zeros(1, c, 84, 84, dtype=torch.uint8)
     out = Path(out)
@@ -59,8 +128,19 @@ def export_policy(
         "setting": meta["setting"],
         "accounting": meta["accounting"],
         "extrapolation": meta.get("extrapolation", "hold"),
-        "support": meta["support"],
+        "support": meta.get("support"),
+        "age_scale": meta.get("age_scale"),
+        "learner": meta.get("learner", "rainbow"),
+        "values": "expected return" if meta.get("learner", "rainbow") == "rainbow" else "scores",
+        "val_ap": meta.get("val_ap"),
+        "val_singles": meta.get("val_singles"),
+        "val_sequences": meta.get("val_sequences"),
+        "train_sequences": meta.get("train_sequences"),
     }
+    loser = lost_on_validation(doc)
+    if safe and loser is not None:
+        tmp.unlink(missing_ok=True)
+        return {**export_single(out, doc, loser), "lost_to": loser}
     entry = proto.metadata_props.add()
     entry.key, entry.value = KEY, json.dumps(doc)
     onnx.checker.check_model(proto)
@@ -88,5 +168,6 @@ def export_policy(
         "max_q": scale,
         "relative_diff": worst / scale,
         "argmax_equal": same,
+        "lost_to": loser,
         **doc,
     }

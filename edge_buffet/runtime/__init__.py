@@ -38,7 +38,8 @@ __all__ = [
 ]
 
 POLICY_HELP = (
-    "a policy ONNX file, or single:NAME, random[:SEED], alternating, "
+    "a policy ONNX file, best:A.onnx[,B.onnx...] (the best of them and the single detectors "
+    "by their recorded validation AP), single:NAME, random[:SEED], alternating, "
     "lighting:DARK,BRIGHT[,THRESHOLD]"
 )
 
@@ -51,6 +52,8 @@ class PolicyChoice:
     rank: Any = None
     #: the age feature's scale the policy was trained with (None: the buffet's own)
     age_scale: float | None = None
+    #: a line for the user (the pick of --policy best, a policy that lost on validation)
+    note: str | None = None
 
 
 def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
@@ -61,10 +64,17 @@ def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
         OnnxPolicy,
         RandomPolicy,
         SinglePolicy,
+        lost_on_validation,
+        pick_best,
     )
 
     names = list(names)
     kind, _, arg = spec.partition(":")
+    if kind == "best":
+        chosen, _, line = pick_best([a for a in arg.split(",") if a], names)
+        choice = make_policy(chosen, names, seed)
+        choice.note = line
+        return choice
 
     def index(name: str) -> int:
         if name not in names:
@@ -84,7 +94,17 @@ def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
             return [int(a) for a in np.argsort(-q, kind="stable")]
 
         scale = pol.meta.get("age_scale")
-        return PolicyChoice(pol, pol.observation, rank, None if scale is None else float(scale))
+        loser = lost_on_validation(pol.meta)
+        note = (
+            f"warning: {spec} lost to {loser} alone on its own validation sequences "
+            f"({float(pol.meta['val_ap']):.4f} < {float(pol.meta['val_singles'][loser]):.4f}); "
+            f"--policy single:{loser} or best:{spec} would do better there"
+            if loser
+            else None
+        )
+        return PolicyChoice(
+            pol, pol.observation, rank, None if scale is None else float(scale), note
+        )
     if kind == "single" and arg:
         return PolicyChoice(SinglePolicy(index(arg), arg), "none")
     if kind == "random":
