@@ -1,6 +1,8 @@
 """Learning from the whole table: exact policy evaluation, policy iteration, the probe,
 validation splits and safe deployment (issue 14)."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -84,7 +86,7 @@ def test_exact_policy_evaluation_equals_playing_the_policy(world):
             env.reset(options={"sequence": env.seqs[i].name})
             total, done = 0.0, False
             while not done:
-                _, r, done, _, _ = env.step(int(follow[index[env.key()[:3] + (i,)]]))
+                _, r, done, _, _ = env.step(int(follow[index[(*env.key()[:3], i)]]))
                 total += r
             assert av.value[av.first] == pytest.approx(total, abs=1e-9)
             assert av.value[av.first] <= oracle(env, i)[0] + 1e-9
@@ -123,7 +125,7 @@ def test_probe_learns_the_switch_and_beats_every_single_on_held_out_drives(world
     # policy iteration climbs on the training drives, from the best single's value
     best_train = max(play(env, lambda o, i, a=a: a)[0] for a in range(2))
     assert history[0].train_ap > best_train
-    assert all(b.train_ap >= a.train_ap - 0.02 for a, b in zip(history, history[1:], strict=False))
+    assert all(b.train_ap >= a.train_ap - 0.02 for a, b in itertools.pairwise(history))
     oracle_model, _ = fit_probe(env, val_env, target="oracle", rounds=2)
     assert play(test_env, ProbePolicy(oracle_model, test_env).act)[0] > max(singles)
 
