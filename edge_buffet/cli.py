@@ -538,6 +538,7 @@ def _train_rainbow(
         precision=args.precision,
         support=args.support,
         discount=args.discount,
+        targets="all" if args.learner == "rainbow-all" else None,
     )
     if args.steps is not None and args.config is None:
         cfg = cfg.scaled(args.steps)
@@ -972,10 +973,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--learner",
-        choices=["rainbow", "guided"],
+        choices=["rainbow", "rainbow-all", "guided"],
         default="rainbow",
-        help="rainbow: the paper's agent (default); guided: a policy network fitted to the "
-        "table's exact action values (policy iteration from the best single, or the oracle's)",
+        help="rainbow: the paper's agent (default); rainbow-all: Rainbow whose every sampled "
+        "state also learns every action's target from the table; guided: a policy network "
+        "fitted to the table's exact action values (policy iteration from the best single, or "
+        "the oracle's)",
     )
     p.add_argument(
         "--target",

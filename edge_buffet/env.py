@@ -168,6 +168,11 @@ class BuffetEnv(_Base):
             else 1.0 + max(quantile_k.blocked_frames(n) for n in names)
         )
         #: table detector index -> action (-1: not in this buffet)
+        self._fixed_or_quantile_k = (
+            self.fixed_k
+            if self.fixed_k is not None
+            else np.array([quantile_k.blocked_frames(n) for n in names])
+        )
         self._action_of = np.full(len(table.detector_names), -1, np.int64)
         self._action_of[self.det_index] = np.arange(len(names))
         self.action_space: Any = gym.spaces.Discrete(len(names)) if gym else _Discrete(len(names))
@@ -343,6 +348,53 @@ class BuffetEnv(_Base):
             return int(self.fixed_k[action])
         return self.latency.blocked_frames(self.names[action])
 
+    def _timeline(
+        self,
+        t: int,
+        end: int,
+        det: int,
+        blocked: int,
+        prev: tuple[int, int],
+        prev2: tuple[int, int],
+    ) -> list[tuple[int, int, int, int, int, bool]]:
+        """Each frame a decision at ``t`` covers: (frame, the prediction it is credited with
+        (detector, row), the one before that, new?), under the env's accounting; ``end``:
+        the sequence's end row."""
+        left = end - t - 1
+        k = min(blocked, left)
+        (pdet, prow), (qdet, qrow) = prev, prev2
+        if self.accounting == "paper":
+            return [(t, det, t, pdet, prow, True)] + [
+                (t + i, pdet, prow, qdet, qrow, False) for i in range(1, k + 1)
+            ]
+        if blocked > left:  # the result would arrive after the sequence: it never counts
+            return [(t + i, pdet, prow, qdet, qrow, False) for i in range(k + 1)]
+        return [(t + i, pdet, prow, qdet, qrow, False) for i in range(k)] + [
+            (t + k, det, t, pdet, prow, True)
+        ]
+
+    def transition(
+        self, key: tuple[int, int, int, int], action: int
+    ) -> tuple[float, tuple[int, int, int, int], bool, int]:
+        """What ``action`` at the state of ``key`` gives, without moving the env: (reward,
+        next key, done, frames covered). Latencies at their fixed value (the quantile or
+        mean; sampled latencies at the profile's quantile); hold extrapolation only, whose
+        reward depends on the key alone."""
+        if self.extrapolation != "hold":
+            raise InputError(
+                "transition() needs hold extrapolation (constant velocity needs more than the key)"
+            )
+        row, pdet, prow, seq = key
+        a = int(action)
+        det = int(self.det_index[a])
+        blocked = int(self._fixed_or_quantile_k[a])
+        end = self.seqs[seq].start + self.seqs[seq].length
+        frames = self._timeline(row, end, det, blocked, (pdet, prow), (-1, -1))
+        reward = sum(self.credit_ap(d, g, d0, g0, r) for r, d, g, d0, g0, _ in frames)
+        nxt = row + len(frames)
+        done = nxt >= end
+        return reward, ((nxt, det, row, seq) if not done else key), done, len(frames)
+
     # -------------------------------------------------------------------- API
 
     def reset(
@@ -376,23 +428,12 @@ class BuffetEnv(_Base):
             raise InputError(f"action {action} out of range 0..{len(self.names) - 1}")
         det = int(self.det_index[a])
         t = self._t
-        left = self._end - t - 1
         blocked = self.blocked(a)
-        k = min(blocked, left)
-        (pdet, prow), (qdet, qrow) = self._prev, self._prev2
+        k = min(blocked, self._end - t - 1)
         reward = 0.0
-        # (frame, latest prediction, the one before it, new?)
-        if self.accounting == "paper":
-            frames = [(t, det, t, pdet, prow, True)] + [
-                (t + i, pdet, prow, qdet, qrow, False) for i in range(1, k + 1)
-            ]
-        elif blocked > left:  # the result would arrive after the sequence: it never counts
-            frames = [(t + i, pdet, prow, qdet, qrow, False) for i in range(k + 1)]
-        else:
-            frames = [(t + i, pdet, prow, qdet, qrow, False) for i in range(k)] + [
-                (t + k, det, t, pdet, prow, True)
-            ]
-        for row, d, g, d0, g0, new in frames:
+        for row, d, g, d0, g0, new in self._timeline(
+            t, self._end, det, blocked, self._prev, self._prev2
+        ):
             ap = self.credit_ap(d, g, d0, g0, row)
             reward += ap
             if self.record:

@@ -10,7 +10,7 @@ pytest.importorskip("gymnasium")
 
 from test_env import _profile, toy  # noqa: E402, F401  (fixture)
 
-from edge_buffet.env import BuffetEnv  # noqa: E402
+from edge_buffet.env import BuffetEnv, play  # noqa: E402
 from edge_buffet.errors import InputError  # noqa: E402
 from edge_buffet.policies import OnnxPolicy  # noqa: E402
 from edge_buffet.rl.agent import (  # noqa: E402
@@ -308,3 +308,52 @@ def test_frame_discount_ranks_slow_and_fast_as_the_undiscounted_return_does():
     assert fast[1] > slow[1]  # frame discount: same order
     assert slow[2] > fast[2] * 1.5  # decision discount: the opposite order, by far
     assert RainbowConfig().discount == "frame"
+
+
+def test_transition_reads_what_step_does(toy):  # noqa: F811
+    """BuffetEnv.transition (what all-action targets use) equals stepping the env."""
+    table, _, _ = toy
+    for accounting in ("paper", "streaming"):
+        env = BuffetEnv(table, _profile(), observation="raster84", accounting=accounting)
+        rng = np.random.default_rng(0)
+        for _ in range(5):
+            env.reset()
+            done = False
+            while not done:
+                key, a = env.key(), int(rng.integers(2))
+                want = [env.transition(key, b) for b in range(2)]
+                _, r, done, _, info = env.step(a)
+                got_r, got_key, got_done, frames = want[a]
+                assert got_r == pytest.approx(r, abs=1e-12) and got_done == done
+                assert frames == info["frames"] and (done or got_key == env.key())
+
+
+def test_all_action_targets_learn_without_exploration(toy, tmp_path):  # noqa: F811
+    """With no exploration at all (epsilon 0), the all-action targets still learn what the
+    other action gives, from the table: the greedy policy ends on the better detector."""
+    table, _, _ = toy
+    env = BuffetEnv(table, _profile(slow_ms=50.0), observation="raster84", shuffle=True)
+    val = BuffetEnv(table, _profile(slow_ms=50.0), observation="raster84")
+    singles = [play(val, lambda o, i, a=a: a)[0] for a in range(2)]
+    assert singles[1] > singles[0] + 0.3  # 'slow' (exact, here as fast as 'fast') is better
+    for seed in (0, 1):
+        cfg = RainbowConfig(
+            steps=600,
+            learning_starts=40,
+            eps_start=0.0,
+            eps_end=0.0,
+            target_every=40,
+            eval_every=600,
+            buffer=1000,
+            update_every=1,
+            batch_size=16,
+            hidden=32,
+            targets="all",
+            lr=1e-3,
+            seed=seed,
+        )
+        rec = train(env, val, cfg, tmp_path / f"run{seed}")
+        assert rec["eval_ap"] == pytest.approx(singles[1], abs=1e-9)
+        assert rec["usage"][0] == 0
+    with pytest.raises(InputError, match="targets must be taken or all"):
+        RainbowConfig(targets="some")

@@ -71,6 +71,12 @@ class RainbowConfig:
     discounted run of decisions can earn when every covered frame scores AP 1; ``frames``
     = that, capped at the longest training sequence's frame count (each frame's AP counts
     once, so no return is larger): a finer support where sequences are short"""
+    targets: str = "taken"
+    """``taken``: learn from the action the agent took (n-step returns, the paper's
+    Rainbow); ``all``: beyond the paper, every sampled state also learns every other
+    action's one-step target, read from the lookup table (its reward, blocked frames and
+    successor), so no exploration is needed to learn what an untried action would give
+    (hold extrapolation)"""
     precision: str = "float32"
     """network passes of the updates: float32 (bit-reproducible on one machine) or bf16
     (CPU bfloat16 autocast, faster where oneDNN has AMX; distributions, loss and Adam
@@ -81,6 +87,8 @@ class RainbowConfig:
             raise InputError(f"precision must be float32 or bf16, got {self.precision!r}")
         if self.discount not in ("decision", "frame"):
             raise InputError(f"discount must be decision or frame, got {self.discount!r}")
+        if self.targets not in ("taken", "all"):
+            raise InputError(f"targets must be taken or all, got {self.targets!r}")
         if self.support not in ("reward", "frames"):
             raise InputError(f"support must be reward or frames, got {self.support!r}")
         if self.threads < 1:
@@ -304,6 +312,84 @@ def update(
     return float(loss.detach())
 
 
+def update_all_actions(
+    net: QNetwork,
+    target: QNetwork,
+    opt: torch.optim.Optimizer,
+    z: torch.Tensor,
+    obs: torch.Tensor,
+    rewards: torch.Tensor,
+    discounts: torch.Tensor,
+    next_obs: torch.Tensor,
+    bf16: bool = False,
+) -> float:
+    """One C51 double-Q update on every action of each state: ``rewards`` and
+    ``discounts`` (B, A) are each action's one-step reward and bootstrap discount (0 at the
+    end of a sequence), ``next_obs`` (B * A, ...) its successor's observation (row b * A + a)."""
+
+    def run(model: QNetwork, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+            return model(x).float()
+
+    b, n_act = rewards.shape
+    with torch.no_grad():
+        next_a = (run(net, next_obs).exp() * z).sum(-1).argmax(1)
+        next_p = run(target, next_obs).exp()[torch.arange(len(next_a)), next_a]
+        m = project(next_p, rewards.reshape(-1), discounts.reshape(-1), z).view(b, n_act, -1)
+    logp = run(net, obs)  # (B, A, atoms)
+    loss = -(m * logp).sum(-1).mean()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+    opt.step()
+    return float(loss.detach())
+
+
+Outcome = tuple[float, tuple[int, int, int, int], bool, int]
+
+
+def _all_action_update(
+    env: Any,
+    net: QNetwork,
+    target: QNetwork,
+    opt: torch.optim.Optimizer,
+    z: torch.Tensor,
+    cfg: RainbowConfig,
+    keys: np.ndarray,
+    outcomes: dict[tuple[int, ...], list[Outcome]],
+) -> float:
+    """:func:`update_all_actions` on the sampled states, each action's outcome read from the
+    table (:meth:`BuffetEnv.transition`, remembered per state)."""
+    n_act = len(env.names)
+    rewards = np.zeros((len(keys), n_act))
+    discounts = np.zeros((len(keys), n_act))
+    nxt = np.zeros((len(keys) * n_act, 4), np.int32)
+    for i, k in enumerate(keys):
+        key = tuple(int(v) for v in k)
+        outs = outcomes.get(key)
+        if outs is None:
+            outs = [env.transition(key, a) for a in range(n_act)]
+            if len(outcomes) > 1_000_000:
+                outcomes.clear()
+            outcomes[key] = outs
+        for a, (r, nk, done, frames) in enumerate(outs):
+            rewards[i, a] = r
+            g = cfg.gamma**frames if cfg.discount == "frame" else cfg.gamma
+            discounts[i, a] = 0.0 if done else g
+            nxt[i * n_act + a] = nk
+    return update_all_actions(
+        net,
+        target,
+        opt,
+        z,
+        _batch_obs(env, keys),
+        torch.from_numpy(rewards).float(),
+        torch.from_numpy(discounts).float(),
+        _batch_obs(env, nxt),
+        bf16=cfg.precision == "bf16",
+    )
+
+
 def greedy(net: QNetwork, z: torch.Tensor) -> Callable[[np.ndarray], int]:
     def act(obs: np.ndarray) -> int:
         with torch.no_grad():
@@ -376,6 +462,11 @@ def train(
                 f"--resume: {last} was trained with discount {saved.get('discount', 'decision')!r}, "
                 f"this run asks for {cfg.discount!r}"
             )
+        if saved.get("targets", "taken") != cfg.targets:
+            raise InputError(
+                f"--resume: {last} was trained with targets {saved.get('targets', 'taken')!r}, "
+                f"this run asks for {cfg.targets!r}"
+            )
         if st["z"].shape != z.shape or not torch.allclose(st["z"], z):
             raise InputError(
                 f"--resume: {last} was trained with the value support [0, {float(st['z'][-1]):g}] "
@@ -399,6 +490,8 @@ def train(
             "channels": channels,
             "age_scale": env.age_scale,
             "support": [float(z[0]), float(z[-1])],
+            "learner": "rainbow-all" if cfg.targets == "all" else "rainbow",
+            "discount": cfg.discount,
         }
     )
 
@@ -444,6 +537,7 @@ def train(
         bar = progress(range(step, cfg.steps), cfg.steps - step, "steps")
         bar = iter(bar)
     record: dict[str, Any] = _last_record(log_path, env.names, best) if resume else {}
+    outcomes: dict[tuple[int, ...], list[Outcome]] = {}
     try:
         while step < cfg.steps:
             eps = max(
@@ -475,18 +569,23 @@ def train(
                 idx, rets, discs, boot = replay.sample(
                     rng, cfg.batch_size, cfg.n_step, cfg.gamma, cfg.discount == "frame"
                 )
-                loss = update(
-                    net,
-                    target,
-                    opt,
-                    z,
-                    _batch_obs(env, replay.keys[idx]),
-                    torch.from_numpy(replay.actions[idx]),
-                    torch.from_numpy(rets).float(),
-                    torch.from_numpy(discs).float(),
-                    _batch_obs(env, boot),
-                    bf16=cfg.precision == "bf16",
-                )
+                if cfg.targets == "all":
+                    loss = _all_action_update(
+                        env, net, target, opt, z, cfg, replay.keys[idx], outcomes
+                    )
+                else:
+                    loss = update(
+                        net,
+                        target,
+                        opt,
+                        z,
+                        _batch_obs(env, replay.keys[idx]),
+                        torch.from_numpy(replay.actions[idx]),
+                        torch.from_numpy(rets).float(),
+                        torch.from_numpy(discs).float(),
+                        _batch_obs(env, boot),
+                        bf16=cfg.precision == "bf16",
+                    )
                 losses.append(loss)
             if step % cfg.target_every == 0:
                 target.load_state_dict(net.state_dict())

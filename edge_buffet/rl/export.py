@@ -131,7 +131,11 @@ def export_policy(
         "support": meta.get("support"),
         "age_scale": meta.get("age_scale"),
         "learner": meta.get("learner", "rainbow"),
-        "values": "expected return" if meta.get("learner", "rainbow") == "rainbow" else "scores",
+        "values": "scores"
+        if meta.get("learner") == "guided"
+        else "expected return (frame discount)"
+        if meta.get("discount", "decision") == "frame"
+        else "expected return",
         "val_ap": meta.get("val_ap"),
         "val_singles": meta.get("val_singles"),
         "val_sequences": meta.get("val_sequences"),
