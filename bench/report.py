@@ -21,6 +21,7 @@ BENCHES = [
     "bench_table.py",
     "bench_synth.py",
     "bench_rl.py",
+    "bench_learners.py",
     "bench_runtime.py",
     "bench_latency.py",
 ]
