@@ -67,7 +67,7 @@ def main() -> None:
     parts += ["\n## Machine\n\n", "\n".join(fingerprint()) + "\n"]
     for name in BENCHES:
         cmd = [sys.executable, str(ROOT / "bench" / name)]
-        if name in ("bench_ap.py", "bench_rl.py", "bench_runtime.py"):
+        if name in ("bench_ap.py", "bench_rl.py", "bench_runtime.py", "bench_learners.py"):
             cmd += ["--kitti", str(args.kitti)]
         print(f"running {name} ...", flush=True)
         t0 = time.perf_counter()
