@@ -516,6 +516,7 @@ def _train_guided(
                 "target": args.target,
                 "rounds": args.rounds,
                 "epochs": args.epochs,
+                "members": args.members,
                 "seed": args.seed,
                 "threads": args.threads,
             }.items()
@@ -989,6 +990,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, help="guided: policy-iteration rounds (default 3)")
     p.add_argument(
         "--epochs", type=int, help="guided: passes over the states per round (default 12)"
+    )
+    p.add_argument(
+        "--members", type=int, help="guided: networks averaged in an ensemble (default 1)"
     )
     p.add_argument("--detectors", type=_csv, help="the buffet: a subset of the table's detectors")
     p.add_argument(

@@ -177,7 +177,7 @@ def test_guided_learner_trains_exports_and_runs_with_safe_deployment(world, tmp_
     seqs = "--train-sequences s0,s1,s2,s3,s4,s5 --val-sequences s6,s7"
     assert (
         cli(
-            f"train {common} {seqs} --learner guided --rounds 2 --epochs 8 --out {tmp_path}/g --quiet"
+            f"train {common} {seqs} --learner guided --rounds 2 --epochs 8 --members 2 --out {tmp_path}/g --quiet"
         )
         == 0
     )

@@ -10,7 +10,8 @@ validation sequences. It exports to ONNX with the same interface as a Rainbow po
 
 The network: two strided convolutions (16 and 32 filters; the Nature-DQN's first two,
 narrower) over the observation, and beside them the mean of every input channel (which is
-exactly each decision-state feature's value), into one hidden layer of 64 and the scores.
+exactly each decision-state feature's value), into one hidden layer of 64 and the scores;
+optionally an ensemble of such networks whose log-probabilities are averaged.
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ class GuidedConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     hidden: int = 64
+    members: int = 1
+    """networks trained side by side and averaged (an ensemble)"""
     max_states: int = 60_000
     """states kept for training (a random subset beyond this; observations are held in memory)"""
     seed: int = 0
@@ -53,17 +56,22 @@ class GuidedConfig:
     def __post_init__(self) -> None:
         if self.target not in ("rollout", "oracle"):
             raise InputError(f"target must be rollout or oracle, got {self.target!r}")
-        for name in ("rounds", "epochs", "batch_size", "hidden", "max_states", "threads"):
+        for name in (
+            "rounds",
+            "epochs",
+            "batch_size",
+            "hidden",
+            "members",
+            "max_states",
+            "threads",
+        ):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
-class PolicyNet(nn.Module):
-    """(B, C, 84, 84) uint8 -> (B, A) scores."""
-
-    def __init__(self, channels: int, actions: int, hidden: int = 64) -> None:
+class _Member(nn.Module):
+    def __init__(self, channels: int, actions: int, hidden: int) -> None:
         super().__init__()
-        self.channels, self.actions, self.hidden = channels, actions, hidden
         self.conv = nn.Sequential(
             nn.Conv2d(channels, 16, 8, 4),
             nn.ReLU(),
@@ -75,9 +83,27 @@ class PolicyNet(nn.Module):
             nn.Linear(32 * 9 * 9 + channels, hidden), nn.ReLU(), nn.Linear(hidden, actions)
         )
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs.float() / 255.0
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(torch.cat([self.conv(x), x.mean(dim=(2, 3))], dim=1))
+
+
+class PolicyNet(nn.Module):
+    """(B, C, 84, 84) uint8 -> (B, A) scores: the mean log-probability of each action over
+    ``members`` networks trained side by side from different initialisations (an ensemble
+    averages out the choices one network makes by chance on little data)."""
+
+    def __init__(self, channels: int, actions: int, hidden: int = 64, members: int = 1) -> None:
+        super().__init__()
+        self.channels, self.actions, self.hidden = channels, actions, hidden
+        self.members = nn.ModuleList(_Member(channels, actions, hidden) for _ in range(members))
+
+    def member_logp(self, obs: torch.Tensor) -> torch.Tensor:
+        """(members, B, A) log-probabilities."""
+        x = obs.float() / 255.0
+        return torch.stack([torch.log_softmax(m(x), dim=1) for m in self.members])
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.member_logp(obs).mean(dim=0)
 
 
 def _observations(env: Any, keys: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
@@ -139,7 +165,7 @@ def train_guided(
         return cache["obs"]
 
     def fit(keys: Any, regret: np.ndarray, weights: np.ndarray, prev: Any) -> PolicyNet:
-        net = PolicyNet(channels, n_act, cfg.hidden)
+        net = PolicyNet(channels, n_act, cfg.hidden, cfg.members)
         if prev is not None:  # warm start from the previous round
             net.load_state_dict(prev.state_dict())
         obs = obs_of(keys)
@@ -159,8 +185,8 @@ def train_guided(
             for b in range(0, len(order), cfg.batch_size):
                 sel = order[b : b + cfg.batch_size]
                 rows = idx_all[sel]
-                logp = torch.log_softmax(net(torch.from_numpy(obs[rows])), dim=1)
-                loss = -(logp[torch.arange(len(rows)), best[rows]] * wt[sel]).mean()
+                logp = net.member_logp(torch.from_numpy(obs[rows]))  # each member its own loss
+                loss = -(logp[:, torch.arange(len(rows)), best[rows]] * wt[sel]).mean(1).sum()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -230,6 +256,7 @@ def train_guided(
         "config": asdict(cfg),
         "meta": json.dumps(info),
         "hidden": cfg.hidden,
+        "members": cfg.members,
     }
     tmp = out / "best.tmp"
     torch.save(state, tmp)
@@ -246,7 +273,9 @@ def train_guided(
 
 def load_guided(state: dict[str, Any]) -> tuple[PolicyNet, dict[str, Any]]:
     meta = json.loads(state["meta"])
-    net = PolicyNet(int(meta["channels"]), len(meta["actions"]), int(state["hidden"]))
+    net = PolicyNet(
+        int(meta["channels"]), len(meta["actions"]), int(state["hidden"]), int(state["members"])
+    )
     net.load_state_dict(state["net"])
     net.eval()
     return net, meta
