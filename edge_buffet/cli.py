@@ -984,15 +984,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--target",
         choices=["rollout", "oracle"],
-        help="guided: fit the values of the previous round's policy, starting from the best "
-        "single (rollout, default), or the hindsight oracle's (oracle)",
+        help="guided: fit the hindsight oracle's values (oracle, default) or those of the "
+        "previous round's policy, starting from the best single (rollout)",
     )
     p.add_argument("--rounds", type=int, help="guided: policy-iteration rounds (default 3)")
     p.add_argument(
         "--epochs", type=int, help="guided: passes over the states per round (default 12)"
     )
     p.add_argument(
-        "--members", type=int, help="guided: networks averaged in an ensemble (default 1)"
+        "--members", type=int, help="guided: networks averaged in an ensemble (default 5)"
     )
     p.add_argument("--detectors", type=_csv, help="the buffet: a subset of the table's detectors")
     p.add_argument(

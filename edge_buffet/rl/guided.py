@@ -1,9 +1,9 @@
 """``edge-buffet train --learner guided``: a policy network fitted to exact action values.
 
 The table-aware learner of :mod:`edge_buffet.learn` with a small convolutional network
-on the env's observation (any kind, decision-state planes included): approximate policy
-iteration from the best single detector (``target="rollout"``, the default) or DAgger-style
-rounds on the hindsight oracle's values (``target="oracle"``), the round picked on the
+on the env's observation (any kind, decision-state planes included): DAgger-style rounds
+on the hindsight oracle's values (``target="oracle"``, the default) or approximate policy
+iteration from the best single detector (``target="rollout"``), the round picked on the
 validation sequences. It exports to ONNX with the same interface as a Rainbow policy
 (``(1, C, 84, 84)`` uint8 in, one score per action out, argmax = the choice), so
 ``run --policy`` and ``evaluate --policy`` take it as they take a Rainbow policy.
@@ -36,9 +36,11 @@ from edge_buffet.learn import Round, policy_iteration, state_weights
 class GuidedConfig:
     """Settings of the guided learner."""
 
-    target: str = "rollout"
-    """``rollout``: approximate policy iteration from the best single; ``oracle``: the
-    hindsight Q* with DAgger-style rounds"""
+    target: str = "oracle"
+    """``oracle`` (default): the hindsight Q* with DAgger-style rounds; ``rollout``:
+    approximate policy iteration from the best single. On the KITTI validation sequences
+    (examples/kitti, AP@0.5:0.95) the oracle's values gave the better first round: 0.615-0.649
+    over six variants (seeds, epochs, width, ensemble) against 0.607-0.624 over three"""
     rounds: int = 3
     epochs: int = 12
     """passes over the training states per round"""
@@ -46,8 +48,9 @@ class GuidedConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     hidden: int = 64
-    members: int = 1
-    """networks trained side by side and averaged (an ensemble)"""
+    members: int = 5
+    """networks trained side by side and averaged (an ensemble): on the KITTI validation
+    sequences single networks scored 0.615-0.649 by seed, five together 0.639"""
     max_states: int = 60_000
     """states kept for training (a random subset beyond this; observations are held in memory)"""
     seed: int = 0
