@@ -234,3 +234,50 @@ def test_guided_learner_trains_exports_and_runs_with_safe_deployment(world, tmp_
         )
         summary = json.loads((tmp_path / f"run-{name}" / "summary.json").read_text())
         assert summary["usage"] == {"fast": 1.0, "slow": 0.0}, name
+
+
+def _with_record(path, **record):
+    import json
+
+    import onnx
+
+    model = onnx.load(str(path))
+    doc = json.loads(model.metadata_props[0].value)
+    doc.update(record)
+    model.metadata_props[0].value = json.dumps(doc)
+    onnx.save(model, str(path))
+    return path
+
+
+def test_policy_best_picks_by_the_recorded_validation(tmp_path):
+    from onnx_models import fake_policy
+
+    from edge_buffet.policies import pick_best
+
+    names = ["fast", "slow"]
+    a = _with_record(
+        fake_policy(tmp_path / "a.onnx", names),
+        val_ap=0.61,
+        val_singles={"fast": 0.60, "slow": 0.40},
+        val_sequences=["v1"],
+    )
+    b = _with_record(
+        fake_policy(tmp_path / "b.onnx", names),
+        val_ap=0.55,
+        val_singles={"fast": 0.60, "slow": 0.40},
+        val_sequences=["v1"],
+    )
+    spec, val, line = pick_best([str(a), str(b)], names)
+    assert (spec, val) == (str(a), 0.61) and "a.onnx" in line and "fast alone 0.6000" in line
+    spec, val, _ = pick_best([str(b)], names)
+    assert (spec, val) == ("single:fast", 0.60)  # b lost to fast on its validation
+    c = _with_record(
+        fake_policy(tmp_path / "c.onnx", names),
+        val_ap=0.7,
+        val_singles={"fast": 0.1},
+        val_sequences=["v2"],
+    )
+    with pytest.raises(InputError, match="validated on different sequences"):
+        pick_best([str(a), str(c)], names)
+    with pytest.raises(InputError, match="no validation record"):
+        pick_best([str(fake_policy(tmp_path / "d.onnx", names))], names)
