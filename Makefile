@@ -41,7 +41,8 @@ evaluate: $(VENV)/.runtime-installed
 	    --lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar --out $(OUT)/evaluate
 	$(PY) -m edge_buffet table build --from kitti --root $(KITTI_ROOT) --out $(OUT)/kitti-table.npz --quiet
 	$(PY) -m edge_buffet evaluate --table $(OUT)/kitti-table.npz --profile kitti-buffet \
-	    --policy examples/kitti/policy.onnx --out $(OUT)/kitti-evaluate
+	    --policy examples/kitti/policy-coco.onnx --policy examples/kitti/policy-0.5.onnx \
+	    --policy examples/kitti/policy-0.7.onnx --out $(OUT)/kitti-evaluate
 
 # Rebuild the bundled demo buffet from scratch: synthetic data, four detectors, ONNX
 # export with parity, the demo table and the model card (about an hour on 2 cores).

@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def overheads(kitti: Path) -> None:
     table = build_from_kitti(kitti, max_age=4)
     profile = load_profile("kitti-buffet")
-    for spec in (str(ROOT / "examples" / "kitti" / "policy.onnx"), "alternating"):
+    for spec in (str(ROOT / "examples" / "kitti" / "policy-coco.onnx"), "alternating"):
         choice = make_policy(spec, table.detector_names)
         rt = Runtime(
             [RecordedDetector(table, n) for n in table.detector_names],
