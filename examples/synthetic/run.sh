@@ -1,8 +1,7 @@
 #!/usr/bin/env bash
 # The synthetic 4-detector experiment (paper Tables III-V) on the demo buffet's table:
 # one Rainbow policy per reward IoU setting, trained on the policy-train sequences,
-# exported to ONNX (into build/; the 4-detector AP@0.5:0.95 policy also becomes the demo's,
-# edge_buffet/assets/demo/policy.onnx), then every policy evaluated on the test sequences.
+# exported to ONNX (into build/), then every policy evaluated on the test sequences.
 # Resumable: a run that was killed continues from its last checkpoint.
 #
 #   bash examples/synthetic/run.sh                    # the paper configuration (300k steps)
@@ -47,8 +46,6 @@ for iou in $SETTINGS; do
   mkdir -p "$POLICIES"
   $PY -m edge_buffet export policy --run "$run" --out "$POLICIES/policy-$TAG-$iou.onnx"
   policies+=(--policy "$POLICIES/policy-$TAG-$iou.onnx")
-  # the demo's policy: the 4-detector one trained with the AP@0.5:0.95 reward
-  [ "$TAG" = 4models ] && [ "$iou" = coco ] && cp "$POLICIES/policy-$TAG-$iou.onnx" edge_buffet/assets/demo/policy.onnx
 done
 extra=()
 [ -z "$DETECTORS" ] && extra=(--lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar)
