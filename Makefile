@@ -7,6 +7,9 @@ PY     := $(VENV)/bin/python
 OUT    ?= edge-buffet-out
 # The KITTI tracking data beside the checkout when there is one, else the bundled subset.
 KITTI_ROOT ?= $(if $(wildcard ../shared/data/kitti-tracking/seqmap.txt),../shared/data/kitti-tracking,tests/data/kitti-tracking)
+# its test sequences, where it has them (the bundled subset has none of them: all it holds)
+comma := ,
+KITTI_TEST ?= $(if $(wildcard $(KITTI_ROOT)/label_02/0007.txt),--sequences 0007$(comma)0008$(comma)0009$(comma)0010)
 
 .PHONY: demo evaluate demo-assets test lint bench clean install install-dev
 
@@ -31,7 +34,8 @@ demo: $(VENV)/.runtime-installed
 	$(PY) -m edge_buffet run --out $(OUT)
 
 # Every policy evaluated offline (paper Table III layout, with the hindsight oracle and
-# plots): the demo buffet on a 30 s synthetic stream, then the KITTI table.
+# plots): the demo buffet on a 30 s synthetic stream, then the KITTI table's test
+# sequences (the committed policies were trained and validated on the others).
 DEMO_PORTFOLIO ?= edge_buffet/assets/demo/portfolio.yaml
 evaluate: $(VENV)/.runtime-installed
 	@mkdir -p $(OUT)
@@ -41,7 +45,7 @@ evaluate: $(VENV)/.runtime-installed
 	    --lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar --out $(OUT)/evaluate
 	$(PY) -m edge_buffet table build --from kitti --root $(KITTI_ROOT) --out $(OUT)/kitti-table.npz --quiet
 	$(PY) -m edge_buffet evaluate --table $(OUT)/kitti-table.npz --profile kitti-buffet \
-	    --policy examples/kitti/policy-coco.onnx --policy examples/kitti/policy-0.5.onnx \
+	    $(KITTI_TEST) --policy examples/kitti/policy-coco.onnx --policy examples/kitti/policy-0.5.onnx \
 	    --policy examples/kitti/policy-0.7.onnx --out $(OUT)/kitti-evaluate
 
 # Rebuild the bundled demo buffet from scratch: synthetic data, four detectors, ONNX
