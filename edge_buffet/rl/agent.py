@@ -278,6 +278,37 @@ def _batch_obs(env: Any, keys: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.stack([env.observe(tuple(int(v) for v in k)) for k in keys]))
 
 
+def _logp(model: QNetwork, x: torch.Tensor, bf16: bool) -> torch.Tensor:
+    """A network pass, under CPU bfloat16 autocast with ``bf16``; log-probs in float32."""
+    with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        return model(x).float()
+
+
+def _target_distribution(
+    net: QNetwork,
+    target: QNetwork,
+    z: torch.Tensor,
+    returns: torch.Tensor,
+    discounts: torch.Tensor,
+    next_obs: torch.Tensor,
+    bf16: bool,
+) -> torch.Tensor:
+    """The projected double-Q C51 target: the online net picks the next action, the target
+    net gives its return distribution, shifted to ``returns + discounts * z``."""
+    with torch.no_grad():
+        next_a = (_logp(net, next_obs, bf16).exp() * z).sum(-1).argmax(1)
+        next_p = _logp(target, next_obs, bf16).exp()[torch.arange(len(next_a)), next_a]
+        return project(next_p, returns, discounts, z)
+
+
+def _step(net: QNetwork, opt: torch.optim.Optimizer, loss: torch.Tensor) -> float:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+    opt.step()
+    return float(loss.detach())
+
+
 def update(
     net: QNetwork,
     target: QNetwork,
@@ -294,22 +325,9 @@ def update(
 
     ``bf16`` runs the three network passes under CPU bfloat16 autocast (oneDNN uses AMX
     where the CPU has it); the distributions, projection, loss and Adam stay float32."""
-
-    def run(model: QNetwork, x: torch.Tensor) -> torch.Tensor:
-        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-            return model(x).float()
-
-    with torch.no_grad():
-        next_a = (run(net, next_obs).exp() * z).sum(-1).argmax(1)  # double Q: online net picks
-        next_p = run(target, next_obs).exp()[torch.arange(len(next_a)), next_a]  # target values
-        m = project(next_p, returns, discounts, z)
-    logp = run(net, obs)[torch.arange(len(actions)), actions]
-    loss = -(m * logp).sum(-1).mean()
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(net.parameters(), 10.0)
-    opt.step()
-    return float(loss.detach())
+    m = _target_distribution(net, target, z, returns, discounts, next_obs, bf16)
+    logp = _logp(net, obs, bf16)[torch.arange(len(actions)), actions]
+    return _step(net, opt, -(m * logp).sum(-1).mean())
 
 
 def update_all_actions(
@@ -326,23 +344,12 @@ def update_all_actions(
     """One C51 double-Q update on every action of each state: ``rewards`` and
     ``discounts`` (B, A) are each action's one-step reward and bootstrap discount (0 at the
     end of a sequence), ``next_obs`` (B * A, ...) its successor's observation (row b * A + a)."""
-
-    def run(model: QNetwork, x: torch.Tensor) -> torch.Tensor:
-        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-            return model(x).float()
-
     b, n_act = rewards.shape
-    with torch.no_grad():
-        next_a = (run(net, next_obs).exp() * z).sum(-1).argmax(1)
-        next_p = run(target, next_obs).exp()[torch.arange(len(next_a)), next_a]
-        m = project(next_p, rewards.reshape(-1), discounts.reshape(-1), z).view(b, n_act, -1)
-    logp = run(net, obs)  # (B, A, atoms)
-    loss = -(m * logp).sum(-1).mean()
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(net.parameters(), 10.0)
-    opt.step()
-    return float(loss.detach())
+    m = _target_distribution(
+        net, target, z, rewards.reshape(-1), discounts.reshape(-1), next_obs, bf16
+    ).view(b, n_act, -1)
+    logp = _logp(net, obs, bf16)  # (B, A, atoms)
+    return _step(net, opt, -(m * logp).sum(-1).mean())
 
 
 Outcome = tuple[float, tuple[int, int, int, int], bool, int]
@@ -624,8 +631,8 @@ def train(
     return record
 
 
-def load_agent(path: str | Path) -> tuple[QNetwork, torch.Tensor, dict[str, Any]]:
-    """The online network, its value support and its metadata from a checkpoint."""
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A policy checkpoint's saved state (``weights_only``: no pickled objects)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"agent checkpoint not found: {path}")
@@ -635,6 +642,20 @@ def load_agent(path: str | Path) -> tuple[QNetwork, torch.Tensor, dict[str, Any]
         raise InputError(
             f"{path}: not a loadable agent checkpoint ({str(exc).splitlines()[0]})"
         ) from None
+    if not isinstance(st, dict):
+        raise InputError(f"{path}: not an edge-buffet agent checkpoint")
+    return st
+
+
+def load_agent(path: str | Path) -> tuple[QNetwork, torch.Tensor, dict[str, Any]]:
+    """The online network, its value support and its metadata from a checkpoint."""
+    return agent_from_state(read_checkpoint(path), path)
+
+
+def agent_from_state(
+    st: dict[str, Any], path: str | Path
+) -> tuple[QNetwork, torch.Tensor, dict[str, Any]]:
+    """:func:`load_agent` on a state :func:`read_checkpoint` has read."""
     if "net" not in st or "meta" not in st:
         raise InputError(f"{path}: not an edge-buffet agent checkpoint")
     meta = json.loads(st["meta"])

@@ -17,7 +17,7 @@ import torch
 
 from edge_buffet.errors import InputError
 from edge_buffet.policies import lost_on_validation
-from edge_buffet.rl.agent import QValues, load_agent
+from edge_buffet.rl.agent import QValues, agent_from_state, read_checkpoint
 
 KEY = "edge_buffet_policy"
 FORMAT = "edge-buffet-policy/1"
@@ -29,22 +29,14 @@ Q_TOL = 1e-5
 def _load_exportable(checkpoint: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
     """The network to export (Q values of a Rainbow agent, or a guided learner's scores)
     and its metadata."""
-    path = Path(checkpoint)
-    if path.is_file():
-        try:
-            st = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise InputError(
-                f"{path}: not a loadable checkpoint ({str(exc).splitlines()[0]})"
-            ) from None
-        if isinstance(st, dict) and st.get("kind") == "guided":
-            from edge_buffet.rl.guided import load_guided
+    st = read_checkpoint(checkpoint)
+    if st.get("kind") == "guided":
+        from edge_buffet.rl.guided import load_guided
 
-            net, meta = load_guided(st)
-            return net.eval(), meta
-    agent, z, meta = load_agent(path)
+        net, meta = load_guided(st)
+        return net.eval(), meta
+    agent, z, meta = agent_from_state(st, checkpoint)
     if "val_ap" not in meta:  # a Rainbow checkpoint keeps its best validation AP beside
-        st = torch.load(path, map_location="cpu", weights_only=True)
         meta["val_ap"] = float(st.get("best", float("nan")))
     return QValues(agent, z).eval(), meta
 
