@@ -33,9 +33,14 @@ import numpy as np
 import numpy.typing as npt
 
 from edge_buffet.errors import InputError, suggest
-from edge_buffet.observe import DecisionState, parse_observation, state_values
+from edge_buffet.observe import (
+    FEATURES,
+    IMAGE_FEATURES,
+    DecisionState,
+    parse_observation,
+    state_values,
+)
 from edge_buffet.policies import ActionValues, q_sweep
-from edge_buffet.policies import states as states_of
 
 F64 = npt.NDArray[np.float64]
 TARGETS = ("rollout", "oracle")
@@ -47,7 +52,6 @@ class StateSet:
 
     keys: npt.NDArray[np.int64]  # (N, 4) observation keys
     q: F64  # (N, A)
-    seq: npt.NDArray[np.int64]  # (N,) the env sequence each state belongs to
     values: list[ActionValues] = field(default_factory=list)
 
     @property
@@ -58,14 +62,10 @@ class StateSet:
 
 def action_values(env: Any, follow: Sequence[Any] | None = None) -> StateSet:
     """Exact action values of every state of every sequence of ``env``; ``follow``: per
-    sequence, one action per state (None: the oracle's continuation)."""
+    sequence, one action per state or one action for all (None: the oracle's
+    continuation)."""
     avs = [q_sweep(env, i, None if follow is None else follow[i]) for i in range(len(env.seqs))]
-    return StateSet(
-        np.concatenate([a.keys for a in avs]),
-        np.concatenate([a.q for a in avs]),
-        np.concatenate([np.full(len(a.keys), i, np.int64) for i, a in enumerate(avs)]),
-        avs,
-    )
+    return StateSet(np.concatenate([a.keys for a in avs]), np.concatenate([a.q for a in avs]), avs)
 
 
 def split_by_sequence(states: StateSet) -> list[slice]:
@@ -122,7 +122,7 @@ def policy_iteration(
     env: Any,
     val_env: Any,
     fit: Callable[[npt.NDArray[np.int64], F64, F64, Any], Any],
-    act_keys: Callable[[Any, Any, npt.NDArray[np.int64]], npt.NDArray[np.int64]],
+    act_keys: Callable[[Any, npt.NDArray[np.int64]], npt.NDArray[np.int64]],
     make_policy: Callable[[Any], Any],
     target: str = "rollout",
     rounds: int = 3,
@@ -132,8 +132,8 @@ def policy_iteration(
     """Fit ``rounds`` policies to exact action values on ``env``'s sequences; return the one
     with the best mean per-frame AP on ``val_env`` (greedy) and every round's record.
 
-    ``fit(keys, regret, weights, previous_model) -> model``; ``act_keys(model, env, keys)``:
-    its actions at those states; ``make_policy(model)``: a policy (``act``) for ``play``.
+    ``fit(keys, regret, weights, previous_model) -> model``; ``act_keys(model, keys)``:
+    its actions at those states of ``env``; ``make_policy(model)``: a policy (``act``) for ``play``.
     ``base`` (rollout): the detector whose values round 0 fits (default: the best single
     on the training sequences)."""
     from edge_buffet.env import play
@@ -145,17 +145,12 @@ def policy_iteration(
     if base is None:
         singles = [play(env, lambda o, i, a=a: a)[0] for a in range(len(env.names))]
         base = int(np.argmax(singles))
-    n_states = [len(states_of(env, i)) for i in range(len(env.seqs))]
-    if target == "rollout":
-        follow = [np.full(n, base, np.int64) for n in n_states]
-        states = action_values(env, follow)
-    else:
-        states = action_values(env)
+    states = action_values(env, [base] * len(env.seqs) if target == "rollout" else None)
     weights = np.ones(len(states.keys))
     model, best, best_ap, history = None, None, -np.inf, []
     for r in range(rounds):
         model = fit(states.keys, states.regret, weights, model)
-        actions = act_keys(model, env, states.keys)
+        actions = act_keys(model, states.keys)
         pol = make_policy(model)
         val_ap, counts, _ = play(val_env, pol.act, getattr(pol, "reset", None))
         sl = split_by_sequence(states)
@@ -233,14 +228,12 @@ def split_sequences(
 
 # ---------------------------------------------------------------------------- the probe
 
-#: the probe's features: what a policy can observe without an image model
-PROBE_FEATURES = ("prev", "age", "boxes", "bright", "motion")
-
 
 def probe_spec(env: Any) -> str:
-    """The probe's observation: every decision-state feature the env's table supports."""
+    """The probe's observation: every decision-state feature the env's table supports
+    (what a policy can observe without an image model)."""
     has_images = bool(np.isfinite(env.table.mean_pixel).all())
-    feats = [f for f in PROBE_FEATURES if has_images or f not in ("bright", "motion")]
+    feats = [f for f in FEATURES if has_images or f not in IMAGE_FEATURES]
     return "none+" + "+".join(feats)
 
 
@@ -335,20 +328,20 @@ def fit_probe(
     """The learnability probe: a linear policy on the decision-state features, fitted by
     :func:`policy_iteration` on ``env``'s sequences, its round picked on ``val_env``'s."""
     spec = probe_spec(env)
-    cache: dict[bytes, F64] = {}
+    cache: dict[bytes, F64] = {}  # every round sees the same states: features once
 
-    def raw_of(e: Any, keys: npt.NDArray[np.int64]) -> F64:
-        tag = keys.tobytes() + bytes([id(e) % 251])
+    def raw_of(keys: npt.NDArray[np.int64]) -> F64:
+        tag = keys.tobytes()
         if tag not in cache:
             cache.clear()
-            cache[tag] = features(e, spec, keys)
+            cache[tag] = features(env, spec, keys)
         return cache[tag]
 
     def fit(keys: Any, regret: F64, weights: F64, prev: Any) -> LinearModel:
-        return fit_linear(raw_of(env, keys), regret, weights, spec, len(env.names), init=prev)
+        return fit_linear(raw_of(keys), regret, weights, spec, len(env.names), init=prev)
 
-    def act_keys(model: LinearModel, e: Any, keys: Any) -> npt.NDArray[np.int64]:
-        return np.argmax(model.scores(raw_of(e, keys)), axis=1).astype(np.int64)
+    def act_keys(model: LinearModel, keys: Any) -> npt.NDArray[np.int64]:
+        return np.argmax(model.scores(raw_of(keys)), axis=1).astype(np.int64)
 
     model, history = policy_iteration(
         env,

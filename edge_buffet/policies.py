@@ -126,9 +126,9 @@ class ActionValues:
 def q_sweep(env: Any, sequence: int, follow: Any = None) -> ActionValues:
     """Exact action values of every state of one sequence of ``env``, by dynamic programming.
 
-    ``follow`` is the continuation: None for the best one in hindsight (the oracle, Q*), or
-    an array of one action per state, as laid out by :func:`states` (the exact Q of that
-    policy: policy evaluation). The state is (decision frame t, previous detector p), and
+    ``follow`` is the continuation: None for the best one in hindsight (the oracle, Q*), an
+    array of one action per state, as laid out by :func:`states`, or one action for all
+    (the exact Q of that policy: policy evaluation). The state is (decision frame t, previous detector p), and
     with constant-velocity extrapolation also the detector q before p (its boxes set the
     velocity): with blocked frames fixed per detector, the previous prediction's frame is
     t - k_p - 1 and the one before it t - k_p - k_q - 2, so that is the whole state.
@@ -146,6 +146,8 @@ def q_sweep(env: Any, sequence: int, follow: Any = None) -> ActionValues:
     n = len(keys)
     q_all = np.zeros((n, n_act))
     value = np.zeros(n)
+    if isinstance(follow, (int, np.integer)):  # one action for every state
+        follow = np.full(n, int(follow), np.int64)
     if follow is not None:
         follow = np.asarray(follow, np.int64)
         if follow.shape != (n,):

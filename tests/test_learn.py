@@ -16,10 +16,10 @@ from edge_buffet.learn import (
     fit_probe,
     probe_spec,
     split_sequences,
-    states_of,
     weighted_ce,
 )
 from edge_buffet.policies import lost_on_validation, oracle, q_sweep
+from edge_buffet.policies import states as states_of
 from edge_buffet.profiles import parse_profile
 from edge_buffet.table import PredictionTable
 

@@ -195,7 +195,7 @@ def train_guided(
                 opt.step()
         return net
 
-    def act_keys(net: PolicyNet, e: Any, keys: Any) -> npt.NDArray[np.int64]:
+    def act_keys(net: PolicyNet, keys: Any) -> npt.NDArray[np.int64]:
         return np.argmax(_scores(net, obs_of(keys)), axis=1).astype(np.int64)
 
     log_path = out / "log.csv"
