@@ -38,7 +38,13 @@ import numpy.typing as npt
 from edge_buffet.errors import InputError, suggest
 from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
 from edge_buffet.metrics import frame_ap_settings
-from edge_buffet.observe import DecisionState, parse_observation, raster_cells, state_planes
+from edge_buffet.observe import (
+    DecisionState,
+    default_age_scale,
+    parse_observation,
+    raster_cells,
+    state_planes,
+)
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.table import OBS_SIZE, PredictionTable, image_size
 
@@ -159,20 +165,20 @@ class BuffetEnv(_Base):
             )
         self.classes = len(table.classes)
         channels = self.obs_spec.channels(self.classes, len(names))
-        quantile_k = LatencyModel(profile, self.fps, "quantile", quantile)
-        #: the age feature's scale: the buffet's largest blocked frames + 1 (a policy's own
-        #: value when it is evaluated)
+        #: the age feature's scale (a policy's own value when it is evaluated)
         self.age_scale = (
             float(age_scale)
             if age_scale is not None
-            else 1.0 + max(quantile_k.blocked_frames(n) for n in names)
+            else default_age_scale(profile, self.fps, names, quantile)
         )
-        #: table detector index -> action (-1: not in this buffet)
+        #: blocked frames of each action for transition(): fixed, or at the quantile
+        quantile_k = LatencyModel(profile, self.fps, "quantile", quantile)
         self._fixed_or_quantile_k = (
             self.fixed_k
             if self.fixed_k is not None
             else np.array([quantile_k.blocked_frames(n) for n in names])
         )
+        #: table detector index -> action (-1: not in this buffet)
         self._action_of = np.full(len(table.detector_names), -1, np.int64)
         self._action_of[self.det_index] = np.arange(len(names))
         self.action_space: Any = gym.spaces.Discrete(len(names)) if gym else _Discrete(len(names))

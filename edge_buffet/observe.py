@@ -26,7 +26,9 @@ the evaluation and the runtime alike:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -101,6 +103,17 @@ class DecisionState:
     mean_pixel: float = float("nan")  # this frame's mean pixel value
     rgb84: U8 | None = None  # this frame's 84x84 RGB observation
     prev_rgb84: U8 | None = None  # the latest prediction's frame's
+
+
+def default_age_scale(
+    profile: Any, fps: float, names: Sequence[str], quantile: float = 0.99
+) -> float:
+    """The ``age`` feature's scale for a buffet: its largest blocked frames at the
+    profile's ``quantile`` latency, + 1 (the env and the runtime both use this)."""
+    from edge_buffet.profiles import LatencyModel
+
+    model = LatencyModel(profile, fps, "quantile", quantile)
+    return 1.0 + max(model.blocked_frames(n) for n in names)
 
 
 def state_values(spec: ObservationSpec, st: DecisionState) -> U8:

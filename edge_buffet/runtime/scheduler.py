@@ -34,7 +34,13 @@ import numpy as np
 from edge_buffet.detections import Detections
 from edge_buffet.errors import InputError
 from edge_buffet.extrapolate import check_extrapolation, extrapolate
-from edge_buffet.observe import DecisionState, build_observation, observation, parse_observation
+from edge_buffet.observe import (
+    DecisionState,
+    build_observation,
+    default_age_scale,
+    observation,
+    parse_observation,
+)
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.runtime.sources import Capture
 
@@ -243,11 +249,7 @@ class Runtime:
         self.age_scale = (
             float(age_scale)
             if age_scale is not None
-            else 1.0
-            + max(
-                LatencyModel(profile, self.fps, "quantile", quantile).blocked_frames(n)
-                for n in self.names
-            )
+            else default_age_scale(profile, self.fps, self.names, quantile)
         )
         #: 84x84 RGB of the latest decision frames (the motion feature's reference)
         self._rgb84_at: dict[int, np.ndarray] = {}
