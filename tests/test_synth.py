@@ -11,11 +11,13 @@ from edge_buffet.data.difficulty import baseline_report
 from edge_buffet.data.synth import (
     SYNTH_CLASSES,
     Conditions,
+    Driving,
     Part,
     SynthConfig,
     Thing,
     World,
     contact_sheet,
+    ego_motion,
     generate,
     preset,
     write_dataset,
@@ -177,18 +179,91 @@ def test_fewer_lidar_beams_thin_the_returns_and_leave_the_camera_alone():
 def test_demo_preset_splits_hold_every_light():
     cfg = preset("demo")
     assert cfg.lidar_beams == 16 and cfg.conditions is not None
-    for split in ("policy-train", "test"):
+    for split, count in (("policy-train", 16), ("test", 8)):
         conds = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == split]
-        assert None not in conds and len(conds) == 6
+        assert None not in conds and len(conds) == count
         assert {level for c in conds if c for _, level in c.lighting} == {"day", "dusk", "night"}
+        assert {c.weather for c in conds if c} == {"clear", "fog", "rain"}
+        assert any(c.glare for c in conds if c) and any(c.tunnels for c in conds if c)
     train = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == "detector-train"]
-    assert train == [None] * 12  # drawn from the seed
+    assert train == [None] * 16  # drawn from the seed
+
+
+def test_urban_driving_stops_often_and_traffic_waits_with_the_ego():
+    stopped, speed = [], []
+    for seed in range(300):
+        m = ego_motion(np.random.default_rng(seed), 120)
+        stopped.append((m.v < 0.5).mean())
+        speed.append(m.v.mean())
+        assert (m.v >= 0).all() and m.v.max() <= Driving().cruise[1] + 1e-9
+        waiting = m.waiting
+        assert (m.v[waiting] == 0).all()  # a stop is a stop
+        tau = m.traffic_time
+        assert (np.diff(tau)[waiting[:-1]] == 0).all() and (np.diff(tau) >= 0).all()
+    # about 30 % of the frames stopped, ~20 km/h on average (Driving's docstring)
+    assert 0.22 < np.mean(stopped) < 0.38 and 4.0 < np.mean(speed) < 7.5
+    # a highway-like profile never stops
+    never = Driving(cruise=(25.0, 30.0), stop_probability=0.0, start_stopped=0.0)
+    m = ego_motion(np.random.default_rng(1), 120, never)
+    assert not m.stops and m.v.min() > 10
+    # oncoming cars stand still while the ego waits at a light
+    cfg = SynthConfig(1, 120, 3, 120, 72, conditions=(Conditions(),))
+    for seed in range(40):
+        world = World(cfg, 0, Conditions(), np.random.default_rng(seed))
+        w = world.motion.waiting
+        if w.sum() >= 10:
+            break
+    oncoming = [t for t in world.things if t.lights == "head"]
+    assert oncoming and w.sum() >= 10
+    i = np.flatnonzero(w)
+    assert all(np.ptp(t.s[i]) == 0 for t in oncoming)
+    assert all(np.ptp(t.s) > 0 for t in oncoming) or w.all()
+
+
+def test_driving_knobs_are_checked():
+    with pytest.raises(InputError, match="driving stop_probability must lie in"):
+        Driving(stop_probability=1.5)
+    with pytest.raises(InputError, match="driving cruise must be a range"):
+        Driving(cruise=(12.0, 6.0))
+
+
+def test_dark_cars_fade_from_the_lidar_first():
+    counts = {}
+    for name, reflect in (("dark", 0.15), ("bright", 0.85)):
+        car = _car(1, 40.0, 0.0)
+        car.parts[0].reflect = reflect
+        world = _world_with([car])
+        world.ego_s = np.array([0.0])
+        _, lidar, gt, _ = world.render(0)
+        x1, y1, x2, y2 = (round(float(v)) for v in gt.xyxy[0])
+        counts[name] = int((lidar[y1:y2, x1:x2].sum(axis=2) > 0).sum())
+    # the echo falls with reflectivity / range^2: at 40 m the dark car loses most returns
+    assert counts["dark"] < 0.5 * counts["bright"] and counts["bright"] > 0
+
+
+def test_glare_veils_the_camera_and_leaves_the_lidar_alone():
+    cfg = SynthConfig(1, 3, 8, 240, 144)
+    out = {}
+    for glare in (False, True):
+        world = World(cfg, 0, Conditions(glare=glare), np.random.default_rng(8))
+        out[glare] = world.render(2), world.veil
+    (rgb0, lidar0, gt0, tags0), _ = out[False]
+    (rgb1, lidar1, gt1, tags1), veil = out[True]
+    assert tags1["glare"] and not tags0["glare"]
+    assert np.array_equal(lidar0, lidar1) and gt0 == gt1  # the same scene
+    # stray light lifts the image and flattens the contrast where it is strong
+    core = veil[..., 0] > 0.6
+    assert core.mean() > 0.05
+    assert rgb1[core].astype(float).std() < 0.65 * rgb0[core].astype(float).std()
+    assert rgb1.mean() > rgb0.mean()
+    night = World(cfg, 0, Conditions(((0.0, "night"),), glare=True), np.random.default_rng(8))
+    assert not night.render(0)[3]["glare"]  # no low sun at night
 
 
 def test_night_hides_objects_from_rgb_not_from_lidar(tmp_path):
     reports = {}
     for level in ("day", "night"):
-        cfg = SynthConfig(1, 25, 21, 240, 144, conditions=(Conditions(((0.0, level),)),))
+        cfg = SynthConfig(2, 25, 21, 240, 144, conditions=(Conditions(((0.0, level),)),))
         reports[level] = baseline_report(write_dataset(cfg, tmp_path / level))
     day, night = reports["day"]["detectability"], reports["night"]["detectability"]
     assert day["objects"] == night["objects"] > 40  # the same scene, only the light differs
@@ -253,3 +328,30 @@ def test_bad_config():
         preset("huge")
     with pytest.raises(InputError, match="lidar beams must be 8, 16 or 32, got 12"):
         SynthConfig(1, 10, lidar_beams=12)
+
+
+def test_driving_knobs_on_the_command_line(tmp_path, capsys):
+    out = tmp_path / "fast"
+    args = f"dataset synth --preset tiny --frames 20 --cruise 20,25 --stop-probability 0 --out {out} --quiet"
+    assert run(args) == 0
+    speeds = [f.tags["ego_speed"] for f in read_coco_dataset(out / "annotations.json").frames()]
+    assert min(speeds) > 10  # never stops, cruises at highway speed
+    assert (
+        main(
+            [
+                "dataset",
+                "synth",
+                "--preset",
+                "tiny",
+                "--stop-probability",
+                "2",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 2
+    )
+    assert "driving stop_probability must lie in [0, 1], got 2.0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["dataset", "synth", "--cruise", "5", "--out", str(tmp_path / "y")])
+    assert "expected MIN,MAX" in capsys.readouterr().err

@@ -39,7 +39,7 @@ import math
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -58,6 +58,13 @@ HFOV_DEG = 80.0
 LIDAR_BEAMS = np.deg2rad(np.linspace(3.0, -25.0, 32))
 LIDAR_AZ_STEP = np.deg2rad(0.35)
 LIDAR_RANGE = 70.0
+#: reflectivity at which a return reaches LIDAR_RANGE (assumed: datasheets of VLP-16-class
+#: sensors quote ~100 m for bright targets and much less for dark ones)
+LIDAR_REFERENCE_REFLECTIVITY = 0.5
+#: range for that reflectivity and chance of a lost return, per weather (assumed): fog and
+#: rain scatter the beam
+LIDAR_WEATHER_RANGE = {"fog": 25.0, "rain": 45.0}
+LIDAR_WEATHER_DROPOUT = {"fog": 0.3, "rain": 0.2}
 LANE = 3.5
 MIN_VISIBLE = 0.30
 MAX_TRUNCATION = 0.50
@@ -79,6 +86,38 @@ class Conditions:
     weather: str = "clear"  # clear | fog | rain
     weather_span: tuple[float, float] = (0.0, 1.0)
     tunnels: int = 0
+    #: a low sun ahead (day and dusk): a veil of stray light over part of the camera image
+    glare: bool = False
+
+
+@dataclass(frozen=True)
+class Driving:
+    """The ego's speed profile: urban cruising between intersections, stops at some.
+
+    Defaults (assumed, shaped on urban drive cycles: the EPA UDDS averages about 31 km/h
+    with about a fifth of its time idle, the New York City Cycle about 11 km/h with about
+    a third idle) give about 30 % of the frames stopped (``bench/bench_synth.py``).
+    """
+
+    #: cruising speed range, m/s (drawn per sequence; 6-11 m/s is 22-40 km/h)
+    cruise: tuple[float, float] = (6.0, 11.0)
+    #: distance between intersections, m (city blocks)
+    block: tuple[float, float] = (40.0, 120.0)
+    #: chance that the ego stops at an intersection (red light, crossing, queue)
+    stop_probability: float = 0.6
+    #: how long a stop lasts, s (the rest of a red phase)
+    wait: tuple[float, float] = (4.0, 25.0)
+    #: chance that a sequence starts waiting at a stop (none when stop_probability is 0)
+    start_stopped: float = 0.4
+
+    def __post_init__(self) -> None:
+        for name in ("cruise", "block", "wait"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi or (name != "wait" and hi <= 0):
+                raise InputError(f"driving {name} must be a range 0 <= min <= max, got {lo}, {hi}")
+        for name in ("stop_probability", "start_stopped"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise InputError(f"driving {name} must lie in [0, 1], got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -100,6 +139,8 @@ class SynthConfig:
     #: lidar beams: 32, or 16 / 8 (every 2nd / 4th beam of the 32-beam grid; the random
     #: stream is the same, so the RGB frames do not depend on this)
     lidar_beams: int = 32
+    #: how the ego drives (urban stop-and-go by default; see :class:`Driving`)
+    driving: Driving = field(default_factory=lambda: Driving())
 
     def __post_init__(self) -> None:
         if self.sequences < 1 or self.frames < 1:
@@ -114,16 +155,21 @@ class SynthConfig:
             raise InputError(f"lidar beams must be 8, 16 or 32, got {self.lidar_beams}")
 
 
-_NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.42, "night": 0.07}
+#: ambient light relative to day (assumed; a camera's auto-exposure hides most of the
+#: physical range, 10^4 lux by day to ~10 lux on a lit street at night, but not its noise)
+_NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.35, "night": 0.05}
 
-#: the demo preset's policy-training and test sequences: every light in each split
+#: the demo preset's policy-training and test sequences: every light and weather in
+#: each split, day the most common (as in recorded driving data)
 DEMO_PLAN: tuple[Conditions, ...] = (
     Conditions(((0.0, "day"),)),
-    Conditions(((0.0, "day"), (0.5, "dusk")), "rain", (0.6, 1.0)),
+    Conditions(((0.0, "day"),), glare=True),
+    Conditions(((0.0, "day"), (0.5, "dusk")), "rain", (0.5, 1.0)),
     Conditions(((0.0, "day"),), "fog", (0.3, 0.8)),
+    Conditions(((0.0, "day"),), tunnels=1),
     Conditions(((0.0, "dusk"), (0.5, "night"))),
     Conditions(((0.0, "night"),)),
-    Conditions(((0.0, "night"), (0.5, "dusk")), "fog", (0.0, 0.5)),
+    Conditions(((0.0, "night"),), "rain", (0.0, 1.0)),
 )
 
 
@@ -133,13 +179,13 @@ def preset(name: str, seed: int = 0) -> SynthConfig:
         conds = (Conditions(((0.0, "day"), (0.5, "night"))), Conditions(((0.0, "dusk"),), "fog"))
         return SynthConfig(2, 12, seed, 240, 144, ("train", "test"), conds)
     if name == "demo":
-        # 12 detector-training sequences with conditions drawn from the seed, then 6
-        # policy-training and 6 test sequences of 12 s with one planned mix each (day,
-        # day to dusk in rain, day with fog, dusk to night, night, night to dusk in fog)
-        # so both splits hold every light; a 16-beam lidar (a VLP-16-class sensor, as on
-        # many Jetson robots); RGB as JPEG keeps the 2,880 frames near 200 MB instead of 900
-        splits = ("detector-train",) * 12 + ("policy-train",) * 6 + ("test",) * 6
-        plan: tuple[Conditions | None, ...] = (None,) * 12 + DEMO_PLAN * 2
+        # 16 detector-training sequences with conditions drawn from the seed, then 16
+        # policy-training and 8 test sequences of 12 s with one planned mix each (DEMO_PLAN)
+        # so both splits hold every light and weather; a 16-beam lidar (a VLP-16-class
+        # sensor, as on many Jetson robots); RGB as JPEG keeps the 4,800 frames near 300 MB
+        n_plan = len(DEMO_PLAN)
+        splits = ("detector-train",) * 16 + ("policy-train",) * 2 * n_plan + ("test",) * n_plan
+        plan: tuple[Conditions | None, ...] = (None,) * 16 + DEMO_PLAN * 3
         return SynthConfig(
             len(splits), 120, seed, 480, 288, splits, plan, rgb_format="jpg", lidar_beams=16
         )
@@ -241,6 +287,7 @@ def _car_parts(rng: np.random.Generator) -> list[Part]:
     ]
     c = np.array(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.85, 1.1)
     color = tuple(np.clip(c, 0, 1).tolist())
+    lum = float(np.clip(c, 0, 1) @ np.array([0.3, 0.59, 0.11]))  # dark paint reflects less
     length, width = rng.uniform(3.7, 5.0), rng.uniform(1.65, 1.95)
     body_h = rng.uniform(0.7, 0.95)
     van = rng.random() < 0.15
@@ -248,7 +295,16 @@ def _car_parts(rng: np.random.Generator) -> list[Part]:
     cabin_l = length * (0.85 if van else rng.uniform(0.45, 0.6))
     glass = (0.12, 0.15, 0.2)
     return [
-        Part(0.0, 0.0, 0.25, length, width, body_h, color, float(rng.uniform(0.4, 0.9))),
+        Part(
+            0.0,
+            0.0,
+            0.25,
+            length,
+            width,
+            body_h,
+            color,
+            float(0.15 + 0.7 * lum * rng.uniform(0.8, 1.1)),
+        ),
         Part(-length * 0.05, 0.0, 0.25 + body_h, cabin_l, width * 0.9, cabin_h, glass, 0.3),
     ]
 
@@ -282,40 +338,80 @@ def _smooth_noise(rng: np.random.Generator, n: int, scale: float, period: float)
     return out / 3 * scale
 
 
-def ego_motion(rng: np.random.Generator, frames: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """Per-frame ego position along the road and speed, and the stop positions."""
-    cruise = rng.uniform(8.0, 13.0)
+@dataclass
+class Motion:
+    """The ego's drive: per-frame position along the road and speed, and its stops."""
+
+    s: np.ndarray
+    v: np.ndarray
+    #: (position, first frame, last frame) of every stop the ego waits at
+    stops: list[tuple[float, int, int]]
+
+    @property
+    def waiting(self) -> np.ndarray:
+        out = np.zeros(self.s.size, bool)
+        for _, a, b in self.stops:
+            out[a : b + 1] = True
+        return out
+
+    @property
+    def traffic_time(self) -> np.ndarray:
+        """Seconds of traffic flow per frame: it stands still while the ego waits at a
+        light (the oncoming lane and cyclists share its phase)."""
+        return np.concatenate([[0.0], np.cumsum(~self.waiting[:-1]) * DT])
+
+
+def ego_motion(rng: np.random.Generator, frames: int, driving: Driving | None = None) -> Motion:
+    """Urban stop-and-go: cruise between intersections, stop at some of them."""
+    drv = driving or Driving()
+    cruise = rng.uniform(*drv.cruise)
     s = np.zeros(frames)
     v = np.zeros(frames)
-    stops: list[float] = []
-    pos, vel, wait = 0.0, cruise * rng.uniform(0.6, 1.0), 0.0
-    next_stop = rng.uniform(60, 160) if rng.random() < 0.8 else math.inf
+    stops: list[tuple[float, int, int]] = []
+    accel, decel = 1.5, 2.2
+
+    def next_stop(pos: float) -> float:
+        at = pos + rng.uniform(*drv.block)
+        while rng.random() >= drv.stop_probability and at < pos + 5000:
+            at += rng.uniform(*drv.block)
+        return at
+
+    pos, wait = 0.0, 0.0
+    # the sequence starts at a red light (never for a profile without stops)
+    if rng.random() < drv.start_stopped and drv.stop_probability > 0:
+        vel, wait, stop_at = 0.0, rng.uniform(0.2, 1.0) * rng.uniform(*drv.wait), 0.0
+        stops.append((0.0, 0, 0))
+    else:
+        vel, stop_at = cruise * rng.uniform(0.6, 1.0), next_stop(rng.uniform(-40, 40))
     for i in range(frames):
         s[i], v[i] = pos, vel
         if wait > 0:
+            at, a, _ = stops[-1]
+            stops[-1] = (at, a, i)
             wait -= DT
             if wait <= 0:
-                next_stop = pos + rng.uniform(120, 300)
+                stop_at = next_stop(pos)
             continue
-        to_stop = next_stop - pos
-        if to_stop < vel * vel / (2 * 2.2) + 0.5:
-            vel = max(0.0, vel - 2.2 * DT)
+        to_stop = stop_at - pos
+        if to_stop < vel * vel / (2 * decel) + 0.5:
+            vel = max(0.0, vel - decel * DT)
             if vel == 0.0 or to_stop < 0.3:
                 vel = 0.0
-                stops.append(next_stop)
-                wait = rng.uniform(2.0, 6.0)
+                stops.append((stop_at, i + 1, i + 1))
+                wait = rng.uniform(*drv.wait)
         else:
-            vel = min(cruise, vel + 1.5 * DT)
+            vel = min(cruise, vel + accel * DT)
         pos += vel * DT
-    return s, v, stops
+    stops = [(at, a, min(b, frames - 1)) for at, a, b in stops if a < frames]
+    return Motion(s, v, stops)
 
 
-def populate(
-    rng: np.random.Generator, road: Road, ego_s: np.ndarray, stops: list[float]
-) -> list[Thing]:
+def populate(rng: np.random.Generator, road: Road, motion: Motion) -> list[Thing]:
     """Road users and scenery for one sequence (positions per frame)."""
+    ego_s = motion.s
     n = ego_s.size
     t = np.arange(n) * DT
+    tau = motion.traffic_time  # vehicles stand still while the ego waits at a light
     span = (float(ego_s[0]) - 20, float(ego_s[-1]) + 140)
     things: list[Thing] = []
     track = iter(range(1, 1_000_000))
@@ -324,7 +420,9 @@ def populate(
     # cars ahead in the ego lane keep a varying gap (they stop when the ego stops)
     for _ in range(int(rng.integers(0, 3))):
         base = rng.uniform(10, 45)
-        gap = np.maximum(7.0, base + _smooth_noise(rng, n, rng.uniform(2, 10), 25))
+        gap = np.maximum(
+            7.0, base + np.interp(tau, t, _smooth_noise(rng, n, rng.uniform(2, 10), 25))
+        )
         things.append(
             Thing(car, next(track), _car_parts(rng), ego_s + gap, np.zeros(n), 0.0, "tail")
         )
@@ -334,7 +432,9 @@ def populate(
         sp = rng.uniform(7, 14)
         s0 = rng.uniform(span[0], span[1] + sp * n * DT)
         things.append(
-            Thing(car, next(track), _car_parts(rng), s0 - sp * t, np.full(n, LANE), math.pi, "head")
+            Thing(
+                car, next(track), _car_parts(rng), s0 - sp * tau, np.full(n, LANE), math.pi, "head"
+            )
         )
     # parked cars on the right, some gaps
     pos = span[0]
@@ -372,12 +472,15 @@ def populate(
                 0.0 if sp > 0 else math.pi,
             )
         )
-    # pedestrians crossing at crosswalks in front of each stop, and a few elsewhere
-    walks = [s + 6.0 for s in stops] + list(rng.uniform(*span, size=int(rng.integers(0, 3))))
-    for c in walks:
-        for _ in range(int(rng.integers(1, 4))):
+    # pedestrians crossing at the crosswalk in front of each stop while the ego waits,
+    # and a few elsewhere at any time
+    walks = [(at + 6.0, a * DT, b * DT) for at, a, b in motion.stops] + [
+        (float(c), 0.0, n * DT) for c in rng.uniform(*span, size=int(rng.integers(0, 3)))
+    ]
+    for c, t0, t1 in walks:
+        for _ in range(int(rng.integers(1, 5))):
             sp = rng.uniform(1.0, 1.6) * rng.choice([-1, 1])
-            start = rng.uniform(0, max(1.0, n * DT))
+            start = rng.uniform(t0 - 4.0, max(t0, t1 - 2.0))
             width = ROAD_LEFT - ROAD_RIGHT + 2.0
             phase = np.clip((t - start) * abs(sp) / width, 0, 1)
             d = ROAD_RIGHT - 1.0 + width * (phase if sp > 0 else 1 - phase)
@@ -391,15 +494,28 @@ def populate(
                     math.pi / 2 if sp > 0 else -math.pi / 2,
                 )
             )
-    # cyclists at the right edge of the ego lane
-    for _ in range(int(rng.poisson(speed_span / 120))):
+    # pedestrians between the parked cars, partly hidden by them
+    for _ in range(int(rng.poisson(speed_span / 50))):
+        sp = rng.choice([-1, 1]) * rng.uniform(0.0, 0.6)
+        things.append(
+            Thing(
+                ped,
+                next(track),
+                _person_parts(rng),
+                rng.uniform(*span) + sp * t,
+                np.full(n, -LANE / 2 - rng.uniform(0.6, 2.2)),
+                0.0 if sp >= 0 else math.pi,
+            )
+        )
+    # cyclists at the right edge of the ego lane (they wait at the lights too)
+    for _ in range(int(rng.poisson(speed_span / 100))):
         sp = rng.uniform(3.5, 6.5)
         things.append(
             Thing(
                 cyc,
                 next(track),
                 _cyclist_parts(rng),
-                rng.uniform(*span) + sp * t,
+                rng.uniform(*span) + sp * tau,
                 np.full(n, -LANE / 2 + 0.1),
                 0.0,
             )
@@ -469,11 +585,11 @@ def place_tunnels(
     things: list[Thing] = []
     if count <= 0:
         return spans, things
-    lo, hi = float(ego_s[0]) + 30, float(ego_s[-1]) - 20
+    lo, hi = float(ego_s[0]) + 5, float(ego_s[-1])  # the ego enters it
     for _ in range(count * 6):
-        if len(spans) >= count or hi - lo < 60:
+        if len(spans) >= count or hi - lo < 20:
             break
-        a = rng.uniform(lo, hi - 40)
+        a = rng.uniform(lo, hi - 10)
         length = rng.uniform(40, 120)
         i0, i1 = int(a / road.step), int(min(a + length, road.length) / road.step)
         if not road.straight[i0:i1].all() or any(
@@ -576,9 +692,10 @@ class World:
         self.cfg, self.index, self.cond = config, index, conditions
         self.rng = rng
         n = config.frames
-        self.ego_s, self.ego_v, stops = ego_motion(rng, n)
+        self.motion = ego_motion(rng, n, config.driving)
+        self.ego_s, self.ego_v = self.motion.s, self.motion.v
         self.road = make_road(rng, float(self.ego_s[-1]) + 400)
-        self.things = populate(rng, self.road, self.ego_s, stops)
+        self.things = populate(rng, self.road, self.motion)
         self.tunnels, tunnel_things = place_tunnels(
             rng, self.road, self.ego_s, conditions.tunnels, n
         )
@@ -593,6 +710,13 @@ class World:
             -((np.arange(-24, 25)[:, None] ** 2 + np.arange(-24, 25)[None, :] ** 2) / (2 * 8.0**2))
         )
         self.glare = glare.astype(np.float32)
+        self.veil: np.ndarray | None = None
+        if conditions.glare:  # a low sun ahead: stray light, strongest around the sun
+            W, H = config.width, config.height
+            su, sv = rng.uniform(0.15, 0.85) * W, self.cam.cv - rng.uniform(0.02, 0.1) * H
+            vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
+            r2 = ((uu - su) ** 2 + (vv - sv) ** 2) / (2 * (0.2 * W) ** 2)
+            self.veil = (0.12 + 0.8 * np.exp(-r2)).astype(np.float32)[..., None]
 
     def _precompute(self) -> None:
         cam, h, w = self.cam, self.cfg.height, self.cfg.width
@@ -742,11 +866,17 @@ class World:
         if ambient < 0.6 or tunnel:
             for ox, oy, yaw, th in lights:
                 _lamps(img, cam, ox, oy, yaw, th, self.glare, ambient)
+        glare = self.veil is not None and level != "night" and not tunnel
+        if glare:
+            assert self.veil is not None
+            img *= 1 - self.veil
+            img += self.veil * np.array([1.0, 0.96, 0.85], np.float32)
         if weather == "rain":  # 60 short bright streaks
             xs, ys = rng.integers(0, W, 60), rng.integers(0, H, 60)
             for dy in range(7):
                 img[np.minimum(ys + dy, H - 1), xs] += 0.12 * max(ambient, 0.3)
-        sigma = 0.012 + 0.05 * (1 - min(1.0, ambient / 0.5)) ** 2
+        # sensor noise grows as the auto-exposure raises the gain in the dark
+        sigma = 0.012 + 0.07 * (1 - min(1.0, ambient / 0.5)) ** 2
         oy0, ox0 = int(rng.integers(0, H)), int(rng.integers(0, W))
         img += self.noise[oy0 : oy0 + H, ox0 : ox0 + W] * sigma
         img *= 255
@@ -759,6 +889,7 @@ class World:
             "lighting": "tunnel" if tunnel else level,
             "weather": weather,
             "tunnel": tunnel,
+            "glare": bool(glare),
             "ambient": round(float(ambient), 3),
             "ego_speed": round(float(self.ego_v[i]), 2),
         }
@@ -815,7 +946,7 @@ class World:
         cam, H, W = self.cam, self.cfg.height, self.cfg.width
         ray = self.ray  # (B, A, 3)
         B, A = ray.shape[:2]
-        max_range = {"fog": 38.0, "rain": 55.0}.get(weather, LIDAR_RANGE)
+        max_range = LIDAR_WEATHER_RANGE.get(weather, LIDAR_RANGE)
         t = np.full((B, A), np.inf)
         refl = np.zeros((B, A))
         down = ray[..., 2] < -1e-6
@@ -855,8 +986,13 @@ class World:
             rsub = refl[:, cols]
             rsub[closer] = p.reflect
             refl[:, cols] = rsub
-        drop = {"fog": 0.25, "rain": 0.15}.get(weather, 0.04)
-        keep = np.isfinite(t) & (t <= max_range) & (rng.random((B, A)) >= drop)
+        drop = LIDAR_WEATHER_DROPOUT.get(weather, 0.04)
+        # an echo's power falls with reflectivity / range^2, so the range at which returns
+        # fade out grows with sqrt(reflectivity): dark cars and the ground vanish first
+        reach = max_range * np.sqrt(np.clip(refl / LIDAR_REFERENCE_REFLECTIVITY, 0.05, 2.0))
+        with np.errstate(invalid="ignore"):
+            p_keep = (1 - drop) * np.clip(1 - (t / reach) ** 4, 0, 1)
+        keep = np.isfinite(t) & (rng.random((B, A)) < p_keep)
         rng_noise = rng.normal(0, 0.03, (B, A))
         tt = np.where(keep, t + rng_noise, 0.0)
         pts = origin + ray * tt[..., None]
@@ -868,14 +1004,36 @@ class World:
             refl = np.where(spur, 0.05, refl)
         out = np.zeros((H, W, 3), np.uint8)
         sel = keep & (pts[..., 0] > 0.5) & self.beam_on[:, None]
-        p = pts[sel]
-        u, v, _ = cam.project(np.column_stack([p[:, 0], p[:, 1], p[:, 2]]))
+        hits = pts[sel]
+        refl_sel = refl[sel]
+        if weather == "rain":  # spray: a cloud of returns behind the wheels of cars ahead
+            clouds = [
+                c
+                for c, th, part, _ in boxes_world
+                if th.lights == "tail" and part is th.parts[0] and 2 < c[:, 0].min() < 35
+            ]
+            for c in clouds:
+                m = 80
+                rear = c[:, 0].min()
+                sp = np.column_stack(
+                    [
+                        rear - rng.uniform(0.0, 3.0, m) ** 1.5,
+                        rng.uniform(c[:, 1].min(), c[:, 1].max(), m),
+                        rng.uniform(0.05, 1.0, m) ** 2,
+                    ]
+                )
+                look = sp - origin  # only where the beams' elevations reach
+                el = np.arctan2(look[:, 2], np.hypot(look[:, 0], look[:, 1]))
+                beam = np.abs(el[:, None] - LIDAR_BEAMS[self.beam_on][None, :]).min(1) < 0.004
+                hits = np.concatenate([hits, sp[beam]])
+                refl_sel = np.concatenate([refl_sel, np.full(int(beam.sum()), 0.05)])
+        u, v, _ = cam.project(hits)
         ui, vi = np.round(u).astype(int), np.round(v).astype(int)
         ok = (ui >= 0) & (ui < W - 1) & (vi >= 0) & (vi < H)
-        rng_m = np.linalg.norm(p - origin, axis=1)
+        rng_m = np.linalg.norm(hits - origin, axis=1)
         depth_c = np.clip(255 - rng_m / LIDAR_RANGE * 254, 1, 255)
-        height_c = np.clip((p[:, 2] + 0.5) / 4.5 * 254 + 1, 1, 255)
-        inten = refl[sel] * (1.0 / (1 + rng_m / 60)) * rng.uniform(0.85, 1.15, rng_m.size)
+        height_c = np.clip((hits[:, 2] + 0.5) / 4.5 * 254 + 1, 1, 255)
+        inten = refl_sel * (1.0 / (1 + rng_m / 60)) * rng.uniform(0.85, 1.15, rng_m.size)
         inten_c = np.clip(inten * 254 + 1, 1, 255)
         vals = np.stack([depth_c, height_c, inten_c], -1).astype(np.uint8)[ok]
         # far points first so near ones win where two land on one pixel
@@ -961,7 +1119,9 @@ def _lamps(
 
 
 def draw_conditions(rng: np.random.Generator, frames: int) -> Conditions:
-    start = str(rng.choice(["day", "day", "dusk", "night"]))
+    """Light and weather for a sequence with none planned: half start by day, a fifth
+    at dusk, the rest at night; a third change light; two in five have fog or rain."""
+    start = str(rng.choice(["day"] * 5 + ["dusk"] * 2 + ["night"] * 3))
     lighting: list[tuple[float, str]] = [(0.0, start)]
     if rng.random() < 0.35:
         nxt = {"day": "dusk", "dusk": "night", "night": "dusk"}[start]
@@ -972,7 +1132,8 @@ def draw_conditions(rng: np.random.Generator, frames: int) -> Conditions:
         tuple(lighting),
         weather,
         (a, min(1.0, a + float(rng.uniform(0.3, 1.0)))),
-        int(rng.random() < 0.25),
+        int(rng.random() < 0.2),
+        glare=start != "night" and rng.random() < 0.25,
     )
 
 
@@ -1052,7 +1213,11 @@ def write_dataset(
     return dataset
 
 
-def with_overrides(config: SynthConfig, **kw: Any) -> SynthConfig:
+_T = TypeVar("_T", "SynthConfig", "Driving")
+
+
+def with_overrides(config: _T, **kw: Any) -> _T:
+    """``config`` (a SynthConfig or Driving) with the fields given as not None replaced."""
     return replace(config, **{k: v for k, v in kw.items() if v is not None})
 
 
