@@ -135,6 +135,12 @@ def _dataset_synth(args: argparse.Namespace) -> int:
     base = (
         synth.preset(args.preset, args.seed) if args.preset else synth.SynthConfig(seed=args.seed)
     )
+    driving = synth.with_overrides(
+        base.driving,
+        cruise=args.cruise,
+        stop_probability=args.stop_probability,
+        wait=args.stop_wait,
+    )
     config = synth.with_overrides(
         base,
         sequences=args.sequences,
@@ -143,6 +149,7 @@ def _dataset_synth(args: argparse.Namespace) -> int:
         height=args.height,
         rgb_format=args.rgb_format,
         lidar_beams=args.lidar_beams,
+        driving=driving,
     )
     if args.preview is not None:
         check_writable(args.preview)
@@ -167,6 +174,9 @@ def _dataset_check(args: argparse.Namespace) -> int:
 
     path = args.data / "annotations.json" if args.data.is_dir() else args.data
     report = baseline_report(read_coco_dataset(path), max_frames=args.max_frames)
+    regime = _check_regime(args) if args.table is not None else None
+    if regime is not None:
+        report["regime"] = {k: regime[k] for k in ("regime", "rows", "best_single")}
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -200,7 +210,42 @@ def _dataset_check(args: argparse.Namespace) -> int:
             ["subset", "frames", "objects", "lidar-CC AP@0.5", "RGB sees", "lidar sees"], rows
         )
     )
+    if regime is not None:
+        from edge_buffet.regime import format_regime
+
+        print(
+            f"\nThe buffet's regime on {args.table} ({args.profile} profile, paper accounting, "
+            "hold): per condition, the best single detector and the best fixed pattern with "
+            "blocking counted, and the policies that look at the frame"
+        )
+        for s, by in regime["regime"].items():
+            print("\n" + format_regime(by, s))
+        for note in regime.get("notes", []):
+            print(f"note: {note}")
     return 0
+
+
+def _check_regime(args: argparse.Namespace) -> dict[str, Any]:
+    from edge_buffet.evaluate import evaluate
+    from edge_buffet.learn import expand_sequences
+    from edge_buffet.profiles import load_profile
+    from edge_buffet.table import PredictionTable
+
+    table = PredictionTable.load(args.table)
+    if not table.conditions:
+        raise InputError(
+            f"{args.table}: its frames carry no conditions (lighting, weather, ego speed); "
+            "build it from a data set whose frames are tagged, e.g. `dataset synth`"
+        )
+    if args.lighting and len(args.lighting) != 2:
+        raise InputError("--lighting takes DARK,BRIGHT: the detector for dark frames, then bright")
+    return evaluate(
+        table,
+        load_profile(args.profile),
+        lighting=(args.lighting[0], args.lighting[1]) if args.lighting else None,
+        sequences=expand_sequences(table, args.sequences) if args.sequences else None,
+        probe_train="rest",
+    )
 
 
 def _dataset_export(args: argparse.Namespace) -> int:
@@ -210,6 +255,14 @@ def _dataset_export(args: argparse.Namespace) -> int:
     for path in written:
         print(f"wrote {path}")
     return 0
+
+
+def _range_arg(value: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in _csv(value))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX (two numbers), got {value!r}") from None
+    return lo, hi
 
 
 def _fps_list(value: str) -> list[float]:
@@ -622,23 +675,36 @@ def _run(args: argparse.Namespace) -> int:
 
         table = PredictionTable.load(args.table)
     demo = args.source is None and table is None
-    if demo:  # the bundled demo: a synthetic day-to-night stream, both modalities
-        from edge_buffet.data import synth
 
-        config = synth.with_overrides(synth.preset("stream", args.seed), frames=args.frames or 600)
-        source: Any = SynthStreamSource(config)
-    else:
+    def open_stream() -> Any:
+        if demo:  # the bundled demo: a synthetic day-to-night stream, both modalities
+            from edge_buffet.data import synth
+
+            config = synth.with_overrides(
+                synth.preset("stream", args.seed), frames=args.frames or 600
+            )
+            return SynthStreamSource(config)
         source = open_source(args.source, args.fps, args.sequence, table)
-    if args.modality_source:
-        from edge_buffet.runtime.sources import MergedSource
+        if args.modality_source:
+            from edge_buffet.runtime.sources import MergedSource
 
-        extra = {}
-        for item in args.modality_source:
-            modality, sep, spec = item.partition("=")
-            if not sep or not modality or not spec:
-                raise InputError(f"--modality-source {item!r}: use MODALITY=SOURCE, e.g. lidar=DIR")
-            extra[modality] = open_source(spec, args.fps, modality=modality)
-        source = MergedSource(source, extra)
+            extra = {}
+            for item in args.modality_source:
+                modality, sep, spec = item.partition("=")
+                if not sep or not modality or not spec:
+                    raise InputError(
+                        f"--modality-source {item!r}: use MODALITY=SOURCE, e.g. lidar=DIR"
+                    )
+                extra[modality] = open_source(spec, args.fps, modality=modality)
+            source = MergedSource(source, extra)
+        return source
+
+    source = open_stream()
+    compare = args.compare if args.compare is not None else (demo or table is not None)
+    if compare and source.info.live:
+        raise InputError(
+            f"--compare replays the stream, and {source.info.name} is live: it cannot be read twice"
+        )
     if table is not None and args.portfolio is None:
         detectors: list[Any] = [RecordedDetector(table, n) for n in table.detector_names]
         classes = table.classes
@@ -661,12 +727,7 @@ def _run(args: argparse.Namespace) -> int:
     choice = make_policy(policy, names, args.seed)
     if choice.note:
         print(choice.note, file=sys.stderr)
-    doc = run(
-        source,
-        detectors,
-        choice,
-        profile,
-        args.out,
+    kw: dict[str, Any] = dict(
         clock=clock,
         latency_mode=args.latency_mode,
         seed=args.seed,
@@ -675,18 +736,37 @@ def _run(args: argparse.Namespace) -> int:
         realtime=args.realtime,
         timeout_ms=args.timeout_ms,
         cooldown=args.cooldown,
+        class_names=classes.names if classes is not None else None,
+        limit=None if demo else args.frames,
+    )
+    doc = run(
+        source,
+        detectors,
+        choice,
+        profile,
+        args.out,
         mot=args.mot,
         coco=args.coco,
         video=args.video,
         console=not args.quiet,
-        class_names=classes.names if classes is not None else None,
-        limit=None if demo else args.frames,
+        **kw,
     )
     doc["policy"] = policy
+    if compare and doc.get("frame_ap") and not doc["stopped_early"]:
+        from edge_buffet.fileio import atomic_write
+        from edge_buffet.runtime import compare_singles
+
+        doc["singles"] = compare_singles(open_stream, detectors, profile, **kw)
+        with atomic_write(Path(args.out) / "summary.json") as fh:
+            json.dump(doc, fh, indent=2)
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
+        from edge_buffet.runtime import format_comparison
+
         print(format_summary(doc))
+        if doc.get("singles"):
+            print(format_comparison(doc, doc["singles"]))
         print(f"policy {policy}; outputs in {args.out}/ (frames.jsonl, summary.json)")
     return 0
 
@@ -1105,6 +1185,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coco", type=Path, help="also write COCO results JSON here")
     p.add_argument("--video", type=Path, help="also write an annotated video (mp4) here")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--compare",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="then replay the same stream with each detector alone and print their AP beside "
+        "the run's (default: on for the bundled demo and for --table sources; a file or "
+        "folder source is read again, a live one cannot be)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no live console line")
     p.set_defaults(handler=_run)
@@ -1212,6 +1300,24 @@ def build_parser() -> argparse.ArgumentParser:
         choices=[8, 16, 32],
         help="lidar beams (default 32, or the preset's: the demo and stream presets use 16)",
     )
+    p.add_argument(
+        "--cruise",
+        type=_range_arg,
+        metavar="MIN,MAX",
+        help="the ego's cruising speed range in m/s (default 6,11: urban)",
+    )
+    p.add_argument(
+        "--stop-probability",
+        type=float,
+        metavar="P",
+        help="chance of a stop at each intersection (default 0.6; 0: never stops)",
+    )
+    p.add_argument(
+        "--stop-wait",
+        type=_range_arg,
+        metavar="MIN,MAX",
+        help="how long a stop lasts in s (default 4,25)",
+    )
     p.add_argument("--preview", type=Path, help="write a contact sheet PNG of the first sequence")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=_dataset_synth)
@@ -1224,6 +1330,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", type=Path, help="data folder (with annotations.json) or COCO-style JSON")
     p.add_argument(
         "--max-frames", type=int, default=400, help="frames to sample at most (default 400)"
+    )
+    p.add_argument(
+        "--table",
+        type=Path,
+        help="a prediction table of a buffet on this data: also show the regime per condition "
+        "(best single and best fixed pattern with blocking counted, lighting heuristic, "
+        "probe fitted on the table's other sequences, oracle)",
+    )
+    p.add_argument(
+        "--profile",
+        default="jetson-agx-xavier",
+        help="latency profile for --table (default jetson-agx-xavier)",
+    )
+    p.add_argument(
+        "--sequences",
+        type=_csv,
+        help="with --table: the sequences to report (names or globs; default all, no probe)",
+    )
+    p.add_argument(
+        "--lighting",
+        type=_csv,
+        metavar="DARK,BRIGHT",
+        help="with --table: add the lighting heuristic with these two detectors",
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(handler=_dataset_check)

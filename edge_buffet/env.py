@@ -461,14 +461,18 @@ def play(
     env: BuffetEnv,
     act: Any,
     on_episode: Any = None,
+    frame_ap: npt.NDArray[np.float64] | None = None,
 ) -> tuple[float, np.ndarray, list[list[int]]]:
     """Run ``act(observation, info) -> action`` once over every sequence of ``env``, in order.
 
     ``info`` holds the decision ``row`` and that frame's ``mean_pixel``; ``on_episode()``
     is called before each sequence. Returns the mean per-frame AP (every frame is credited
     once, so it is the sum of rewards over the number of frames), the action counts and the
-    actions of each sequence.
+    actions of each sequence. ``frame_ap`` (one entry per table row), when given, receives
+    each played frame's credited AP.
     """
+    record = env.record
+    env.record = record or frame_ap is not None
     total, frames = 0.0, 0
     counts = np.zeros(len(env.names), np.int64)
     schedules: list[list[int]] = []
@@ -485,4 +489,8 @@ def play(
             total += r
             frames += info["frames"]
         schedules.append(actions)
+        if frame_ap is not None:
+            for c in env.credits:
+                frame_ap[c.row] = c.ap
+    env.record = record
     return total / max(frames, 1), counts, schedules

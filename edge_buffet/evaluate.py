@@ -4,7 +4,10 @@ For each IoU setting (AP@0.7, AP@0.5, AP@0.5:0.95): every single detector, rando
 alternating (also without a named detector, as the paper drops ResNet lidar), the
 lighting heuristic (dark detector below a mean-pixel threshold; the best of 10 evenly
 spaced thresholds in [0, 255], **tuned on the evaluated data**, as in the paper), and the
-hindsight oracle, an upper bound. The report says which accounting it uses.
+hindsight oracle, an upper bound. The report says which accounting it uses. Where the
+table's frames carry conditions (lighting, weather, moving / stopped), it also breaks every
+policy down by condition, with the best single and the best fixed pattern of each
+(:mod:`edge_buffet.regime`).
 """
 
 from __future__ import annotations
@@ -79,7 +82,17 @@ def evaluate(
     }
     #: per policy and sequence: [frame, action, frames covered] of every decision
     schedules: dict[str, dict[str, list[list[int]]]] = {}
+    from edge_buffet.regime import pattern_scores, schedule_scores
+
+    regime = bool(table.conditions)
+    #: per setting: each frame's credited AP under the singles, patterns and other policies
+    per_frame: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+
+    def frames() -> np.ndarray:
+        return np.full(table.num_frames, np.nan)
+
     for s in table.settings:
+        pf = per_frame[s] = {"singles": {}, "fixed": {}, "others": {}}
         env = BuffetEnv(
             table,
             profile,
@@ -92,7 +105,10 @@ def evaluate(
         )
         res: dict[str, Any] = {}
         for i, n in enumerate(names):
-            res[n] = run_policy(env, SinglePolicy(i, n))[0]
+            pf["singles"][n] = frames()
+            res[n] = run_policy(env, SinglePolicy(i, n), pf["singles"][n])[0]
+        if regime:
+            pf["fixed"] = pattern_scores(env)
         res["random"] = run_policy(env, RandomPolicy(range(len(names)), seed))[0]
         res["alternating"] = run_policy(env, AlternatingPolicy(range(len(names))))[0]
         if without is not None and without in names and len(names) > 2:
@@ -108,15 +124,23 @@ def evaluate(
             best = int(np.argmax(scores))
             res["lighting heuristic (tuned on this data)"] = scores[best]
             out.setdefault("lighting_threshold", {})[s] = float(LIGHTING_THRESHOLDS[best])
-            _, _, plan = run_policy(env, LightingPolicy(dark, bright, LIGHTING_THRESHOLDS[best]))
+            pf["others"]["lighting"] = frames()
+            _, _, plan = run_policy(
+                env,
+                LightingPolicy(dark, bright, LIGHTING_THRESHOLDS[best]),
+                pf["others"]["lighting"],
+            )
             schedules[f"lighting heuristic ({s})"] = _schedules(env, plan)
         probe = _probe_row(table, profile, names, s, accounting, extrapolation, env, probe_train)
         if probe is not None:
             res[probe[0]] = probe[1]
             out.setdefault("probe", {})[s] = probe[2]
+            pf["others"]["probe"] = probe[3]
         totals = [oracle(env, q) for q in range(len(env.seqs))]
         res["oracle (hindsight bound)"] = sum(t[0] for t in totals) / sum(t[2] for t in totals)
         schedules[f"oracle ({s})"] = _schedules(env, [t[1] for t in totals])
+        if regime:
+            pf["others"]["oracle"] = schedule_scores(env, [t[1] for t in totals])
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
     if probe_train is not None and "probe" not in out:
@@ -160,8 +184,10 @@ def evaluate(
             extrapolation=extrapolation,
             sequences=sequences,
         )
-        value, counts, plan = run_policy(env, pol)
+        pf_learned = frames()
+        value, counts, plan = run_policy(env, pol, pf_learned)
         label = f"learned {pol.name} ({s})"
+        per_frame[s]["others"][pol.name] = pf_learned
         schedules[label] = _schedules(env, plan)
         out["rows"].setdefault(label, {})[s] = float(value)
         gap = out["rows"]["oracle (hindsight bound)"][s] - best_single[s]
@@ -172,6 +198,13 @@ def evaluate(
                 n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)
             },
             "gap_closed": float((value - best_single[s]) / gap) if gap > 0 else float("nan"),
+        }
+    if regime:
+        from edge_buffet.regime import by_condition
+
+        out["regime"] = {
+            s: by_condition(table.conditions, v["singles"], v["fixed"], v["others"])
+            for s, v in per_frame.items()
         }
     out["schedules"] = schedules
     return out
@@ -186,8 +219,9 @@ def _probe_row(
     extrapolation: str,
     env: BuffetEnv,
     probe_train: Sequence[str] | str | None,
-) -> tuple[str, float, dict[str, Any]] | None:
-    """The learnability probe's row: fitted on the training sequences, scored on ``env``'s."""
+) -> tuple[str, float, dict[str, Any], np.ndarray] | None:
+    """The learnability probe's row: fitted on the training sequences, scored on ``env``'s
+    (label, mean per-frame AP, details, each table row's credited AP)."""
     from edge_buffet.env import play
     from edge_buffet.learn import ProbePolicy, fit_probe, probe_spec, split_sequences
 
@@ -205,7 +239,8 @@ def _probe_row(
     tr = BuffetEnv(table, profile, names, setting, observation=spec, sequences=train, **kw)
     va = BuffetEnv(table, profile, names, setting, observation=spec, sequences=val, **kw)
     model, history = fit_probe(tr, va)
-    ap, counts, _ = play(env, ProbePolicy(model, env).act)
+    scores = np.full(table.num_frames, np.nan)
+    ap, counts, _ = play(env, ProbePolicy(model, env).act, frame_ap=scores)
     info = {
         "features": spec,
         "train_sequences": train,
@@ -213,7 +248,8 @@ def _probe_row(
         "val_ap": max(r.val_ap for r in history),
         "usage": {n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)},
     }
-    return f"probe (features, fitted on {len(train) + len(val)} other sequences)", float(ap), info
+    label = f"probe (features, fitted on {len(train) + len(val)} other sequences)"
+    return label, float(ap), info, scores
 
 
 def format_results(res: dict[str, Any]) -> str:
@@ -229,6 +265,10 @@ def format_results(res: dict[str, Any]) -> str:
         text += f"\n{label}: usage {usage}; closes {100 * info['gap_closed']:.0f}% of the best-single-to-oracle gap"
     for note in res.get("notes", []):
         text += f"\nnote: {note}"
+    from edge_buffet.regime import format_regime
+
+    for s, rows in res.get("regime", {}).items():
+        text += "\n\n" + format_regime(rows, f"By condition, {s} (blocking counted)")
     return text
 
 
@@ -294,4 +334,8 @@ def markdown_results(res: dict[str, Any]) -> str:
             "\nGap closed: (learned - best single detector) / (oracle - best single detector), "
             "at the policy's own IoU setting.\n"
         )
+    from edge_buffet.regime import markdown_regime
+
+    for s, rows in res.get("regime", {}).items():
+        text += "\n" + markdown_regime(rows, f"By condition, {s} (blocking counted)")
     return text

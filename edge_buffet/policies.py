@@ -97,12 +97,15 @@ class LightingPolicy:
         pass
 
 
-def run_policy(env: Any, policy: Policy) -> tuple[float, np.ndarray, list[list[int]]]:
+def run_policy(
+    env: Any, policy: Policy, frame_ap: npt.NDArray[np.float64] | None = None
+) -> tuple[float, np.ndarray, list[list[int]]]:
     """Mean per-frame AP of ``policy`` over every sequence of ``env`` (a BuffetEnv), the
-    action counts, and the actions per sequence."""
+    action counts, and the actions per sequence; ``frame_ap`` (one entry per table row)
+    receives each frame's credited AP (see :func:`edge_buffet.env.play`)."""
     from edge_buffet.env import play
 
-    return play(env, policy.act, policy.reset)
+    return play(env, policy.act, policy.reset, frame_ap)
 
 
 @dataclass

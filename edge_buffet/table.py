@@ -20,7 +20,10 @@ modality, IoU settings and their thresholds, ``max_age``, source and build time)
 arrays are ``frame_index``, ``timestamp``, ``mean_pixel``, ``obs_index`` (row of ``obs``
 or -1), ``obs`` (K, 3, 84, 84) uint8, ``gt_offsets``/``gt_xyxy``/``gt_labels``/
 ``gt_ignore``/``gt_track``, per detector ``pred{i}_offsets``/``_xyxy``/``_scores``/
-``_labels``, ``ap`` (S, D, F, max_age + 1) float64 and ``empty_ap`` (F,).
+``_labels``, ``ap`` (S, D, F, max_age + 1) float64 and ``empty_ap`` (F,); and, where the
+data tags its frames, ``cond_<group>`` (F,) unicode: each frame's condition in a group
+(``lighting``, ``weather``, ``glare``, ``motion``; see :func:`frame_conditions`), for
+per-condition reports (:mod:`edge_buffet.regime`).
 """
 
 from __future__ import annotations
@@ -107,6 +110,8 @@ class PredictionTable:
     ap_cache: npt.NDArray[np.float64]  # (S, D, F, max_age + 1)
     empty_ap: npt.NDArray[np.float64]  # (F,)
     meta: dict[str, Any] = field(default_factory=dict)
+    #: per condition group, each frame's condition (e.g. "lighting": "night"); may be empty
+    conditions: dict[str, npt.NDArray[np.str_]] = field(default_factory=dict)
     _extra: dict[tuple[int, int, int, int], float] = field(default_factory=dict, repr=False)
 
     # ------------------------------------------------------------------ construction
@@ -177,6 +182,7 @@ class PredictionTable:
                 "source": source or dataset.source,
                 "built": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             },
+            conditions=frame_conditions([f.tags for f in frames]),
         )
         seq_of = table.sequence_of_rows()
         ends = np.array([s.start + s.length for s in table.sequences], np.int64)[seq_of]
@@ -366,6 +372,7 @@ class PredictionTable:
             **{f"gt_{k}": v for k, v in self.gt_rows.fields.items()},
             "ap": self.ap_cache,
             "empty_ap": self.empty_ap,
+            **{f"cond_{k}": v for k, v in self.conditions.items()},
         }
         for i, rows in enumerate(self.pred_rows):
             arrays[f"pred{i}_offsets"] = rows.offsets
@@ -425,6 +432,7 @@ class PredictionTable:
                 ap_cache=data["ap"],
                 empty_ap=data["empty_ap"],
                 meta={k: meta[k] for k in ("source", "built") if k in meta},
+                conditions={k[5:]: data[k] for k in data if k.startswith("cond_")},
             )
         except (KeyError, TypeError) as exc:
             raise InputError(
@@ -442,6 +450,7 @@ class PredictionTable:
             and self.empty_ap.shape == (n,)
             and self.gt_rows.offsets.shape == (n + 1,)
             and all(r.offsets.shape == (n + 1,) for r in self.pred_rows)
+            and all(v.shape == (n,) for v in self.conditions.values())
         )
         if not shapes_ok:
             raise InputError(f"{path}: array shapes do not match the table's {n} frames")
@@ -556,7 +565,39 @@ def merge(
             "source": "merged: " + " + ".join(sources),
             "built": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         },
+        conditions={  # groups every table has
+            k: np.concatenate([t.conditions[k] for t in tables])
+            for k in first.conditions
+            if all(k in t.conditions for t in tables)
+        },
     )
+
+
+#: the condition groups a table keeps, and how each is read from a frame's tags
+CONDITION_GROUPS = ("lighting", "weather", "glare", "motion")
+#: ego speed (m/s) under which a frame counts as stopped
+STOPPED_SPEED = 0.5
+
+
+def frame_conditions(tags: Seq[Mapping[str, Any]]) -> dict[str, npt.NDArray[np.str_]]:
+    """Each frame's condition per group, from its tags: ``lighting`` (the tag: day, dusk,
+    night, tunnel), ``weather`` (clear, fog, rain), ``glare`` (glare / no glare) and
+    ``motion`` (stopped below 0.5 m/s of ``ego_speed``, else moving). A group is kept only
+    when every frame has its tag."""
+    out: dict[str, npt.NDArray[np.str_]] = {}
+    if not tags:
+        return out
+    readers: dict[str, Callable[[Mapping[str, Any]], str]] = {
+        "lighting": lambda t: str(t["lighting"]),
+        "weather": lambda t: str(t["weather"]),
+        "glare": lambda t: "glare" if t["glare"] else "no glare",
+        "motion": lambda t: "stopped" if float(t["ego_speed"]) < STOPPED_SPEED else "moving",
+    }
+    needs = {"lighting": "lighting", "weather": "weather", "glare": "glare", "motion": "ego_speed"}
+    for group in CONDITION_GROUPS:
+        if all(needs[group] in t for t in tags):
+            out[group] = np.array([readers[group](t) for t in tags])
+    return out
 
 
 def _concat_ragged(parts: Seq[_Ragged]) -> _Ragged:

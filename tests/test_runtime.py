@@ -799,3 +799,31 @@ def test_a_policy_of_another_state_variant_is_refused_in_one_line(tmp_path, tabl
     bad = fake_policy(tmp_path / "q.onnx", list(NAMES), observation="raster84+speed")
     with pytest.raises(InputError, match=r"q.onnx: unknown decision-state feature 'speed'"):
         make_policy(str(bad), NAMES)
+
+
+def test_run_compares_the_policy_with_each_detector_alone(table, tmp_path, capsys):
+    import yaml
+
+    from edge_buffet.cli import main
+    from edge_buffet.policies import SinglePolicy, run_policy
+
+    table.save(tmp_path / "t.npz")
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(profile_to_doc(_profile())))
+    base = ["run", "--table", str(tmp_path / "t.npz"), "--profile", str(tmp_path / "p.yaml")]
+    base += ["--sequence", "s1", "--policy", "alternating", "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc["singles"]) == set(NAMES)
+    saved = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert saved["singles"] == doc["singles"]
+    # each detector alone through the runtime scores what the env gives it on that sequence
+    for acc in ("paper", "streaming"):
+        env = BuffetEnv(table, _profile(), accounting=acc, observation="raster84", sequences=["s1"])
+        for i, name in enumerate(NAMES):
+            want = run_policy(env, SinglePolicy(i, name))[0]
+            assert doc["singles"][name][acc]["AP@0.5:0.95"] == pytest.approx(want, abs=1e-6)
+    assert main([*base, "--out", str(tmp_path / "b")]) == 0
+    text = capsys.readouterr().out
+    assert "The same 28 frames with each detector alone" in text and "over the best single" in text
+    assert main([*base, "--out", str(tmp_path / "c"), "--no-compare", "--json"]) == 0
+    assert "singles" not in json.loads(capsys.readouterr().out)

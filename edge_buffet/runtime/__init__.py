@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import signal
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -304,3 +304,60 @@ def run(
     with atomic_write(out_dir / "summary.json") as fh:
         json.dump(doc, fh, indent=2)
     return doc
+
+
+def compare_singles(
+    reopen: Callable[[], Source],
+    detectors: Sequence[Any],
+    profile: Any,
+    **kw: Any,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Each detector alone on the same stream, through the same runtime, clock, profile
+    and seed (``reopen()`` gives the stream again from its start; ``kw`` as for
+    :func:`run`, without console or extra outputs): per detector, the mean per-frame AP
+    of each accounting and IoU setting, as in a run's summary."""
+    import tempfile
+
+    names = [d.name for d in detectors]
+    kw = {k: v for k, v in kw.items() if k not in ("mot", "coco", "video", "console")}
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    with tempfile.TemporaryDirectory(prefix="edge-buffet-compare-") as tmp:
+        for name in names:
+            doc = run(
+                reopen(),
+                detectors,
+                make_policy(f"single:{name}", names),
+                profile,
+                Path(tmp) / name,
+                console=False,
+                **kw,
+            )
+            out[name] = doc.get("frame_ap", {})
+    return out
+
+
+def format_comparison(
+    doc: dict[str, Any], singles: dict[str, dict[str, dict[str, float]]], accounting: str = "paper"
+) -> str:
+    """The run's mean per-frame AP beside each single detector's on the same stream."""
+    from edge_buffet.report import format_rows
+
+    mine = doc.get("frame_ap", {}).get(accounting)
+    if not mine or not singles:
+        return ""
+    settings = list(mine)
+    rows = [["this run (" + str(doc.get("policy", "policy")) + ")", *mine.values()]]
+    rows += [
+        [f"{n} alone", *(v.get(accounting, {}).get(s, float("nan")) for s in settings)]
+        for n, v in singles.items()
+    ]
+    lines = [
+        f"The same {doc['frames']} frames with each detector alone (same clock, profile and "
+        f"seed; {accounting} accounting: blocked frames keep the held prediction):",
+        format_rows(["policy", *settings], rows),
+    ]
+    for s in settings:
+        best = max(singles, key=lambda n: singles[n].get(accounting, {}).get(s, float("-inf")))
+        gain = mine[s] - singles[best][accounting][s]
+        lines.append(f"{s}: {gain:+.3f} over the best single detector ({best})")
+    return "\n".join(lines)

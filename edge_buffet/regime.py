@@ -1,0 +1,159 @@
+"""The buffet's regime per condition: where each detector is best, once blocking counts.
+
+For a table whose frames carry conditions (:func:`edge_buffet.table.frame_conditions`:
+lighting, weather, glare, moving / stopped), every policy is played over the evaluated
+sequences once, with the env's accounting (a slow detector's blocked frames get the held,
+or extrapolated, prediction), and each frame's credited AP is kept. The frames of a
+condition then give each policy's mean per-frame AP *in that condition*, so a report can
+show per condition:
+
+* the best single detector, with blocking counted;
+* the best fixed pattern: a detector cycle of length 2 or 3 repeated for the whole drive
+  (e.g. big RGB, small lidar, small lidar, ...); its choice per condition is in
+  hindsight, like the best single's;
+* the policies that look at the frame (the lighting heuristic, the probe, learned ones)
+  and the hindsight oracle.
+
+A frame a decision covers is counted in the condition of that frame, not in the one of
+the decision frame.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from edge_buffet.env import BuffetEnv, play
+from edge_buffet.report import format_rows, markdown_table
+
+F64 = npt.NDArray[np.float64]
+
+
+def frame_scores(
+    env: BuffetEnv, act: Callable[[Any, dict[str, Any]], int], reset: Callable[[], None] | None
+) -> F64:
+    """Each table row's credited AP when ``act`` is played over every sequence of ``env``
+    (NaN for rows outside them)."""
+    out = np.full(env.table.num_frames, np.nan)
+    play(env, act, reset, frame_ap=out)
+    return out
+
+
+def schedule_scores(env: BuffetEnv, plans: Sequence[Sequence[int]]) -> F64:
+    """Per-row credited AP of fixed action lists, one per sequence of ``env`` in order."""
+    it: Any = iter(())
+    state = {"seq": -1}
+
+    def reset() -> None:
+        nonlocal it
+        state["seq"] += 1
+        it = iter(plans[state["seq"]])
+
+    def act(obs: Any, info: dict[str, Any]) -> int:
+        return int(next(it))
+
+    return frame_scores(env, act, reset)
+
+
+def patterns(n_actions: int, max_length: int = 3) -> list[tuple[int, ...]]:
+    """Every detector cycle of length 2..max_length that is not a single detector and not
+    a rotation or repetition of a shorter or earlier one."""
+    seen: set[tuple[int, ...]] = set()
+    out: list[tuple[int, ...]] = []
+    for length in range(2, max_length + 1):
+        for p in itertools.product(range(n_actions), repeat=length):
+            if len(set(p)) == 1:
+                continue
+            rotations = {p[i:] + p[:i] for i in range(length)}
+            if any(r in seen for r in rotations) or any(
+                length % k == 0 and p == p[:k] * (length // k) for k in range(1, length)
+            ):
+                continue
+            seen |= rotations
+            out.append(p)
+    return out
+
+
+def pattern_name(pattern: Sequence[int], names: Sequence[str]) -> str:
+    return ",".join(names[a] for a in pattern)
+
+
+def pattern_scores(env: BuffetEnv, max_length: int = 3) -> dict[str, F64]:
+    """Per-row credited AP of every fixed pattern (:func:`patterns`) over ``env``."""
+    from edge_buffet.policies import AlternatingPolicy
+
+    out = {}
+    for p in patterns(len(env.names), max_length):
+        pol = AlternatingPolicy(p)
+        out[pattern_name(p, env.names)] = frame_scores(env, pol.act, pol.reset)
+    return out
+
+
+def by_condition(
+    conditions: Mapping[str, npt.NDArray[np.str_]],
+    singles: Mapping[str, F64],
+    fixed: Mapping[str, F64],
+    others: Mapping[str, F64],
+) -> list[dict[str, Any]]:
+    """One row per (group, condition) over the rows every score covers: frames, each
+    single's and other policy's mean, and the best single and best fixed pattern."""
+    every = list(singles.values()) + list(fixed.values()) + list(others.values())
+    covered = np.logical_and.reduce([np.isfinite(v) for v in every])
+    rows: list[dict[str, Any]] = []
+    groups = {"all": np.full(covered.size, "all")} | dict(conditions)
+    for group, values in groups.items():
+        for value in sorted(set(values[covered].tolist())):
+            mask = covered & (values == value)
+            row: dict[str, Any] = {"group": group, "condition": value, "frames": int(mask.sum())}
+            row["singles"] = {n: float(v[mask].mean()) for n, v in singles.items()}
+            best = max(row["singles"], key=row["singles"].__getitem__)
+            row["best_single"] = [best, row["singles"][best]]
+            if fixed:
+                means = {n: float(v[mask].mean()) for n, v in fixed.items()}
+                bp = max(means, key=means.__getitem__)
+                row["best_pattern"] = [bp, means[bp]]
+            row["policies"] = {n: float(v[mask].mean()) for n, v in others.items()}
+            rows.append(row)
+    return rows
+
+
+def _regime_table(rows: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[Any]]]:
+    others = list(rows[0]["policies"])
+    head = ["group", "condition", "frames", "best single", "AP", "best fixed pattern", "AP"]
+    body = []
+    for r in rows:
+        bp = r.get("best_pattern", ["-", "-"])
+        body.append(
+            [
+                r["group"],
+                r["condition"],
+                r["frames"],
+                r["best_single"][0],
+                r["best_single"][1],
+                bp[0],
+                bp[1],
+                *(r["policies"][n] for n in others),
+            ]
+        )
+    return head + others, body
+
+
+def format_regime(rows: Sequence[dict[str, Any]], title: str) -> str:
+    """A text table of :func:`by_condition`'s rows."""
+    if not rows:
+        return ""
+    head, body = _regime_table(rows)
+    return title + "\n" + format_rows(head, body)
+
+
+def markdown_regime(rows: Sequence[dict[str, Any]], title: str) -> str:
+    """The same as a Markdown table."""
+    if not rows:
+        return ""
+    head, body = _regime_table(rows)
+    cells = [[f"{v:.3f}" if isinstance(v, float) else str(v) for v in r] for r in body]
+    return f"{title}\n\n" + markdown_table(head, cells)

@@ -1,0 +1,154 @@
+import json
+
+import numpy as np
+import pytest
+
+from edge_buffet import ClassList, Detections, GroundTruth
+from edge_buffet.cli import main
+from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
+from edge_buffet.evaluate import evaluate, format_results
+from edge_buffet.profiles import parse_profile
+from edge_buffet.regime import patterns
+from edge_buffet.table import PredictionTable, frame_conditions, merge
+
+
+def _profile():
+    return parse_profile(
+        {
+            "device": {"name": "toy", "provenance": {"type": "recorded", "source": "test"}},
+            "detectors": {"fast": {"samples_ms": [50.0]}, "slow": {"samples_ms": [250.0]}},
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """Two sequences of 24 frames: the box moves 8 px a frame for 12 frames (the ego
+    drives), then stands still (the ego waits). 'fast' is 3 px off on every frame,
+    'slow' is exact but blocks two frames, whose held box is stale while moving."""
+    seqs, fast, slow = [], {}, {}
+    for name in ("a", "b"):
+        frames, f_rows, s_rows = [], [], []
+        x = 10.0
+        for i in range(24):
+            moving = i < 12
+            x += 8.0 if moving else 0.0
+            box = np.array([[x, 10, x + 30, 40]], np.float32)
+            tags = {
+                "lighting": "day" if name == "a" else "night",
+                "weather": "clear",
+                "glare": False,
+                "ego_speed": 6.0 if moving else 0.0,
+            }
+            frames.append(Frame(name, i, i / 10, GroundTruth(box, [0]), tags=tags))
+            f_rows.append(Detections(box + np.float32(3), [0.9], [0]))
+            s_rows.append(Detections(box, [0.9], [0]))
+        seqs.append(Sequence(name, 10.0, tuple(frames), 200, 60))
+        fast[name], slow[name] = tuple(f_rows), tuple(s_rows)
+    ds = Dataset(ClassList(("car",)), tuple(seqs))
+    sets = [PredictionSet("fast", "rgb", fast), PredictionSet("slow", "rgb", slow)]
+    return PredictionTable.build(ds, sets, max_age=3, images=False)
+
+
+def test_conditions_from_tags_round_trip_and_merge(drive, tmp_path):
+    c = drive.conditions
+    assert set(c) == {"lighting", "weather", "glare", "motion"}
+    assert (c["motion"][:12] == "moving").all() and (c["motion"][12:24] == "stopped").all()
+    assert list(np.unique(c["lighting"])) == ["day", "night"]
+    drive.save(tmp_path / "t.npz")
+    back = PredictionTable.load(tmp_path / "t.npz")
+    assert all(np.array_equal(back.conditions[k], v) for k, v in c.items())
+    both = merge([drive, back], prefixes=["x-", "y-"])
+    assert both.conditions["motion"].size == 2 * drive.num_frames
+    # a group is kept only when every frame has its tag
+    assert set(
+        frame_conditions([{"lighting": "day"}, {"lighting": "night", "weather": "fog"}])
+    ) == {"lighting"}
+
+
+def test_patterns_are_distinct_cycles():
+    p = patterns(2, 3)
+    assert p == [(0, 1), (0, 0, 1), (0, 1, 1)]  # (1, 0) is a rotation of (0, 1)
+    assert len(patterns(4, 3)) == 6 + 20  # 4*3/2 pairs, (64 - 4) / 3 triples
+
+
+def test_regime_by_condition(drive):
+    res = evaluate(drive, _profile())
+    rows = {(r["group"], r["condition"]): r for r in res["regime"]["AP@0.5:0.95"]}
+    # blocking counted: the exact but slow detector wins at a stop, the fast one in motion
+    assert rows[("motion", "stopped")]["best_single"][0] == "slow"
+    assert rows[("motion", "moving")]["best_single"][0] == "fast"
+    moving = rows[("motion", "moving")]
+    stopped = rows[("motion", "stopped")]
+    assert moving["frames"] == stopped["frames"] == 24
+    # every frame is in one condition of a group: the means recombine to the overall row
+    for s in drive.settings:
+        r = {(x["group"], x["condition"]): x for x in res["regime"][s]}
+        for name in ("fast", "slow"):
+            overall = r[("all", "all")]["singles"][name]
+            assert overall == pytest.approx(res["rows"][name][s])
+            parts = [r[("motion", m)]["singles"][name] for m in ("moving", "stopped")]
+            assert overall == pytest.approx(np.mean(parts))
+        assert r[("all", "all")]["policies"]["oracle"] == pytest.approx(
+            res["rows"]["oracle (hindsight bound)"][s]
+        )
+    # the best fixed pattern is the only one there is with two detectors and cycles <= 3
+    assert moving["best_pattern"][0] in {"fast,slow", "fast,fast,slow", "fast,slow,slow"}
+    assert rows[("all", "all")]["policies"]["oracle"] >= rows[("all", "all")]["best_single"][1]
+    text = format_results(res)
+    assert "By condition, AP@0.5:0.95 (blocking counted)" in text and "stopped" in text
+
+
+def test_regime_in_evaluate_cli_outputs(drive, tmp_path, capsys):
+    import yaml
+
+    from edge_buffet.profiles import profile_to_doc
+
+    drive.save(tmp_path / "t.npz")
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(profile_to_doc(_profile())))
+    args = ["--table", str(tmp_path / "t.npz"), "--profile", str(tmp_path / "p.yaml")]
+    assert main(["evaluate", *args, "--out", str(tmp_path / "res")]) == 0
+    assert "By condition" in capsys.readouterr().out
+    md = (tmp_path / "res" / "results.md").read_text()
+    assert "By condition, AP@0.7 (blocking counted)" in md and "| motion | stopped | 24 |" in md
+    assert json.loads((tmp_path / "res" / "results.json").read_text())["regime"]
+
+
+def test_dataset_check_shows_the_regime(tmp_path, capsys):
+    import yaml
+
+    from edge_buffet.data.synth import preset, write_dataset
+    from edge_buffet.profiles import profile_to_doc
+
+    ds = write_dataset(preset("tiny", seed=3), tmp_path / "data")
+    exact = {
+        s.name: tuple(Detections(f.gt.xyxy, [0.9] * len(f.gt), f.gt.labels) for f in s) for s in ds
+    }
+    sloppy = {
+        s.name: tuple(
+            Detections(f.gt.xyxy + np.float32(4), [0.9] * len(f.gt), f.gt.labels) for f in s
+        )
+        for s in ds
+    }
+    sets = [PredictionSet("slow", "rgb", exact), PredictionSet("fast", "lidar", sloppy)]
+    table = PredictionTable.build(ds, sets, max_age=3)
+    assert set(table.conditions) == {"lighting", "weather", "glare", "motion"}
+    table.save(tmp_path / "t.npz")
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(profile_to_doc(_profile())))
+    base = ["dataset", "check", str(tmp_path / "data"), "--table", str(tmp_path / "t.npz")]
+    assert main([*base, "--profile", str(tmp_path / "p.yaml"), "--lighting", "fast,slow"]) == 0
+    text = capsys.readouterr().out
+    assert "The buffet's regime on" in text and "lighting" in text and "oracle" in text
+    assert main([*base, "--profile", str(tmp_path / "p.yaml"), "--json"]) == 0
+    regime = json.loads(capsys.readouterr().out)["regime"]["regime"]["AP@0.5"]
+    lights = {r["condition"] for r in regime if r["group"] == "lighting"}
+    assert lights == set(table.conditions["lighting"].tolist())
+    # a table without conditions is refused in one line
+    old = PredictionTable.load(tmp_path / "t.npz")
+    old.conditions = {}
+    old.save(tmp_path / "old.npz")
+    assert (
+        main(["dataset", "check", str(tmp_path / "data"), "--table", str(tmp_path / "old.npz")])
+        == 2
+    )
+    assert "carry no conditions" in capsys.readouterr().err
