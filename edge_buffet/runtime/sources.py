@@ -86,9 +86,26 @@ def _brightness(modality: str, img: np.ndarray) -> float:
     return float(img.mean()) if modality == "rgb" else float("nan")
 
 
+#: query parameters whose value is a secret (matched anywhere in the name, any case)
+SECRET_PARAMS = ("token", "key", "pass", "pwd", "secret", "sig", "auth", "credential")
+_USERINFO = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*://)([^?#]*)@")
+_SECRET_QUERY = re.compile(
+    r"([?&;][^=&#;]*(?:" + "|".join(SECRET_PARAMS) + r")[^=&#;]*=)[^&#;]*", re.IGNORECASE
+)
+
+
 def redact(uri: str) -> str:
-    """A stream URL without its password (``rtsp://user:***@host/...``)."""
-    return re.sub(r"(://[^:/@]+):[^@/]*@", r"\1:***@", uri)
+    """A URL fit to print: the password of its user info replaced by ``***`` (everything up
+    to the last ``@`` before the query counts, so a password holding ``@``, ``/`` or ``:``
+    is hidden whole; user info without a user name is hidden whole), and the values of
+    query parameters named like a secret (``token``, ``key``, ``password``, ``sig``...)."""
+    m = _USERINFO.match(uri)
+    if m:
+        scheme, userinfo = m.groups()
+        user, colon, _ = userinfo.partition(":")
+        shown = f"{user}:***" if colon and user and "/" not in user else "***"
+        uri = scheme + shown + "@" + uri[m.end() :]
+    return _SECRET_QUERY.sub(r"\1***", uri)
 
 
 class Source:
