@@ -149,6 +149,7 @@ def _dataset_synth(args: argparse.Namespace) -> int:
         height=args.height,
         rgb_format=args.rgb_format,
         lidar_beams=args.lidar_beams,
+        lidar_lag=args.lidar_lag,
         driving=driving,
     )
     if args.preview is not None:
@@ -1299,6 +1300,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         choices=[8, 16, 32],
         help="lidar beams (default 32, or the preset's: the demo and stream presets use 16)",
+    )
+    p.add_argument(
+        "--lidar-lag",
+        type=float,
+        metavar="S",
+        help="the lidar scan paired with an image is up to S seconds older (default 0.1: "
+        "one sweep of an untriggered 10 Hz lidar; 0: synchronous)",
     )
     p.add_argument(
         "--cruise",

@@ -9,6 +9,7 @@ from edge_buffet.cli import main
 from edge_buffet.data.coco import read_coco_dataset
 from edge_buffet.data.difficulty import baseline_report
 from edge_buffet.data.synth import (
+    LIDAR_RANGE,
     SYNTH_CLASSES,
     Conditions,
     Driving,
@@ -355,3 +356,34 @@ def test_driving_knobs_on_the_command_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["dataset", "synth", "--cruise", "5", "--out", str(tmp_path / "y")])
     assert "expected MIN,MAX" in capsys.readouterr().err
+
+
+def test_lidar_scan_lags_the_image_only_when_the_scene_moves():
+    """The paired scan is the most recent one, up to lidar_lag s older than the image: a
+    car that approaches 10 m a frame (0.1 s) is seen by the lagged scan 100 m/s x lag
+    further away than by a synchronous one."""
+
+    def car_range(lag_max: float) -> tuple[float, float]:
+        cfg = SynthConfig(1, 3, 0, 240, 144, conditions=(Conditions(),), lidar_lag=lag_max)
+        world = World(cfg, 0, Conditions(), np.random.default_rng(0))
+        car = _car(1, 0.0)
+        car.s = np.array([30.0, 30.0, 20.0])
+        world.things = [car]
+        world.thing_s, world.thing_d = car.s[None], np.zeros((1, 3))
+        world.thing_yaw = np.zeros(1)
+        world.ego_s = np.zeros(3)
+        assert world.render(0)[3]["lidar_lag"] == 0.0  # no earlier scene for frame 0
+        _, lidar, gt, tags = world.render(2)
+        x1, y1, x2, y2 = (round(float(v)) for v in gt.xyxy[0])
+        patch = lidar[y1:y2, x1:x2].reshape(-1, 3)
+        hits = patch[(patch[:, 1] > 0.6 / 4.5 * 254 + 1)]  # above the ground: the car
+        ranges = (255 - hits[:, 0].astype(float)) / 254 * LIDAR_RANGE
+        return float(np.median(ranges)), float(tags["lidar_lag"])
+
+    sync, lag0 = car_range(0.0)
+    lagged, lag = car_range(0.1)
+    assert lag0 == 0.0 and 0 < lag <= 0.1
+    assert 18.0 < sync < 22.0  # the car's rear, seen now
+    assert lagged - sync == pytest.approx(100.0 * lag, abs=1.0)
+    with pytest.raises(InputError, match="lidar lag must lie in"):
+        SynthConfig(1, 3, lidar_lag=2.0)

@@ -54,6 +54,10 @@ FPS = 10.0
 DT = 1.0 / FPS
 CAM_HEIGHT = 1.65
 LIDAR_HEIGHT = 1.80
+#: where the lidar sits relative to the camera, metres forward (negative: behind it): a roof
+#: sensor behind a windscreen camera, so the two see the scene from points 0.8 m apart and
+#: the projected returns show parallax at object edges (assumed)
+LIDAR_FORWARD = -0.8
 HFOV_DEG = 80.0
 LIDAR_BEAMS = np.deg2rad(np.linspace(3.0, -25.0, 32))
 LIDAR_AZ_STEP = np.deg2rad(0.35)
@@ -139,6 +143,12 @@ class SynthConfig:
     #: lidar beams: 32, or 16 / 8 (every 2nd / 4th beam of the 32-beam grid; the random
     #: stream is the same, so the RGB frames do not depend on this)
     lidar_beams: int = 32
+    #: the lidar scan paired with an image is the most recent full sweep: taken up to this
+    #: many seconds before the image (uniform; 0.1 s, one sweep of a 10 Hz lidar that the
+    #: camera does not trigger) and projected without motion compensation, so the returns
+    #: of a moving scene lie off the camera's objects (the paper pairs "each image with
+    #: the most recent lidar scan"; the rest assumed)
+    lidar_lag: float = 0.1
     #: how the ego drives (urban stop-and-go by default; see :class:`Driving`)
     driving: Driving = field(default_factory=lambda: Driving())
 
@@ -153,6 +163,8 @@ class SynthConfig:
             raise InputError(f"RGB format must be png or jpg, got {self.rgb_format!r}")
         if self.lidar_beams not in (8, 16, 32):
             raise InputError(f"lidar beams must be 8, 16 or 32, got {self.lidar_beams}")
+        if not 0 <= self.lidar_lag <= 1:
+            raise InputError(f"lidar lag must lie in [0, 1] s, got {self.lidar_lag}")
 
 
 #: ambient light relative to day (assumed; a camera's auto-exposure hides most of the
@@ -767,9 +779,10 @@ class World:
     # ----------------------------------------------------------------------- frame
 
     def ego_frame(
-        self, i: int
+        self, i: int, s_ego: float | None = None
     ) -> tuple[Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]], float]:
-        ex, ey, eh = self.road.pose(self.ego_s[i])
+        """Road (s, d) -> ego (forward, left) at frame ``i``, or at road position ``s_ego``."""
+        ex, ey, eh = self.road.pose(self.ego_s[i] if s_ego is None else s_ego)
         c, s = math.cos(float(eh)), math.sin(float(eh))
 
         def to_ego(sv: np.ndarray, dv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -779,6 +792,29 @@ class World:
             return c * wx + s * wy, -s * wx + c * wy
 
         return to_ego, float(eh)
+
+    def boxes_at(self, t: float) -> list[tuple[np.ndarray, Thing, Part, int]]:
+        """Every part's corners in the ego frame at fractional frame time ``t`` (positions
+        interpolated between frames): what a lidar sweep of that moment sees."""
+        n = self.cfg.frames
+        i0 = min(max(int(math.floor(t)), 0), n - 1)
+        i1, f = min(i0 + 1, n - 1), min(max(t - i0, 0.0), 1.0)
+        s_e = float(self.ego_s[i0] * (1 - f) + self.ego_s[i1] * f)
+        to_ego, heading = self.ego_frame(i0, s_e)
+        ts_all = self.thing_s[:, i0] * (1 - f) + self.thing_s[:, i1] * f
+        near = np.flatnonzero(np.abs(ts_all - s_e - 61) < 69)
+        ts = ts_all[near]
+        td = self.thing_d[near, i0] * (1 - f) + self.thing_d[near, i1] * f
+        oxs, oys = to_ego(ts, td)
+        yaws = self.road.pose(ts)[2] - heading + self.thing_yaw[near]
+        out = []
+        for k, ox, oy, yaw in zip(near, oxs, oys, yaws, strict=True):
+            th = self.things[int(k)]
+            c, s = math.cos(yaw), math.sin(yaw)
+            for p in th.parts:
+                px, py = ox + c * p.ds - s * p.dd, oy + s * p.ds + c * p.dd
+                out.append((_box_corners(float(px), float(py), float(yaw), p), th, p, int(k)))
+        return out
 
     def render(self, i: int) -> tuple[np.ndarray, np.ndarray, GroundTruth, dict[str, Any]]:
         cfg, cam = self.cfg, self.cam
@@ -883,7 +919,10 @@ class World:
         img += 0.5
         rgb = np.clip(img, 0, 255, out=img).astype(np.uint8)
 
-        lidar = self.lidar(boxes_world, weather, rng)
+        lag = float(rng.uniform(0, cfg.lidar_lag)) if cfg.lidar_lag > 0 else 0.0
+        lag = lag if i > 0 else 0.0  # the first frame has no earlier scene
+        swept = self.boxes_at(i - lag / DT) if lag > 0 else boxes_world
+        lidar = self.lidar(swept, weather, rng)
         gt = self.ground_truth(ids, boxes_world)
         tags = {
             "lighting": "tunnel" if tunnel else level,
@@ -892,6 +931,7 @@ class World:
             "glare": bool(glare),
             "ambient": round(float(ambient), 3),
             "ego_speed": round(float(self.ego_v[i]), 2),
+            "lidar_lag": round(lag, 4),
         }
         return rgb, lidar, gt, tags
 
@@ -952,14 +992,14 @@ class World:
         down = ray[..., 2] < -1e-6
         t = np.where(down, LIDAR_HEIGHT / np.where(down, -ray[..., 2], 1), np.inf)
         refl[:] = 0.12
-        origin = np.array([0.0, 0.0, LIDAR_HEIGHT])
+        origin = np.array([LIDAR_FORWARD, 0.0, LIDAR_HEIGHT])
         az_of = np.arctan2
         for corners, _, p, _ in boxes_world:
             bx, by = corners[:4, 0], corners[:4, 1]
             centre = (corners[0] + corners[6]) / 2
             if bx.max() < 0.3 or math.hypot(centre[0], centre[1]) > max_range + 10:
                 continue
-            az = az_of(by, np.maximum(bx, 1e-3))
+            az = az_of(by, np.maximum(bx - LIDAR_FORWARD, 1e-3))  # seen from the lidar
             lo, hi = az.min() - 0.01, az.max() + 0.01
             cols = np.flatnonzero((self.az >= lo) & (self.az <= hi))
             if cols.size == 0:
