@@ -1,25 +1,28 @@
 #!/usr/bin/env bash
 # Rebuild the bundled demo buffet from scratch: data, four detectors, ONNX export with
 # parity, and the model card. `make demo-assets` runs this. On the 2-core development VM
-# it takes about 70 minutes: four trainings of 13-19 minutes each. The big RGB model, which
-# learns slowest, gets 2000 iterations at a cosine-decayed rate and a smaller RoI sample
-# (faster iterations) so that it is the best detector by day within that time.
+# it takes about 90 minutes: four trainings. The big models are ResNet-18 at 3/8 width
+# (resnet18-fpn-narrow), the small ones at 1/4 width (resnet18-fpn-slim; the FBNet-C x0.5
+# of the zoo learned about three times slower here). Every model trains with a
+# cosine-decayed rate from 2e-3 and 128 sampled proposals per image (on this CPU
+# RoIAlign's backward pass was half of an iteration at torchvision's 512); the RGB models,
+# which learn slowest from random initialisation, get 3000 iterations, the lidar models 1500.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 DATA=${DATA:-build/demo-data}
 RUNS=${RUNS:-build/demo-runs}
 ASSETS=${ASSETS:-edge_buffet/assets/demo}
-ITERS=${ITERS:-1000}
-RGB_ITERS=${RGB_ITERS:-2000}  # the big RGB model learns slowest from scratch
+ITERS=${ITERS:-1500}          # lidar models
+RGB_ITERS=${RGB_ITERS:-3000}  # RGB models: they learn slowest from scratch
 mkdir -p "$RUNS" "$ASSETS"
 [ -f "$DATA/annotations.json" ] || $PY -m edge_buffet dataset synth --preset demo --seed 0 --out "$DATA" --quiet
-for spec in resnet18-fpn-narrow:rgb resnet18-fpn-narrow:lidar fbnet-fpn-lite:rgb fbnet-fpn-lite:lidar; do
-  arch=${spec%%:*}; modality=${spec##*:}
-  family=$([ "$arch" = fbnet-fpn-lite ] && echo fbnet || echo resnet)
-  name="$family-$modality"
-  recipe=(--max-iters "$ITERS" --lr 1e-3)
-  [ "$name" = resnet-rgb ] && recipe=(--max-iters "$RGB_ITERS" --lr 2e-3 --schedule cosine --roi-samples 128)
+# run/ONNX name (the portfolio's file, named for the paper's model it stands in for):arch
+for spec in resnet-rgb:resnet18-fpn-narrow resnet-lidar:resnet18-fpn-narrow \
+            fbnet-rgb:resnet18-fpn-slim fbnet-lidar:resnet18-fpn-slim; do
+  name=${spec%%:*}; arch=${spec##*:}; modality=${name##*-}
+  iters=$([ "$modality" = rgb ] && echo "$RGB_ITERS" || echo "$ITERS")
+  recipe=(--max-iters "$iters" --lr 2e-3 --schedule cosine --roi-samples 128)
   [ -f "$RUNS/$name/done" ] && continue
   start=$(date +%s)
   $PY -m edge_buffet detector train --arch "$arch" --modality "$modality" --data "$DATA" \

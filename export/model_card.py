@@ -25,10 +25,21 @@ from edge_buffet.table import PredictionTable
 MODELS = {
     "resnet50-fpn-rgb": ("resnet-rgb", "resnet18-fpn-narrow", "rgb"),
     "resnet50-fpn-lidar": ("resnet-lidar", "resnet18-fpn-narrow", "lidar"),
-    "fbnet-rgb": ("fbnet-rgb", "fbnet-fpn-lite", "rgb"),
-    "fbnet-lidar": ("fbnet-lidar", "fbnet-fpn-lite", "lidar"),
+    "fbnet-rgb": ("fbnet-rgb", "resnet18-fpn-slim", "rgb"),
+    "fbnet-lidar": ("fbnet-lidar", "resnet18-fpn-slim", "lidar"),
 }
-LIGHTS = ("day", "dusk", "night", "tunnel")
+#: columns of the per-condition table: (condition group, condition)
+CONDITIONS = (
+    ("lighting", "day"),
+    ("lighting", "dusk"),
+    ("lighting", "night"),
+    ("lighting", "tunnel"),
+    ("glare", "glare"),
+    ("weather", "fog"),
+    ("weather", "rain"),
+    ("motion", "moving"),
+    ("motion", "stopped"),
+)
 
 
 def main() -> None:
@@ -47,11 +58,11 @@ def main() -> None:
     rows = np.concatenate([np.arange(s.start, s.start + s.length) for s in test])
     gts = [t.gt(int(r)) for r in rows]
     ds = read_coco_dataset(args.data / "annotations.json")
-    light = {(f.sequence, f.index): str(f.tags.get("lighting")) for f in ds.frames()}
-    seq_of = t.sequence_of_rows()
-    lights = np.array(
-        [light[(t.sequences[int(seq_of[r])].name, int(t.frame_index[r]))] for r in rows]
-    )
+    train_seqs = [s for s in ds.sequences if s.frames[0].tags.get("split") == "detector-train"]
+    n_train = sum(len(s) for s in train_seqs)
+    if not t.conditions:
+        raise SystemExit(f"{args.table}: no per-frame conditions; rebuild it with this version")
+    cond = {(g, c): t.conditions[g][rows] == c for g, c in CONDITIONS if g in t.conditions}
 
     table1, by_light, info, recipe = [], [], [], []
     coco = t.setting("AP@0.5:0.95")
@@ -62,15 +73,7 @@ def main() -> None:
         fap = t.ap_cache[:, d, rows, 0].mean(axis=1)
         table1.append([name, modality, *dap.tolist(), *fap.tolist()])
         per = t.ap_cache[coco, d, rows, 0]
-        by_light.append(
-            [
-                name,
-                *(
-                    float(per[lights == lv].mean()) if (lights == lv).any() else "-"
-                    for lv in LIGHTS
-                ),
-            ]
-        )
+        by_light.append([name, *(float(per[m].mean()) if m.any() else "-" for m in cond.values())])
         model, state = load_checkpoint(args.runs / run / "checkpoint.pt")
         seconds = int((args.runs / run / "done").read_text().strip())
         size = (args.assets / f"{run}.onnx").stat().st_size / 2**20
@@ -97,17 +100,18 @@ def main() -> None:
             ]
         )
     train_min = sum(float(row[-1]) for row in info)
-    counts = {lv: int((lights == lv).sum()) for lv in LIGHTS}
-    # the order the buffet is meant to have, checked on these numbers
-    day = {row[0]: row[1 + LIGHTS.index("day")] for row in by_light}
-    night = {row[0]: row[1 + LIGHTS.index("night")] for row in by_light}
-    coco_col = 2 + 2  # AP@0.5:0.95 in table1 rows: name, modality, 0.7, 0.5, 0.5:0.95
+    counts = {c: int(m.sum()) for (_, c), m in cond.items()}
+    # the order of the paper's Table I, checked on these numbers (mean per-frame AP@0.5:0.95)
+    keys = list(cond)
+    night = {row[0]: row[1 + keys.index(("lighting", "night"))] for row in by_light}
+    coco_col = 2 + 5  # frame AP@0.5:0.95 in table1 rows: name, modality, 3 dataset APs, 0.7, 0.5
     overall = {row[0]: row[coco_col] for row in table1}
     checks = [
         (
-            "the big RGB model is the best detector by day",
-            max(day, key=lambda n: day[n]) == "resnet50-fpn-rgb",
+            "big RGB beats big lidar overall",
+            overall["resnet50-fpn-rgb"] > overall["resnet50-fpn-lidar"],
         ),
+        ("small RGB beats small lidar overall", overall["fbnet-rgb"] > overall["fbnet-lidar"]),
         (
             "each lidar model beats its RGB twin at night",
             night["resnet50-fpn-lidar"] > night["resnet50-fpn-rgb"]
@@ -123,7 +127,8 @@ def main() -> None:
         "# Demo buffet: model card",
         "",
         "Four detectors mirroring the paper's buffet, {big, small} x {RGB, lidar}, trained from random",
-        "initialisation on the synthetic world's `detector-train` split (12 sequences, 1,440 frames of",
+        "initialisation on the synthetic world's `detector-train` split",
+        f"({len(train_seqs)} sequences, {n_train:,} frames of",
         "`edge-buffet dataset synth --preset demo --seed 0`) on the 2-core development VM",
         f"({platform.machine()}, CPU only, 2 threads), exported to ONNX with a passing parity check.",
         "They are small on purpose, so that all four fit in 30 MB and train on a CPU: they stand in",
@@ -162,12 +167,12 @@ def main() -> None:
         ),
         "```",
         "",
-        "The big RGB model learns slowest from random initialisation: with the others' recipe",
-        "(1000 iterations, constant rate 1e-3, 512 RoI samples) it was behind the big lidar model",
-        "even by day (0.207 vs 0.288 per-frame AP@0.5:0.95 on the test split's daylight frames).",
-        "It gets 2000 iterations with a cosine-decayed rate from 2e-3 and 128 sampled proposals",
-        "per image instead of 512: on this CPU, RoIAlign's backward pass was half of an",
-        "iteration, and the smaller sample cut an iteration from 0.76 s to 0.44 s. Ground-truth",
+        "Every model trains with a cosine-decayed rate from 2e-3 and 128 sampled proposals per",
+        "image instead of torchvision's 512 (on this CPU RoIAlign's backward pass was half of an",
+        "iteration at 512; 128 cut an iteration from 0.76 s to 0.44 s). The RGB models get twice",
+        "the lidar models' iterations: from random initialisation they learn slowest (in the",
+        "previous buffet, trained alike, the small RGB model reached a third of the small lidar",
+        "model's AP), while the paper's RGB backbones started from ImageNet weights. Ground-truth",
         "boxes marked ignore are not training targets.",
         "",
         f"## Accuracy on the test split ({len(test)} sequences, {rows.size} frames)",
@@ -190,19 +195,22 @@ def main() -> None:
         ),
         "```",
         "",
-        f"Mean per-frame AP@0.5:0.95 by lighting (test frames: {json.dumps(counts)}):",
+        "Mean per-frame AP@0.5:0.95 of fresh predictions (no blocking) by condition",
+        f"(test frames: {json.dumps(counts)}):",
         "",
         "```",
-        format_rows(["detector", *LIGHTS], by_light),
+        format_rows(["detector", *(c for _, c in cond)], by_light),
         "```",
         "",
-        "The order the buffet is meant to have, checked on these numbers:",
+        "The order of the paper's Table I (Waymo), checked on these numbers (mean per-frame",
+        "AP@0.5:0.95):",
         "",
         *(f"- {text}: {'yes' if ok else '**no**'}" for text, ok in checks),
         "",
-        "Lighting is not the only thing that differs between these columns: each condition comes",
-        "from other sequences with other traffic, so the RGB model's night figure is not lower than",
-        "its day figure although the camera sees less at night (`edge-buffet dataset check`).",
+        "Conditions are not the only thing that differs between these columns: each comes from",
+        "other sequences with other traffic. With blocking counted (the Jetson AGX Xavier",
+        "profile), `edge-buffet dataset check build/demo-data --table build/demo-table.npz",
+        "--sequences 'test-*'` shows which single detector is best in which condition.",
         "",
         "Computed by `python export/model_card.py` from the table written by `edge-buffet table build",
         "--portfolio edge_buffet/assets/demo/portfolio.yaml --data build/demo-data --splits",
