@@ -404,6 +404,7 @@ def _detector_train(args: argparse.Namespace) -> int:
         warmup_iters=args.warmup,
         schedule=args.schedule,
         roi_samples=args.roi_samples,
+        input_scale=args.input_scale,
         max_iters=args.max_iters,
         seed=args.seed,
         threads=args.threads,
@@ -995,6 +996,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=512,
         help="proposals per image in the box head's loss (default 512; fewer is faster on CPU)",
+    )
+    p.add_argument(
+        "--input-scale",
+        type=float,
+        default=1.0,
+        help="resize each frame by this factor inside the model (default 1; 0.5: a "
+        "half-resolution detector, boxes still in frame pixels)",
     )
     p.add_argument("--max-iters", type=int, default=0, help="stop after N iterations (0: no limit)")
     p.add_argument("--seed", type=int, default=0)

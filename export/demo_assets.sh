@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Rebuild the bundled demo buffet from scratch: data, four detectors, ONNX export with
 # parity, and the model card. `make demo-assets` runs this. On the 2-core development VM
-# it takes about 90 minutes: four trainings. The big models are ResNet-18 at 3/8 width
+# it takes about 75 minutes: four trainings. The big models are ResNet-18 at 3/8 width
 # (resnet18-fpn-narrow), the small ones at 1/4 width (resnet18-fpn-slim; the FBNet-C x0.5
-# of the zoo learned about three times slower here). Every model trains with a
+# of the zoo learned about three times slower here) on frames they halve in size first
+# (--input-scale 0.5: at full size the slim model was as accurate as the big one, and
+# small, far objects are what a fast model misses). Every model trains with a
 # cosine-decayed rate from 2e-3 and 128 sampled proposals per image (on this CPU
 # RoIAlign's backward pass was half of an iteration at torchvision's 512); the RGB models,
 # which learn slowest from random initialisation, get 3000 iterations, the lidar models 1500.
@@ -22,7 +24,8 @@ for spec in resnet-rgb:resnet18-fpn-narrow resnet-lidar:resnet18-fpn-narrow \
             fbnet-rgb:resnet18-fpn-slim fbnet-lidar:resnet18-fpn-slim; do
   name=${spec%%:*}; arch=${spec##*:}; modality=${name##*-}
   iters=$([ "$modality" = rgb ] && echo "$RGB_ITERS" || echo "$ITERS")
-  recipe=(--max-iters "$iters" --lr 2e-3 --schedule cosine --roi-samples 128)
+  scale=$([ "$arch" = resnet18-fpn-slim ] && echo 0.5 || echo 1)
+  recipe=(--max-iters "$iters" --lr 2e-3 --schedule cosine --roi-samples 128 --input-scale "$scale")
   [ -f "$RUNS/$name/done" ] && continue
   start=$(date +%s)
   $PY -m edge_buffet detector train --arch "$arch" --modality "$modality" --data "$DATA" \

@@ -32,6 +32,8 @@ def test_zoo_builds_every_arch():
     sizes = {a: count_parameters(build_detector(a, 3, (96, 160))) for a in ARCHS}
     assert sizes["resnet50-fpn"] > sizes["resnet18-fpn-lite"] > sizes["fbnet-fpn-lite"]
     assert sizes["fbnet-fpn"] > sizes["fbnet-fpn-lite"]
+    # the demo buffet's big and small models: the same ResNet-18 at 3/8 and 1/4 width
+    assert sizes["resnet18-fpn-narrow"] > 1.8 * sizes["resnet18-fpn-slim"] > 1.8e6
     with pytest.raises(InputError, match="unknown detector architecture 'fbnet'"):
         build_detector("fbnet", 3)
 
@@ -123,6 +125,23 @@ def test_export_parity_and_runtime(tmp_path, arch):
     big = np.repeat(np.repeat(frames[0], 2, axis=0), 2, axis=1)  # frame twice the model size
     out = det.detect(big)
     assert len(out) > 0 and out.xyxy[:, 2].max() <= 320 and out.labels.max() <= 2
+
+
+def test_half_resolution_detector_resizes_inside_and_answers_in_frame_pixels(tmp_path):
+    torch.manual_seed(0)
+    with pytest.raises(InputError, match="input scale must lie in"):
+        build_detector("resnet18-fpn-slim", 3, (96, 160), input_scale=0.0)
+    half = build_detector("resnet18-fpn-slim", 3, (96, 160), score_threshold=0.0, input_scale=0.5)
+    assert (half.transform.min_size, half.transform.max_size) == ((48,), 80)
+    path = tmp_path / "half.onnx"
+    export_detector(half, path, ["car", "pedestrian", "cyclist"], "rgb", (96, 160))
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (96, 160, 3), dtype=np.uint8) for _ in range(2)]
+    report = parity(half, path, frames)
+    assert report.ok and report.boxes > 0, report.summary()
+    out = OnnxDetector(path, score_threshold=0.0).detect(frames[0])
+    # the boxes span the full 160x96 frame, not the 80x48 the backbone saw
+    assert out.xyxy[:, 2].max() > 80 and out.xyxy[:, 3].max() > 48
 
 
 @pytest.mark.slow

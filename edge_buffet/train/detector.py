@@ -59,6 +59,8 @@ class TrainArgs:
     roi_samples: int = 512
     """proposals per image sampled for the box head's loss (torchvision's default 512);
     fewer is faster on a CPU, where RoIAlign's backward pass dominates an iteration"""
+    input_scale: float = 1.0
+    """the model resizes its input by this factor first (0.5: a half-resolution detector)"""
     max_iters: int = 0
     """stop after this many iterations in total (0: no limit), for smoke tests"""
     seed: int = 0
@@ -190,7 +192,13 @@ def train(
     if not train_frames:
         raise InputError(f"{args.data}: no training frames")
     h, w = train_frames[0].image(args.modality).shape[:2]
-    model = build_detector(args.arch, len(dataset.classes), (h, w), roi_samples=args.roi_samples)
+    model = build_detector(
+        args.arch,
+        len(dataset.classes),
+        (h, w),
+        roi_samples=args.roi_samples,
+        input_scale=args.input_scale,
+    )
     params = [p for p in model.parameters() if p.requires_grad]
     if args.optimizer == "adamw":
         opt: torch.optim.Optimizer = torch.optim.AdamW(
@@ -297,7 +305,12 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
             raise InputError(f"{path}: not an edge-buffet detector checkpoint (no {key!r})")
     args = state["args"]
     h, w = state["image_size"]
-    model = build_detector(args["arch"], len(state["classes"]), (int(h), int(w)))
+    model = build_detector(
+        args["arch"],
+        len(state["classes"]),
+        (int(h), int(w)),
+        input_scale=float(args.get("input_scale", 1.0)),
+    )
     model.load_state_dict(state["model"])
     model.eval()
     return model, state

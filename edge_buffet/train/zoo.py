@@ -116,14 +116,19 @@ def build_detector(
     score_threshold: float = 0.05,
     detections_per_img: int = 100,
     roi_samples: int = 512,
+    input_scale: float = 1.0,
 ) -> FasterRCNN:
     """A random-init Faster R-CNN of ``arch`` for ``num_classes`` classes (+ background).
 
     ``image_size`` (H, W) is the size the model runs at: torchvision's transform is set
     so that frames of that size are not rescaled (its default upscales to 800 px).
     ``roi_samples`` is the proposals per image sampled for the box head's loss (training
-    only; torchvision's default 512).
+    only; torchvision's default 512). ``input_scale`` < 1 makes a reduced-resolution
+    detector: the model resizes each frame by that factor before its backbone (the resize
+    is part of the model, and of its ONNX graph) and returns boxes in input pixels.
     """
+    if not 0.1 <= input_scale <= 1.0:
+        raise InputError(f"input scale must lie in [0.1, 1], got {input_scale}")
     if arch not in ARCHS:
         raise InputError(
             f"unknown detector architecture {arch!r}{suggest(arch, ARCHS)}; use {', '.join(ARCHS)}"
@@ -161,8 +166,8 @@ def build_detector(
         backbone,
         num_classes=None,
         box_predictor=FastRCNNPredictor(cfg.box_head, num_classes + 1),
-        min_size=min(h, w),
-        max_size=max(h, w),
+        min_size=round(min(h, w) * input_scale),
+        max_size=round(max(h, w) * input_scale),
         image_mean=[0.0, 0.0, 0.0],
         image_std=[1.0, 1.0, 1.0],
         rpn_anchor_generator=anchors,
