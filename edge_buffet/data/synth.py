@@ -797,7 +797,7 @@ class World:
         """Every part's corners in the ego frame at fractional frame time ``t`` (positions
         interpolated between frames): what a lidar sweep of that moment sees."""
         n = self.cfg.frames
-        i0 = min(max(int(math.floor(t)), 0), n - 1)
+        i0 = min(max(math.floor(t), 0), n - 1)
         i1, f = min(i0 + 1, n - 1), min(max(t - i0, 0.0), 1.0)
         s_e = float(self.ego_s[i0] * (1 - f) + self.ego_s[i1] * f)
         to_ego, heading = self.ego_frame(i0, s_e)
