@@ -8,6 +8,11 @@
 2. The same scenes rendered by day, at dusk and by night (same seed: same road, same
    objects, only the light differs): the lidar connected-components baseline's AP@0.5
    and the fraction of objects each sensor can see (edge_buffet.data.difficulty).
+3. The drive: the share of frames the ego is stopped and its mean speed over 1,000 drawn
+   12 s sequences, and what blocking costs a perfect detector: the per-frame AP of the
+   ground truth of k frames ago (k = 1..3, as a big model's result is held for 3 frames
+   at 10 Hz on the Xavier profile) while moving and while stopped, over the demo preset's
+   first 12 sequences.
 """
 
 from __future__ import annotations
@@ -23,9 +28,20 @@ import tempfile
 import time
 
 import cv2
+import numpy as np
 
 from edge_buffet.data.difficulty import baseline_report
-from edge_buffet.data.synth import Conditions, SynthConfig, generate, write_dataset
+from edge_buffet.data.synth import (
+    Conditions,
+    SynthConfig,
+    ego_motion,
+    generate,
+    preset,
+    with_overrides,
+    write_dataset,
+)
+from edge_buffet.detections import Detections
+from edge_buffet.metrics import frame_ap_batch
 from edge_buffet.report import format_rows
 
 
@@ -88,6 +104,44 @@ def main() -> None:
             ["light", "frames", "objects", "lidar-CC AP@0.5", "RGB sees", "lidar sees"], rows
         )
     )
+    drive()
+
+
+def drive() -> None:
+    motions = [ego_motion(np.random.default_rng(seed), 120) for seed in range(1000)]
+    stopped = np.mean([(m.v < 0.5).mean() for m in motions])
+    speed = np.mean([m.v.mean() for m in motions])
+    print(
+        f"\nthe drive (default Driving, 1,000 sequences of 12 s): {100 * stopped:.1f} % of frames "
+        f"stopped, mean speed {speed:.2f} m/s ({3.6 * speed:.1f} km/h)"
+    )
+    frames = list(generate(with_overrides(preset("demo"), sequences=12)))
+    by: dict[str, list] = {}
+    for f in frames:
+        by.setdefault(f.sequence, []).append(f)
+    rows = []
+    for k in (1, 2, 3):
+        gts, preds, st = [], [], []
+        for seq in by.values():
+            for i in range(k, len(seq)):
+                old = seq[i - k].gt
+                keep = ~old.ignore
+                boxes = Detections(
+                    old.xyxy[keep], np.ones(int(keep.sum()), np.float32), old.labels[keep]
+                )
+                preds.append(boxes)
+                gts.append(seq[i].gt)
+                st.append(seq[i].tags["ego_speed"] < 0.5)
+        stop = np.array(st)
+        for iou in ("coco", 0.5, 0.7):
+            ap = frame_ap_batch(gts, preds, iou)
+            name = {"coco": "AP@0.5:0.95", 0.5: "AP@0.5", 0.7: "AP@0.7"}[iou]
+            rows.append([k, name, ap[~stop].mean(), ap[stop].mean(), int(stop.sum())])
+    print(
+        "\na perfect detector's boxes held k frames (the demo preset's 12 detector-training "
+        f"sequences, {len(frames)} frames)"
+    )
+    print(format_rows(["k", "setting", "moving", "stopped", "stopped frames"], rows))
 
 
 if __name__ == "__main__":
