@@ -1,53 +1,91 @@
 #!/usr/bin/env bash
-# The synthetic 4-detector experiment (paper Tables III-V) on the demo buffet's table:
-# one Rainbow policy per reward IoU setting, trained on the policy-train sequences,
-# exported to ONNX (into build/), then every policy evaluated on the test sequences.
-# Resumable: a run that was killed continues from its last checkpoint.
+# The synthetic experiment (paper Tables III-V) on the demo buffet's table, on a fixed split
+# written down before any training: the 16 policy-train sequences minus four train the
+# policies, those four (policy-train-025, -027, -029, -031: glare, fog, dusk to night, night
+# in rain) validate, the 8 test sequences are only evaluated. Per IoU setting: the paper's
+# Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the guided learner (the
+# default learner of this project: rgb84 + decision state, oracle or rollout target). The
+# learner with the best *validation* AP is exported with --safe as
+# examples/synthetic/policy-SETTING.onnx (the AP@0.5:0.95 one is also the demo's
+# policy.onnx); then everything is evaluated on the test sequences, and the 2-detector
+# ablation (big RGB, small lidar; paper Table V) the same way. Reruns skip finished runs.
 #
-#   bash examples/synthetic/run.sh                    # the paper configuration (300k steps)
-#   SETTINGS="coco" STEPS=100000 bash examples/synthetic/run.sh
-#   DETECTORS=resnet50-fpn-rgb,fbnet-lidar TAG=2models bash examples/synthetic/run.sh   # Table V
-# Other knobs: TRAIN_SEQUENCES / VAL_SEQUENCES (train's --train-sequences / --val-sequences),
-# SUPPORT, DISCOUNT (train's --support / --discount), EVAL_TABLE (the table evaluated on;
-# default TABLE). examples/synthetic/more-data.sh uses them.
+#   bash examples/synthetic/run.sh                  # all three settings and the ablation
+#   SETTINGS="coco" ABLATION=0 bash examples/synthetic/run.sh
+#   LEARNERS=rainbow TRAIN_ONLY=1 bash examples/synthetic/run.sh &   # train in two processes,
+#   LEARNERS=guided-oracle TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
+#   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
+# GUIDED_ROUNDS sets the guided learner's DAgger rounds (default 3).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
 TABLE=${TABLE:-build/demo-table.npz}
 RUNS=${RUNS:-build/synthetic-runs}
-STEPS=${STEPS:-300000}
 SETTINGS=${SETTINGS:-coco 0.5 0.7}
-THREADS=${THREADS:-1}
-PRECISION=${PRECISION:-float32}
-DETECTORS=${DETECTORS:-}
-TAG=${TAG:-4models}
-TRAIN_SEQUENCES=${TRAIN_SEQUENCES:-policy-train-*}
-VAL_SEQUENCES=${VAL_SEQUENCES:-}
-SUPPORT=${SUPPORT:-reward}
-DISCOUNT=${DISCOUNT:-decision}
-EVAL_TABLE=${EVAL_TABLE:-$TABLE}
+ABLATION=${ABLATION:-1}
+LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout}
+TRAIN_ONLY=${TRAIN_ONLY:-0}
+VAL=policy-train-025,policy-train-027,policy-train-029,policy-train-031
+TRAIN=policy-train-016,policy-train-017,policy-train-018,policy-train-019,policy-train-020,policy-train-021,policy-train-022,policy-train-023,policy-train-024,policy-train-026,policy-train-028,policy-train-030
 OUT=examples/synthetic
-POLICIES=${POLICIES:-$RUNS/policies}
-[ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' (or export/demo_card.sh) first" >&2; exit 2; }
-det_args=()
-[ -n "$DETECTORS" ] && det_args=(--detectors "$DETECTORS")
-val_args=()
-[ -n "$VAL_SEQUENCES" ] && val_args=(--val-sequences "$VAL_SEQUENCES")
-policies=()
-for iou in $SETTINGS; do
-  run="$RUNS/$TAG-$iou"
-  resume=()
-  [ -f "$run/last.pt" ] && resume=(--resume)
-  $PY -m edge_buffet train --table "$TABLE" --profile jetson-agx-xavier --iou "$iou" \
-      --observation rgb84 --train-sequences "$TRAIN_SEQUENCES" "${val_args[@]}" --steps "$STEPS" \
-      --threads "$THREADS" --precision "$PRECISION" --support "$SUPPORT" --discount "$DISCOUNT" \
-      --seed 0 "${det_args[@]}" \
-      --out "$run" --quiet "${resume[@]}"
-  mkdir -p "$POLICIES"
-  $PY -m edge_buffet export policy --run "$run" --out "$POLICIES/policy-$TAG-$iou.onnx"
-  policies+=(--policy "$POLICIES/policy-$TAG-$iou.onnx")
-done
-extra=()
-[ -z "$DETECTORS" ] && extra=(--lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar)
-$PY -m edge_buffet evaluate --table "$EVAL_TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
-    "${det_args[@]}" "${extra[@]}" "${policies[@]}" --out "$OUT/results-$TAG"
+[ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' first" >&2; exit 2; }
+common=(--table "$TABLE" --profile jetson-agx-xavier --train-sequences "$TRAIN" --val-sequences "$VAL" --quiet)
+mkdir -p "$RUNS/policies"
+
+val_ap() {  # the validation AP an exported policy carries in its metadata
+  $PY -c "import json,onnx,sys; print(json.loads(onnx.load(sys.argv[1]).metadata_props[0].value)['val_ap'])" "$1"
+}
+
+train_set() {  # TAG DETECTORS(or empty) LEARNERS...: train, export, pick the best by validation
+  local tag=$1 dets=$2; shift 2
+  local det_args=()
+  [ -n "$dets" ] && det_args=(--detectors "$dets")
+  for iou in $SETTINGS; do
+    local best="" best_ap=-1
+    for spec in "$@"; do
+      local name=${spec%%|*}
+      [[ " $LEARNERS " == *" $name "* ]] || continue
+      read -r -a args <<< "${spec#*|}"
+      local run="$RUNS/$tag-$name-$iou"
+      if [ -f "$run/last.pt" ]; then  # Rainbow: continue (or say there is nothing to do)
+        $PY -m edge_buffet train "${common[@]}" "${det_args[@]}" --iou "$iou" "${args[@]}" --out "$run" --resume
+      elif [ ! -f "$run/best.pt" ]; then  # a finished guided run has best.pt and no last.pt
+        $PY -m edge_buffet train "${common[@]}" "${det_args[@]}" --iou "$iou" "${args[@]}" --out "$run"
+      fi
+      [ "$TRAIN_ONLY" = 1 ] && continue
+      local policy="$RUNS/policies/$tag-$name-$iou.onnx"
+      $PY -m edge_buffet export policy --run "$run" --out "$policy" 2>/dev/null
+      evals+=(--policy "$policy")
+      local ap; ap=$(val_ap "$policy")
+      echo "$tag $iou $name: validation AP $ap"
+      if $PY -c "import sys; sys.exit(0 if float(sys.argv[1]) > float(sys.argv[2]) else 1)" "$ap" "$best_ap"; then
+        best=$name best_ap=$ap
+      fi
+    done
+    [ "$TRAIN_ONLY" = 1 ] && continue
+    echo "$tag $iou: best by validation $best ($best_ap)"
+    local shipped="$OUT/policy-$tag-$iou.onnx"
+    [ "$tag" = 4models ] && shipped="$OUT/policy-$iou.onnx"
+    $PY -m edge_buffet export policy --run "$RUNS/$tag-$best-$iou" --out "$shipped" --safe
+    evals+=(--policy "$shipped")
+  done
+}
+
+learners=(
+  "rainbow|--observation rgb84 --discount decision --config $OUT/config.yaml"
+  "guided-oracle|--observation rgb84+state --learner guided --target oracle --threads 1 --rounds ${GUIDED_ROUNDS:-3}"
+  "guided-rollout|--observation rgb84+state --learner guided --target rollout --threads 1"
+)
+evals=()
+train_set 4models "" "${learners[@]}"
+[ "$TRAIN_ONLY" = 1 ] || $PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
+    --probe-train "$TRAIN,$VAL" --lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar \
+    "${evals[@]}" --out "$OUT/results-4models"
+[ "$TRAIN_ONLY" = 1 ] || [ ! -f "$OUT/policy-coco.onnx" ] || cp "$OUT/policy-coco.onnx" edge_buffet/assets/demo/policy.onnx
+if [ "$ABLATION" = 1 ]; then
+  evals=()
+  train_set 2models resnet50-fpn-rgb,fbnet-lidar "${learners[1]}"
+  [ "$TRAIN_ONLY" = 1 ] || $PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
+      --detectors resnet50-fpn-rgb,fbnet-lidar --probe-train "$TRAIN,$VAL" \
+      --lighting fbnet-lidar,resnet50-fpn-rgb "${evals[@]}" --out "$OUT/results-2models"
+fi
