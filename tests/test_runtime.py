@@ -380,6 +380,14 @@ def test_bundled_demo_runs_without_torch(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["outputs"] == 25 and summary["profile"] == "jetson-agx-xavier"
     assert set(summary["frame_ap"]) == {"paper", "streaming"}
+    # the demo replays the same 25 frames with each detector alone and prints them beside
+    assert set(summary["singles"]) == {
+        "resnet50-fpn-rgb",
+        "resnet50-fpn-lidar",
+        "fbnet-rgb",
+        "fbnet-lidar",
+    }
+    assert "over the best single detector" in res.stdout
 
 
 def _interrupt(args, out, sig, min_bytes, wait_s):
