@@ -793,9 +793,10 @@ class World:
 
         return to_ego, float(eh)
 
-    def boxes_at(self, t: float) -> list[tuple[np.ndarray, Thing, Part, int]]:
-        """Every part's corners in the ego frame at fractional frame time ``t`` (positions
-        interpolated between frames): what a lidar sweep of that moment sees."""
+    def _poses(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        """The things in view (-8 .. 130 m ahead) at fractional frame time ``t`` (positions
+        interpolated between frames; exactly frame ``t``'s for an integer): their indices,
+        ego-frame positions and yaws, and the ego's road position."""
         n = self.cfg.frames
         i0 = min(max(math.floor(t), 0), n - 1)
         i1, f = min(i0 + 1, n - 1), min(max(t - i0, 0.0), 1.0)
@@ -807,19 +808,33 @@ class World:
         td = self.thing_d[near, i0] * (1 - f) + self.thing_d[near, i1] * f
         oxs, oys = to_ego(ts, td)
         yaws = self.road.pose(ts)[2] - heading + self.thing_yaw[near]
+        return near, oxs, oys, yaws, s_e
+
+    @staticmethod
+    def _parts(
+        ox: float, oy: float, yaw: float, th: Thing
+    ) -> Iterator[tuple[Part, float, float, np.ndarray]]:
+        """Each part of a thing at (ox, oy, yaw): the part, its centre and its corners."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        for p in th.parts:
+            px, py = ox + c * p.ds - s * p.dd, oy + s * p.ds + c * p.dd
+            yield p, px, py, _box_corners(px, py, yaw, p)
+
+    def boxes_at(self, t: float) -> list[tuple[np.ndarray, Thing, Part, int]]:
+        """Every part's corners in the ego frame at fractional frame time ``t``: what a
+        lidar sweep of that moment sees."""
+        near, oxs, oys, yaws, _ = self._poses(t)
         out = []
         for k, ox, oy, yaw in zip(near, oxs, oys, yaws, strict=True):
             th = self.things[int(k)]
-            c, s = math.cos(yaw), math.sin(yaw)
-            for p in th.parts:
-                px, py = ox + c * p.ds - s * p.dd, oy + s * p.ds + c * p.dd
-                out.append((_box_corners(float(px), float(py), float(yaw), p), th, p, int(k)))
+            for p, _, _, corners in self._parts(float(ox), float(oy), float(yaw), th):
+                out.append((corners, th, p, int(k)))
         return out
 
     def render(self, i: int) -> tuple[np.ndarray, np.ndarray, GroundTruth, dict[str, Any]]:
         cfg, cam = self.cfg, self.cam
         H, W = cfg.height, cfg.width
-        to_ego, ego_heading = self.ego_frame(i)
+        to_ego, _ = self.ego_frame(i)
         s_e = float(self.ego_s[i])
         level, ambient = self.lighting(i)
         weather = self.weather(i)
@@ -844,10 +859,7 @@ class World:
         ids = np.zeros((H, W), np.int32)
 
         # ---- things in view, scenery first, then road users, far to near
-        near = np.flatnonzero(np.abs(self.thing_s[:, i] - s_e - 61) < 69)  # -8 .. 130 m ahead
-        ts, td = self.thing_s[near, i], self.thing_d[near, i]
-        oxs, oys = to_ego(ts, td)
-        yaws = self.road.pose(ts)[2] - ego_heading + self.thing_yaw[near]
+        near, oxs, oys, yaws, _ = self._poses(i)
         items = [
             (self.things[k].label < 0, float(ox), float(oy), float(yaw), int(k), self.things[k])
             for k, ox, oy, yaw in zip(near, oxs, oys, yaws, strict=True)
@@ -856,10 +868,7 @@ class World:
         boxes_world = []  # for lidar: (corner arrays, label, reflect, k)
         lights = []
         for _, ox, oy, yaw, k, th in items:
-            c, s = math.cos(yaw), math.sin(yaw)
-            for p in th.parts:
-                px, py = ox + c * p.ds - s * p.dd, oy + s * p.ds + c * p.dd
-                corners = _box_corners(px, py, yaw, p)
+            for p, px, py, corners in self._parts(ox, oy, yaw, th):
                 boxes_world.append((corners, th, p, k))
                 if corners[:, 0].min() < 0.5:
                     continue
