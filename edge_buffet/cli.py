@@ -238,12 +238,10 @@ def _check_regime(args: argparse.Namespace) -> dict[str, Any]:
             f"{args.table}: its frames carry no conditions (lighting, weather, ego speed); "
             "build it from a data set whose frames are tagged, e.g. `dataset synth`"
         )
-    if args.lighting and len(args.lighting) != 2:
-        raise InputError("--lighting takes DARK,BRIGHT: the detector for dark frames, then bright")
     return evaluate(
         table,
         load_profile(args.profile),
-        lighting=(args.lighting[0], args.lighting[1]) if args.lighting else None,
+        lighting=_lighting_pair(args.lighting),
         sequences=expand_sequences(table, args.sequences) if args.sequences else None,
         probe_train="rest",
     )
@@ -256,6 +254,17 @@ def _dataset_export(args: argparse.Namespace) -> int:
     for path in written:
         print(f"wrote {path}")
     return 0
+
+
+def _lighting_pair(items: Sequence[str] | None) -> tuple[str, str] | None:
+    """``--lighting DARK,BRIGHT``: the detector for dark frames, then the one for bright ones."""
+    if not items:
+        return None
+    if len(items) != 2:
+        raise InputError(
+            "--lighting takes DARK,BRIGHT: the detector for dark frames, then for bright ones"
+        )
+    return items[0], items[1]
 
 
 def _range_arg(value: str) -> tuple[float, float]:
@@ -472,11 +481,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     table = PredictionTable.load(args.table)
     profile = load_profile(args.profile)
-    lighting = tuple(args.lighting) if args.lighting else None
-    if lighting is not None and len(lighting) != 2:
-        raise InputError(
-            "--lighting takes DARK,BRIGHT: the detector for dark frames, then for bright ones"
-        )
+    lighting = _lighting_pair(args.lighting)
     res = evaluate(
         table,
         profile,

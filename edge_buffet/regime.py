@@ -21,7 +21,7 @@ the decision frame.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -45,13 +45,12 @@ def frame_scores(
 
 def schedule_scores(env: BuffetEnv, plans: Sequence[Sequence[int]]) -> F64:
     """Per-row credited AP of fixed action lists, one per sequence of ``env`` in order."""
-    it: Any = iter(())
-    state = {"seq": -1}
+    per_sequence = iter(plans)
+    it: Iterator[int] = iter(())
 
-    def reset() -> None:
+    def reset() -> None:  # play() calls it before each sequence, in order
         nonlocal it
-        state["seq"] += 1
-        it = iter(plans[state["seq"]])
+        it = iter(next(per_sequence))
 
     def act(obs: Any, info: dict[str, Any]) -> int:
         return int(next(it))

@@ -587,16 +587,17 @@ def frame_conditions(tags: Seq[Mapping[str, Any]]) -> dict[str, npt.NDArray[np.s
     out: dict[str, npt.NDArray[np.str_]] = {}
     if not tags:
         return out
-    readers: dict[str, Callable[[Mapping[str, Any]], str]] = {
-        "lighting": lambda t: str(t["lighting"]),
-        "weather": lambda t: str(t["weather"]),
-        "glare": lambda t: "glare" if t["glare"] else "no glare",
-        "motion": lambda t: "stopped" if float(t["ego_speed"]) < STOPPED_SPEED else "moving",
+    #: group -> (the tag it is read from, how)
+    readers: dict[str, tuple[str, Callable[[Any], str]]] = {
+        "lighting": ("lighting", str),
+        "weather": ("weather", str),
+        "glare": ("glare", lambda v: "glare" if v else "no glare"),
+        "motion": ("ego_speed", lambda v: "stopped" if float(v) < STOPPED_SPEED else "moving"),
     }
-    needs = {"lighting": "lighting", "weather": "weather", "glare": "glare", "motion": "ego_speed"}
     for group in CONDITION_GROUPS:
-        if all(needs[group] in t for t in tags):
-            out[group] = np.array([readers[group](t) for t in tags])
+        tag, read = readers[group]
+        if all(tag in t for t in tags):
+            out[group] = np.array([read(t[tag]) for t in tags])
     return out
 
 
