@@ -83,13 +83,16 @@ CV_MEMO = 1_000_000
 @dataclass(frozen=True)
 class FrameCredit:
     """Which prediction a frame was credited with: made by ``detector`` on ``pred_row``
-    (``detector`` -1: the empty prediction at the start of a sequence)."""
+    (``detector`` -1: the empty prediction at the start of a sequence); ``before`` is the
+    (detector, row) of the prediction before it, which sets constant-velocity motion
+    ((-1, -1): none)."""
 
     row: int
     detector: int
     pred_row: int
     ap: float
     new: bool
+    before: tuple[int, int] = (-1, -1)
 
 
 class BuffetEnv(_Base):
@@ -443,7 +446,7 @@ class BuffetEnv(_Base):
             ap = self.credit_ap(d, g, d0, g0, row)
             reward += ap
             if self.record:
-                self.credits.append(FrameCredit(row, d, g, ap, new))
+                self.credits.append(FrameCredit(row, d, g, ap, new, (d0, g0)))
         self._prev, self._prev2 = (det, t), self._prev
         self._t = t + k + 1
         terminated = self._t >= self._end

@@ -20,10 +20,11 @@ from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.detections import Detections, GroundTruth
 from edge_buffet.detectors.recorded import RecordedDetector
 from edge_buffet.env import BuffetEnv, play
+from edge_buffet.extrapolate import extrapolate
 from edge_buffet.profiles import parse_profile, profile_to_doc
 from edge_buffet.runtime import Runtime, Scorer, make_policy, summarize
 from edge_buffet.runtime.sources import TableSource, redact
-from edge_buffet.table import PredictionTable
+from edge_buffet.table import PredictionTable, image_size
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 NAMES = ("fast", "mid", "slow")
@@ -95,6 +96,19 @@ def _runtime(table, profile, policy_spec, mode, extrapolation, seed=0, sinks=())
     )
 
 
+def _carried(table, credit, extrapolation: str, size) -> Detections:
+    """The boxes the env credits a frame with, built from the table alone: the credited
+    prediction carried forward by the extrapolation from the one before it."""
+    if credit.detector < 0:
+        return Detections.empty()
+    newer = table.prediction(credit.detector, credit.pred_row)
+    d0, g0 = credit.before
+    older = table.prediction(d0, g0) if d0 >= 0 else None
+    if older is None:
+        return newer
+    return extrapolate(extrapolation, older, g0, newer, credit.pred_row, credit.row, size)
+
+
 @pytest.mark.parametrize("extrapolation", ["hold", "constant-velocity"])
 @pytest.mark.parametrize("mode", ["quantile", "sampled"])
 @pytest.mark.parametrize("policy", ["random:3", "alternating", "single:mid"])
@@ -125,15 +139,6 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
         cr = {a: sorted(r, key=lambda x: x[0]) for a, r in scorer.records.items()}
         per_seq.append((cr, list(rt.decisions), list(rt.outputs)))
         scored.append(scorer.result())
-        if extrapolation == "hold":  # what it emitted is the carried prediction's boxes
-            for o in rt.outputs:
-                if o.source is None:
-                    assert len(o.dets) == 0
-                    continue
-                want = table.prediction(o.source.action, seq.start + o.source.frame)
-                assert np.array_equal(o.dets.xyxy, want.xyxy), (seq.name, o.frame)
-                assert np.array_equal(o.dets.scores, want.scores)
-                assert np.array_equal(o.dets.labels, want.labels)
     for acc, e in env.items():
         policy_again = make_policy(policy, table.detector_names, 0).policy
         got_credits = []
@@ -147,7 +152,7 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
         e.reset = keep_and_reset
         ap, _, schedules = play(e, policy_again.act)
         got_credits.append(list(e.credits))
-        total = 0.0
+        total, moved = 0.0, 0
         for seq, (cr, decisions, outputs), env_credits, actions in zip(
             table.sequences, per_seq, got_credits, schedules, strict=True
         ):
@@ -159,6 +164,18 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
                 have = (latest.action, latest.frame) if latest else (-1, -1)
                 assert have == want, (acc, seq.name, c)
             total += sum(c.ap for c in env_credits)
+            if acc == "streaming":  # the boxes it emitted are the env's carried prediction
+                size = image_size(table, seq)
+                for c, o in zip(env_frames, outputs, strict=True):
+                    want = _carried(table, c, extrapolation, size)
+                    assert np.array_equal(o.dets.xyxy, want.xyxy), (seq.name, o.frame)
+                    assert np.array_equal(o.dets.scores, want.scores)
+                    assert np.array_equal(o.dets.labels, want.labels)
+                    if c.detector >= 0:
+                        held = table.prediction(c.detector, c.pred_row).xyxy
+                        moved += want.xyxy.shape != held.shape or not np.array_equal(
+                            want.xyxy, held
+                        )
         assert ap == pytest.approx(total / table.num_frames, abs=1e-12)
         # and the same AP from the runtime's own scorer (its metric on the boxes it
         # emitted / was credited with; rounded to 1e-6 per sequence)
@@ -167,6 +184,8 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
             for r, seq in zip(scored, table.sequences, strict=True)
         )
         assert mine / table.num_frames == pytest.approx(ap, abs=1e-5), acc
+        if acc == "streaming":  # constant velocity really moved boxes; hold never does
+            assert (moved > 0) == (extrapolation == "constant-velocity"), moved
     # the streaming credits are exactly what the runtime emitted, frame by frame
     for cr, _, outputs in per_seq:
         assert [p[1] for p in cr["streaming"]] == [o.source for o in outputs]
@@ -893,51 +912,86 @@ def test_run_compares_the_policy_with_each_detector_alone(table, tmp_path, capsy
     assert "singles" not in json.loads(capsys.readouterr().out)
 
 
-@pytest.mark.parametrize("kind", ["rgb84", "raster84"])
-def test_an_onnx_policy_runs_the_same_in_the_env_and_the_runtime(
-    table, image_table, tmp_path, kind
+@pytest.mark.parametrize("extrapolation", ["hold", "constant-velocity"])
+@pytest.mark.parametrize("mode", ["quantile", "sampled"])
+@pytest.mark.parametrize("kind", ["rgb84", "raster84", "lighting"])
+def test_onnx_and_lighting_policies_run_the_same_in_the_env_and_the_runtime(
+    table, image_table, tmp_path, kind, mode, extrapolation
 ):
-    """An exported (ONNX) policy makes the same decisions in the env and in the
-    device-clock runtime; the runtime emits exactly the carried predictions' boxes and its
-    own scorer gives the env's AP in both accountings."""
+    """An exported (ONNX) policy, and the lighting heuristic, make the same decisions in
+    the env and in the device-clock runtime, in every latency mode and extrapolation; the
+    runtime emits exactly the env's carried predictions' boxes and its own scorer gives the
+    env's AP in both accountings."""
     from onnx_models import fake_policy
 
     from edge_buffet.policies import OnnxPolicy
 
-    tab = image_table if kind == "rgb84" else table
-    channels = 3 if kind == "rgb84" else len(tab.classes) + 1
-    # rgb84: dark frames pick the first detector, bright ones the last; raster84: how much
-    # of the frame the latest prediction's first-class boxes cover decides
-    path = fake_policy(
-        tmp_path / "p.onnx",
-        list(NAMES),
-        kind,
-        channels,
-        threshold=(100.0 if kind == "rgb84" else 10.0),
-    )
-    profile = _profile()
-    rt = _runtime(tab, profile, str(path), "quantile", "hold")
-    actions, scored = [], []
+    tab = table if kind == "raster84" else image_table
+    if kind == "lighting":  # on the mean pixel value of each decision frame
+        spec = f"lighting:{NAMES[0]},{NAMES[-1]},100"
+        observation = "raster84"
+
+        def env_policy():
+            return make_policy(spec, list(tab.detector_names)).policy
+    else:
+        channels = 3 if kind == "rgb84" else len(tab.classes) + 1
+        # rgb84: dark frames pick the first detector, bright ones the last; raster84: how
+        # much of the frame the latest prediction's first-class boxes cover decides
+        spec = str(
+            fake_policy(
+                tmp_path / "p.onnx",
+                list(NAMES),
+                kind,
+                channels,
+                threshold=(100.0 if kind == "rgb84" else 10.0),
+            )
+        )
+        observation = kind
+
+        def env_policy():
+            return OnnxPolicy(spec, list(tab.detector_names))
+
+    profile = _profile(sampled=mode == "sampled")
+    rt = _runtime(tab, profile, spec, mode, extrapolation)
+    actions, scored, emitted = [], [], []
     for seq in tab.sequences:
-        scorer = Scorer("hold")
+        scorer = Scorer(extrapolation)
         rt.outputs, rt.sinks = [], [scorer]
         rt.decisions.clear()
         rt.run(TableSource(tab, seq.name))
         actions.append([d.action for d in rt.decisions])
         scored.append(scorer.result())
-        for o in rt.outputs:  # hold: the carried prediction's boxes, as they are
-            want = (
-                tab.prediction(o.source.action, seq.start + o.source.frame)
-                if o.source is not None
-                else Detections.empty()
-            )
-            assert np.array_equal(o.dets.xyxy, want.xyxy) and np.array_equal(
-                o.dets.labels, want.labels
-            )
+        emitted.append(list(rt.outputs))
     for acc in ("paper", "streaming"):
-        env = BuffetEnv(tab, profile, accounting=acc, observation=kind)
-        ap, _, schedules = play(env, OnnxPolicy(path, list(tab.detector_names)).act)
+        env = BuffetEnv(
+            tab,
+            profile,
+            accounting=acc,
+            observation=observation,
+            extrapolation=extrapolation,
+            latency_mode=mode,
+            record=True,
+        )
+        credits: list = []
+        reset = env.reset
+
+        def keep_and_reset(*a, env=env, credits=credits, reset=reset, **kw):
+            if env.credits:
+                credits.append(list(env.credits))
+            return reset(*a, **kw)
+
+        env.reset = keep_and_reset
+        ap, _, schedules = play(env, env_policy().act)
+        credits.append(list(env.credits))
         assert schedules == actions, acc
+        if acc == "streaming":  # per frame, the emitted boxes are the env's carried ones
+            for seq, cs, outs in zip(tab.sequences, credits, emitted, strict=True):
+                size = image_size(tab, seq)
+                for c, o in zip(sorted(cs, key=lambda c: c.row), outs, strict=True):
+                    want = _carried(tab, c, extrapolation, size)
+                    assert c.row - seq.start == o.frame
+                    assert np.array_equal(o.dets.xyxy, want.xyxy), (seq.name, o.frame)
+                    assert np.array_equal(o.dets.labels, want.labels)
         mine = sum(
             r[acc]["AP@0.5:0.95"] * s.length for r, s in zip(scored, tab.sequences, strict=True)
         )
