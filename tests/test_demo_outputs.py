@@ -1,6 +1,7 @@
 """The real demo buffet end to end on a short synthetic stream with every output: the
 boxes are real (not empty arrays), the COCO results read back and score what the summary
-says, and each detector alone scores above a floor taken from the model card."""
+says, and each detector alone scores above a floor taken from the model card; and every
+shipped KITTI policy replays a KITTI table with the AP `evaluate` gives it."""
 
 import json
 import re
@@ -99,3 +100,49 @@ def test_each_demo_detector_alone_scores_above_a_floor_from_the_model_card(demo_
         # with blocking (a big model's result is held 3 frames) and on 40 frames of one
         # drive, a quarter of its fresh test-split AP is a floor a working model clears
         assert singles[name]["paper"]["AP@0.5:0.95"] > 0.25 * fresh, name
+
+
+KITTI = Path(__file__).parent / "data" / "kitti-tracking"
+KITTI_POLICIES = sorted((Path(__file__).parents[1] / "examples" / "kitti").glob("policy-*.onnx"))
+
+
+@pytest.fixture(scope="module")
+def kitti_table(tmp_path_factory):
+    path = tmp_path_factory.mktemp("kitti") / "k.npz"
+    assert run(f"table build --from kitti --root {KITTI} --out {path} --quiet") == 0
+    return path
+
+
+def test_every_shipped_kitti_policy_is_a_real_policy():
+    assert [p.name for p in KITTI_POLICIES] == [
+        "policy-0.5.onnx",
+        "policy-0.7.onnx",
+        "policy-coco.onnx",
+    ]
+
+
+@pytest.mark.parametrize("policy", KITTI_POLICIES, ids=lambda p: p.name)
+def test_a_shipped_kitti_policy_replays_a_table_as_evaluate_scores_it(
+    kitti_table, tmp_path, capsys, policy
+):
+    """`run --table` with a shipped KITTI policy (its decision state and all) gives, in
+    both accountings and every IoU setting, the AP that `evaluate` gives the same policy on
+    the same sequence, and its `--compare` singles are evaluate's single rows."""
+    out = tmp_path / "out"
+    args = f"--table {kitti_table} --sequence 0001 --profile kitti-buffet"
+    assert run(f"run {args} --policy {policy} --out {out} --quiet") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["frames"] > 400
+    assert summary["decisions"] > 100 and set(summary["usage"]) == {"pointrcnn", "rrc"}
+    for acc in ("paper", "streaming"):
+        capsys.readouterr()
+        ev = f"evaluate --table {kitti_table} --sequences 0001 --profile kitti-buffet"
+        assert run(f"{ev} --policy {policy} --accounting {acc} --json --no-probe") == 0
+        result = json.loads(capsys.readouterr().out)
+        (learned,) = result["learned"].values()
+        setting = learned["setting"]
+        assert summary["frame_ap"][acc][setting] == pytest.approx(learned["ap"], abs=2e-6)
+        for name in ("pointrcnn", "rrc"):
+            for s in result["settings"]:
+                want = result["rows"][name][s]
+                assert summary["singles"][name][acc][s] == pytest.approx(want, abs=2e-6)
