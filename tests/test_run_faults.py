@@ -458,7 +458,10 @@ def playlist_server():
 
 def _run_cli(url, out, **env):
     """``edge-buffet run --source URL`` in a child: (code, stdout, stderr, seconds)."""
-    full = {k: v for k, v in os.environ.items() if k != "EDGE_BUFFET_CV_LOG"}
+    # not inherited: an earlier in-process run of this test session may have set
+    # OPENCV_FFMPEG_LOGLEVEL (quiet_video_logs does), which would silence FFmpeg here
+    logs = ("EDGE_BUFFET_CV_LOG", "OPENCV_FFMPEG_LOGLEVEL", "OPENCV_LOG_LEVEL")
+    full = {k: v for k, v in os.environ.items() if k not in logs}
     full.update(OMP_NUM_THREADS="1", **env)
     cmd = [sys.executable, "-m", "edge_buffet", "run", "--source", url, "--clock", "wall"]
     t0 = time.monotonic()
@@ -513,8 +516,9 @@ def test_the_debug_switch_shows_opencv_and_ffmpeg_logs_with_the_secrets_replaced
     code, stdout, stderr, _ = _run_cli(url, out, OPENCV_LOG_LEVEL="INFO", EDGE_BUFFET_CV_LOG="1")
     assert code == 2, stderr
     assert SECRET not in stdout + stderr + _written(out)
-    assert "Error when loading first segment" in stderr and "token=***" in stderr  # FFmpeg's
-    assert "CAP_IMAGES" in stdout and "user:***@" in stdout  # OpenCV's own (INFO: stdout)
+    # FFmpeg's own line, with the segment URL's token replaced
+    assert "Error when loading first segment" in stderr and "token=***" in stderr, stderr
+    assert "CAP_IMAGES" in stdout and "user:***@" in stdout, stdout  # OpenCV's (INFO: stdout)
     assert (
         stderr.strip()
         .splitlines()[-1]
