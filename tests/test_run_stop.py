@@ -725,3 +725,65 @@ def test_a_slow_policy_on_the_wall_clock_makes_late_outputs_that_are_counted(tmp
     assert doc["outputs"] + doc["dropped"] == 20 and doc["deadline_misses"] >= 1
     assert sum(x["late"] for x in lines) == doc["deadline_misses"]
     assert all(x["boxes"] for x in lines if x["pred_frame"] is not None)
+
+
+class SleepyDetector(BoxDetector):
+    """The box detector, ``seconds`` per call (a big model on a small device)."""
+
+    def __init__(self, seconds):
+        super().__init__()
+        self.seconds = seconds
+
+    def detect(self, img):
+        time.sleep(self.seconds)
+        return super().detect(img)
+
+
+def test_a_source_that_ends_with_a_detection_in_flight_drains_it(tmp_path):
+    """The last decision's detector is still running when the file ends: the run waits for
+    it (within its timeout), the paper accounting credits its own frame with it (a `late`
+    line), every frame has its output and the summary is complete."""
+    out = tmp_path / "o"
+    # 3 frames at 20 fps (150 ms) and a 400 ms detector: the first call outlives the file
+    src = ImageFolderSource(_folder(tmp_path, n=3), fps=20)
+    doc = _run(src, out, detectors=[SleepyDetector(0.4)], clock="wall", timeout_ms=5000)
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    frames = [x for x in lines if x["type"] == "frame"]
+    late = [x for x in lines if x["type"] == "late"]
+    assert doc["complete"] is True and doc["outputs"] == 3 == len(frames)
+    assert doc["decisions"] == 1 and doc["faults"] == {}
+    assert [x["pred_frame"] for x in frames] == [None, None, None]  # it came after the end
+    assert len(late) == 1 and late[0]["frame"] == 0 and late[0]["boxes"]
+    assert doc["detector_ms"]["box"]["p50"] >= 400
+
+
+class LastCallFails(BoxDetector):
+    """The box detector whose calls take 0.4 s and then raise (``raise``) or never return
+    until the test lets them (``hang``)."""
+
+    def __init__(self, how):
+        super().__init__()
+        self.how, self.release = how, threading.Event()
+
+    def detect(self, img):
+        if self.how == "hang":
+            self.release.wait(60)
+            return super().detect(img)
+        time.sleep(0.4)
+        raise RuntimeError("out of device memory")
+
+
+@pytest.mark.parametrize("how,fault", [("raise", "raised"), ("hang", "timeout")])
+def test_a_detection_in_flight_at_the_end_that_fails_is_a_counted_fault(tmp_path, how, fault):
+    out = tmp_path / "o"
+    det = LastCallFails(how)
+    src = ImageFolderSource(_folder(tmp_path, n=3), fps=20)
+    try:
+        doc = _run(src, out, detectors=[det], clock="wall", timeout_ms=600)
+    finally:
+        det.release.set()
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    assert doc["complete"] is True and doc["outputs"] == 3
+    assert doc["faults"] == {fault: 1}
+    assert [x["fault"] for x in lines if x["type"] == "fault"] == [fault]
+    assert not [x for x in lines if x["type"] == "late"]

@@ -665,7 +665,9 @@ class Runtime:
         period = 1 / self.fps
         t0 = time.monotonic()
         bound = max_gap(self.fps)
+        last = -1
         for cap in captures:
+            last = cap.index
             early = t0 + cap.capture_time - time.monotonic()
             if early > bound:  # a jump in an unpaced source's times: not slept through
                 self.discontinuity(cap, early)
@@ -718,13 +720,34 @@ class Runtime:
             self._emit(cap, latest, before, made, now - t0, now > deadline + 0.5 * period)
             if self._stop.is_set():
                 break
-        if pending is not None:  # drain: the paper accounting still credits its own frame
-            # (a stopped run does not wait for it: a result already there is still taken)
-            left = self.timeouts_s[pending.action] - (time.monotonic() - started)
-            got = self._result(self._worker, 0.0 if self._stop.is_set() else max(0.0, left))
-            out, ms = (None, 0.0) if got is None else got[1:]
-            if out is not None and not isinstance(out, Exception):
-                pending.result = Prediction(pending.action, pending.frame, out)
-                pending.latency_ms = ms
-            else:
+        if pending is not None:
+            self._drain(pending, started, last)
+
+    def _drain(self, pending: Decision, started: float, last: int) -> None:
+        """The source ended with ``pending`` in flight: wait for it within its timeout (the
+        paper accounting still credits its own frame), timing it and counting its fault
+        like any other call; ``last`` is the last frame's index. A stopped run does not
+        wait: a result already there is still taken, none is no fault ("unfinished")."""
+        stopped = self._stop.is_set()
+        limit = self.timeouts_s[pending.action]
+        left = limit - (time.monotonic() - started)
+        got = self._result(self._worker, 0.0 if stopped else max(0.0, left))
+        name = self.names[pending.action]
+        if got is None:
+            if stopped or self._stop.is_set():
                 pending.error = pending.error or "unfinished"
+                return
+            pending.error, pending.latency_ms = "timeout", limit * 1e3
+            self.stats.latency(name, pending.latency_ms)
+            self._fault(pending.action, last, "timeout", self._timeout_detail(pending.action))
+            self._abandon(pending.action, self._worker)
+            self._worker = Worker()
+            return
+        out, ms = got[1:]
+        pending.latency_ms = ms
+        self.stats.latency(name, ms)
+        if isinstance(out, Exception):
+            kind, pending.error = describe_fault(out)
+            self._fault(pending.action, last, kind, pending.error)
+        else:
+            pending.result = Prediction(pending.action, pending.frame, out)
