@@ -728,10 +728,12 @@ class Runtime:
         paper accounting still credits its own frame), timing it and counting its fault
         like any other call; ``last`` is the last frame's index. A stopped run does not
         wait: a result already there is still taken, none is no fault ("unfinished")."""
+        worker = self._worker
+        assert worker is not None
         stopped = self._stop.is_set()
         limit = self.timeouts_s[pending.action]
         left = limit - (time.monotonic() - started)
-        got = self._result(self._worker, 0.0 if stopped else max(0.0, left))
+        got = self._result(worker, 0.0 if stopped else max(0.0, left))
         name = self.names[pending.action]
         if got is None:
             if stopped or self._stop.is_set():
@@ -740,7 +742,7 @@ class Runtime:
             pending.error, pending.latency_ms = "timeout", limit * 1e3
             self.stats.latency(name, pending.latency_ms)
             self._fault(pending.action, last, "timeout", self._timeout_detail(pending.action))
-            self._abandon(pending.action, self._worker)
+            self._abandon(pending.action, worker)
             self._worker = Worker()
             return
         out, ms = got[1:]
