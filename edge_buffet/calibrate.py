@@ -150,13 +150,28 @@ def calibrate_model(
 ) -> tuple[Timing, list[str]]:
     """Time one model; raises InputError if it cannot be loaded or run."""
     session = create_session(path, providers)
-    feed = synthetic_feed(session, image_size)
     try:
-        for _ in range(warmup):
-            session.run(feed)
-    except Exception as exc:
+        return _calibrate_session(session, name, runs, warmup, frames, image_size, progress)
+    except (InputError, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # onnxruntime raises its own exception types; OpenCV its own
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"running {path} failed: {first}") from None
+
+
+def _calibrate_session(
+    session: Session,
+    name: str,
+    runs: int,
+    warmup: int,
+    frames: Sequence[npt.NDArray[np.uint8]],
+    image_size: tuple[int, int] | None,
+    progress: Progress | None,
+) -> tuple[Timing, list[str]]:
+    """:func:`calibrate_model` on a loaded session (any failure propagates)."""
+    feed = synthetic_feed(session, image_size)
+    for _ in range(warmup):
+        session.run(feed)
     model_only = _time_runs(lambda: session.run(feed), runs, progress, f"{name} model")
     e2e: list[float] = []
     size = _input_size(session) or image_size

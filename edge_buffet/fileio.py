@@ -9,10 +9,13 @@ usual permissions (``0666 & ~umask``, like :func:`open`), not ``mkstemp``'s 0600
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import re
 import secrets
-from collections.abc import Iterator
+import stat
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -23,12 +26,28 @@ TEMP_TAG = ".edge-buffet-tmp"
 _TEMP_TAIL = re.compile(r"[0-9a-f]{8}" + re.escape(TEMP_TAG) + r"(\.[A-Za-z0-9]{1,8})?")
 
 
+def refuse_special(path: str | Path) -> None:
+    """A one-line :class:`InputError` if ``path`` is an existing device, pipe or socket
+    (``/dev/null``, ``/dev/stdout``): every writer renames a finished temporary file onto
+    its target, which would replace it."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):  # not there (yet), or not a path the OS takes
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        raise InputError(
+            f"output {path} is a device, pipe or socket, not a file: an output is renamed "
+            "into place, which would replace it"
+        )
+
+
 def check_writable(path: str | Path) -> Path:
     """Fail early, with a one-line error, if ``path`` cannot be written (before any work)."""
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise InputError(f"output {path} is a folder, not a file")
+    refuse_special(path)
     if parent.exists() and not parent.is_dir():
         raise InputError(f"cannot write {path}: {parent} is a file, not a folder")
     if not parent.is_dir():
@@ -67,6 +86,23 @@ def temps_of(path: str | Path) -> list[Path]:
 
 
 @contextlib.contextmanager
+def replacing(path: str | Path, suffix: str = "") -> Iterator[Path]:
+    """A new temporary path beside ``path`` for a library that writes files itself (ONNX,
+    torch): renamed onto ``path`` when the block ends, removed if it raises, so ``path``
+    is either the old file or the whole new one, never a half-written or unchecked one."""
+    path = check_writable(path)
+    tmp, fd = create_temp_beside(path, suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
     """Write to a temporary file beside ``path`` and rename it into place on success.
 
@@ -85,3 +121,74 @@ def atomic_write(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+# ------------------------------------------------------------------------------ reading
+
+
+def read_text(path: str | Path, encoding: str = "utf-8") -> str:
+    """A UTF-8 text file's contents (``utf-8-sig``: a byte-order mark is dropped); a file
+    that is not text, missing or unreadable is a one-line :class:`InputError` naming it."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding=encoding)
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file (not UTF-8)") from None
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def load_yaml(path: str | Path) -> Any:
+    """A YAML file parsed with ``yaml.safe_load`` (no Python tags), every failure a one-line
+    :class:`InputError` naming the file (and the line where the parser says)."""
+    import yaml
+
+    path = Path(path)
+    text = read_text(path)
+    # yaml.safe_load with libyaml's parser where PyYAML has it: the same safe constructors
+    # (no Python tags), but a 10 MB line parses in 0.1 s instead of minutes, and nesting is
+    # limited (a one-line error, not a RecursionError)
+    safe = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    try:
+        loader = safe(text)
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f":{mark.line + 1}" if mark is not None else ""
+        raise InputError(
+            f"{path}{at}: not valid YAML: {getattr(exc, 'problem', None) or exc}"
+        ) from None
+    except RecursionError:
+        raise InputError(f"{path}: not valid YAML: nested too deeply") from None
+    except (ValueError, OverflowError) as exc:  # int() of a number of 10,000 digits
+        raise InputError(f"{path}: not valid YAML: {str(exc).split(';')[0]}") from None
+
+
+def finite_number(value: Any) -> bool:
+    """A finite JSON number: an int of any size or a float, not a bool, not NaN or inf."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:  # an int of 400 digits
+        return False
+
+
+def json_object(text: str, fail: Callable[[str], Exception]) -> dict[str, Any]:
+    """``text`` parsed as a JSON object; anything else raises ``fail(what is wrong)``."""
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:  # also int() of a number of 10,000 digits
+        raise fail(f"not JSON ({exc})") from None
+    except RecursionError:
+        raise fail("not JSON (nested too deeply)") from None
+    if not isinstance(doc, dict):
+        raise fail("must be a JSON object")
+    return doc

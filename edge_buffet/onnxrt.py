@@ -39,6 +39,9 @@ _ORT_TYPES = {
     "tensor(bool)": np.bool_,
 }
 DEFAULT_IMAGE_SIZE = (480, 640)
+#: the most elements one input made up by :func:`synthetic_feed` may have (1 GiB of
+#: float32): a model declaring a fixed input of billions of elements is refused, not fed
+MAX_FEED_ELEMENTS = 2**28
 
 
 def provider_name(name: str) -> str:
@@ -102,6 +105,14 @@ def create_session(
     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     try:
         sess = ort.InferenceSession(str(path), sess_options=opts, providers=usable)
+        # what the wrappers read, read once here: onnxruntime hands names and metadata
+        # over as UTF-8 text, and a damaged file's bytes are not
+        [(i.name, i.type, i.shape) for i in (*sess.get_inputs(), *sess.get_outputs())]
+        dict(sess.get_modelmeta().custom_metadata_map)
+    except UnicodeDecodeError:
+        raise InputError(
+            f"cannot load ONNX model {path}: its names or metadata are not UTF-8 text"
+        ) from None
     except Exception as exc:  # onnxruntime raises its own exception types
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"cannot load ONNX model {path}: {first}") from None
@@ -146,6 +157,11 @@ def synthetic_feed(
             dims = [_dim(shape[0], 1), _dim(shape[1], h), _dim(shape[2], w), layout[1]]
         else:
             dims = [_dim(d, 1) for d in shape]
+        if int(np.prod(dims, dtype=object)) > MAX_FEED_ELEMENTS:
+            raise InputError(
+                f"{session.path}: input {inp.name!r} of shape {dims} is too large to feed "
+                f"(more than {MAX_FEED_ELEMENTS:,} elements)"
+            )
         if np.issubdtype(dtype, np.floating):
             feed[inp.name] = rng.random(dims).astype(dtype)
         elif dtype == np.bool_:

@@ -21,7 +21,8 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.errors import InputError
+from edge_buffet.errors import InputError, shown
+from edge_buffet.fileio import finite_number, json_object
 
 
 class Policy(Protocol):
@@ -267,13 +268,62 @@ def follow_schedule(
     return actions
 
 
+def _policy_meta(text: str, path: Any) -> dict[str, Any]:
+    """The ``edge_buffet_policy`` metadata of a policy file, checked: ``actions`` (unique
+    names), ``observation`` (a valid kind), ``channels`` (if given, a count) and the
+    validation record ``val_ap`` / ``val_singles`` / ``val_sequences`` (if given, numbers
+    and names). Anything else is a one-line InputError naming the file."""
+
+    from edge_buffet.observe import parse_observation
+
+    def fail(what: str) -> InputError:
+        return InputError(f"{path}: malformed edge_buffet_policy metadata: {what}")
+
+    number = finite_number
+    meta = json_object(text, fail)
+    actions = meta.get("actions")
+    if (
+        not isinstance(actions, list)
+        or not actions
+        or not all(isinstance(a, str) and a for a in actions)
+        or len(set(actions)) != len(actions)
+    ):
+        raise fail(f"actions must be a list of unique detector names, got {shown(actions)}")
+    kind = meta.get("observation")
+    if not isinstance(kind, str):
+        raise fail(f"observation must be a kind such as rgb84, got {shown(kind)}")
+    try:
+        parse_observation(kind)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    channels = meta.get("channels")
+    if channels is not None and not (
+        isinstance(channels, int) and not isinstance(channels, bool) and 1 <= channels <= 4096
+    ):
+        raise fail(f"channels must be a whole number in [1, 4096], got {shown(channels)}")
+    scale = meta.get("age_scale")
+    if scale is not None and not (number(scale) and 0 < scale <= 1e6):
+        raise fail(f"age_scale must be a positive number, got {shown(scale)}")
+    val = meta.get("val_ap")
+    if val is not None and not number(val):
+        raise fail(f"val_ap must be a number, got {shown(val)}")
+    singles = meta.get("val_singles")
+    if singles is not None and not (
+        isinstance(singles, dict) and all(number(v) for v in singles.values())
+    ):
+        raise fail(f"val_singles must map detector names to numbers, got {shown(singles)}")
+    seqs = meta.get("val_sequences")
+    if seqs is not None and not (isinstance(seqs, list) and all(isinstance(q, str) for q in seqs)):
+        raise fail(f"val_sequences must be a list of names, got {shown(seqs)}")
+    return meta
+
+
 class OnnxPolicy:
     """A learned policy exported by ``edge-buffet export policy`` (runs without torch)."""
 
     def __init__(
         self, path: str | Any, detectors: Sequence[str] | None = None, name: str = "learned"
     ) -> None:
-        import json
         from pathlib import Path
 
         from edge_buffet.onnxrt import create_session
@@ -285,18 +335,10 @@ class OnnxPolicy:
             raise InputError(
                 f"{self.path}: not an edge-buffet policy (no edge_buffet_policy metadata)"
             )
-        try:
-            self.meta = json.loads(meta_map["edge_buffet_policy"])
-            self.actions = [str(a) for a in self.meta["actions"]]
-            self.observation = str(self.meta["observation"])
-        except (ValueError, KeyError, TypeError):
-            raise InputError(f"{self.path}: malformed edge_buffet_policy metadata") from None
-        from edge_buffet.observe import parse_observation
-
-        try:
-            parse_observation(self.observation)
-        except InputError as exc:
-            raise InputError(f"{self.path}: {exc}") from None
+        self.meta = _policy_meta(meta_map["edge_buffet_policy"], self.path)
+        self.actions = list(self.meta["actions"])
+        self.observation = str(self.meta["observation"])
+        self._check_io()
         if detectors is not None and list(detectors) != self.actions:
             raise InputError(
                 f"{self.path}: the policy chooses among {self.actions}, the buffet has {list(detectors)} "
@@ -304,10 +346,51 @@ class OnnxPolicy:
             )
         self.name = name
 
+    def _check_io(self) -> None:
+        """The graph takes one uint8 ``observation`` (1, C, 84, 84) and returns one value
+        per action, where its declared shapes say."""
+        inputs, outputs = self.session.inputs, list(self.session.session.get_outputs())
+        if len(inputs) != 1 or inputs[0].name != "observation" or not outputs:
+            raise InputError(
+                f"{self.path}: a policy takes one input 'observation' and returns Q values; this "
+                f"model takes {[i.name for i in inputs]} and returns {[o.name for o in outputs]}"
+            )
+        inp, shape = inputs[0], list(inputs[0].shape)
+        channels = self.meta.get("channels")
+        fixed = [v if isinstance(v, int) and v > 0 else None for v in shape]
+        if (
+            inp.type != "tensor(uint8)"
+            or len(shape) != 4
+            or fixed[0] not in (None, 1)
+            or fixed[2] not in (None, 84)
+            or fixed[3] not in (None, 84)
+            or (fixed[1] is not None and channels is not None and fixed[1] != channels)
+        ):
+            raise InputError(
+                f"{self.path}: input 'observation' is {inp.type} {shape}; the metadata's "
+                f"{self.observation} observation needs uint8 [1, {channels or 'C'}, 84, 84]"
+            )
+        out = list(outputs[0].shape) if outputs[0].shape is not None else []
+        last = out[-1] if out else None
+        if isinstance(last, int) and last > 0 and last != len(self.actions):
+            raise InputError(
+                f"{self.path}: the model returns {last} values a decision, the metadata names "
+                f"{len(self.actions)} actions"
+            )
+
     def q_values(self, observation: np.ndarray) -> np.ndarray:
-        return np.asarray(
-            self.session.run({"observation": np.ascontiguousarray(observation[None])})[0][0]
-        )
+        try:
+            out = self.session.run({"observation": np.ascontiguousarray(observation[None])})[0]
+        except Exception as exc:  # onnxruntime raises its own exception types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(f"{self.path}: running the policy failed: {first}") from None
+        q = np.asarray(out).reshape(-1)
+        if q.size != len(self.actions) or q.dtype.kind not in "biuf":
+            raise InputError(
+                f"{self.path}: the policy returned {q.size} values ({q.dtype}) for its "
+                f"{len(self.actions)} actions"
+            )
+        return q
 
     def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
         return int(np.argmax(self.q_values(observation)))

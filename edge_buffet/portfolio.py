@@ -72,18 +72,12 @@ class Portfolio:
 
 
 def load_portfolio(path: str | Path) -> Portfolio:
-    import yaml
+    from edge_buffet.fileio import load_yaml
 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"portfolio file not found: {path}")
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise InputError(
-            f"{path}: not valid YAML: {getattr(exc, 'problem', None) or exc}"
-        ) from None
-    return parse_portfolio(doc, path)
+    return parse_portfolio(load_yaml(path), path)
 
 
 def parse_portfolio(doc: Any, path: Path) -> Portfolio:
@@ -124,15 +118,15 @@ def parse_portfolio(doc: Any, path: Path) -> Portfolio:
             )
         model = None
         if item.get("model") is not None:
-            if not isinstance(item["model"], str):
+            if not isinstance(item["model"], str) or not item["model"] or "\0" in item["model"]:
                 raise fail(where, "model must be a path")
             model = Path(item["model"])
             model = model if model.is_absolute() else path.parent / model
         if kind == "onnx" and model is None:
             raise fail(where, "an onnx detector needs 'model: FILE.onnx'")
         options = item.get("options") or {}
-        if not isinstance(options, Mapping):
-            raise fail(where, "options must be a mapping")
+        if not isinstance(options, Mapping) or not all(isinstance(k, str) for k in options):
+            raise fail(where, "options must be a mapping of option name to value")
         own = (
             _names(item["classes"], f"{where}.classes", fail)
             if item.get("classes") is not None

@@ -42,6 +42,7 @@ the truth and the summary is recomputed from them; otherwise the summary needs a
 
 from __future__ import annotations
 
+import datetime
 import itertools
 import math
 import os
@@ -52,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.errors import InputError, shown, suggest
 from edge_buffet.fileio import atomic_write
 
 SCHEMA = "edge-buffet-profile/1"
@@ -60,6 +61,14 @@ MODES = ("quantile", "mean", "sampled")
 DEFAULT_QUANTILE = 0.99
 SUMMARY_KEYS = ("mean", "std", "min", "p50", "p90", "p99", "max", "n")
 _PERCENTILES = {"p50": 0.50, "p90": 0.90, "p99": 0.99}
+#: the largest latency a profile may give (ms): a day. Larger numbers are typos or
+#: hostile (1e308 ms overflows to inf as soon as two are added)
+MAX_LATENCY_MS = 86_400_000.0
+#: the largest std / mean ratio a summary may give (the lognormal's parameters overflow
+#: for ratios near 1e154; no measured latency is anywhere near a million)
+MAX_STD_RATIO = 1e6
+#: the largest input size side a profile may give (pixels)
+MAX_INPUT_SIDE = 65_536
 #: how far below an integer a latency/period ratio may fall and still count as that
 #: integer (float noise, e.g. 100 ms at 10 fps is 1.0000000000000002 periods)
 _EPS = 1e-9
@@ -282,6 +291,14 @@ class LatencyModel:
 # ------------------------------------------------------------------------------ lognormal
 
 
+def _finite(value: float) -> bool:
+    """Whether a number (an int of any size too) is a finite float."""
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
 def _lognormal_params(mean: float, std: float) -> tuple[float, float]:
     if mean <= 0:
         return (-math.inf, 0.0)
@@ -345,16 +362,23 @@ class _Reader:
             return str(value)
         if value is None:
             return ""
+        if isinstance(value, (datetime.date, datetime.datetime)):  # date: 2026-12-13 unquoted
+            return value.isoformat()
         raise self.fail(where, f"must be text, got {type(value).__name__}")
 
     def latency(self, value: Any, where: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(where, f"must be a number of ms, got {value!r}")
-        v = float(value)
+            raise self.fail(where, f"must be a number of ms, got {shown(value)}")
+        try:
+            v = float(value)
+        except OverflowError:  # an integer of hundreds of digits
+            v = math.inf if value > 0 else -math.inf
         if not math.isfinite(v):
-            raise self.fail(where, f"must be finite, got {value!r}")
+            raise self.fail(where, f"must be finite, got {shown(value)}")
         if v < 0:
-            raise self.fail(where, f"must be >= 0 ms, got {value!r}")
+            raise self.fail(where, f"must be >= 0 ms, got {shown(value)}")
+        if v > MAX_LATENCY_MS:
+            raise self.fail(where, f"must be at most {MAX_LATENCY_MS:.0f} ms (a day), got {v:g}")
         return v
 
     def samples(self, value: Any, where: str) -> tuple[float, ...]:
@@ -375,6 +399,11 @@ class _Reader:
         m = self.mapping(value, where, SUMMARY_KEYS, required=("mean",))
         mean = self.latency(m["mean"], f"{where}.mean")
         std = self.latency(m.get("std", 0.0), f"{where}.std")
+        if mean > 0 and std > MAX_STD_RATIO * mean:
+            raise self.fail(
+                f"{where}.std",
+                f"{std:g} ms is more than {MAX_STD_RATIO:g} times the mean {mean:g} ms",
+            )
         base, derived = summary_from_moments(mean, std)
         fields: dict[str, Any] = vars(base).copy()
         assumed = [k for k in derived if k not in m]
@@ -384,8 +413,8 @@ class _Reader:
             if key in m:
                 fields[key] = self.latency(m[key], f"{where}.{key}")
         n = m.get("n", 0)
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-            raise self.fail(f"{where}.n", f"must be a whole number >= 0, got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n < 2**63:
+            raise self.fail(f"{where}.n", f"must be a whole number >= 0, got {shown(n)}")
         fields["n"] = n
         order = [fields[k] for k in ("min", "p50", "p90", "p99", "max")]
         if any(b < a - 1e-9 for a, b in itertools.pairwise(order)):
@@ -427,10 +456,14 @@ class _Reader:
             if not (
                 isinstance(raw, list)
                 and len(raw) == 2
-                and all(isinstance(v, int) and v > 0 for v in raw)
+                and all(
+                    isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_INPUT_SIDE
+                    for v in raw
+                )
             ):
                 raise self.fail(
-                    f"{where}.input_size", f"must be [height, width] in pixels, got {raw!r}"
+                    f"{where}.input_size",
+                    f"must be [height, width] in pixels (1..{MAX_INPUT_SIDE}), got {shown(raw)}",
                 )
             size = (int(raw[0]), int(raw[1]))
         extra: dict[str, float] = {}
@@ -438,12 +471,10 @@ class _Reader:
             if not isinstance(m["extra"], Mapping):
                 raise self.fail(f"{where}.extra", "must be a mapping of name to number")
             for k, v in m["extra"].items():
-                if (
-                    isinstance(v, bool)
-                    or not isinstance(v, (int, float))
-                    or not math.isfinite(float(v))
-                ):
-                    raise self.fail(f"{where}.extra.{k}", f"must be a finite number, got {v!r}")
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+                    raise self.fail(
+                        f"{where}.extra.{k}", f"must be a finite number, got {shown(v)}"
+                    )
                 extra[str(k)] = float(v)
         provider = (
             self.text(m["provider"], f"{where}.provider") if m.get("provider") is not None else None
@@ -483,6 +514,11 @@ def parse_profile(doc: Any, path: Path | str = "<profile>") -> LatencyProfile:
             "device.provenance.type",
             f"must be 'recorded' or 'measured'{suggest(ptype, ['recorded', 'measured'])}, got {ptype!r}",
         )
+    incomplete = prov.get("incomplete", False)
+    if not isinstance(incomplete, bool):
+        raise r.fail(
+            "device.provenance.incomplete", f"must be true or false, got {shown(incomplete)}"
+        )
     fingerprint = prov.get("fingerprint") or {}
     if not isinstance(fingerprint, Mapping):
         raise r.fail("device.provenance.fingerprint", "must be a mapping")
@@ -492,7 +528,7 @@ def parse_profile(doc: Any, path: Path | str = "<profile>") -> LatencyProfile:
         date=r.text(prov.get("date"), "device.provenance.date"),
         fingerprint=dict(fingerprint),
         assumed=r.text_list(prov.get("assumed"), "device.provenance.assumed"),
-        incomplete=bool(prov.get("incomplete", False)),
+        incomplete=incomplete,
     )
     device = Device(
         name,
@@ -553,20 +589,10 @@ def resolve_profile(name_or_path: str | Path) -> Path:
 
 def load_profile(name_or_path: str | Path) -> LatencyProfile:
     """Load a profile by name (on the search path) or by file path, with ``yaml.safe_load``."""
-    import yaml
+    from edge_buffet.fileio import load_yaml
 
     path = resolve_profile(name_or_path)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f":{mark.line + 1}" if mark is not None else ""
-        raise InputError(
-            f"{path}{at}: not valid YAML: {getattr(exc, 'problem', None) or exc}"
-        ) from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text file") from None
-    return parse_profile(doc, path)
+    return parse_profile(load_yaml(path), path)
 
 
 # ------------------------------------------------------------------------------- writing

@@ -31,6 +31,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import os
 from collections.abc import Callable, Iterable, Mapping
 from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field, replace
@@ -42,9 +43,9 @@ import numpy.typing as npt
 
 from edge_buffet.classes import ClassList
 from edge_buffet.data.types import Dataset, PredictionSet
-from edge_buffet.detections import Detections, GroundTruth
-from edge_buffet.errors import InputError, suggest
-from edge_buffet.fileio import atomic_write
+from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.errors import InputError, shown, suggest
+from edge_buffet.fileio import atomic_write, finite_number
 from edge_buffet.metrics import (
     PAPER_SETTINGS,
     IouSetting,
@@ -162,6 +163,10 @@ class PredictionTable:
                     obs_index[i] = len(obs_list)
                     obs_list.append(observation(img))
         obs = np.stack(obs_list) if obs_list else np.zeros((0, 3, OBS_SIZE, OBS_SIZE), np.uint8)
+        try:  # free-form tags: a data set's file may hold anything there
+            conditions = frame_conditions([f.tags for f in frames])
+        except InputError as exc:
+            raise InputError(f"{source or dataset.source or 'data set'}: {exc}") from None
 
         table = cls(
             classes=dataset.classes,
@@ -182,7 +187,7 @@ class PredictionTable:
                 "source": source or dataset.source,
                 "built": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             },
-            conditions=frame_conditions([f.tags for f in frames]),
+            conditions=conditions,
         )
         seq_of = table.sequence_of_rows()
         ends = np.array([s.start + s.length for s in table.sequences], np.int64)[seq_of]
@@ -382,78 +387,370 @@ class PredictionTable:
 
     @classmethod
     def load(cls, path: str | Path) -> PredictionTable:
-        """Read a table written by :meth:`save`."""
+        """Read a table written by :meth:`save`. Everything is checked (:func:`_read_npz`,
+        :func:`_parse_meta`, :meth:`_check`): a file that is not a table, a damaged or
+        foreign one, is a one-line :class:`InputError` naming it, never another exception,
+        and memory is bounded by what the file really holds."""
         path = Path(path)
         if not path.is_file():
             raise InputError(f"prediction table not found: {path}")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError) as exc:
-            raise InputError(f"{path} is not a prediction table (.npz): {exc}") from None
-        try:
-            meta = json.loads(bytes(data.pop("meta")).decode())
-        except (KeyError, ValueError):
-            raise InputError(
-                f"{path} is not a prediction table: no readable 'meta' entry"
-            ) from None
-        if meta.get("format") != FORMAT:
-            raise InputError(
-                f"{path} is not an edge-buffet prediction table (format {meta.get('format')!r})"
-            )
-        if int(meta.get("version", 0)) > VERSION:
-            raise InputError(
-                f"{path} has table format version {meta['version']}; this edge-buffet reads up to {VERSION}"
-            )
-        try:
-            detectors = tuple(DetectorInfo(**d) for d in meta["detectors"])
-            table = cls(
-                classes=ClassList.from_json(meta["classes"]),
-                sequences=tuple(SequenceInfo(**s) for s in meta["sequences"]),
-                detectors=detectors,
-                settings=tuple(s["name"] for s in meta["settings"]),
-                thresholds=tuple(np.asarray(s["thresholds"], np.float64) for s in meta["settings"]),
-                frame_index=data["frame_index"],
-                timestamp=data["timestamp"],
-                mean_pixel=data["mean_pixel"],
-                obs_index=data["obs_index"],
-                obs=data["obs"],
-                gt_rows=_Ragged(
-                    data["gt_offsets"],
-                    {k: data[f"gt_{k}"] for k in ("xyxy", "labels", "ignore", "track")},
-                ),
-                pred_rows=tuple(
-                    _Ragged(
-                        data[f"pred{i}_offsets"],
-                        {k: data[f"pred{i}_{k}"] for k in ("xyxy", "scores", "labels")},
-                    )
-                    for i in range(len(detectors))
-                ),
-                ap_cache=data["ap"],
-                empty_ap=data["empty_ap"],
-                meta={k: meta[k] for k in ("source", "built") if k in meta},
-                conditions={k[5:]: data[k] for k in data if k.startswith("cond_")},
-            )
-        except (KeyError, TypeError) as exc:
-            raise InputError(
-                f"{path}: prediction table is missing or has malformed entry {exc}"
-            ) from None
+        data = _read_npz(path)
+        if "meta" not in data:
+            raise InputError(f"{path} is not a prediction table: no readable 'meta' entry")
+        meta = _parse_meta(path, data.pop("meta"))
+        n_det = len(meta["detectors"])
+        names = [
+            "frame_index",
+            "timestamp",
+            "mean_pixel",
+            "obs_index",
+            "obs",
+            "gt_offsets",
+            *(f"gt_{k}" for k in _GT_FIELDS),
+            "ap",
+            "empty_ap",
+            *(f"pred{i}_{k}" for i in range(n_det) for k in ("offsets", *_PRED_FIELDS)),
+        ]
+        missing = [k for k in names if k not in data]
+        if missing:
+            raise InputError(f"{path}: prediction table is missing entry {missing[0]!r}")
+        table = cls(
+            classes=meta["classes"],
+            sequences=meta["sequences"],
+            detectors=meta["detectors"],
+            settings=tuple(name for name, _ in meta["settings"]),
+            thresholds=tuple(thr for _, thr in meta["settings"]),
+            frame_index=data["frame_index"],
+            timestamp=data["timestamp"],
+            mean_pixel=data["mean_pixel"],
+            obs_index=data["obs_index"],
+            obs=data["obs"],
+            gt_rows=_Ragged(data["gt_offsets"], {k: data[f"gt_{k}"] for k in _GT_FIELDS}),
+            pred_rows=tuple(
+                _Ragged(data[f"pred{i}_offsets"], {k: data[f"pred{i}_{k}"] for k in _PRED_FIELDS})
+                for i in range(n_det)
+            ),
+            ap_cache=data["ap"],
+            empty_ap=data["empty_ap"],
+            meta={k: meta[k] for k in ("source", "built") if k in meta},
+            conditions={k[5:]: data[k] for k in data if k.startswith("cond_")},
+        )
         table._check(path)
         return table
 
     def _check(self, path: Path) -> None:
-        n = self.num_frames
+        """Every array of a loaded table: its dtype kind, shape and values (the one place a
+        table file is validated; the arrays are cast to their stored dtypes here)."""
+
+        def fail(what: str) -> InputError:
+            return InputError(f"{path}: {what}")
+
+        n, k_obs = self.num_frames, None
+        if self.frame_index.ndim != 1:
+            raise fail(f"entry 'frame_index' must be 1-d, got shape {list(self.frame_index.shape)}")
         if sum(s.length for s in self.sequences) != n:
-            raise InputError(f"{path}: sequence lengths do not add up to the {n} frames")
-        shapes_ok = (
-            self.ap_cache.shape[:3] == (len(self.settings), len(self.detectors), n)
-            and self.empty_ap.shape == (n,)
-            and self.gt_rows.offsets.shape == (n + 1,)
-            and all(r.offsets.shape == (n + 1,) for r in self.pred_rows)
-            and all(v.shape == (n,) for v in self.conditions.values())
+            raise fail(f"sequence lengths do not add up to the {n} frames")
+        self.frame_index = _array(path, "frame_index", self.frame_index, "i", (n,))
+        self.timestamp = _array(path, "timestamp", self.timestamp, "f", (n,))
+        self.mean_pixel = _array(path, "mean_pixel", self.mean_pixel, "f", (n,), np.float32)
+        self.obs = _array(path, "obs", self.obs, "u", (None, 3, OBS_SIZE, OBS_SIZE), np.uint8)
+        k_obs = int(self.obs.shape[0])
+        self.obs_index = _array(path, "obs_index", self.obs_index, "i", (n,), lo=-1, hi=k_obs - 1)
+        s, d = len(self.settings), len(self.detectors)
+        self.ap_cache = _array(path, "ap", self.ap_cache, "f", (s, d, n, None), lo=0.0, hi=1.0)
+        if self.ap_cache.shape[3] < 1:
+            raise fail("entry 'ap' has no ages (its last axis is empty)")
+        self.empty_ap = _array(path, "empty_ap", self.empty_ap, "f", (n,), lo=0.0, hi=1.0)
+        n_cls = len(self.classes)
+        self.gt_rows = _check_ragged(
+            path,
+            "gt",
+            self.gt_rows,
+            n,
+            {
+                "xyxy": ("f", (4,), np.float32, None, None),
+                "labels": ("i", (), np.int64, ANY_CLASS, n_cls - 1),
+                "ignore": ("b", (), np.bool_, None, None),
+                "track": ("i", (), np.int64, None, None),
+            },
         )
-        if not shapes_ok:
-            raise InputError(f"{path}: array shapes do not match the table's {n} frames")
+        gt = self.gt_rows.fields
+        if ((gt["labels"] == ANY_CLASS) & ~gt["ignore"]).any():
+            raise fail("entry 'gt_labels' has an all-class box (-1) that is not marked ignore")
+        self.pred_rows = tuple(
+            _check_ragged(
+                path,
+                f"pred{i}",
+                rows,
+                n,
+                {
+                    "xyxy": ("f", (4,), np.float32, None, None),
+                    "scores": ("f", (), np.float32, None, None),
+                    "labels": ("i", (), np.int64, 0, n_cls - 1),
+                },
+            )
+            for i, rows in enumerate(self.pred_rows)
+        )
+        self.conditions = {
+            k: _array(path, f"cond_{k}", v, "U", (n,)) for k, v in self.conditions.items()
+        }
+
+
+#: the ragged fields of the ground truth and of each detector's predictions, in file order
+_GT_FIELDS = ("xyxy", "labels", "ignore", "track")
+_PRED_FIELDS = ("xyxy", "scores", "labels")
+#: dtype kinds an array may have for each kind it is read as ("i": any integer)
+_KINDS = {"i": "iu", "f": "fiu", "u": "u", "b": "b", "U": "U"}
+
+
+def memory_limit() -> int:
+    """The most bytes a table's arrays may claim in all: half this machine's physical
+    memory (a zip bomb, a few KB of deflated zeros claiming gigabytes, is refused before
+    it is inflated; a real table that big would not fit anyway)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (AttributeError, ValueError, OSError):  # no sysconf (Windows): 8 GiB
+        return 8 * 2**30
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file, read without pickle. Before any array is made, each
+    entry's header is read and must claim exactly the bytes the entry holds, and the whole
+    must not expand beyond :data:`MAX_EXPANSION` times the file: a header claiming 10**12
+    elements, or a zip bomb, is an error, not an allocation."""
+    import zipfile
+
+    from numpy.lib import format as npy
+
+    def bad(what: object) -> InputError:
+        return InputError(f"{path} is not a prediction table (.npz): {what}")
+
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as exc:
+        raise bad(f"not a zip archive ({exc})") from None
+    out: dict[str, np.ndarray] = {}
+    with archive:
+        infos = [i for i in archive.infolist() if not i.is_dir()]
+        total, limit = sum(i.file_size for i in infos), memory_limit()
+        if total > limit:
+            raise bad(
+                f"its entries claim {total:,} bytes, more than half this machine's memory "
+                f"({limit:,} bytes)"
+            )
+        for info in infos:
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            try:
+                with archive.open(info) as fh:
+                    version = npy.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _, dtype = npy.read_array_header_1_0(fh)
+                    elif version in ((2, 0), (3, 0)):
+                        shape, _, dtype = npy.read_array_header_2_0(fh)
+                    else:
+                        raise ValueError(f"unknown .npy version {version}")
+                    header = fh.tell()
+                if dtype.hasobject:
+                    raise bad(f"entry {key!r} holds Python objects (pickled data is not read)")
+                size = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if header + size != info.file_size:
+                    raise bad(
+                        f"entry {key!r} claims shape {list(shape)} of {dtype} ({size:,} bytes) "
+                        f"but holds {max(info.file_size - header, 0):,} bytes"
+                    )
+                with archive.open(info) as fh:
+                    out[key] = npy.read_array(fh, allow_pickle=False)
+            except InputError:
+                raise
+            except (
+                zipfile.BadZipFile,
+                OSError,
+                EOFError,
+                ValueError,
+                TypeError,
+                KeyError,
+                RuntimeError,  # an encrypted entry
+                NotImplementedError,  # a compression method zipfile lacks
+            ) as exc:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise bad(f"entry {key!r} is damaged ({first})") from None
+    return out
+
+
+def _parse_meta(path: Path, raw: np.ndarray) -> dict[str, Any]:
+    """The ``meta`` entry: UTF-8 JSON, checked key by key (classes, sequences, detectors,
+    IoU settings) and turned into the table's objects."""
+
+    def fail(what: str) -> InputError:
+        return InputError(f"{path}: prediction table meta: {what}")
+
+    if raw.dtype != np.uint8 or raw.ndim != 1:
+        raise InputError(f"{path} is not a prediction table: no readable 'meta' entry")
+    try:
+        meta = json.loads(raw.tobytes().decode("utf-8"))
+    except (ValueError, RecursionError):
+        raise InputError(f"{path} is not a prediction table: no readable 'meta' entry") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path} is not a prediction table: its 'meta' is not a JSON object")
+    if meta.get("format") != FORMAT:
+        raise InputError(
+            f"{path} is not an edge-buffet prediction table (format {shown(meta.get('format'))})"
+        )
+    version = meta.get("version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise fail(f"version must be a whole number, got {shown(version)}")
+    if version > VERSION:
+        raise InputError(
+            f"{path} has table format version {version}; this edge-buffet reads up to {VERSION}"
+        )
+
+    def whole(v: Any, lo: int, hi: int = 2**62) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+
+    number = finite_number
+
+    def records(key: str) -> list[dict[str, Any]]:
+        items = meta.get(key)
+        if not isinstance(items, list) or not all(isinstance(it, dict) for it in items):
+            raise fail(f"{key} must be a list of objects, got {shown(items)}")
+        return items
+
+    class_items = records("classes")
+    try:
+        classes = ClassList.from_json(class_items)
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise fail(f"classes: {exc}") from None
+    seqs: list[SequenceInfo] = []
+    start = 0
+    for i, s in enumerate(records("sequences")):
+        where = f"sequences[{i}]"
+        extra = set(s) - {"name", "fps", "start", "length", "width", "height"}
+        if extra:
+            raise fail(f"{where}: unknown key {shown(sorted(map(str, extra))[0])}")
+        name, fps = s.get("name"), s.get("fps")
+        fps_value: Any = fps
+        if not isinstance(name, str) or not name:
+            raise fail(f"{where}: name must be text, got {shown(name)}")
+        if not number(fps_value) or not fps_value > 0:
+            raise fail(f"{where}: fps must be a positive number, got {shown(fps)}")
+        if not whole(s.get("length"), 0) or s.get("start") != start:
+            raise fail(
+                f"{where}: start {shown(s.get('start'))} and length {shown(s.get('length'))} "
+                f"must be whole numbers, the sequence starting where the one before ends ({start})"
+            )
+        for key in ("width", "height"):
+            if s.get(key) is not None and not whole(s[key], 1, 2**31):
+                raise fail(f"{where}: {key} must be a positive whole number, got {shown(s[key])}")
+        seqs.append(
+            SequenceInfo(
+                name, float(fps_value), start, s["length"], s.get("width"), s.get("height")
+            )
+        )
+        start += s["length"]
+    if len({s.name for s in seqs}) != len(seqs):
+        raise fail("two sequences have the same name")
+    dets: list[DetectorInfo] = []
+    for i, d in enumerate(records("detectors")):
+        if set(d) != {"name", "modality"} or not all(
+            isinstance(d[k], str) and d[k] for k in ("name", "modality")
+        ):
+            raise fail(f"detectors[{i}] must be {{name, modality}} (text), got {shown(d)}")
+        dets.append(DetectorInfo(d["name"], d["modality"]))
+    if not dets or len({d.name for d in dets}) != len(dets):
+        raise fail("detectors must be a non-empty list of unique names")
+    settings: list[tuple[str, npt.NDArray[np.float64]]] = []
+    for i, st in enumerate(records("settings")):
+        thr = st.get("thresholds")
+        if (
+            not isinstance(st.get("name"), str)
+            or not isinstance(thr, list)
+            or not thr
+            or not all(number(t) and 0 <= t <= 1 for t in thr)
+        ):
+            raise fail(
+                f"settings[{i}] must be {{name, thresholds: IoU values in [0, 1]}}, got {shown(st)}"
+            )
+        settings.append((st["name"], np.asarray(thr, np.float64)))
+    if not settings:
+        raise fail("settings must name at least one IoU setting")
+    out = {k: meta[k] for k in ("source", "built") if isinstance(meta.get(k), str)}
+    out.update(classes=classes, sequences=tuple(seqs), detectors=tuple(dets), settings=settings)
+    return out
+
+
+def _array(
+    path: Path,
+    key: str,
+    a: np.ndarray,
+    kind: str,
+    shape: tuple[int | None, ...],
+    dtype: Any = None,
+    lo: float | None = None,
+    hi: float | None = None,
+    nan_ok: bool = True,
+) -> np.ndarray:
+    """One array of a table file checked: dtype kind, shape (None: any length), finite
+    (NaN allowed where ``nan_ok``, as in the AP cache), within [lo, hi]; cast to ``dtype``
+    (default: int64 for integers, float64 for floats)."""
+
+    def fail(what: str) -> InputError:
+        return InputError(f"{path}: entry {key!r} {what}")
+
+    if a.dtype.kind not in _KINDS[kind] or (kind == "u" and a.dtype != np.uint8):
+        expected = {"i": "integers", "f": "numbers", "u": "uint8", "b": "bool", "U": "text"}
+        raise fail(f"has dtype {a.dtype}, expected {expected[kind]}")
+    if a.ndim != len(shape) or any(
+        w is not None and w != h for w, h in zip(shape, a.shape, strict=True)
+    ):
+        want = ["*" if w is None else w for w in shape]
+        raise fail(f"has shape {list(a.shape)}, expected {want}")
+    if dtype is None:
+        dtype = {"i": np.int64, "f": np.float64}.get(kind, a.dtype)
+    values = a
+    if a.size and a.dtype.kind == "f":
+        finite = np.isfinite(a)
+        if not finite.all():
+            if not nan_ok or np.isinf(a).any():
+                raise fail("holds values that are not finite")
+            values = a[finite]
+        if np.dtype(dtype) == np.float32 and a.dtype.itemsize > 4 and values.size:
+            if np.abs(values).max() > _F32_MAX:
+                raise fail("holds values beyond the float32 range")
+    elif a.size and a.dtype == np.uint64 and a.max() > np.iinfo(np.int64).max:
+        raise fail("holds integers beyond the int64 range")
+    if values.size and lo is not None and values.min() < lo:
+        raise fail(f"holds values below {lo:g}")
+    if values.size and hi is not None and values.max() > hi:
+        raise fail(f"holds values above {hi:g}")
+    return np.ascontiguousarray(a.astype(dtype, copy=False))
+
+
+def _check_ragged(
+    path: Path,
+    prefix: str,
+    rows: _Ragged,
+    n: int,
+    fields: Mapping[str, tuple[str, tuple[int, ...], Any, float | None, float | None]],
+) -> _Ragged:
+    """A ragged block (``{prefix}_offsets`` and its fields) checked: offsets (n + 1,) from 0,
+    non-decreasing, ending at the fields' length; fields of their kind, shape and range;
+    boxes with x1 <= x2 and y1 <= y2."""
+    offsets = _array(path, f"{prefix}_offsets", rows.offsets, "i", (n + 1,))
+    if offsets[0] != 0 or (np.diff(offsets) < 0).any():
+        raise InputError(f"{path}: entry '{prefix}_offsets' must start at 0 and never decrease")
+    m = int(offsets[-1])
+    out = {}
+    for name, (kind, tail, dtype, lo, hi) in fields.items():
+        out[name] = _array(
+            path, f"{prefix}_{name}", rows.fields[name], kind, (m, *tail), dtype, lo, hi, False
+        )
+    boxes = out["xyxy"]
+    if ((boxes[:, 2] < boxes[:, 0]) | (boxes[:, 3] < boxes[:, 1])).any():
+        raise InputError(f"{path}: entry '{prefix}_xyxy' has a box with x2 < x1 or y2 < y1")
+    return _Ragged(offsets, out)
 
 
 #: (width, height) when nothing else tells: KITTI's camera image
@@ -592,13 +889,23 @@ def frame_conditions(tags: Seq[Mapping[str, Any]]) -> dict[str, npt.NDArray[np.s
         "lighting": ("lighting", str),
         "weather": ("weather", str),
         "glare": ("glare", lambda v: "glare" if v else "no glare"),
-        "motion": ("ego_speed", lambda v: "stopped" if float(v) < STOPPED_SPEED else "moving"),
+        "motion": ("ego_speed", lambda v: "stopped" if _speed(v) < STOPPED_SPEED else "moving"),
     }
     for group in CONDITION_GROUPS:
         tag, read = readers[group]
         if all(tag in t for t in tags):
             out[group] = np.array([read(t[tag]) for t in tags])
     return out
+
+
+def _speed(value: Any) -> float:
+    """A frame's ``ego_speed`` tag as a number (an InputError when it is not one)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(
+            f"frame tag ego_speed must be a number (m/s), got {shown(value)}"
+        ) from None
 
 
 def _concat_ragged(parts: Seq[_Ragged]) -> _Ragged:
@@ -811,21 +1118,27 @@ def _save_partial(
 def _load_partial(
     work: Path | None, seq: str, names: list[str], n: int, digest: str
 ) -> list[tuple[Detections, ...]] | None:
+    """A finished sequence's predictions from the work folder, or None where there are none
+    to reuse: none made yet, made by another buffet or on other frames, or a file that is
+    not a readable partial result (it is a cache: the sequence is run again)."""
     if work is None or not _partial_path(work, seq).is_file():
         return None
-    with np.load(_partial_path(work, seq), allow_pickle=False) as z:
-        if json.loads(bytes(z["names"]).decode()) != names:
+    try:
+        z = _read_npz(_partial_path(work, seq))
+        if json.loads(z["names"].tobytes().decode()) != names:
             return None  # made with another portfolio: run again
-        if "digest" not in z or bytes(z["digest"]).decode() != digest:
+        if "digest" not in z or z["digest"].tobytes().decode() != digest:
             return None  # other model files or other frames under the same names: run again
         out = []
         for k in range(len(names)):
             rows = _Ragged(
                 z[f"d{k}_offsets"], {f: z[f"d{k}_{f}"] for f in ("xyxy", "scores", "labels")}
             )
-            if rows.offsets.size != n + 1:
+            if rows.offsets.shape != (n + 1,):
                 return None
             out.append(
                 tuple(Detections(**{f: v for f, v in rows.rows(i).items()}) for i in range(n))
             )
+    except (KeyError, TypeError, ValueError, IndexError, RecursionError):  # InputError too
+        return None
     return out

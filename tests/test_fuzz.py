@@ -1,5 +1,7 @@
-"""Fuzzing the parsers: any input gives a valid object or the one-line InputError, never
-another exception, and never a half-written output file."""
+"""Fuzzing the parsers: any input gives a valid object or the one-line InputError that
+names the file, never another exception, and never a half-written output file.
+(tests/test_fuzz_files.py feeds every file format binary, truncated, huge and out-of-range
+content through the loaders the CLI uses.)"""
 
 import json
 import os
@@ -41,8 +43,14 @@ values = st.recursive(
 )
 
 
-def _one_line(exc: InputError) -> None:
-    assert str(exc) and "\n" not in str(exc).strip()
+def _one_line(exc: InputError, name: str) -> None:
+    """One line that names the file ``name`` (and is not a quoted 10 MB value)."""
+    from edge_buffet.errors import MAX_MESSAGE
+
+    msg = str(exc)
+    assert msg and "\n" not in msg and "\r" not in msg, msg
+    assert name in msg, f"{name!r} not in {msg!r}"
+    assert len(msg) <= MAX_MESSAGE
 
 
 def _keys(*names):
@@ -81,7 +89,7 @@ def test_kitti_labels_and_detections(tmp_path, lines):
         ds = read_kitti_tracking(root)
         read_kitti_detections(root, "rrc", ds)
     except InputError as exc:
-        _one_line(exc)
+        _one_line(exc, "0000.txt")  # the label file or the detections file
 
 
 @FUZZ
@@ -115,12 +123,12 @@ def test_coco_dataset_and_results(tmp_path, doc, results):
     try:
         ds = read_coco_dataset(gt)
     except InputError as exc:
-        _one_line(exc)
+        _one_line(exc, "gt.json")
         return
     try:
         read_coco_results(res, ds, "pred")
     except InputError as exc:
-        _one_line(exc)
+        _one_line(exc, "res.json")
 
 
 @FUZZ
@@ -144,9 +152,9 @@ def test_coco_dataset_and_results(tmp_path, doc, results):
 )
 def test_profile_documents(doc):
     try:
-        prof = parse_profile(doc)
+        prof = parse_profile(doc, "board.yaml")
     except InputError as exc:
-        _one_line(exc)
+        _one_line(exc, "board.yaml")
         return
     for name in prof.detectors:
         assert prof.timing(name).quantile(0.99) >= 0
@@ -174,7 +182,7 @@ def test_portfolio_documents(tmp_path, doc):
     try:
         parse_portfolio(doc, tmp_path / "buffet.yaml")
     except InputError as exc:
-        _one_line(exc)
+        _one_line(exc, "buffet.yaml")
 
 
 @FUZZ
@@ -189,7 +197,7 @@ def test_onnx_metadata(text):
     try:
         parse_metadata(text, "model.onnx")
     except InputError as exc:
-        _one_line(exc)
+        _one_line(exc, "model.onnx")
 
 
 @FUZZ
@@ -205,7 +213,132 @@ def test_yaml_files_through_the_loaders(tmp_path, text):
         try:
             load(path)
         except InputError as exc:
-            _one_line(exc)
+            _one_line(exc, "x.yaml")
+
+
+# the numbers a file can hold beyond the usual: huge integers, denormals, 1e308
+numbers = st.one_of(
+    st.integers(-3, 10),
+    st.sampled_from([0, -1, 2**31, 2**63, 10**30, 10**400, 5e-324, 1e308, -1e308]),
+    st.floats(allow_nan=True, allow_infinity=True),
+)
+hostile = st.one_of(values, numbers)
+
+
+@FUZZ
+@given(
+    doc=st.one_of(
+        values,
+        st.dictionaries(
+            st.sampled_from(
+                [
+                    "steps",
+                    "lr",
+                    "gamma",
+                    "buffer",
+                    "batch_size",
+                    "atoms",
+                    "hidden",
+                    "n_step",
+                    "eps_start",
+                    "eps_end",
+                    "threads",
+                    "seed",
+                    "precision",
+                    "discount",
+                ]
+            ),
+            hostile,
+            max_size=5,
+        ),
+    )
+)
+def test_train_config_documents(tmp_path, doc):
+    """`train --config FILE`: a valid config or one line naming the file."""
+    pytest.importorskip("torch")
+    from edge_buffet.rl.agent import RainbowConfig
+
+    path = tmp_path / "agent.yaml"
+    path.write_text(
+        json.dumps(doc, allow_nan=True).replace("NaN", ".nan").replace("Infinity", ".inf")
+    )
+    try:
+        cfg = RainbowConfig.from_file(path)
+    except InputError as exc:
+        _one_line(exc, "agent.yaml")
+        return
+    assert 0 <= cfg.gamma < 1 and cfg.steps >= 1 and 0 < cfg.lr and 1 <= cfg.buffer <= 10**7
+
+
+@FUZZ
+@given(
+    doc=st.one_of(
+        values,
+        st.fixed_dictionaries(
+            {"format": st.just("edge-buffet-table")},
+            optional={
+                "version": hostile,
+                "classes": st.one_of(values, st.lists(_keys("id", "name"), max_size=3)),
+                "sequences": st.one_of(
+                    values,
+                    st.lists(
+                        st.dictionaries(
+                            st.sampled_from(["name", "fps", "start", "length", "width"]),
+                            hostile,
+                            max_size=5,
+                        ),
+                        max_size=2,
+                    ),
+                ),
+                "detectors": st.one_of(values, st.lists(_keys("name", "modality"), max_size=2)),
+                "settings": st.one_of(values, st.lists(_keys("name", "thresholds"), max_size=2)),
+            },
+        ),
+    )
+)
+def test_table_meta_documents(doc):
+    """A prediction table's ``meta`` entry: checked key by key, one line naming the file."""
+    import numpy as np
+
+    from edge_buffet.table import _parse_meta
+
+    raw = np.frombuffer(json.dumps(doc, allow_nan=True).encode(), np.uint8)
+    try:
+        _parse_meta(Path("t.npz"), raw)
+    except InputError as exc:
+        _one_line(exc, "t.npz")
+
+
+@FUZZ
+@given(
+    doc=st.one_of(
+        values,
+        st.fixed_dictionaries(
+            {
+                "actions": st.one_of(values, st.just(["a", "b"])),
+                "observation": st.one_of(values, st.just("rgb84")),
+            },
+            optional={
+                "channels": hostile,
+                "age_scale": hostile,
+                "val_ap": hostile,
+                "val_singles": st.one_of(values, st.dictionaries(st.just("a"), hostile)),
+                "val_sequences": values,
+            },
+        ),
+    )
+)
+def test_policy_metadata_documents(doc):
+    """An exported policy's ``edge_buffet_policy`` metadata, then what `--policy best:`
+    and the lost-on-validation warning read from it."""
+    from edge_buffet.policies import _policy_meta, lost_on_validation
+
+    try:
+        meta = _policy_meta(json.dumps(doc, allow_nan=True), "policy.onnx")
+    except InputError as exc:
+        _one_line(exc, "policy.onnx")
+        return
+    lost_on_validation(meta)
 
 
 def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
@@ -220,3 +353,26 @@ def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
     assert yaml.safe_load(Path(target).read_text()) == "old"
+
+
+def test_a_device_or_pipe_is_never_replaced_by_an_output(tmp_path):
+    """Every writer renames a finished temporary file onto its target: a pipe (or
+    /dev/null) there is refused in one line, and stays what it was."""
+    from edge_buffet.fileio import atomic_write, check_writable, replacing
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+
+    def via_atomic_write():
+        with atomic_write(fifo) as fh:
+            fh.write("x")
+
+    def via_replacing():
+        with replacing(fifo) as tmp:
+            tmp.write_text("x")
+
+    for write in (lambda: check_writable(fifo), via_atomic_write, via_replacing):
+        with pytest.raises(InputError, match="is a device, pipe or socket, not a file") as exc:
+            write()
+        _one_line(exc.value, fifo.name)
+        assert fifo.is_fifo() and sorted(tmp_path.iterdir()) == [fifo]

@@ -169,6 +169,8 @@ class _Check:
     def integer(self, value: Any, item: str, name: str) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.fail(item, f"{name} must be an integer, got {_show(value)}")
+        if not -(2**63) <= value < 2**63:  # ids, indices and track ids are stored as int64
+            raise self.fail(item, f"{name} is out of the int64 range: {_show(value)}")
         return value
 
     def number(self, value: Any, item: str, name: str) -> float:
@@ -247,16 +249,9 @@ class _Check:
 
 
 def _load_json(path: Path) -> Any:
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(f"{where(path)}: file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{where(path)}: is a directory, not a JSON file") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{where(path)}: not a UTF-8 text file") from None
-    except OSError as e:
-        raise InputError(f"{where(path)}: cannot read ({e.strerror or e})") from None
+    from edge_buffet.fileio import read_text
+
+    text = read_text(path, encoding="utf-8-sig")
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
@@ -265,6 +260,8 @@ def _load_json(path: Path) -> Any:
         ) from None
     except RecursionError:
         raise InputError(f"{where(path)}: not valid JSON: nested too deeply") from None
+    except ValueError as e:  # int() of a number of 10,000 digits
+        raise InputError(f"{where(path)}: not valid JSON: {str(e).split(';')[0]}") from None
 
 
 # --------------------------------------------------------------------------- reading
@@ -372,6 +369,10 @@ def _read_images(
         tags[IMAGE_ID_TAG] = ident
         stamp = img.get("timestamp")
         timestamp = index / video.fps if stamp is None else chk.number(stamp, item, "timestamp")
+        if not math.isfinite(timestamp):  # frame_index 10**18 at 1e-300 fps
+            raise chk.fail(
+                item, f"frame_index {index} at {video.fps:g} fps has no finite timestamp"
+            )
         width, height = chk.positive_int(img, "width", item), chk.positive_int(img, "height", item)
         video.images[index] = ident
         images[ident] = _Image(item, video_id, index, timestamp, paths, tags, width, height)

@@ -42,10 +42,31 @@ def load_frames(
     if path.is_file():
         return _video_frames(path, limit)
     root = path / "image_02" if (path / "image_02").is_dir() else path
-    files = sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    files = sorted(_images_under(root))
     if not files:
         raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) under {path}")
     return [read_image(p) for p in _spread(files, limit)]
+
+
+#: the most folder entries a search for images looks at (``--inputs /`` is a mistake)
+MAX_SCAN = 200_000
+
+
+def _images_under(root: Path) -> list[Path]:
+    """The image files under ``root`` (recursively, symbolic links to folders not
+    followed); looking at more than :data:`MAX_SCAN` entries is a one-line error."""
+    import os
+
+    found, seen = [], 0
+    for folder, dirs, names in os.walk(root):
+        seen += len(dirs) + len(names)
+        if seen > MAX_SCAN:
+            raise InputError(
+                f"more than {MAX_SCAN:,} files and folders under {root}: point at the folder "
+                "that holds the images"
+            )
+        found += [Path(folder, n) for n in names if Path(n).suffix.lower() in IMAGE_SUFFIXES]
+    return found
 
 
 def _spread(items: list[Path], limit: int) -> list[Path]:

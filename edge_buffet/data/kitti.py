@@ -51,7 +51,8 @@ import numpy as np
 from edge_buffet.classes import ClassList
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.errors import InputError, suggest, where
+from edge_buffet.errors import InputError, brief, shown, suggest, where
+from edge_buffet.fileio import read_text
 
 KITTI_CLASSES = ClassList(("car", "pedestrian"))
 KITTI_FPS = 10.0
@@ -79,35 +80,58 @@ KNOWN_MODALITIES = {"rrc": "rgb", "pointrcnn": "lidar"}
 MAX_FRAMES = 100_000
 
 
+#: the largest magnitude a box coordinate or score may have: they are stored as float32
+_F32_MAX = float(np.finfo(np.float32).max)
+#: track ids are stored as int64
+_MAX_TRACK = 2**63 - 1
+
+
 def _too_many(what: str) -> str:
     return f"{what}, more than the {MAX_FRAMES:,} frames a KITTI read may hold"
+
+
+def _lines(path: Path) -> list[str]:
+    """The lines of a KITTI text file; a binary, missing or unreadable file is an InputError
+    naming it."""
+    return read_text(path).splitlines()
+
+
+def _box_ok(box: list[float]) -> bool:
+    """A box that float32 holds exactly enough: finite, within float32's range, x1 <= x2 and
+    y1 <= y2."""
+    return (
+        len(box) == 4
+        and all(np.isfinite(v) and abs(v) <= _F32_MAX for v in box)
+        and box[0] <= box[2]
+        and box[1] <= box[3]
+    )
 
 
 def read_seqmap(root: Path) -> dict[str, int]:
     """Sequence name -> number of frames from ``seqmap.txt``."""
     path = root / "seqmap.txt"
     out: dict[str, int] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(_lines(path), start=1):
         fields = line.split()
         if not fields:
             continue
         if len(fields) != 4:
             raise InputError(
-                f"{where(path, lineno)}: expected 'SEQ empty START NFRAMES', got {line!r}"
+                f"{where(path, lineno)}: expected 'SEQ empty START NFRAMES', got {shown(line)}"
             )
         try:
             n = int(fields[3])
         except ValueError:
             raise InputError(
-                f"{where(path, lineno)}: frame count {fields[3]!r} is not an integer"
+                f"{where(path, lineno)}: frame count {shown(fields[3])} is not an integer"
             ) from None
         if n < 0:
             raise InputError(f"{where(path, lineno)}: negative frame count {n}")
         if fields[0] in out:
-            raise InputError(f"{where(path, lineno)}: sequence {fields[0]} listed twice")
+            raise InputError(f"{where(path, lineno)}: sequence {brief(fields[0])} listed twice")
         total = sum(out.values()) + n
         if total > MAX_FRAMES:
-            claim = f"sequence {fields[0]} claims {n:,} frames"
+            claim = f"sequence {brief(fields[0])} claims {n:,} frames"
             if out:
                 claim += f" ({total:,} with the sequences before it)"
             raise InputError(f"{where(path, lineno)}: {_too_many(claim)}")
@@ -143,7 +167,7 @@ def _sequence_names(root: Path, sequences: Iterable[str] | None) -> dict[str, in
 
 def _parse_labels(path: Path) -> list[tuple[int, int, str, list[float]]]:
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(_lines(path), start=1):
         fields = line.split()
         if not fields:
             continue
@@ -154,7 +178,7 @@ def _parse_labels(path: Path) -> list[tuple[int, int, str, list[float]]]:
         kind = fields[2]
         if kind not in _ALL_TYPES:
             raise InputError(
-                f"{where(path, lineno)}: unknown object type {kind!r}{suggest(kind, _ALL_TYPES)}"
+                f"{where(path, lineno)}: unknown object type {shown(kind)}{suggest(kind, _ALL_TYPES)}"
             )
         try:
             frame, track = int(fields[0]), int(fields[1])
@@ -167,9 +191,14 @@ def _parse_labels(path: Path) -> list[tuple[int, int, str, list[float]]]:
             raise InputError(f"{where(path, lineno)}: negative frame index {frame}")
         if frame >= MAX_FRAMES:
             raise InputError(f"{where(path, lineno)}: {_too_many(f'frame index {frame:,}')}")
-        if not np.all(np.isfinite(box)) or box[2] < box[0] or box[3] < box[1]:
+        if not -_MAX_TRACK - 1 <= track <= _MAX_TRACK:
             raise InputError(
-                f"{where(path, lineno)}: invalid box {box} (need finite x1<=x2, y1<=y2)"
+                f"{where(path, lineno)}: track id {shown(track)} out of the int64 range"
+            )
+        if not _box_ok(box):
+            raise InputError(
+                f"{where(path, lineno)}: invalid box {box} (need finite x1<=x2, y1<=y2 within "
+                "float32's range)"
             )
         rows.append((frame, track, kind, box))
     return rows
@@ -264,7 +293,7 @@ def _parse_detections(
     boxes: list[list[float]] = []
     scores: list[float] = []
     fmt = ""
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(_lines(path), start=1):
         line = line.strip()
         if not line:
             continue
@@ -295,7 +324,8 @@ def _parse_detections(
                 kind = _POINTRCNN_TYPES.get(int(fields[1]))
                 if kind != cls:
                     raise InputError(
-                        f"{where(path, lineno)}: type {fields[1]} ({kind}) in the folder for class {cls}"
+                        f"{where(path, lineno)}: type {brief(fields[1])} ({kind}) in the folder "
+                        f"for class {cls}"
                     )
             else:
                 frame, box, score = (
@@ -311,14 +341,14 @@ def _parse_detections(
             ) from None
         if not 0 <= frame < n_frames:
             raise InputError(
-                f"{where(path, lineno)}: frame {frame} outside the sequence's 0..{n_frames - 1}"
+                f"{where(path, lineno)}: frame {shown(frame)} outside the sequence's "
+                f"0..{n_frames - 1}"
             )
-        if (
-            not (np.all(np.isfinite(box)) and np.isfinite(score))
-            or box[2] < box[0]
-            or box[3] < box[1]
-        ):
-            raise InputError(f"{where(path, lineno)}: invalid box {box} or score {score}")
+        if not (_box_ok(box) and np.isfinite(score) and abs(score) <= _F32_MAX):
+            raise InputError(
+                f"{where(path, lineno)}: invalid box {box} or score {score} (need finite "
+                "x1<=x2, y1<=y2 and score within float32's range)"
+            )
         frames.append(frame)
         boxes.append(box)
         scores.append(score)

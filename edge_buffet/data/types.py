@@ -58,20 +58,29 @@ def read_image(path: str | Path) -> npt.NDArray[np.uint8]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"image file not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    try:  # OpenCV refuses some files with an exception (a header claiming > 2**30 pixels)
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else "cv2.error"
+        reason = reason.split("error:", 1)[-1].strip()  # without OpenCV's source file
+        raise InputError(f"cannot read image {path} (OpenCV refused it: {reason})") from None
+    if img is None or img.size == 0:
         raise InputError(f"cannot read image {path} (not an image OpenCV can decode)")
     if img.dtype != np.uint8:
         if img.dtype == np.uint16:
             img = (img.astype(np.uint16) >> 8).astype(np.uint8)
         else:
             raise InputError(f"image {path} has unsupported pixel type {img.dtype}")
-    if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, axis=2)
-    elif img.shape[2] == 4:
+    channels = 1 if img.ndim == 2 else int(img.shape[2])
+    if img.ndim == 2 or channels in (1, 2):  # grey, grey + alpha
+        grey = img if img.ndim == 2 else img[:, :, 0]
+        img = np.repeat(grey[:, :, None], 3, axis=2)
+    elif channels == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    else:
+    elif channels == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    else:
+        raise InputError(f"image {path} has {channels} channels (1 to 4 are read)")
     return np.ascontiguousarray(img)
 
 

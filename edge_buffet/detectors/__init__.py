@@ -50,16 +50,23 @@ KINDS: dict[str, Callable[[DetectorSpec, ClassList | None, dict[str, Any]], Dete
 def build_detector(
     spec: DetectorSpec, classes: ClassList | None = None, **context: Any
 ) -> Detector:
-    """A detector from a portfolio entry; bad options are one-line errors naming the detector."""
+    """A detector from a portfolio entry; bad options are one-line errors naming the detector
+    (and the portfolio file, ``context["source"]``, when given)."""
+    source = context.get("source")
+    at = f"{source}: " if source is not None else ""
     factory = KINDS.get(spec.kind)
     if factory is None:
         raise InputError(
-            f"detector {spec.name!r}: unknown kind {spec.kind!r}; kinds: {', '.join(KINDS)}"
+            f"{at}detector {spec.name!r}: unknown kind {spec.kind!r}; kinds: {', '.join(KINDS)}"
         )
     try:
         det = factory(spec, classes, context)
     except TypeError as exc:  # an option the detector does not take
-        raise InputError(f"detector {spec.name!r}: {_option_error(exc)}") from None
+        raise InputError(f"{at}detector {spec.name!r}: {_option_error(exc)}") from None
+    except InputError as exc:
+        if str(exc).startswith(("option ", "unknown option")):  # a bad option: say where
+            raise InputError(f"{at}detector {spec.name!r}: {exc}") from None
+        raise
     if det.modality != spec.modality:
         raise InputError(
             f"detector {spec.name!r}: the portfolio says modality {spec.modality!r}, the model {det.modality!r}"
@@ -73,7 +80,8 @@ def build_portfolio(
     """Every detector of a portfolio, created (and warmed up) before the first frame."""
     classes = ClassList(portfolio.classes) if portfolio.classes else None
     return [
-        build_detector(s, classes, providers=providers, table=table) for s in portfolio.detectors
+        build_detector(s, classes, providers=providers, table=table, source=portfolio.path)
+        for s in portfolio.detectors
     ]
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -11,7 +11,7 @@ import numpy.typing as npt
 from edge_buffet.classes import ClassList
 from edge_buffet.data.types import Frame
 from edge_buffet.detections import Detections
-from edge_buffet.errors import InputError
+from edge_buffet.errors import InputError, shown
 
 Image = npt.NDArray[np.uint8]
 
@@ -26,6 +26,22 @@ class Detector(Protocol):
     classes: ClassList
 
     def detect(self, frame: Frame | Image) -> Detections: ...
+
+
+def option(name: str, value: Any, lo: float, hi: float, integer: bool = False) -> Any:
+    """A detector option (from a portfolio's ``options``) checked to be a number in
+    [lo, hi] (a whole number with ``integer``); else a one-line :class:`InputError`."""
+    kind = "a whole number" if integer else "a number"
+    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type:
+        raise InputError(f"option {name} must be {kind} in [{lo:g}, {hi:g}], got {shown(value)}")
+    try:
+        inside = lo <= float(value) <= hi  # also refuses nan
+    except OverflowError:
+        inside = False
+    if not inside:
+        raise InputError(f"option {name} must be {kind} in [{lo:g}, {hi:g}], got {shown(value)}")
+    return int(value) if integer else float(value)
 
 
 def frame_image(frame: Frame | Image, modality: str) -> Image:

@@ -14,7 +14,7 @@ import numpy as np
 from edge_buffet.classes import ClassList
 from edge_buffet.data.types import Frame
 from edge_buffet.detections import Detections
-from edge_buffet.detectors.base import Image, LabelMap, frame_image
+from edge_buffet.detectors.base import Image, LabelMap, frame_image, option
 from edge_buffet.errors import InputError, suggest
 
 #: the people detector's window (width, height)
@@ -50,13 +50,15 @@ class OpenCvHogDetector:
                 f"unknown HOG setting {setting!r}{suggest(setting, SETTINGS)}; use {', '.join(SETTINGS)}"
             )
         if options:
-            raise InputError(f"detector {name!r}: unknown option(s): {', '.join(options)}")
+            raise InputError(f"unknown option(s): {', '.join(options)}")
         self.name, self.modality = name, modality
         self.classes = classes or ClassList(("pedestrian",))
         self._labels = LabelMap(("pedestrian",), self.classes)
         self.setting = SETTINGS[setting]
-        self.score_threshold = float(score_threshold)
-        self.max_width = max_width
+        self.score_threshold = option("score_threshold", score_threshold, -1e9, 1e9)
+        self.max_width = (
+            None if max_width is None else option("max_width", max_width, 64, 65_536, integer=True)
+        )
         self._hog = cv2.HOGDescriptor()
         self._hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())  # type: ignore[attr-defined]
 

@@ -20,14 +20,22 @@ refused with a one-line error.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from edge_buffet.errors import InputError
+from edge_buffet.errors import InputError, shown
+from edge_buffet.fileio import finite_number, json_object
 
 KEY = "edge_buffet"
 FORMAT = "edge-buffet-detector/1"
+#: the largest input side (pixels) a model may ask for: a frame is resized to it
+MAX_SIDE = 8_192
+#: the largest label offset (labels are int64)
+MAX_LABEL_OFFSET = 2**31 - 1
+
+
+def _whole(value: Any, lo: int, hi: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi
 
 
 @dataclass(frozen=True)
@@ -67,12 +75,7 @@ def parse_metadata(text: str, where: str) -> DetectorMetadata:
     def fail(what: str) -> InputError:
         return InputError(f"{where}: edge_buffet metadata: {what}")
 
-    try:
-        doc = json.loads(text)
-    except ValueError as exc:
-        raise fail(f"not JSON ({exc})") from None
-    if not isinstance(doc, dict):
-        raise fail("must be a JSON object")
+    doc = json_object(text, fail)
     if doc.get("format") != FORMAT:
         raise fail(f"format must be {FORMAT!r}, got {doc.get('format')!r}")
     classes = doc.get("classes")
@@ -82,6 +85,8 @@ def parse_metadata(text: str, where: str) -> DetectorMetadata:
         or not all(isinstance(c, str) and c for c in classes)
     ):
         raise fail("classes must be a non-empty list of names")
+    if len(set(classes)) != len(classes):
+        raise fail("classes has duplicate names")
     modality = doc.get("modality")
     if not isinstance(modality, str) or not modality:
         raise fail("modality must be a name such as rgb or lidar")
@@ -93,44 +98,46 @@ def parse_metadata(text: str, where: str) -> DetectorMetadata:
     if unknown:
         raise fail(f"unknown input key(s): {', '.join(sorted(unknown))}")
     if inp.get("layout", "nchw") not in ("nchw", "nhwc"):
-        raise fail(f"input layout must be nchw or nhwc, got {inp.get('layout')!r}")
-    if inp.get("channels", 3) not in (1, 3):
-        raise fail(f"input channels must be 1 or 3, got {inp.get('channels')!r}")
+        raise fail(f"input layout must be nchw or nhwc, got {shown(inp.get('layout'))}")
+    if not any(_whole(inp.get("channels", 3), c, c) for c in (1, 3)):
+        raise fail(f"input channels must be 1 or 3, got {shown(inp.get('channels'))}")
     if inp.get("dtype", "float32") not in ("float32", "uint8"):
-        raise fail(f"input dtype must be float32 or uint8, got {inp.get('dtype')!r}")
+        raise fail(f"input dtype must be float32 or uint8, got {shown(inp.get('dtype'))}")
     if inp.get("channel_order", "rgb") not in ("rgb", "bgr"):
-        raise fail(f"channel_order must be rgb or bgr, got {inp.get('channel_order')!r}")
+        raise fail(f"channel_order must be rgb or bgr, got {shown(inp.get('channel_order'))}")
     size = inp.get("size")
     if size is not None and not (
-        isinstance(size, list)
-        and len(size) == 2
-        and all(isinstance(v, int) and v > 0 for v in size)
+        isinstance(size, list) and len(size) == 2 and all(_whole(v, 1, MAX_SIDE) for v in size)
     ):
-        raise fail(f"input size must be [height, width] or null, got {size!r}")
+        raise fail(
+            f"input size must be [height, width] (1..{MAX_SIDE} pixels) or null, got {shown(size)}"
+        )
     nums: dict[str, Any] = {}
     for key in ("scale",):
         v = inp.get(key, 1 / 255)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-            raise fail(f"input {key} must be a positive number, got {v!r}")
+        if not finite_number(v) or v <= 0:
+            raise fail(f"input {key} must be a positive number, got {shown(v)}")
         nums[key] = float(v)
     channels = int(inp.get("channels", 3))
     for key, default in (("mean", 0.0), ("std", 1.0)):
         v = inp.get(key, [default] * channels)
-        if not (
-            isinstance(v, list)
-            and len(v) == channels
-            and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)
-        ):
-            raise fail(f"input {key} must be {channels} numbers, got {v!r}")
+        if not (isinstance(v, list) and len(v) == channels and all(finite_number(x) for x in v)):
+            raise fail(f"input {key} must be {channels} numbers, got {shown(v)}")
         if key == "std" and any(x <= 0 for x in v):
-            raise fail(f"input std must be > 0, got {v!r}")
+            raise fail(f"input std must be > 0, got {shown(v)}")
         nums[key] = tuple(float(x) for x in v)
     outputs = doc.get("outputs", {"boxes": "boxes", "scores": "scores", "labels": "labels"})
-    if not isinstance(outputs, dict) or set(outputs) != {"boxes", "scores", "labels"}:
-        raise fail("outputs must name boxes, scores and labels")
+    if (
+        not isinstance(outputs, dict)
+        or set(outputs) != {"boxes", "scores", "labels"}
+        or not all(isinstance(v, str) and v for v in outputs.values())
+    ):
+        raise fail("outputs must name boxes, scores and labels (output names of the model)")
     offset = doc.get("label_offset", 0)
-    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
-        raise fail(f"label_offset must be a whole number >= 0, got {offset!r}")
+    if not _whole(offset, 0, MAX_LABEL_OFFSET):
+        raise fail(
+            f"label_offset must be a whole number in [0, {MAX_LABEL_OFFSET}], got {shown(offset)}"
+        )
     spec = InputSpec(
         name=inp["name"],
         layout=inp.get("layout", "nchw"),

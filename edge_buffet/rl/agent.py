@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge_buffet.errors import InputError
+from edge_buffet.errors import InputError, shown, suggest
 from edge_buffet.rl.math import nstep, project, support
 
 
@@ -83,6 +84,16 @@ class RainbowConfig:
     stay float32)"""
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            if f.name in _RANGES:
+                lo, hi = _RANGES[f.name]
+                setattr(self, f.name, _setting(f.name, getattr(self, f.name), f.type, lo, hi))
+            elif not isinstance(getattr(self, f.name), str):
+                raise InputError(f"{f.name} must be text, got {shown(getattr(self, f.name))}")
+        if self.eps_end > self.eps_start:
+            raise InputError(
+                f"eps_end ({self.eps_end:g}) must not be above eps_start ({self.eps_start:g})"
+            )
         if self.precision not in ("float32", "bf16"):
             raise InputError(f"precision must be float32 or bf16, got {self.precision!r}")
         if self.discount not in ("decision", "frame"):
@@ -91,8 +102,6 @@ class RainbowConfig:
             raise InputError(f"targets must be taken or all, got {self.targets!r}")
         if self.support not in ("reward", "frames"):
             raise InputError(f"support must be reward or frames, got {self.support!r}")
-        if self.threads < 1:
-            raise InputError(f"threads must be >= 1, got {self.threads}")
 
     def scaled(self, steps: int) -> RainbowConfig:
         """The paper's schedule in proportion for a run of ``steps`` (epsilon over all of
@@ -109,25 +118,75 @@ class RainbowConfig:
 
     @classmethod
     def from_file(cls, path: str | Path | None, **overrides: Any) -> RainbowConfig:
+        """The defaults, then the YAML file's settings (checked here, every error naming the
+        file), then ``overrides`` (command-line values; None: not given)."""
         values: dict[str, Any] = {}
+        fields = {f.name: f for f in dataclasses.fields(cls)}
         if path is not None:
-            import yaml
+            from edge_buffet.fileio import load_yaml
 
             p = Path(path)
             if not p.is_file():
                 raise InputError(f"config file not found: {p}")
-            doc = yaml.safe_load(p.read_text()) or {}
+            doc = load_yaml(p)
+            doc = {} if doc is None else doc
             if not isinstance(doc, dict):
                 raise InputError(f"{p}: must be a mapping of setting to value")
+            for k in doc:
+                if k not in fields:
+                    raise InputError(
+                        f"{p}: unknown agent setting {shown(k)}{suggest(str(k), fields)}"
+                    )
+            try:
+                cls(**doc)
+            except InputError as exc:
+                raise InputError(f"{p}: {exc}") from None
             values.update(doc)
         values.update({k: v for k, v in overrides.items() if v is not None})
-        fields = {f.name: f for f in dataclasses.fields(cls)}
         for k in values:
             if k not in fields:
-                from edge_buffet.errors import suggest
-
-                raise InputError(f"unknown agent setting {k!r}{suggest(k, fields)}")
+                raise InputError(f"unknown agent setting {shown(k)}{suggest(str(k), fields)}")
         return cls(**values)
+
+
+#: the range of every numeric setting (the buffer and the network are allocated from these:
+#: a replay of 10 million transitions is about 600 MB)
+_RANGES: dict[str, tuple[float, float]] = {
+    "steps": (1, 10**10),
+    "learning_starts": (0, 10**10),
+    "eps_start": (0.0, 1.0),
+    "eps_end": (0.0, 1.0),
+    "eps_steps": (1, 10**10),
+    "target_every": (1, 10**10),
+    "update_every": (1, 10**6),
+    "batch_size": (1, 65_536),
+    "gamma": (0.0, 0.999999),  # 1 makes the value support infinite
+    "n_step": (1, 1_000),
+    "atoms": (2, 10_001),
+    "lr": (1e-12, 1.0),
+    "adam_eps": (1e-16, 1.0),
+    "buffer": (1, 10_000_000),
+    "hidden": (1, 65_536),
+    "eval_every": (1, 10**10),
+    "seed": (0, 2**63 - 1),
+    "threads": (1, 1_024),
+}
+
+
+def _setting(name: str, value: Any, kind: Any, lo: float, hi: float) -> Any:
+    """A numeric setting checked: a whole number for ``int`` fields (1.0 is taken), a finite
+    number for ``float`` ones, in [lo, hi]; else an InputError naming the setting."""
+    integer = kind in (int, "int")
+    what = "a whole number" if integer else "a number"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{name} must be {what} in [{lo:g}, {hi:g}], got {shown(value)}")
+    if isinstance(value, int):  # exact: 2**63 - 1 is a seed, its float is not
+        inside, whole = lo <= value <= hi, True
+    else:
+        inside, whole = lo <= value <= hi, math.isfinite(value) and value == int(value)
+    if not inside or (integer and not whole):  # also refuses nan
+        raise InputError(f"{name} must be {what} in [{lo:g}, {hi:g}], got {shown(value)}")
+    return int(value) if integer else float(value)
 
 
 class QNetwork(nn.Module):
@@ -435,6 +494,41 @@ def _last_record(log_path: Path, names: Sequence[str], best: float) -> dict[str,
         return {}
 
 
+def _restore(
+    st: dict[str, Any],
+    cfg: RainbowConfig,
+    z: torch.Tensor,
+    net: nn.Module,
+    target: nn.Module,
+    opt: Any,
+    replay: Replay,
+    last: Path,
+) -> tuple[int, float, int]:
+    """Load a ``--resume`` checkpoint into the run's objects: (step, best, episode)."""
+    saved = dict(st.get("config") or {})
+    if saved.get("discount", "decision") != cfg.discount:
+        raise InputError(
+            f"--resume: {last} was trained with discount {saved.get('discount', 'decision')!r}, "
+            f"this run asks for {cfg.discount!r}"
+        )
+    if saved.get("targets", "taken") != cfg.targets:
+        raise InputError(
+            f"--resume: {last} was trained with targets {saved.get('targets', 'taken')!r}, "
+            f"this run asks for {cfg.targets!r}"
+        )
+    if st["z"].shape != z.shape or not torch.allclose(st["z"], z):
+        raise InputError(
+            f"--resume: {last} was trained with the value support [0, {float(st['z'][-1]):g}] "
+            f"over {st['z'].numel()} atoms; these settings give [0, {float(z[-1]):g}] over "
+            f"{z.numel()} (same support, atoms, gamma, sequences and profile needed)"
+        )
+    net.load_state_dict(st["net"])
+    target.load_state_dict(st["target"])
+    opt.load_state_dict(st["opt"])
+    replay.load(st["replay"])
+    return int(st["step"]), float(st["best"]), int(st["episode"])
+
+
 def train(
     env: Any,
     val_env: Any,
@@ -462,29 +556,15 @@ def train(
     if resume:
         if not last.is_file():
             raise InputError(f"--resume: no checkpoint at {last}")
-        st = torch.load(last, map_location="cpu", weights_only=True)
-        saved = dict(st.get("config") or {})
-        if saved.get("discount", "decision") != cfg.discount:
+        st = read_checkpoint(last)
+        try:
+            step, best, episode = _restore(st, cfg, z, net, target, opt, replay, last)
+        except InputError:
+            raise
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
             raise InputError(
-                f"--resume: {last} was trained with discount {saved.get('discount', 'decision')!r}, "
-                f"this run asks for {cfg.discount!r}"
-            )
-        if saved.get("targets", "taken") != cfg.targets:
-            raise InputError(
-                f"--resume: {last} was trained with targets {saved.get('targets', 'taken')!r}, "
-                f"this run asks for {cfg.targets!r}"
-            )
-        if st["z"].shape != z.shape or not torch.allclose(st["z"], z):
-            raise InputError(
-                f"--resume: {last} was trained with the value support [0, {float(st['z'][-1]):g}] "
-                f"over {st['z'].numel()} atoms; these settings give [0, {float(z[-1]):g}] over "
-                f"{z.numel()} (same support, atoms, gamma, sequences and profile needed)"
-            )
-        net.load_state_dict(st["net"])
-        target.load_state_dict(st["target"])
-        opt.load_state_dict(st["opt"])
-        replay.load(st["replay"])
-        step, best, episode = int(st["step"]), float(st["best"]), int(st["episode"])
+                f"--resume: {last}: not a checkpoint of this run ({_first(exc)})"
+            ) from None
         rng = np.random.default_rng([cfg.seed, step])
     info_meta = dict(meta or {})
     info_meta.update(
@@ -639,9 +719,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         st = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise InputError(
-            f"{path}: not a loadable agent checkpoint ({str(exc).splitlines()[0]})"
-        ) from None
+        raise InputError(f"{path}: not a loadable agent checkpoint ({_first(exc)})") from None
     if not isinstance(st, dict):
         raise InputError(f"{path}: not an edge-buffet agent checkpoint")
     return st
@@ -658,11 +736,36 @@ def agent_from_state(
     """:func:`load_agent` on a state :func:`read_checkpoint` has read."""
     if "net" not in st or "meta" not in st:
         raise InputError(f"{path}: not an edge-buffet agent checkpoint")
-    meta = json.loads(st["meta"])
-    cfg = st["config"]
-    net = QNetwork(
-        int(meta["channels"]), len(meta["actions"]), int(cfg["atoms"]), int(cfg["hidden"])
-    )
-    net.load_state_dict(st["net"])
+    try:
+        meta = json.loads(st["meta"])
+        cfg = st["config"]
+        net = QNetwork(
+            _count(meta["channels"]),
+            len(meta["actions"]),
+            _count(cfg["atoms"]),
+            _count(cfg["hidden"]),
+        )
+        net.load_state_dict(st["net"])
+        z = st["z"]
+        if not isinstance(z, torch.Tensor) or z.shape != (net.atoms,):
+            raise ValueError(f"value support of shape {getattr(z, 'shape', None)}")
+    except (KeyError, TypeError, ValueError, RuntimeError, RecursionError) as exc:
+        raise InputError(
+            f"{path}: not a valid edge-buffet agent checkpoint ({_first(exc)})"
+        ) from None
     net.eval()
-    return net, st["z"], meta
+    return net, z, meta
+
+
+def _count(value: Any, hi: int = 65_536) -> int:
+    """A layer size or count from a checkpoint: a whole number in [1, hi] (a corrupt one
+    must not allocate a network of billions of weights)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= hi:
+        raise ValueError(f"{shown(value)} is not a size in [1, {hi}]")
+    return value
+
+
+def _first(exc: BaseException) -> str:
+    """An exception's message, first line (its type when it has none)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

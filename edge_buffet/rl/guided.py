@@ -274,11 +274,25 @@ def train_guided(
     }
 
 
-def load_guided(state: dict[str, Any]) -> tuple[PolicyNet, dict[str, Any]]:
-    meta = json.loads(state["meta"])
-    net = PolicyNet(
-        int(meta["channels"]), len(meta["actions"]), int(state["hidden"]), int(state["members"])
-    )
-    net.load_state_dict(state["net"])
+def load_guided(
+    state: dict[str, Any], path: str | Path = "checkpoint"
+) -> tuple[PolicyNet, dict[str, Any]]:
+    """The guided learner's network and metadata from a checkpoint's state; a state that is
+    not one (a corrupt or foreign file) is a one-line InputError naming ``path``."""
+    from edge_buffet.rl.agent import _count, _first
+
+    try:
+        meta = json.loads(state["meta"])
+        net = PolicyNet(
+            _count(meta["channels"]),
+            len(meta["actions"]),
+            _count(state["hidden"]),
+            _count(state["members"], 1_000),
+        )
+        net.load_state_dict(state["net"])
+    except (KeyError, TypeError, ValueError, RuntimeError, RecursionError) as exc:
+        raise InputError(
+            f"{path}: not a valid edge-buffet guided-learner checkpoint ({_first(exc)})"
+        ) from None
     net.eval()
     return net, meta

@@ -298,20 +298,34 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise InputError(
-            f"{path}: not a loadable checkpoint ({str(exc).splitlines()[0]})"
+            f"{path}: not a loadable checkpoint ({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__})"
         ) from None
+    if not isinstance(state, dict):
+        raise InputError(f"{path}: not an edge-buffet detector checkpoint")
     for key in ("model", "args", "classes", "image_size"):
         if key not in state:
             raise InputError(f"{path}: not an edge-buffet detector checkpoint (no {key!r})")
-    args = state["args"]
-    h, w = state["image_size"]
-    model = build_detector(
-        args["arch"],
-        len(state["classes"]),
-        (int(h), int(w)),
-        input_scale=float(args.get("input_scale", 1.0)),
-    )
-    model.load_state_dict(state["model"])
+    try:
+        args = state["args"]
+        if not all(isinstance(args.get(k), str) for k in ("arch", "modality")):
+            raise ValueError("its args lack the arch and modality")
+        h, w = (int(v) for v in state["image_size"])
+        if not (0 < h <= 8192 and 0 < w <= 8192):
+            raise ValueError(f"image size {h} x {w}")
+        if not state["classes"] or not all(isinstance(c, str) for c in state["classes"]):
+            raise ValueError("no class names")
+        model = build_detector(
+            args["arch"],
+            len(state["classes"]),
+            (h, w),
+            input_scale=float(args.get("input_scale", 1.0)),
+        )
+        model.load_state_dict(state["model"])
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{path}: not a valid edge-buffet detector checkpoint ({first})") from None
     model.eval()
     return model, state
 
