@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from edge_buffet import __version__
-from edge_buffet.errors import InputError
+from edge_buffet.errors import InputError, shown, suggest
 from edge_buffet.learn import expand_sequences, split_sequences
 
 Handler = Callable[[argparse.Namespace], int]
@@ -241,7 +241,7 @@ def _check_regime(args: argparse.Namespace) -> dict[str, Any]:
     return evaluate(
         table,
         load_profile(args.profile),
-        lighting=_lighting_pair(args.lighting),
+        lighting=_lighting_pair(args.lighting, table.detector_names),
         sequences=expand_sequences(table, args.sequences) if args.sequences else None,
         probe_train="rest",
     )
@@ -256,14 +256,21 @@ def _dataset_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _lighting_pair(items: Sequence[str] | None) -> tuple[str, str] | None:
-    """``--lighting DARK,BRIGHT``: the detector for dark frames, then the one for bright ones."""
+def _lighting_pair(items: Sequence[str] | None, names: Sequence[str]) -> tuple[str, str] | None:
+    """``--lighting DARK,BRIGHT``: the detector for dark frames, then the one for bright ones,
+    both of the buffet ``names``."""
     if not items:
         return None
     if len(items) != 2:
         raise InputError(
             "--lighting takes DARK,BRIGHT: the detector for dark frames, then for bright ones"
         )
+    for name in items:
+        if name not in names:
+            raise InputError(
+                f"--lighting {shown(name)}: not a detector of the buffet ({', '.join(names)})"
+                f"{suggest(name, names)}"
+            )
     return items[0], items[1]
 
 
@@ -272,6 +279,8 @@ def _range_arg(value: str) -> tuple[float, float]:
         lo, hi = (float(v) for v in _csv(value))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected MIN,MAX (two numbers), got {value!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX (two finite numbers), got {value!r}")
     return lo, hi
 
 
@@ -290,8 +299,26 @@ def _bounded(kind: type, lo: float, hi: float, what: str) -> Any:
     return parse
 
 
+def _output_file(value: str) -> Path:
+    """An argparse type for a file to write: an existing device, pipe or socket is refused
+    (:func:`~edge_buffet.fileio.refuse_special`)."""
+    from edge_buffet.fileio import refuse_special
+
+    try:
+        refuse_special(value)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("output ")) from None
+    return Path(value)
+
+
 #: a random seed: what NumPy's and torch's generators take
 SEED = _bounded(int, 0, 2**63 - 1, "--seed")
+#: torch threads: at least one (torch refuses 0), at most 1024 (the agent's own bound)
+THREADS = _bounded(int, 1, 1024, "--threads")
+
+
+#: the frame rates a command takes (``run --fps``, ``profile show --fps``, ...)
+FPS_RANGE = (0.01, 1000.0)
 
 
 def _fps_list(value: str) -> list[float]:
@@ -299,8 +326,9 @@ def _fps_list(value: str) -> list[float]:
         out = [float(v) for v in _csv(value)]
     except ValueError:
         raise argparse.ArgumentTypeError(f"frame rates must be numbers, got {value!r}") from None
-    if any(not (f > 0) for f in out):
-        raise argparse.ArgumentTypeError(f"frame rates must be > 0, got {value!r}")
+    lo, hi = FPS_RANGE
+    if any(not (lo <= f <= hi) for f in out):  # also refuses nan
+        raise argparse.ArgumentTypeError(f"frame rates must lie in [{lo:g}, {hi:g}], got {value!r}")
     return out
 
 
@@ -397,7 +425,10 @@ def _calibrate(args: argparse.Namespace) -> int:
     if result.failures:
         names = ", ".join(result.failures)
         print(
-            f"edge-buffet: error: {len(result.failures)} model(s) failed: {names} (the others are in {args.out})",
+            _one_line(
+                f"edge-buffet: error: {len(result.failures)} model(s) failed: {names} "
+                f"(the others are in {args.out})"
+            ),
             file=sys.stderr,
         )
         return 2
@@ -450,46 +481,15 @@ def _detector_train(args: argparse.Namespace) -> int:
 def _detector_export(args: argparse.Namespace) -> int:
     _need_torch()
     from edge_buffet.fileio import check_writable
-    from edge_buffet.train.detector import load_checkpoint
-    from edge_buffet.train.export import export_detector, parity
+    from edge_buffet.train.export import export_checkpoint
 
     check_writable(args.out)
-    model, state = load_checkpoint(args.checkpoint)
-    size = (args.height, args.width) if args.height and args.width else tuple(state["image_size"])
-    modality = state["args"]["modality"]
-    export_detector(
-        model,
-        args.out,
-        state["classes"],
-        modality,
-        (int(size[0]), int(size[1])),
-        dynamic=args.dynamic,
-        extra={"arch": state["args"]["arch"], "epochs": state.get("epoch")},
-    )
-    frames: list[np.ndarray]
-    if args.frames is not None:
-        from edge_buffet.data.images import load_frames
-
-        frames = list(load_frames(args.frames, limit=8, modality=modality))
-    else:
-        rng = np.random.default_rng(0)
-        frames = [
-            rng.integers(0, 256, (int(size[0]), int(size[1]), 3), dtype=np.uint8) for _ in range(4)
-        ]
-    if not args.dynamic:
-        import cv2
-
-        frames = [
-            cv2.resize(f, (int(size[1]), int(size[0]))) if f.shape[:2] != tuple(size) else f
-            for f in frames
-        ]
-    report = parity(model, args.out, frames)
+    if (args.height is None) != (args.width is None):
+        raise InputError("--height and --width go together: give both (the input size) or neither")
+    size = (args.height, args.width) if args.height else None
+    report = export_checkpoint(args.checkpoint, args.out, size, args.dynamic, args.frames)
     print(f"wrote {args.out}")
     print(report.summary())
-    if not report.ok:
-        raise InputError(
-            f"export of {args.checkpoint} failed the parity check: {'; '.join(report.problems) or report.summary()}"
-        )
     return 0
 
 
@@ -500,7 +500,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     table = PredictionTable.load(args.table)
     profile = load_profile(args.profile)
-    lighting = _lighting_pair(args.lighting)
+    lighting = _lighting_pair(args.lighting, args.detectors or table.detector_names)
     res = evaluate(
         table,
         profile,
@@ -811,11 +811,22 @@ def _run(args: argparse.Namespace) -> int:
     return EXIT_SOURCE_LOST if doc.get("source_lost") else 0
 
 
+#: every character str.splitlines() breaks a line at, and how an error line shows it
+_LINE_BREAKS = {
+    ord(c): c.encode("unicode_escape").decode() for c in "\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029"
+}
+
+
+def _one_line(text: str) -> str:
+    """``text`` with its line breaks (``\\n``, but also ``\\x85``, ``\\u2028``, ...) escaped."""
+    return text.translate(_LINE_BREAKS)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors: a value holding a line break is shown escaped."""
 
     def error(self, message: str) -> Any:  # argparse's NoReturn
-        super().error(message.replace("\r", "\\r").replace("\n", "\\n"))
+        super().error(_one_line(message))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -876,11 +887,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-age",
-        type=int,
+        type=_bounded(int, 0, 1000, "--max-age"),
         default=15,
-        help="cache the AP of predictions up to this many frames old (default 15)",
+        help="cache the AP of predictions up to this many frames old (default 15, at most 1000)",
     )
-    p.add_argument("--out", type=Path, required=True, help="table file to write (.npz)")
+    p.add_argument("--out", type=_output_file, required=True, help="table file to write (.npz)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
     p.set_defaults(handler=_table_build)
 
@@ -900,7 +911,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="put TEXT before the sequence names of a table (repeat once per table, in order; "
         "'' for none): needed when tables share sequence names",
     )
-    p.add_argument("--out", type=Path, required=True, help="table file to write (.npz)")
+    p.add_argument("--out", type=_output_file, required=True, help="table file to write (.npz)")
     p.add_argument("--quiet", action="store_true", help="no summary line")
     p.set_defaults(handler=_table_merge)
 
@@ -971,13 +982,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--portfolio", type=Path, help="time every ONNX detector of a portfolio YAML")
     p.add_argument("--policy", type=Path, help="the policy network (ONNX) to time as well")
     p.add_argument(
-        "--out", type=Path, required=True, help="profile to write (e.g. profiles/my-device.yaml)"
+        "--out",
+        type=_output_file,
+        required=True,
+        help="profile to write (e.g. profiles/my-device.yaml)",
     )
     p.add_argument(
         "--device-name", help="device name in the profile (default: the --out file name)"
     )
-    p.add_argument("--runs", type=int, default=50, help="timed runs per model (default 50)")
-    p.add_argument("--warmup", type=int, default=5, help="untimed warm-up runs (default 5)")
+    p.add_argument(
+        "--runs",
+        type=_bounded(int, 1, 100_000, "--runs"),
+        default=50,
+        help="timed runs per model (default 50, at most 100000)",
+    )
+    p.add_argument(
+        "--warmup",
+        type=_bounded(int, 0, 10_000, "--warmup"),
+        default=5,
+        help="untimed warm-up runs (default 5, at most 10000)",
+    )
     p.add_argument(
         "--inputs",
         type=Path,
@@ -993,7 +1017,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--fps", type=_fps_list, default=[10.0], help="frame rate(s) for the blocked-frames table"
     )
     p.add_argument(
-        "--plot", type=Path, help="write a latency histogram per model (PNG; needs matplotlib)"
+        "--plot",
+        type=_output_file,
+        help="write a latency histogram per model (PNG; needs matplotlib)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=_calibrate)
@@ -1023,13 +1049,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--split", help="train only on sequences with this split tag, e.g. detector-train"
     )
-    p.add_argument("--folds", type=int, default=0, help="K folds by sequence (paper: 5)")
-    p.add_argument("--holdout", type=int, default=0, help="the fold to leave out")
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument(
+        "--folds",
+        type=_bounded(int, 0, 1000, "--folds"),
+        default=0,
+        help="K folds by sequence (paper: 5)",
+    )
+    p.add_argument(
+        "--holdout",
+        type=_bounded(int, 0, 999, "--holdout"),
+        default=0,
+        help="the fold to leave out",
+    )
+    p.add_argument("--epochs", type=_bounded(int, 1, 10**6, "--epochs"), default=10)
+    p.add_argument("--batch-size", type=_bounded(int, 1, 65536, "--batch-size"), default=4)
+    p.add_argument(
+        "--lr",
+        type=_bounded(float, 0.0, 10.0, "--lr"),
+        default=1e-3,
+        help="learning rate (default 0.001, at most 10)",
+    )
     p.add_argument("--optimizer", choices=["adamw", "sgd"], default="adamw")
-    p.add_argument("--warmup", type=int, default=100, help="linear warm-up iterations")
+    p.add_argument(
+        "--warmup",
+        type=_bounded(int, 0, 10**9, "--warmup"),
+        default=100,
+        help="linear warm-up iterations",
+    )
     p.add_argument(
         "--schedule",
         choices=["constant", "cosine"],
@@ -1049,9 +1095,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="resize each frame by this factor inside the model (default 1; 0.5: a "
         "half-resolution detector, boxes still in frame pixels)",
     )
-    p.add_argument("--max-iters", type=int, default=0, help="stop after N iterations (0: no limit)")
+    p.add_argument(
+        "--max-iters",
+        type=_bounded(int, 0, 10**12, "--max-iters"),
+        default=0,
+        help="stop after N iterations (0: no limit)",
+    )
     p.add_argument("--seed", type=SEED, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--threads", type=THREADS, default=2, help="torch threads (default 2, at most 1024)"
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=_detector_train)
@@ -1061,9 +1114,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="Export to ONNX with metadata; fail unless ONNX Runtime matches PyTorch.",
     )
     p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--out", type=Path, required=True, help="ONNX file to write")
-    p.add_argument("--height", type=int, help="input height (default: the training size)")
-    p.add_argument("--width", type=int, help="input width (default: the training size)")
+    p.add_argument("--out", type=_output_file, required=True, help="ONNX file to write")
+    p.add_argument(
+        "--height",
+        type=_bounded(int, 16, 8192, "--height"),
+        help="input height, with --width (default: the training size; 16-8192)",
+    )
+    p.add_argument(
+        "--width",
+        type=_bounded(int, 16, 8192, "--width"),
+        help="input width, with --height (default: the training size; 16-8192)",
+    )
     p.add_argument("--dynamic", action="store_true", help="any input size")
     p.add_argument(
         "--frames",
@@ -1085,9 +1146,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iou", default="coco", help="reward IoU setting: 0.5, 0.7 or coco (default)")
     p.add_argument("--out", type=Path, required=True, help="run folder (last.pt, best.pt, log.csv)")
     p.add_argument("--config", type=Path, help="YAML of agent settings (see RainbowConfig)")
-    p.add_argument("--steps", type=int, help="environment steps (default 300000, the paper's)")
+    p.add_argument(
+        "--steps",
+        type=_bounded(int, 1, 10**8, "--steps"),
+        help="environment steps (default 300000, the paper's; at most 10^8)",
+    )
     p.add_argument("--seed", type=SEED)
-    p.add_argument("--threads", type=int, help="torch threads (default 2)")
+    p.add_argument("--threads", type=THREADS, help="torch threads (default 2, at most 1024)")
     p.add_argument(
         "--precision",
         choices=["float32", "bf16"],
@@ -1121,12 +1186,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="guided: fit the hindsight oracle's values (oracle, default) or those of the "
         "previous round's policy, starting from the best single (rollout)",
     )
-    p.add_argument("--rounds", type=int, help="guided: policy-iteration rounds (default 3)")
     p.add_argument(
-        "--epochs", type=int, help="guided: passes over the states per round (default 12)"
+        "--rounds",
+        type=_bounded(int, 1, 1000, "--rounds"),
+        help="guided: policy-iteration rounds (default 3, at most 1000)",
     )
     p.add_argument(
-        "--members", type=int, help="guided: networks averaged in an ensemble (default 5)"
+        "--epochs",
+        type=_bounded(int, 1, 10_000, "--epochs"),
+        help="guided: passes over the states per round (default 12, at most 10000)",
+    )
+    p.add_argument(
+        "--members",
+        type=_bounded(int, 1, 100, "--members"),
+        help="guided: networks averaged in an ensemble (default 5, at most 100)",
     )
     p.add_argument("--detectors", type=_csv, help="the buffet: a subset of the table's detectors")
     p.add_argument(
@@ -1177,7 +1250,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="if the policy lost to a single detector on its validation sequences, write that "
         "detector as the policy instead (metadata says so)",
     )
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=_output_file, required=True)
     p.set_defaults(handler=_export_policy)
 
     # run
@@ -1230,7 +1303,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--fps",
-        type=_bounded(float, 0.01, 1000.0, "--fps"),
+        type=_bounded(float, *FPS_RANGE, "--fps"),
         help="frame rate (default: the source's)",
     )
     p.add_argument(
@@ -1267,11 +1340,15 @@ def build_parser() -> argparse.ArgumentParser:
         "stale temporary files) and the --mot/--coco/--video files; nothing else is removed "
         "(default: refuse them)",
     )
-    p.add_argument("--mot", type=Path, help="also write MOT-challenge txt here (at the end)")
-    p.add_argument("--coco", type=Path, help="also write COCO results JSON here (at the end)")
+    p.add_argument(
+        "--mot", type=_output_file, help="also write MOT-challenge txt here (at the end)"
+    )
+    p.add_argument(
+        "--coco", type=_output_file, help="also write COCO results JSON here (at the end)"
+    )
     p.add_argument(
         "--video",
-        type=Path,
+        type=_output_file,
         help="also write an annotated video here: .avi (MJPEG; if the run is killed it plays up "
         "to its last 32 KiB), .mkv (smaller; a kill loses the last 256 KiB) or .mp4 (renamed "
         "into place at the end)",
@@ -1383,8 +1460,16 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["tiny", "demo", "stream"],
         help="a named configuration (flags override it)",
     )
-    p.add_argument("--sequences", type=int, help="number of sequences (default 4, or the preset's)")
-    p.add_argument("--frames", type=int, help="frames per sequence (default 100, or the preset's)")
+    p.add_argument(
+        "--sequences",
+        type=_bounded(int, 1, 10_000, "--sequences"),
+        help="number of sequences (default 4, or the preset's; at most 10000)",
+    )
+    p.add_argument(
+        "--frames",
+        type=_bounded(int, 1, 100_000, "--frames"),
+        help="frames per sequence (default 100, or the preset's; at most 100000)",
+    )
     p.add_argument(
         "--seed", type=SEED, default=0, help="random seed (default 0): same seed, same bytes"
     )
@@ -1426,7 +1511,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="MIN,MAX",
         help="how long a stop lasts in s (default 4,25)",
     )
-    p.add_argument("--preview", type=Path, help="write a contact sheet PNG of the first sequence")
+    p.add_argument(
+        "--preview", type=_output_file, help="write a contact sheet PNG of the first sequence"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=_dataset_synth)
     p = dsub.add_parser(
@@ -1437,7 +1524,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("data", type=Path, help="data folder (with annotations.json) or COCO-style JSON")
     p.add_argument(
-        "--max-frames", type=int, default=400, help="frames to sample at most (default 400)"
+        "--max-frames",
+        type=_bounded(int, 1, 10**9, "--max-frames"),
+        default=400,
+        help="frames to sample at most (default 400)",
     )
     p.add_argument(
         "--table",
@@ -1485,13 +1575,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ) as exc:
         if args.debug:
             raise
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        # one line: a value in the message may hold any of str.splitlines()'s breaks
+        message = _one_line(str(exc)) if str(exc) else type(exc).__name__
         print(f"edge-buffet: error: {message}", file=sys.stderr)
         return 2
     except OSError as exc:  # any other failing file-system call (a name too long, ...)
         if args.debug:
             raise
-        name = f": {str(exc.filename)[:120]}" if exc.filename else ""
+        name = f": {_one_line(str(exc.filename)[:120])}" if exc.filename else ""
         print(f"edge-buffet: error: {exc.strerror or type(exc).__name__}{name}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

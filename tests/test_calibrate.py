@@ -159,7 +159,7 @@ def test_all_failed_is_one_line_error(tmp_path, models, capsys):
     ("argv", "message"),
     [
         (["--model", "cheap"], "must look like NAME=PATH.onnx"),
-        (["--model", "a=x.onnx", "--runs", "0"], "--runs must be >= 1"),
+        (["--model", "a=x.onnx", "--runs", "0"], "--runs must lie in [1, 100000], got '0'"),
         ([], "nothing to calibrate"),
         (
             ["--model", "a=x.onnx", "--providers", "cuda,tensorrtt"],
@@ -169,7 +169,9 @@ def test_all_failed_is_one_line_error(tmp_path, models, capsys):
     ],
 )
 def test_calibrate_argument_errors(tmp_path, capsys, argv, message):
-    assert main(["calibrate", *argv, "--out", str(tmp_path / "p.yaml"), "--quiet"]) == 2
+    from cli_helpers import main_status  # argparse's own refusals (--runs 0) exit
+
+    assert main_status(["calibrate", *argv, "--out", str(tmp_path / "p.yaml"), "--quiet"]) == 2
     assert message in capsys.readouterr().err
 
 

@@ -3,12 +3,11 @@ on a tiny recorded-detector run. Whatever the value, the run ends with status 0 
 2 (one line `edge-buffet: error: ...`, naming what is wrong) or 3 (a lost live source),
 never a traceback, a hang or another status."""
 
-import contextlib
 import os
-import tempfile
 from pathlib import Path
 
 import pytest
+from cli_helpers import HOSTILE, assert_ends_cleanly, sandbox
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -20,39 +19,6 @@ FUZZ = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
-
-#: values that broke parsers elsewhere: empty, signs, non-finite, huge, odd text, paths
-HOSTILE = [
-    "",
-    " ",
-    "-1",
-    "0",
-    "nan",
-    "inf",
-    "-inf",
-    "1e309",
-    "1e-300",
-    "99999999999999999999",
-    "0x10",
-    ",",
-    "a,,b",
-    "=",
-    "rgb=",
-    "é",
-    "\u202e",
-    "../../etc/passwd",
-    "/dev/null",
-    "/",
-    "no-such-file.onnx",
-    "single:",
-    "single:nope",
-    "lighting:a",
-    "random:-3",
-    "best:",
-    "device:",
-    "wall:x",
-    "x" * 300,
-]
 
 
 def _run_options() -> list[str]:
@@ -106,15 +72,13 @@ def test_run_with_a_hostile_value_ends_cleanly(table, tmp_path, capsys, option, 
         "--overwrite",
     ]
     capsys.readouterr()
-    # a fresh working folder: a value may be a relative output path (--mot VALUE, ...)
-    with tempfile.TemporaryDirectory() as cwd, contextlib.chdir(cwd):
+    # a fresh working folder: a value may be a relative output path (--mot VALUE, ...), and
+    # ../../etc/passwd must stay inside it (as root, /tmp/x/../../etc/passwd is the real one)
+    with sandbox():
         try:
             rc = main([*base, option, value])
         except SystemExit as exc:  # argparse's own refusals (a value that looks like an option)
             rc = exc.code
     err = capsys.readouterr().err
-    assert "Traceback" not in err, (option, value, err)
-    assert rc in (0, 2, 3), (option, value, rc, err)
-    if rc == 2:  # ours ("edge-buffet: error: ...") or argparse's ("edge-buffet run: error: ...")
-        last = err.strip().split("\n")[-1]  # not splitlines(): a value may hold \x1e
-        assert last.startswith(("edge-buffet: error: ", "edge-buffet run: error: ")), err
+    # ours ("edge-buffet: error: ...") or argparse's ("edge-buffet run: error: ...")
+    assert_ends_cleanly([option, value], rc, err, "run", codes=(0, 2, 3))

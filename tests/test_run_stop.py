@@ -787,3 +787,23 @@ def test_a_detection_in_flight_at_the_end_that_fails_is_a_counted_fault(tmp_path
     assert doc["faults"] == {fault: 1}
     assert [x["fault"] for x in lines if x["type"] == "fault"] == [fault]
     assert not [x for x in lines if x["type"] == "late"]
+
+
+def test_a_video_with_no_readable_frame_is_an_error_not_an_empty_run(tmp_path, capsys):
+    """A file OpenCV opens but cannot read a frame of (a PNG signature and junk, named
+    .mp4) ends in one line (exit 2) and a summary that says so, not an empty run with
+    exit 0."""
+    rng = np.random.default_rng(0)
+    path = tmp_path / "junk.mp4"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + rng.integers(0, 256, 4000, np.uint8).tobytes())
+    out = tmp_path / "o"
+    code = cli(f"run --source {path} --out {out} --no-compare --quiet")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith("edge-buffet: error: ") and "junk.mp4" in err[0]
+    if "no frame could be read" in err[0]:  # OpenCV opened it
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["complete"] is False and summary["frames"] == 0
+        assert summary["error"].startswith("no frame could be read from")
+    else:
+        assert "cannot open" in err[0]

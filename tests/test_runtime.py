@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.detections import Detections, GroundTruth
 from edge_buffet.detectors.recorded import RecordedDetector
 from edge_buffet.env import BuffetEnv, play
+from edge_buffet.errors import InputError
 from edge_buffet.extrapolate import extrapolate
 from edge_buffet.profiles import parse_profile, profile_to_doc
 from edge_buffet.runtime import Runtime, Scorer, make_policy, summarize
@@ -998,3 +1000,29 @@ def test_onnx_and_lighting_policies_run_the_same_in_the_env_and_the_runtime(
         assert mine / tab.num_frames == pytest.approx(ap, abs=1e-5), acc
     assert sum(len(a) for a in actions) > 10
     assert len({a for s in actions for a in s}) >= 2  # the policy does switch detectors
+
+
+@pytest.mark.parametrize(
+    "spec,message",
+    [
+        ("lighting:fast,slow,x", "the threshold must be a mean pixel value in 0..255"),
+        ("lighting:fast,slow,nan", "the threshold must be a mean pixel value in 0..255"),
+        ("lighting:fast,slow,300", "the threshold must be a mean pixel value in 0..255"),
+        ("lighting:fast,slow,1,2", "use lighting:DARK,BRIGHT[,THRESHOLD]"),
+        ("lighting:fast,nope", "no detector 'nope'"),
+    ],
+)
+def test_a_bad_lighting_policy_is_one_line(spec, message):
+    with pytest.raises(InputError, match=re.escape(message)) as exc:
+        make_policy(spec, list(NAMES))
+    assert "\n" not in str(exc.value)
+    assert make_policy("lighting:fast,slow,40", list(NAMES)).policy.threshold == 40.0
+
+
+@pytest.mark.parametrize(
+    "spec", ["random:-3", "random:abc", "random:1e3", "random:²", "random:" + "9" * 30]
+)
+def test_a_bad_random_seed_is_one_line(spec):
+    with pytest.raises(InputError, match=r"random:SEED takes a seed in \[0, 2\*\*63 - 1\]"):
+        make_policy(spec, list(NAMES))
+    assert make_policy("random:7", list(NAMES)).policy is not None

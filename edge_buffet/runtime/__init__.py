@@ -19,6 +19,7 @@ ended (the source's end, ``--frames``, or a SIGINT/SIGTERM it handled), 2 for ba
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import sys
 import time
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.errors import InputError, brief, suggest
 from edge_buffet.observe import parse_observation
 from edge_buffet.runtime.scheduler import Decision, FrameOutput, Prediction, Runtime
 from edge_buffet.runtime.score import Scorer
@@ -133,7 +134,16 @@ def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
         i = index(arg)
         return PolicyChoice(SinglePolicy(i, arg), "none", named=(i,), spec=spec)
     if kind == "random":
-        policy = RandomPolicy(range(len(names)), int(arg) if arg else seed)
+        try:
+            number = int(arg, 10) if arg else seed
+        except ValueError:
+            number = -1
+        if not 0 <= number <= 2**63 - 1 or not (arg.isascii() or not arg):
+            raise InputError(
+                f"--policy {brief(spec)}: random:SEED takes a seed in [0, 2**63 - 1], "
+                f"got {brief(arg)!r}"
+            )
+        policy = RandomPolicy(range(len(names)), number)
         return PolicyChoice(policy, "none", spec=spec)
     if kind == "alternating" and not arg:
         return PolicyChoice(AlternatingPolicy(range(len(names))), "none", spec=spec)
@@ -141,7 +151,15 @@ def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
         parts = arg.split(",")
         if len(parts) not in (2, 3):
             raise InputError(f"--policy {spec}: use lighting:DARK,BRIGHT[,THRESHOLD]")
-        threshold = float(parts[2]) if len(parts) == 3 else 85.0
+        try:
+            threshold = float(parts[2]) if len(parts) == 3 else 85.0
+        except ValueError:
+            threshold = math.nan
+        if not 0.0 <= threshold <= 255.0:  # a mean pixel value; nan fails too
+            raise InputError(
+                f"--policy {spec}: the threshold must be a mean pixel value in 0..255, "
+                f"got {parts[2]!r}"
+            )
         dark, bright = index(parts[0]), index(parts[1])
         return PolicyChoice(
             LightingPolicy(dark, bright, threshold),
@@ -566,8 +584,15 @@ def run(
                 f"{lost.error or 'the stream ended'}; the run is not complete",
                 file=sys.stderr,
             )
-        if finish:
+        empty = doc["frames"] == 0 and not rt._stop.is_set() and lost is None
+        if empty:  # a file that opens but holds no frame it can read is no run
+            skipped = f" ({doc['unreadable']} unreadable)" if doc.get("unreadable") else ""
+            doc["complete"] = False
+            doc["error"] = f"no frame could be read from {source.info.name}{skipped}"
+        if finish or empty:  # "a run that raises still finishes itself"
             folder.finish(doc)
+        if empty:
+            raise InputError(doc["error"])
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
