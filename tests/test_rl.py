@@ -152,6 +152,21 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     assert (
         res["argmax_equal"] and res["relative_diff"] <= 1e-5 and res["actions"] == ["fast", "slow"]
     )
+    # an export that fails its check leaves the earlier policy as it was, and no temp file
+    import edge_buffet.rl.export as rl_export
+    from edge_buffet.fileio import temps_of
+
+    before = (tmp_path / "policy.onnx").read_bytes()
+    bad = {"max_q_diff": 1.0, "max_q": 1.0, "relative_diff": 1.0, "argmax_equal": False}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rl_export, "_match_torch", lambda *a: bad)
+        with pytest.raises(InputError, match=r"does not match torch.*was not written"):
+            export_policy(tmp_path / "run" / "best.pt", tmp_path / "policy.onnx")
+    assert (tmp_path / "policy.onnx").read_bytes() == before
+    assert temps_of(tmp_path / "policy.onnx") == [] and sorted(tmp_path.iterdir()) == [
+        tmp_path / "policy.onnx",
+        tmp_path / "run",
+    ]
     policy = OnnxPolicy(tmp_path / "policy.onnx", ["fast", "slow"])
     obs, _ = val.reset()
     assert policy.act(obs) in (0, 1) and policy.q_values(obs).shape == (2,)

@@ -193,3 +193,32 @@ def test_exported_model_on_real_kitti_frames(tmp_path):
         assert len(out) > 0
         assert out.xyxy[:, 2].max() <= 1242 and out.xyxy[:, 3].max() <= 375
         assert out.xyxy[:, 2].max() > 320  # boxes are in the frame's pixels, not the model's
+
+
+def test_an_export_that_fails_its_parity_check_leaves_the_target_as_it_was(tmp_path, monkeypatch):
+    """`detector export`: the model is written to a temporary file, checked against torch
+    there, and renamed onto --out only if it matches; a failed check is one line and the
+    earlier model stays, with no temporary file beside it."""
+    import edge_buffet.train.detector as detector_module
+    import edge_buffet.train.export as export_module
+    from edge_buffet.fileio import temps_of
+
+    torch.manual_seed(0)
+    model = build_detector("fbnet-fpn-lite", 3, (96, 160), score_threshold=0.0)
+    state = {
+        "image_size": [96, 160],
+        "classes": ["car", "pedestrian", "cyclist"],
+        "args": {"modality": "rgb", "arch": "fbnet-fpn-lite"},
+        "epoch": 1,
+    }
+    monkeypatch.setattr(detector_module, "load_checkpoint", lambda path: (model, state))
+    out = tmp_path / "det.onnx"
+    report = export_module.export_checkpoint("ckpt.pt", out)
+    assert report.ok and OnnxDetector(out).modality == "rgb"
+    good = out.read_bytes()
+    failing = export_module.ParityReport(frames=4, boxes=3, max_box_diff=9.0, max_score_diff=0.5)
+    failing.problems.append("boxes differ by 9 px")
+    monkeypatch.setattr(export_module, "parity", lambda *a: failing)
+    with pytest.raises(InputError, match=r"failed the parity check.*det\.onnx was not written"):
+        export_module.export_checkpoint("ckpt.pt", out)
+    assert out.read_bytes() == good and temps_of(out) == [] and sorted(tmp_path.iterdir()) == [out]

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from edge_buffet.errors import InputError
+from edge_buffet.fileio import replacing
 from edge_buffet.policies import lost_on_validation
 from edge_buffet.rl.agent import QValues, agent_from_state, read_checkpoint
 
@@ -33,12 +34,36 @@ def _load_exportable(checkpoint: str | Path) -> tuple[torch.nn.Module, dict[str,
     if st.get("kind") == "guided":
         from edge_buffet.rl.guided import load_guided
 
-        net, meta = load_guided(st)
+        net, meta = load_guided(st, checkpoint)
+        _check_meta(meta, checkpoint)
         return net.eval(), meta
     agent, z, meta = agent_from_state(st, checkpoint)
+    _check_meta(meta, checkpoint)
     if "val_ap" not in meta:  # a Rainbow checkpoint keeps its best validation AP beside
-        meta["val_ap"] = float(st.get("best", float("nan")))
+        best = st.get("best", float("nan"))
+        meta["val_ap"] = float(best) if isinstance(best, (int, float)) else float("nan")
     return QValues(agent, z).eval(), meta
+
+
+def _check_meta(meta: Any, checkpoint: str | Path) -> None:
+    """What the export writes from a checkpoint's metadata must be there: the actions (the
+    detector names), the observation kind, the IoU setting and the accounting."""
+    problem = None
+    if not isinstance(meta, dict):
+        problem = "its metadata is not a mapping"
+    elif not (
+        isinstance(meta.get("actions"), list)
+        and meta["actions"]
+        and all(isinstance(a, str) and a for a in meta["actions"])
+    ):
+        problem = "its metadata has no list of actions (detector names)"
+    else:
+        missing = [
+            k for k in ("observation", "setting", "accounting") if not isinstance(meta.get(k), str)
+        ]
+        problem = f"its metadata lacks {', '.join(missing)}" if missing else None
+    if problem is not None:
+        raise InputError(f"{checkpoint}: not an exportable edge-buffet checkpoint ({problem})")
 
 
 def export_single(out: str | Path, doc: dict[str, Any], action: str) -> dict[str, Any]:
@@ -79,9 +104,8 @@ def export_single(out: str | Path, doc: dict[str, Any], action: str) -> dict[str
     entry = model.metadata_props.add()
     entry.key, entry.value = KEY, json.dumps(single)
     onnx.checker.check_model(model)
-    tmp = Path(out).with_suffix(".tmp.onnx")
-    onnx.save(model, str(tmp))
-    tmp.replace(out)
+    with replacing(out, ".onnx") as tmp:
+        onnx.save(model, str(tmp))
     return {"path": str(out), **single}
 
 
@@ -90,27 +114,13 @@ def export_policy(
 ) -> dict[str, Any]:
     """Write the ONNX policy and check it against torch on random observations; with
     ``safe``, a policy that lost to a single detector on its validation sequences is
-    written as that single (:func:`export_single`) instead."""
+    written as that single (:func:`export_single`) instead. ``out`` is written only once
+    the model has passed the check: a failed export leaves it as it was."""
     import onnx
-
-    from edge_buffet.onnxrt import create_session
 
     model, meta = _load_exportable(checkpoint)
     c = int(meta["channels"])
-    dummy = torch.zeros(1, c, 84, 84, dtype=torch.uint8)
     out = Path(out)
-    tmp = out.with_suffix(".tmp.onnx")
-    with torch.no_grad():
-        torch.onnx.export(
-            model,
-            (dummy,),
-            str(tmp),
-            dynamo=False,
-            opset_version=17,
-            input_names=["observation"],
-            output_names=["q"],
-        )
-    proto = onnx.load(str(tmp))
     doc = {
         "format": FORMAT,
         "actions": meta["actions"],
@@ -135,14 +145,38 @@ def export_policy(
     }
     loser = lost_on_validation(doc)
     if safe and loser is not None:
-        tmp.unlink(missing_ok=True)
         return {**export_single(out, doc, loser), "lost_to": loser}
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = KEY, json.dumps(doc)
-    onnx.checker.check_model(proto)
-    onnx.save(proto, str(out))
-    tmp.unlink(missing_ok=True)
-    sess = create_session(out, threads=1)
+    with replacing(out, ".onnx") as tmp:  # renamed onto out once it matches torch
+        with torch.no_grad():
+            torch.onnx.export(
+                model,
+                (torch.zeros(1, c, 84, 84, dtype=torch.uint8),),
+                str(tmp),
+                dynamo=False,
+                opset_version=17,
+                input_names=["observation"],
+                output_names=["q"],
+            )
+        proto = onnx.load(str(tmp))
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = KEY, json.dumps(doc)
+        onnx.checker.check_model(proto)
+        onnx.save(proto, str(tmp))
+        check = _match_torch(model, tmp, c, samples, seed)
+        if check["relative_diff"] > Q_TOL or not check["argmax_equal"]:
+            raise InputError(
+                f"exported policy {out} does not match torch: max |dQ| "
+                f"{check['max_q_diff']:.2e} (Q up to {check['max_q']:.1f}), argmax equal "
+                f"{check['argmax_equal']}; {out} was not written"
+            )
+    return {"path": str(out), **check, "lost_to": loser, **doc}
+
+
+def _match_torch(model: Any, path: Path, c: int, samples: int, seed: int) -> dict[str, Any]:
+    """The ONNX model at ``path`` against torch on ``samples`` random observations."""
+    from edge_buffet.onnxrt import create_session
+
+    sess = create_session(path, threads=1)
     rng = np.random.default_rng(seed)
     worst, scale, same = 0.0, 1.0, True
     for _ in range(samples):
@@ -153,17 +187,9 @@ def export_policy(
         worst = max(worst, float(np.abs(q_t - q_o).max()))
         scale = max(scale, float(np.abs(q_t).max()))
         same &= bool(q_t.argmax() == q_o.argmax())
-    if worst > Q_TOL * scale or not same:
-        raise InputError(
-            f"exported policy {out} does not match torch: max |dQ| {worst:.2e} "
-            f"(Q up to {scale:.1f}), argmax equal {same}"
-        )
     return {
-        "path": str(out),
         "max_q_diff": worst,
         "max_q": scale,
         "relative_diff": worst / scale,
         "argmax_equal": same,
-        "lost_to": loser,
-        **doc,
     }

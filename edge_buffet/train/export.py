@@ -22,6 +22,7 @@ from torch import nn
 
 from edge_buffet.detectors.metadata import DetectorMetadata, InputSpec, attach_metadata
 from edge_buffet.errors import InputError
+from edge_buffet.fileio import replacing
 
 BOX_TOL_PX = 0.5
 SCORE_TOL = 1e-4
@@ -57,40 +58,39 @@ def export_detector(
     wrapper = _SingleImage(model).eval()
     dummy = torch.rand(1, 3, h, w)
     path = Path(path)
-    tmp = path.with_suffix(".tmp.onnx")
-    axes = {"images": {2: "height", 3: "width"}} if dynamic else None
-    with torch.no_grad():
-        torch.onnx.export(
-            wrapper,
-            (dummy,),
-            str(tmp),
-            dynamo=False,
-            opset_version=opset,
-            input_names=["images"],
-            output_names=["boxes", "scores", "labels"],
-            dynamic_axes=axes,
+    with replacing(path, ".onnx") as tmp:  # onto path only once it is whole and checked
+        axes = {"images": {2: "height", 3: "width"}} if dynamic else None
+        with torch.no_grad():
+            torch.onnx.export(
+                wrapper,
+                (dummy,),
+                str(tmp),
+                dynamo=False,
+                opset_version=opset,
+                input_names=["images"],
+                output_names=["boxes", "scores", "labels"],
+                dynamic_axes=axes,
+            )
+        proto = onnx.load(str(tmp))
+        meta = DetectorMetadata(
+            classes=tuple(classes),
+            modality=modality,
+            input=InputSpec(
+                "images",
+                "nchw",
+                3,
+                "float32",
+                None if dynamic else (h, w),
+                1 / 255,
+                (0.0,) * 3,
+                (1.0,) * 3,
+            ),
+            label_offset=1,
+            extra=dict(extra or {}),
         )
-    proto = onnx.load(str(tmp))
-    meta = DetectorMetadata(
-        classes=tuple(classes),
-        modality=modality,
-        input=InputSpec(
-            "images",
-            "nchw",
-            3,
-            "float32",
-            None if dynamic else (h, w),
-            1 / 255,
-            (0.0,) * 3,
-            (1.0,) * 3,
-        ),
-        label_offset=1,
-        extra=dict(extra or {}),
-    )
-    attach_metadata(proto, meta)
-    onnx.checker.check_model(proto)
-    onnx.save(proto, str(path))
-    tmp.unlink(missing_ok=True)
+        attach_metadata(proto, meta)
+        onnx.checker.check_model(proto)
+        onnx.save(proto, str(tmp))
     return meta
 
 
@@ -160,3 +160,51 @@ def parity(model: nn.Module, onnx_path: str | Path, frames: Sequence[np.ndarray]
                 rep.max_box_diff = max(rep.max_box_diff, float(np.abs(b[j] - eb[k]).max()))
                 rep.max_score_diff = max(rep.max_score_diff, float(abs(s[j] - es[k])))
     return rep
+
+
+def export_checkpoint(
+    checkpoint: str | Path,
+    out: str | Path,
+    size: tuple[int, int] | None = None,
+    dynamic: bool = False,
+    frames_from: str | Path | None = None,
+) -> ParityReport:
+    """``detector export``: the detector checkpoint as ONNX at ``out`` (input ``size``
+    (height, width), default the training size), written only once its outputs match
+    torch's on up to 8 frames of ``frames_from`` (an image folder, video or COCO JSON;
+    default 4 random frames), resized to the fixed input size unless ``dynamic``. A
+    failed check is a one-line :class:`InputError` and leaves ``out`` as it was."""
+    import cv2
+
+    from edge_buffet.train.detector import load_checkpoint
+
+    model, state = load_checkpoint(checkpoint)
+    h, w = (int(v) for v in (size or state["image_size"]))
+    modality = state["args"]["modality"]
+    frames: list[np.ndarray]
+    if frames_from is not None:
+        from edge_buffet.data.images import load_frames
+
+        frames = list(load_frames(frames_from, limit=8, modality=modality))
+    else:
+        rng = np.random.default_rng(0)
+        frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(4)]
+    if not dynamic:
+        frames = [cv2.resize(f, (w, h)) if f.shape[:2] != (h, w) else f for f in frames]
+    with replacing(out, ".onnx") as tmp:
+        export_detector(
+            model,
+            tmp,
+            state["classes"],
+            modality,
+            (h, w),
+            dynamic=dynamic,
+            extra={"arch": state["args"]["arch"], "epochs": state.get("epoch")},
+        )
+        report = parity(model, tmp, frames)
+        if not report.ok:
+            raise InputError(
+                f"export of {checkpoint} failed the parity check "
+                f"({'; '.join(report.problems) or report.summary()}); {out} was not written"
+            )
+    return report
