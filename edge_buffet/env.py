@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from edge_buffet.core.timeline import ACCOUNTINGS, credits
 from edge_buffet.errors import InputError, suggest
 from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
 from edge_buffet.metrics import frame_ap_settings
@@ -75,7 +76,6 @@ class _Box:
         self.shape, self.dtype = shape, np.uint8
 
 
-ACCOUNTINGS = ("paper", "streaming")
 #: constant-velocity AP values remembered at most (then the memo starts afresh)
 CV_MEMO = 1_000_000
 
@@ -369,17 +369,11 @@ class BuffetEnv(_Base):
         """Each frame a decision at ``t`` covers: (frame, the prediction it is credited with
         (detector, row), the one before that, new?), under the env's accounting; ``end``:
         the sequence's end row."""
-        left = end - t - 1
-        k = min(blocked, left)
-        (pdet, prow), (qdet, qrow) = prev, prev2
-        if self.accounting == "paper":
-            return [(t, det, t, pdet, prow, True)] + [
-                (t + i, pdet, prow, qdet, qrow, False) for i in range(1, k + 1)
-            ]
-        if blocked > left:  # the result would arrive after the sequence: it never counts
-            return [(t + i, pdet, prow, qdet, qrow, False) for i in range(k + 1)]
-        return [(t + i, pdet, prow, qdet, qrow, False) for i in range(k)] + [
-            (t + k, det, t, pdet, prow, True)
+        return [
+            (row, d, g, d0, g0, new)
+            for row, (d, g), (d0, g0), new in credits(
+                self.accounting, t, blocked, end, (det, t), prev, prev2
+            )
         ]
 
     def transition(

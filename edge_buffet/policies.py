@@ -21,6 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from edge_buffet.core.timeline import credits
 from edge_buffet.errors import InputError, shown
 from edge_buffet.fileio import finite_number, json_object
 
@@ -163,18 +164,18 @@ def q_sweep(env: Any, sequence: int, follow: Any = None) -> ActionValues:
             p, qq = int(pq[i, 0]), int(pq[i, 1])
             pdet, qdet = dets[p], dets[qq]
             qrow = (prow - ks[qq] - 1) if (p != none and qq != none) else -1
-            held = [
-                credit(pdet, prow, qdet, qrow, t + j) for j in range(min(max(ks), end - t - 1) + 1)
-            ]
-            for a in range(n_act):
-                k = min(ks[a], end - t - 1)
-                if env.accounting == "paper":
-                    r = credit(dets[a], t, pdet, prow, t) + sum(held[1 : k + 1])
-                elif ks[a] > end - t - 1:  # the result would come after the sequence ends
-                    r = sum(held[: k + 1])
-                else:
-                    r = sum(held[:k]) + credit(dets[a], t, pdet, prow, t + k)
-                nxt = t + k + 1
+            memo: dict[tuple[int, tuple[int, int], tuple[int, int]], float] = {}
+            for a in range(n_act):  # the held frames' credits are shared by the actions
+                covered = credits(
+                    env.accounting, t, ks[a], end, (dets[a], t), (pdet, prow), (qdet, qrow)
+                )
+                r = 0.0
+                for row, pred, old, _ in covered:
+                    got = memo.get((row, pred, old))
+                    if got is None:
+                        got = memo[row, pred, old] = credit(*pred, *old, row)
+                    r += got
+                nxt = covered[-1][0] + 1
                 if nxt < end:
                     j = int(index[nxt - start, a, p if two else 0])
                     r += value[j]

@@ -1,6 +1,6 @@
 """The real-time scheduler: one decision whenever the device is free, one output per frame.
 
-Timeline (the streaming accounting of :mod:`edge_buffet.env`): a detector dispatched on
+Timeline (the streaming accounting of :mod:`edge_buffet.core.timeline`): a detector dispatched on
 frame t that blocks k frames is ready by frame t+k's deadline (the arrival of frame
 t+k+1), so frames t .. t+k-1 are answered with the latest earlier prediction carried
 forward (:mod:`edge_buffet.extrapolate`), frame t+k with the new one, and the device is
@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from edge_buffet.core.timeline import ready_frame
 from edge_buffet.detections import Detections
 from edge_buffet.errors import InputError
 from edge_buffet.extrapolate import check_extrapolation, extrapolate
@@ -633,7 +634,7 @@ class Runtime:
                         made.result = Prediction(made.action, cap.index, dets)
                         pending = made
             # >=: a frame number the source skipped (unreadable, dropped) must not stall it
-            if pending is not None and pending.frame + pending.blocked <= cap.index:
+            if pending is not None and ready_frame(pending.frame, pending.blocked) <= cap.index:
                 pending.used_from = cap.index
                 assert pending.result is not None
                 before, latest = latest, pending.result
