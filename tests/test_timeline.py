@@ -2,7 +2,7 @@
 
 import pytest
 
-from edge_buffet.core.timeline import ACCOUNTINGS, credits, ready_frame
+from edge_buffet.core.timeline import ACCOUNTINGS, credit_at, credits, ready_frame
 
 N, L, B = "new", "latest", "before"
 
@@ -63,3 +63,19 @@ def test_every_frame_is_covered_once():
 def test_an_unknown_accounting_is_refused():
     with pytest.raises(ValueError, match="accounting must be one of"):
         credits("eventual", 0, 1, 5, N, L, B)
+
+
+def test_credit_at_is_the_frame_s_entry_of_credits():
+    for acc in ACCOUNTINGS:
+        for t, k, end in [(0, 0, 5), (5, 2, 10), (7, 3, 10), (7, 2, 10), (9, 1, 10), (2, 9, 4)]:
+            whole = credits(acc, t, k, end, N, L, B)
+            for entry in whole:
+                assert credit_at(acc, t, k, end, entry[0], N, L, B) == entry
+    # frame by frame, the frames so far (what a runtime scoring as frames come knows):
+    # the paper accounting's entry for a frame does not depend on when the next decision is
+    for f in range(5, 9):
+        assert credit_at("paper", 5, f - 5, f + 1, f, N, L, B) == credits(
+            "paper", 5, 3, 10, N, L, B
+        )[f - 5]
+    with pytest.raises(ValueError, match="is not covered"):
+        credit_at("paper", 5, 2, 10, 8, N, L, B)

@@ -35,6 +35,25 @@ def ready_frame(t: int, k: int) -> int:
     return t + k
 
 
+def credit_at(
+    accounting: str, t: int, k: int, end: int, frame: int, new: P, latest: P, before: P
+) -> tuple[int, P, P, bool]:
+    """The entry of :func:`credits` for one ``frame`` of the decision (``t <= frame <=
+    t + min(k, end - t - 1)``), in constant time: a runtime scoring frame by frame asks
+    for the frame that just came (``k = frame - t``, ``end = frame + 1``: the frames so
+    far) without knowing yet when the next decision is."""
+    n = min(k, end - t - 1)
+    if not t <= frame <= t + n:
+        raise ValueError(f"frame {frame} is not covered by a decision on {t} blocking {k}")
+    if accounting == "paper":
+        return (frame, new, latest, True) if frame == t else (frame, latest, before, False)
+    if accounting != "streaming":
+        raise ValueError(f"accounting must be one of {ACCOUNTINGS}, got {accounting!r}")
+    if ready_frame(t, k) < end and frame == ready_frame(t, k):
+        return (frame, new, latest, True)
+    return (frame, latest, before, False)  # not ready yet, or only after the sequence
+
+
 def credits(
     accounting: str, t: int, k: int, end: int, new: P, latest: P, before: P
 ) -> list[tuple[int, P, P, bool]]:
@@ -45,12 +64,5 @@ def credits(
     frame (frames at or after it are not covered); ``new``: the decision's own prediction;
     ``latest`` and ``before``: the latest earlier prediction and the one before it (the
     caller's "none" handle where there is none)."""
-    left = end - t - 1  # frames after t in the sequence
-    n = min(k, left)
-    if accounting == "paper":
-        return [(t, new, latest, True)] + [(t + i, latest, before, False) for i in range(1, n + 1)]
-    if accounting != "streaming":
-        raise ValueError(f"accounting must be one of {ACCOUNTINGS}, got {accounting!r}")
-    if ready_frame(t, k) >= end:  # ready only after the sequence: it never counts
-        return [(t + i, latest, before, False) for i in range(n + 1)]
-    return [(t + i, latest, before, False) for i in range(n)] + [(t + n, new, latest, True)]
+    n = min(k, end - t - 1)  # the frames after t it covers
+    return [credit_at(accounting, t, k, end, t + i, new, latest, before) for i in range(n + 1)]

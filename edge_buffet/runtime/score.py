@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from edge_buffet.core.timeline import ACCOUNTINGS, credit_at
 from edge_buffet.detections import Detections
 from edge_buffet.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
 from edge_buffet.runtime.scheduler import carry
 
-ACCOUNTINGS = ("paper", "streaming")
 BATCH = 256
 
 
@@ -62,8 +62,9 @@ class Scorer:
         if self._waiting is None:
             return
         frame, gt, size, d = self._waiting
-        if d.result is not None:
-            self._credit("paper", frame, gt, size, d.result, self._p(1))
+        if d.result is not None:  # the decision frame, with its own result (the rule's t)
+            _, pred, old, _ = credit_at("paper", frame, 0, frame + 1, frame, d.result, *self._p12())
+            self._credit("paper", frame, gt, size, pred, old)
         elif d.error is not None or final:  # no result: undo it, the frame keeps the latest
             if self._current is d:
                 self._current, self._prior = self._undo
@@ -81,6 +82,10 @@ class Scorer:
 
     def _p(self, back: int) -> Any:
         return self._prior[-back] if len(self._prior) >= back else None
+
+    def _p12(self) -> tuple[Any, Any]:
+        """The results of the two decisions before the current one (latest, before)."""
+        return self._p(1), self._p(2)
 
     # ------------------------------------------------------------------ sink API
 
@@ -106,7 +111,20 @@ class Scorer:
             self._waiting = (out.frame, gt, size, d)
             self._resolve()
             return
-        self._credit("paper", out.frame, gt, size, self._p(1), self._p(2))
+        d = self._current
+        if d is not None and d.result is not None and out.frame > d.frame:  # a frame it blocks
+            _, pred, old, _ = credit_at(
+                "paper",
+                d.frame,
+                out.frame - d.frame,
+                out.frame + 1,
+                out.frame,
+                d.result,
+                *self._p12(),
+            )
+        else:  # before the first decision, or after one that failed: the latest earlier
+            pred, old = self._p12()
+        self._credit("paper", out.frame, gt, size, pred, old)
 
     def close(self, rt: Any) -> None:
         self._resolve(final=True)
