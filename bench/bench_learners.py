@@ -25,11 +25,11 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from edge_buffet.env import BuffetEnv
+from edge_buffet.lab.build import build_from_kitti
 from edge_buffet.learn import fit_probe
 from edge_buffet.profiles import load_profile
 from edge_buffet.rl.agent import RainbowConfig, train
 from edge_buffet.rl.guided import GuidedConfig, train_guided
-from edge_buffet.table import build_from_kitti
 
 TRAIN = ["0000", "0001", "0002", "0003", "0004"]
 VAL = ["0005", "0006"]

@@ -28,10 +28,11 @@ import torch
 
 from edge_buffet.data.synth import preset, with_overrides, write_dataset
 from edge_buffet.env import BuffetEnv
+from edge_buffet.lab.build import build_from_kitti
 from edge_buffet.profiles import load_profile, parse_profile
 from edge_buffet.rl.agent import QNetwork, RainbowConfig, make_optimizer, update
 from edge_buffet.rl.math import support
-from edge_buffet.table import PredictionTable, build_from_kitti
+from edge_buffet.table import PredictionTable
 
 
 def steps_per_s(env: BuffetEnv, seconds: float) -> float:

@@ -220,6 +220,33 @@ def _calibrate_session(
     return timing, [f"{name}: {w}" for w in session.warnings]
 
 
+def models_to_time(
+    specs: Sequence[str] = (),
+    portfolio: str | Path | None = None,
+    report: Callable[[str], None] | None = None,
+) -> dict[str, str]:
+    """The models to calibrate, by name: each ``NAME=PATH.onnx`` of ``specs``, then every
+    ONNX detector of the ``portfolio`` YAML not named already (each other kind is reported
+    as not calibrated)."""
+    models: dict[str, str] = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise InputError(f"--model {spec!r} must look like NAME=PATH.onnx")
+        if name.strip() in models:
+            raise InputError(f"--model name {name.strip()!r} given twice")
+        models[name.strip()] = path.strip()
+    if portfolio is not None:
+        from edge_buffet.portfolio import load_portfolio
+
+        for det in load_portfolio(portfolio).detectors:
+            if det.kind == "onnx" and det.model is not None:
+                models.setdefault(det.name, str(det.model))
+            elif report is not None:
+                report(f"note: {det.name} ({det.kind}) is not an ONNX model; not calibrated")
+    return models
+
+
 def calibrate(
     models: Mapping[str, str | Path],
     device_name: str,

@@ -40,6 +40,7 @@ from edge_buffet.errors import InputError, suggest
 from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
 from edge_buffet.metrics import frame_ap_settings
 from edge_buffet.observe import (
+    OBS_SIZE,
     DecisionState,
     default_age_scale,
     parse_observation,
@@ -47,7 +48,7 @@ from edge_buffet.observe import (
     state_planes,
 )
 from edge_buffet.profiles import LatencyModel, LatencyProfile
-from edge_buffet.table import OBS_SIZE, PredictionTable, image_size
+from edge_buffet.table import PredictionTable, image_size
 
 try:  # training uses gymnasium; evaluation and the runtime work without it
     import gymnasium as gym

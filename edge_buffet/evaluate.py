@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from edge_buffet.env import BuffetEnv
+from edge_buffet.errors import InputError, shown, suggest
 from edge_buffet.policies import (
     AlternatingPolicy,
     LightingPolicy,
@@ -339,3 +340,49 @@ def markdown_results(res: dict[str, Any]) -> str:
     for s, rows in res.get("regime", {}).items():
         text += "\n" + markdown_regime(rows, f"By condition, {s} (blocking counted)")
     return text
+
+
+def lighting_pair(items: Sequence[str] | None, names: Sequence[str]) -> tuple[str, str] | None:
+    """``--lighting DARK,BRIGHT``: the detector for dark frames, then the one for bright ones,
+    both of the buffet ``names`` (None: no lighting heuristic)."""
+    if not items:
+        return None
+    if len(items) != 2:
+        raise InputError(
+            "--lighting takes DARK,BRIGHT: the detector for dark frames, then for bright ones"
+        )
+    for name in items:
+        if name not in names:
+            raise InputError(
+                f"--lighting {shown(name)}: not a detector of the buffet ({', '.join(names)})"
+                f"{suggest(name, names)}"
+            )
+    return items[0], items[1]
+
+
+def table_regime(
+    path: str | Path,
+    profile: str | Path,
+    lighting: Sequence[str] | None = None,
+    sequences: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """The buffet's regime per condition on the table at ``path`` (paper accounting, hold,
+    the probe fitted on the table's other sequences): :func:`evaluate`'s results, whose
+    ``"regime"`` holds it. ``lighting``: DARK,BRIGHT (:func:`lighting_pair`); ``sequences``:
+    names or globs (default all). A table whose frames carry no conditions is refused."""
+    from edge_buffet.learn import expand_sequences
+    from edge_buffet.profiles import load_profile
+
+    table = PredictionTable.load(path)
+    if not table.conditions:
+        raise InputError(
+            f"{path}: its frames carry no conditions (lighting, weather, ego speed); "
+            "build it from a data set whose frames are tagged, e.g. `dataset synth`"
+        )
+    return evaluate(
+        table,
+        load_profile(profile),
+        lighting=lighting_pair(lighting, table.detector_names),
+        sequences=expand_sequences(table, sequences) if sequences else None,
+        probe_train="rest",
+    )

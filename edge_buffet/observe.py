@@ -34,8 +34,9 @@ import numpy as np
 import numpy.typing as npt
 
 from edge_buffet.detections import Detections
-from edge_buffet.table import OBS_SIZE, observation
 
+#: the side of the paper's square observation (84 x 84, as in DQN on Atari)
+OBS_SIZE = 84
 OBSERVATIONS = ("rgb84", "raster84", "both")
 BASES = (*OBSERVATIONS, "none")
 FEATURES = ("prev", "age", "boxes", "bright", "motion")
@@ -219,3 +220,11 @@ def build_observation(
             raise ValueError(f"observation {kind} needs the decision state")
         parts.append(state_planes(spec, state))
     return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def observation(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """The paper's state: the RGB frame downsampled to 84x84, uint8, channels first."""
+    import cv2
+
+    small = cv2.resize(rgb, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(small.transpose(2, 0, 1))

@@ -29,7 +29,6 @@ per-condition reports (:mod:`edge_buffet.regime`).
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import json
 import os
 from collections.abc import Callable, Iterable, Mapping
@@ -42,7 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from edge_buffet.classes import ClassList
-from edge_buffet.data.types import Dataset, PredictionSet
+from edge_buffet.data.types import FALLBACK_IMAGE_SIZE, Dataset, PredictionSet
 from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
 from edge_buffet.errors import InputError, shown, suggest
 from edge_buffet.fileio import atomic_write, finite_number
@@ -53,10 +52,10 @@ from edge_buffet.metrics import (
     frame_ap_settings,
     iou_thresholds,
 )
+from edge_buffet.observe import OBS_SIZE, observation
 
 FORMAT = "edge-buffet-table"
 VERSION = 1
-OBS_SIZE = 84
 DEFAULT_MAX_AGE = 15
 
 
@@ -754,9 +753,6 @@ def _check_ragged(
 
 
 #: (width, height) when nothing else tells: KITTI's camera image
-FALLBACK_IMAGE_SIZE = (1242.0, 375.0)
-
-
 def image_size(table: PredictionTable, seq: SequenceInfo) -> tuple[float, float]:
     """A sequence's image size: as recorded, else the extent of its ground-truth boxes
     (KITTI labels without images), else KITTI's 1242 x 375."""
@@ -770,14 +766,6 @@ def image_size(table: PredictionTable, seq: SequenceInfo) -> tuple[float, float]
     if boxes.size == 0:
         return FALLBACK_IMAGE_SIZE
     return float(max(boxes[:, 2].max(), 1.0)), float(max(boxes[:, 3].max(), 1.0))
-
-
-def observation(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
-    """The paper's state: the RGB frame downsampled to 84x84, uint8, channels first."""
-    import cv2
-
-    small = cv2.resize(rgb, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(small.transpose(2, 0, 1))
 
 
 def merge(
@@ -958,187 +946,3 @@ def _pack_dets(dets: Seq[Detections]) -> _Ragged:
             "labels": ("labels", np.int64, ()),
         },
     )
-
-
-def build_from_kitti(
-    root: str | Path,
-    sequences: Iterable[str] | None = None,
-    detectors: Iterable[str] | None = None,
-    max_age: int = DEFAULT_MAX_AGE,
-    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
-) -> PredictionTable:
-    """A table from a KITTI tracking root and its recorded detections (all by default)."""
-    from edge_buffet.data.kitti import kitti_detectors, read_kitti_detections, read_kitti_tracking
-
-    dataset = read_kitti_tracking(root, sequences)
-    names = list(detectors) if detectors is not None else kitti_detectors(root)
-    if not names:
-        raise InputError(f"no recorded detections under {Path(root) / 'detections'}")
-    predictions = [read_kitti_detections(root, name, dataset) for name in names]
-    return PredictionTable.build(dataset, predictions, max_age=max_age, progress=progress)
-
-
-def parse_prediction_spec(spec: str) -> tuple[str, Path, str]:
-    """``NAME=FILE[:MODALITY]`` -> (name, file, modality); modality defaults to ``rgb``."""
-    name, sep, rest = spec.partition("=")
-    if not sep or not name.strip() or not rest.strip():
-        raise InputError(
-            f"prediction {spec!r} must look like NAME=FILE.json or NAME=FILE.json:MODALITY"
-        )
-    path, modality = rest, "rgb"
-    head, colon, tail = rest.rpartition(":")
-    if colon and tail and "/" not in tail and "." not in tail:
-        path, modality = head, tail
-    return name.strip(), Path(path), modality
-
-
-def build_from_coco(
-    gt: str | Path,
-    predictions: Iterable[str],
-    image_root: str | Path | None = None,
-    max_age: int = DEFAULT_MAX_AGE,
-    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
-) -> PredictionTable:
-    """A table from a COCO-style video JSON and one COCO results file per detector.
-
-    ``predictions`` are ``NAME=FILE[:MODALITY]`` specifications.
-    """
-    from edge_buffet.data.coco import read_coco_dataset, read_coco_results
-
-    dataset = read_coco_dataset(gt, image_root)
-    sets = []
-    for spec in predictions:
-        name, path, modality = parse_prediction_spec(spec)
-        sets.append(read_coco_results(path, dataset, name, modality))
-    return PredictionTable.build(dataset, sets, max_age=max_age, progress=progress)
-
-
-def build_from_portfolio(
-    portfolio: str | Path,
-    data: str | Path,
-    splits: Iterable[str] | None = None,
-    work_dir: str | Path | None = None,
-    max_age: int = DEFAULT_MAX_AGE,
-    providers: Seq[str] = ("cpu",),
-    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
-) -> PredictionTable:
-    """A table by running every detector of a portfolio on every frame of a data set.
-
-    ``splits`` keeps only sequences whose frames carry one of these ``split`` tags.
-    Finished sequences are kept in ``work_dir`` (one ``.npz`` per sequence), so an
-    interrupted build resumes where it stopped.
-    """
-    from edge_buffet.data.coco import read_coco_dataset
-    from edge_buffet.data.types import Dataset as _Dataset
-    from edge_buffet.detectors import build_portfolio
-    from edge_buffet.portfolio import load_portfolio
-
-    spec = load_portfolio(portfolio)
-    path = Path(data)
-    dataset = read_coco_dataset(path / "annotations.json" if path.is_dir() else path)
-    seqs = list(dataset.sequences)
-    if splits is not None:
-        wanted = set(splits)
-        seqs = [s for s in seqs if s.frames and s.frames[0].tags.get("split") in wanted]
-        if not seqs:
-            raise InputError(f"{path}: no sequence has split {', '.join(sorted(wanted))}")
-    detectors = build_portfolio(spec, providers=providers)
-    names = [d.name for d in detectors]
-    buffet = _buffet_digest(spec)
-    work = Path(work_dir) if work_dir is not None else None
-    if work is not None:
-        work.mkdir(parents=True, exist_ok=True)
-    per_det: list[dict[str, tuple[Detections, ...]]] = [{} for _ in detectors]
-    wrap = progress or (lambda it, total, desc: it)
-    for seq in seqs:
-        digest = _sequence_digest(seq, buffet)
-        cached = _load_partial(work, seq.name, names, len(seq), digest)
-        if cached is None:
-            rows: list[list[Detections]] = [[] for _ in detectors]
-            for frame in wrap(seq.frames, len(seq), f"{seq.name}"):
-                for k, det in enumerate(detectors):
-                    rows[k].append(det.detect(frame))
-            cached = [tuple(r) for r in rows]
-            _save_partial(work, seq.name, names, cached, digest)
-        for k in range(len(detectors)):
-            per_det[k][seq.name] = cached[k]
-    subset = _Dataset(dataset.classes, tuple(seqs), dataset.source)
-    sets = [PredictionSet(d.name, d.modality, per_det[k]) for k, d in enumerate(detectors)]
-    return PredictionTable.build(
-        subset, sets, max_age=max_age, progress=progress, source=f"portfolio:{portfolio}"
-    )
-
-
-def _buffet_digest(spec: Any) -> str:
-    """What the detectors' outputs depend on: each spec and its model file's bytes."""
-    h = hashlib.sha256()
-    for d in spec.detectors:
-        h.update(json.dumps([d.name, d.modality, d.kind, dict(d.options)], sort_keys=True).encode())
-        if d.model is not None and Path(d.model).is_file():
-            h.update(hashlib.sha256(Path(d.model).read_bytes()).digest())
-    return h.hexdigest()
-
-
-def _sequence_digest(seq: Any, buffet: str) -> str:
-    """The buffet's digest and every image file of the sequence (path, size, mtime): a
-    partial result is reused only for the same models on the same files."""
-    h = hashlib.sha256(buffet.encode())
-    for f in seq.frames:
-        for m, p in sorted(f.image_paths.items()):
-            st = Path(p).stat() if Path(p).is_file() else None
-            h.update(json.dumps([m, str(p), st and st.st_size, st and st.st_mtime_ns]).encode())
-    return h.hexdigest()
-
-
-def _partial_path(work: Path, seq: str) -> Path:
-    return work / f"{seq}.npz"
-
-
-def _save_partial(
-    work: Path | None,
-    seq: str,
-    names: list[str],
-    preds: list[tuple[Detections, ...]],
-    digest: str,
-) -> None:
-    if work is None:
-        return
-    arrays: dict[str, np.ndarray] = {
-        "names": np.frombuffer(json.dumps(names).encode(), np.uint8),
-        "digest": np.frombuffer(digest.encode(), np.uint8),
-    }
-    for k, p in enumerate(preds):
-        rows = _pack_dets(list(p))
-        arrays[f"d{k}_offsets"] = rows.offsets
-        arrays.update({f"d{k}_{f}": v for f, v in rows.fields.items()})
-    with atomic_write(_partial_path(work, seq), "wb") as fh:
-        np.savez(fh, **arrays)  # type: ignore[arg-type]
-
-
-def _load_partial(
-    work: Path | None, seq: str, names: list[str], n: int, digest: str
-) -> list[tuple[Detections, ...]] | None:
-    """A finished sequence's predictions from the work folder, or None where there are none
-    to reuse: none made yet, made by another buffet or on other frames, or a file that is
-    not a readable partial result (it is a cache: the sequence is run again)."""
-    if work is None or not _partial_path(work, seq).is_file():
-        return None
-    try:
-        z = _read_npz(_partial_path(work, seq))
-        if json.loads(z["names"].tobytes().decode()) != names:
-            return None  # made with another portfolio: run again
-        if "digest" not in z or z["digest"].tobytes().decode() != digest:
-            return None  # other model files or other frames under the same names: run again
-        out = []
-        for k in range(len(names)):
-            rows = _Ragged(
-                z[f"d{k}_offsets"], {f: z[f"d{k}_{f}"] for f in ("xyxy", "scores", "labels")}
-            )
-            if rows.offsets.shape != (n + 1,):
-                return None
-            out.append(
-                tuple(Detections(**{f: v for f, v in rows.rows(i).items()}) for i in range(n))
-            )
-    except (KeyError, TypeError, ValueError, IndexError, RecursionError):  # InputError too
-        return None
-    return out

@@ -11,9 +11,10 @@ from edge_buffet import ClassList, Detections, GroundTruth  # noqa: E402
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence  # noqa: E402
 from edge_buffet.env import BuffetEnv  # noqa: E402
 from edge_buffet.errors import InputError  # noqa: E402
+from edge_buffet.lab.build import build_from_kitti  # noqa: E402
 from edge_buffet.metrics import frame_ap  # noqa: E402
 from edge_buffet.profiles import load_profile, parse_profile  # noqa: E402
-from edge_buffet.table import PredictionTable, build_from_kitti  # noqa: E402
+from edge_buffet.table import PredictionTable  # noqa: E402
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 

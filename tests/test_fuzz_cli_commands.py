@@ -32,7 +32,8 @@ from cli_helpers import (
 from hypothesis import given
 from hypothesis import strategies as st
 
-from edge_buffet.cli import _output_file, main
+from edge_buffet.cli import main
+from edge_buffet.cli_types import output_file as _output_file
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 
@@ -415,7 +416,7 @@ CHECKED_BY_THE_LIBRARY = {
 
 def test_numeric_options_are_range_checked():
     """A bare int or float type takes 99999999999999999999, nan or -1: a new numeric option
-    gets a bounded type (cli._bounded), or a line here if the library checks its range."""
+    gets a bounded type (cli_types.bounded), or a line here if the library checks its range."""
     bare = {
         (*path, max(a.option_strings, key=len))
         for path in leaf_commands()

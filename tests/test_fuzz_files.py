@@ -342,7 +342,7 @@ def test_table_huge_claims_keep_memory_bounded(tmp_path, table_file, monkeypatch
 def test_table_partial_results_are_a_cache(tmp_path):
     """`table build --portfolio` keeps finished sequences in FILE.parts/; a damaged one is
     run again, not an error (and not a traceback)."""
-    from edge_buffet.table import _load_partial
+    from edge_buffet.lab.build import _load_partial
 
     for kind, data in GARBAGE.items():
         (tmp_path / f"{kind}.npz").write_bytes(data)
@@ -642,7 +642,7 @@ def _kitti_root(root: Path) -> Path:
 
 def _load_kitti(root: Path) -> Any:
     """`table build --from kitti`: labels, seqmap, every detector, every image."""
-    from edge_buffet.table import build_from_kitti
+    from edge_buffet.lab.build import build_from_kitti
 
     return build_from_kitti(root, max_age=1)
 
@@ -794,7 +794,7 @@ def _coco_files(folder: Path) -> tuple[Path, Path]:
 
 def _load_coco(gt: Path, res: Path) -> Any:
     """`table build --from coco --gt GT --pred x=RES`."""
-    from edge_buffet.table import build_from_coco
+    from edge_buffet.lab.build import build_from_coco
 
     return build_from_coco(gt, [f"x={res}"], max_age=1)
 

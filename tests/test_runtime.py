@@ -602,7 +602,7 @@ def test_rgb84_policy_sees_the_frame_and_refuses_a_source_without_rgb(tmp_path, 
         bright = table.observation(seq.start + d.frame)[0].mean() > threshold
         assert d.action == (2 if bright else 0)
     assert {d.action for d in rt.decisions} == {0, 2}  # the drive goes from day to night
-    from edge_buffet.table import build_from_kitti
+    from edge_buffet.lab.build import build_from_kitti
 
     build_from_kitti(KITTI, max_age=0).save(tmp_path / "k.npz")
     kitti_policy = fake_policy(tmp_path / "k.onnx", ["pointrcnn", "rrc"])

@@ -74,8 +74,9 @@ def test_credit_at_is_the_frame_s_entry_of_credits():
     # frame by frame, the frames so far (what a runtime scoring as frames come knows):
     # the paper accounting's entry for a frame does not depend on when the next decision is
     for f in range(5, 9):
-        assert credit_at("paper", 5, f - 5, f + 1, f, N, L, B) == credits(
-            "paper", 5, 3, 10, N, L, B
-        )[f - 5]
+        assert (
+            credit_at("paper", 5, f - 5, f + 1, f, N, L, B)
+            == credits("paper", 5, 3, 10, N, L, B)[f - 5]
+        )
     with pytest.raises(ValueError, match="is not covered"):
         credit_at("paper", 5, 2, 10, 8, N, L, B)

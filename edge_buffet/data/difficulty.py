@@ -135,3 +135,23 @@ def baseline_report(dataset: Dataset, max_frames: int = 400) -> dict[str, Any]:
             "large (>= 20 px high)": sees([r for r in seen if r[1] >= 20]),
         },
     }
+
+
+def format_baseline_report(report: dict[str, Any], title: str) -> str:
+    """:func:`baseline_report` as text: a line about ``title``, then a row for all frames,
+    each lighting condition and each size."""
+    from edge_buffet.report import format_rows
+
+    d = report["detectability"]
+    keys = ("frames", "objects", "lidar_components_ap50", "rgb_sees", "lidar_sees")
+    whole = {**d, **{k: report[k] for k in ("frames", "lidar_components_ap50")}}
+    rows: list[list[Any]] = [["all", *(whole[c] for c in keys)]]
+    rows += [[k, *(v[c] for c in keys)] for k, v in report["by_lighting"].items()]
+    rows += [
+        [k, "-", v["objects"], "-", v["rgb_sees"], v["lidar_sees"]]
+        for k, v in report["by_size"].items()
+    ]
+    header = ["subset", "frames", "objects", "lidar-CC AP@0.5", "RGB sees", "lidar sees"]
+    return f"{title}: {report['frames']} frames, {d['objects']} objects that count\n" + format_rows(
+        header, rows
+    )

@@ -1285,6 +1285,25 @@ def with_overrides(config: _T, **kw: Any) -> _T:
     return replace(config, **{k: v for k, v in kw.items() if v is not None})
 
 
+def configure(
+    preset_name: str | None = None,
+    seed: int = 0,
+    *,
+    cruise: tuple[float, float] | None = None,
+    stop_probability: float | None = None,
+    stop_wait: tuple[float, float] | None = None,
+    **overrides: Any,
+) -> SynthConfig:
+    """A configuration: the named :func:`preset` (else the defaults) with ``seed``, then the
+    settings given as not None: the ego's driving (``cruise`` speed range, ``stop_probability``
+    at an intersection, ``stop_wait`` range) and any other field of :class:`SynthConfig`."""
+    base = preset(preset_name, seed) if preset_name else SynthConfig(seed=seed)
+    driving = with_overrides(
+        base.driving, cruise=cruise, stop_probability=stop_probability, wait=stop_wait
+    )
+    return with_overrides(base, driving=driving, **overrides)
+
+
 def contact_sheet(
     dataset: Dataset, path: str | Path, sequence: str | None = None, rows: int = 6
 ) -> None:

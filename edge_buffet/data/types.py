@@ -19,6 +19,10 @@ from edge_buffet.classes import ClassList
 from edge_buffet.detections import Detections, GroundTruth
 from edge_buffet.errors import InputError, suggest
 
+#: the image size assumed for a sequence that records none and has no boxes to bound it
+#: (KITTI's 1242 x 375, the data set the recorded outputs come from)
+FALLBACK_IMAGE_SIZE = (1242.0, 375.0)
+
 
 @dataclass(frozen=True)
 class Frame:

@@ -40,10 +40,9 @@ from typing import Any
 import numpy as np
 
 from edge_buffet.classes import ClassList
-from edge_buffet.data.types import Frame
+from edge_buffet.data.types import FALLBACK_IMAGE_SIZE, Frame
 from edge_buffet.detections import GroundTruth
 from edge_buffet.errors import InputError
-from edge_buffet.table import FALLBACK_IMAGE_SIZE
 
 #: how often a wait of a run looks at its stop event (seconds): a stop (a signal,
 #: :meth:`~edge_buffet.runtime.scheduler.Runtime.stop`) ends any wait within this

@@ -1,0 +1,152 @@
+"""``edge-buffet train``: a detector-choosing policy trained on a prediction table, from its
+settings (:class:`PolicyTraining`) to the run folder (:func:`train_policy`).
+
+The training and validation environments come from the table's sequences
+(:func:`~edge_buffet.learn.split_sequences`: validation is never trained on), and each
+single detector's validation AP is recorded beside the run, so a policy that loses to one
+is flagged. The learner is the paper's Rainbow agent (:mod:`edge_buffet.rl.agent`) or the
+guided learner (:mod:`edge_buffet.rl.guided`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from edge_buffet.errors import InputError
+
+Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
+
+
+@dataclass
+class PolicyTraining:
+    """The settings of a policy's training: the options of ``edge-buffet train`` (the same
+    names; None: the learner's default)."""
+
+    table: Path
+    profile: str
+    """profile name or YAML file"""
+    out: Path
+    """run folder (last.pt, best.pt, log.csv)"""
+    iou: str = "coco"
+    """reward IoU setting: 0.5, 0.7 or coco"""
+    learner: str = "rainbow"
+    """rainbow, rainbow-all (every sampled state learns every action's target) or guided"""
+    detectors: Sequence[str] | None = None
+    observation: str = "rgb84"
+    accounting: str = "paper"
+    extrapolate: str = "hold"
+    train_sequences: Sequence[str] | None = None
+    val_sequences: Sequence[str] | None = None
+    resume: bool = False
+    seed: int | None = None
+    threads: int | None = None
+    config: Path | None = None
+    """rainbow: YAML of agent settings (:class:`~edge_buffet.rl.agent.RainbowConfig`)"""
+    steps: int | None = None
+    precision: str | None = None
+    discount: str | None = None
+    support: str | None = None
+    target: str | None = None
+    """guided: rollout or oracle"""
+    rounds: int | None = None
+    epochs: int | None = None
+    members: int | None = None
+
+
+def _given(t: PolicyTraining, names: Sequence[str]) -> dict[str, Any]:
+    """The settings of ``t`` of these names that are given (not None)."""
+    return {n: getattr(t, n) for n in names if getattr(t, n) is not None}
+
+
+def rainbow_config(t: PolicyTraining) -> Any:
+    """The Rainbow agent's settings: the defaults, ``t.config``'s, then ``t``'s; ``steps``
+    without a config file scales the paper's schedule to them
+    (:meth:`~edge_buffet.rl.agent.RainbowConfig.scaled`)."""
+    from edge_buffet.rl.agent import RainbowConfig
+
+    targets = "all" if t.learner == "rainbow-all" else None
+    rainbow = ("steps", "seed", "threads", "precision", "support", "discount")
+    cfg = RainbowConfig.from_file(t.config, targets=targets, **_given(t, rainbow))
+    return cfg.scaled(t.steps) if t.steps is not None and t.config is None else cfg
+
+
+def guided_config(t: PolicyTraining) -> Any:
+    """The guided learner's settings: its defaults, with those ``t`` gives."""
+    from edge_buffet.rl.guided import GuidedConfig
+
+    guided = ("target", "rounds", "epochs", "members", "seed", "threads")
+    return GuidedConfig(**_given(t, guided))
+
+
+def make_envs(
+    t: PolicyTraining, report: Callable[[str], None] | None = None
+) -> tuple[Any, Any, dict[str, Any]]:
+    """The training environment (shuffled), the validation one, and the run's metadata
+    (table, profile, sequences, each single detector's validation AP); ``report`` is told
+    the split."""
+    from edge_buffet.env import BuffetEnv, play
+    from edge_buffet.learn import split_sequences
+    from edge_buffet.profiles import load_profile
+    from edge_buffet.table import PredictionTable
+
+    table = PredictionTable.load(t.table)
+    profile = load_profile(t.profile)
+    train_seqs, val_seqs, how = split_sequences(table, t.train_sequences, t.val_sequences)
+    if report is not None:
+        report(
+            f"training on {len(train_seqs)} sequences, validating on {', '.join(val_seqs)} ({how})"
+        )
+    kw: dict[str, Any] = dict(
+        detectors=t.detectors,
+        setting=t.iou,
+        accounting=t.accounting,
+        observation=t.observation,
+        extrapolation=t.extrapolate,
+    )
+    env = BuffetEnv(table, profile, sequences=train_seqs, shuffle=True, **kw)
+    val_env = BuffetEnv(table, profile, sequences=val_seqs, **kw)
+    singles = {n: play(val_env, lambda o, i, a=a: a)[0] for a, n in enumerate(val_env.names)}
+    meta = {
+        "table": str(t.table),
+        "profile": profile.name,
+        "train_sequences": train_seqs,
+        "val_sequences": val_seqs,
+        "val_split": how,
+        "val_singles": singles,
+    }
+    return env, val_env, meta
+
+
+def train_policy(
+    t: PolicyTraining,
+    progress: Progress | None = None,
+    report: Callable[[str], None] | None = None,
+) -> tuple[dict[str, Any], dict[str, float]]:
+    """Train as ``t`` says into ``t.out``: the learner's last record and each single
+    detector's validation AP (``progress``: a progress bar hook, None for none)."""
+    env, val_env, meta = make_envs(t, report)
+    if t.learner == "guided":
+        from edge_buffet.rl.guided import train_guided
+
+        if t.resume:
+            raise InputError(
+                "--resume is for --learner rainbow (a guided run takes minutes: rerun it)"
+            )
+        cfg = guided_config(t)
+        record = train_guided(env, val_env, cfg, t.out, meta=meta, progress=progress is not None)
+    else:
+        from edge_buffet.rl.agent import train
+
+        record = train(
+            env,
+            val_env,
+            rainbow_config(t),
+            t.out,
+            resume=t.resume,
+            progress=progress,
+            meta=meta,
+        )
+    return record, meta["val_singles"]
