@@ -31,8 +31,8 @@ FPS = 10.0
 def export_paper_models(folder: Path) -> dict[str, Path]:
     import torch
 
-    from edge_buffet.train.export import export_detector
-    from edge_buffet.train.zoo import build_detector
+    from edge_buffet.zoo.export import export_detector
+    from edge_buffet.zoo.models import build_detector
 
     torch.manual_seed(0)
     out = {}

@@ -265,7 +265,7 @@ def _need_torch() -> None:
 @_handles("detector", "train")
 def _detector_train(args: argparse.Namespace) -> int:
     _need_torch()
-    from edge_buffet.train.detector import TrainArgs, train
+    from edge_buffet.zoo.train import TrainArgs, train
 
     given = dict(data=str(args.data), out=str(args.out), warmup_iters=args.warmup)
     record = train(
@@ -286,7 +286,7 @@ def _detector_train(args: argparse.Namespace) -> int:
 def _detector_export(args: argparse.Namespace) -> int:
     _need_torch()
     from edge_buffet.fileio import check_writable
-    from edge_buffet.train.export import export_checkpoint
+    from edge_buffet.zoo.export import export_checkpoint
 
     check_writable(args.out)
     if (args.height is None) != (args.width is None):

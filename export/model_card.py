@@ -50,8 +50,8 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=Path("build/demo-data"))
     args = ap.parse_args()
 
-    from edge_buffet.train.detector import load_checkpoint
-    from edge_buffet.train.zoo import count_parameters
+    from edge_buffet.zoo.models import count_parameters
+    from edge_buffet.zoo.train import load_checkpoint
 
     t = PredictionTable.load(args.table)
     test = [s for s in t.sequences if s.name.startswith("test-")]

@@ -207,7 +207,7 @@ def test_runtime_modules_import_without_torch():
         "sys.meta_path.insert(0, Block())\n"
         "import pkgutil, importlib, edge_buffet\n"
         "names = [m.name for m in pkgutil.walk_packages(edge_buffet.__path__, 'edge_buffet.')]\n"
-        "runtime = [n for n in names if n != 'edge_buffet.__main__' and not n.startswith(('edge_buffet.rl', 'edge_buffet.train', 'edge_buffet.export'))]\n"
+        "runtime = [n for n in names if n != 'edge_buffet.__main__' and not n.startswith(('edge_buffet.rl', 'edge_buffet.zoo', 'edge_buffet.export'))]\n"
         "for n in runtime: importlib.import_module(n)\n"
         "import edge_buffet.cli\n"
         "edge_buffet.Detections.empty()\n"

@@ -1330,7 +1330,7 @@ def test_detector_checkpoints(tmp_path):
     """`detector export --checkpoint FILE`."""
     torch = pytest.importorskip("torch")
     pytest.importorskip("torchvision")
-    from edge_buffet.train.detector import load_checkpoint
+    from edge_buffet.zoo.train import load_checkpoint
 
     for kind, data in GARBAGE.items():
         path = tmp_path / f"{kind}.pt"

@@ -9,7 +9,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "edge_buffet"
 #: what a run on the device must not load
-OFFLINE = ("edge_buffet.lab", "edge_buffet.rl", "edge_buffet.train", "edge_buffet.env")
+OFFLINE = ("edge_buffet.lab", "edge_buffet.rl", "edge_buffet.zoo", "edge_buffet.env")
 
 
 def _modules() -> dict[str, Path]:

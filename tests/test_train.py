@@ -10,15 +10,15 @@ torch = pytest.importorskip("torch")
 from edge_buffet.data.synth import preset, write_dataset  # noqa: E402
 from edge_buffet.detectors.onnx import OnnxDetector  # noqa: E402
 from edge_buffet.errors import InputError  # noqa: E402
-from edge_buffet.train.detector import (  # noqa: E402
+from edge_buffet.zoo.export import export_detector, parity  # noqa: E402
+from edge_buffet.zoo.models import ARCHS, build_detector, count_parameters  # noqa: E402
+from edge_buffet.zoo.train import (  # noqa: E402
     TrainArgs,
     learning_rate,
     load_checkpoint,
     load_training_data,
     train,
 )
-from edge_buffet.train.export import export_detector, parity  # noqa: E402
-from edge_buffet.train.zoo import ARCHS, build_detector, count_parameters  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -199,8 +199,8 @@ def test_an_export_that_fails_its_parity_check_leaves_the_target_as_it_was(tmp_p
     """`detector export`: the model is written to a temporary file, checked against torch
     there, and renamed onto --out only if it matches; a failed check is one line and the
     earlier model stays, with no temporary file beside it."""
-    import edge_buffet.train.detector as detector_module
-    import edge_buffet.train.export as export_module
+    import edge_buffet.zoo.export as export_module
+    import edge_buffet.zoo.train as detector_module
     from edge_buffet.fileio import temps_of
 
     torch.manual_seed(0)

@@ -176,7 +176,7 @@ def export_checkpoint(
     failed check is a one-line :class:`InputError` and leaves ``out`` as it was."""
     import cv2
 
-    from edge_buffet.train.detector import load_checkpoint
+    from edge_buffet.zoo.train import load_checkpoint
 
     model, state = load_checkpoint(checkpoint)
     h, w = (int(v) for v in (size or state["image_size"]))

@@ -176,7 +176,7 @@ def train(
     progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
 ) -> dict[str, Any]:
     """Train; returns the final record (epoch, iteration, losses, validation AP)."""
-    from edge_buffet.train.zoo import build_detector
+    from edge_buffet.zoo.models import build_detector
 
     if args.schedule not in ("constant", "cosine"):
         raise InputError(f"schedule must be constant or cosine, got {args.schedule!r}")
@@ -289,7 +289,7 @@ def train(
 
 def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
     """Model and its saved training state (``weights_only=True``: no pickled objects)."""
-    from edge_buffet.train.zoo import build_detector
+    from edge_buffet.zoo.models import build_detector
 
     path = Path(path)
     if not path.is_file():

@@ -1,1 +1,0 @@
-"""Training and export of detectors (extra ``train``: torch, torchvision, timm)."""
