@@ -50,6 +50,7 @@ import numpy as np
 
 from edge_buffet.core.timeline import ready_frame
 from edge_buffet.detections import Detections
+from edge_buffet.detectors.base import Detector
 from edge_buffet.errors import InputError
 from edge_buffet.extrapolate import check_extrapolation, extrapolate
 from edge_buffet.observe import (
@@ -59,6 +60,7 @@ from edge_buffet.observe import (
     observation,
     parse_observation,
 )
+from edge_buffet.policies import Policy
 from edge_buffet.profiles import LatencyModel, LatencyProfile
 from edge_buffet.runtime.sources import STOP_POLL_S, Capture, Source, max_gap, wait_for
 
@@ -278,8 +280,8 @@ class Runtime:
 
     def __init__(
         self,
-        detectors: Sequence[Any],
-        policy: Any,
+        detectors: Sequence[Detector],
+        policy: Policy,
         profile: LatencyProfile,
         fps: float,
         *,
