@@ -23,7 +23,7 @@ import math
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,92 +82,128 @@ class PolicyChoice:
 
 def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
     """A policy from ``--policy``: an exported ONNX policy or a baseline by name."""
-    from edge_buffet.policies import (
-        AlternatingPolicy,
-        LightingPolicy,
-        OnnxPolicy,
-        RandomPolicy,
-        SinglePolicy,
-        lost_on_validation,
-        pick_best,
-    )
-
     names = list(names)
     kind, _, arg = spec.partition(":")
     if kind == "best":
-        chosen, _, line = pick_best([a for a in arg.split(",") if a], names)
-        choice = make_policy(chosen, names, seed)
-        choice.note = line
-        choice.spec = f"{spec} (picked {chosen})"
-        return choice
-
-    def index(name: str) -> int:
-        if name not in names:
-            raise InputError(
-                f"--policy {spec}: no detector {name!r} in the buffet{suggest(name, names)}; "
-                f"detectors: {', '.join(names)}"
-            )
-        return names.index(name)
-
+        return _best_policy(spec, arg, names, seed)
     if spec.endswith(".onnx") or Path(spec).is_file():
-        pol = OnnxPolicy(spec, names)
-        channels = int(pol.meta.get("channels", 3))
-        pol.q_values(np.zeros((channels, 84, 84), np.uint8))  # warm up before the first frame
-
-        def rank(obs: Any, info: dict[str, Any], allowed: np.ndarray) -> list[int]:
-            q = pol.q_values(obs)
-            return [int(a) for a in np.argsort(-q, kind="stable")]
-
-        scale = pol.meta.get("age_scale")
-        loser = lost_on_validation(pol.meta)
-        note = (
-            f"warning: {spec} lost to {loser} alone on its own validation sequences "
-            f"({float(pol.meta['val_ap']):.4f} < {float(pol.meta['val_singles'][loser]):.4f}); "
-            f"--policy single:{loser} or best:{spec} would do better there"
-            if loser
-            else None
-        )
-        return PolicyChoice(
-            pol, pol.observation, rank, None if scale is None else float(scale), note, spec=spec
-        )
+        return _onnx_policy(spec, names)
     if kind == "single" and arg:
-        i = index(arg)
-        return PolicyChoice(SinglePolicy(i, arg), "none", named=(i,), spec=spec)
+        return _single_policy(spec, arg, names)
     if kind == "random":
-        try:
-            number = int(arg, 10) if arg else seed
-        except ValueError:
-            number = -1
-        if not 0 <= number <= 2**63 - 1 or not (arg.isascii() or not arg):
-            raise InputError(
-                f"--policy {brief(spec)}: random:SEED takes a seed in [0, 2**63 - 1], "
-                f"got {brief(arg)!r}"
-            )
-        policy = RandomPolicy(range(len(names)), number)
-        return PolicyChoice(policy, "none", spec=spec)
+        return _random_policy(spec, arg, names, seed)
     if kind == "alternating" and not arg:
-        return PolicyChoice(AlternatingPolicy(range(len(names))), "none", spec=spec)
+        return _alternating_policy(spec, names)
     if kind == "lighting" and arg:
-        parts = arg.split(",")
-        if len(parts) not in (2, 3):
-            raise InputError(f"--policy {spec}: use lighting:DARK,BRIGHT[,THRESHOLD]")
-        try:
-            threshold = float(parts[2]) if len(parts) == 3 else 85.0
-        except ValueError:
-            threshold = math.nan
-        if not 0.0 <= threshold <= 255.0:  # a mean pixel value; nan fails too
-            raise InputError(
-                f"--policy {spec}: the threshold must be a mean pixel value in 0..255, "
-                f"got {parts[2]!r}"
-            )
-        dark, bright = index(parts[0]), index(parts[1])
-        return PolicyChoice(
-            LightingPolicy(dark, bright, threshold),
-            "none",
-            named=tuple(dict.fromkeys((dark, bright))),
-            spec=spec,
-        )
+        return _lighting_policy(spec, arg, names)
     raise InputError(f"unknown --policy {spec!r}: use {POLICY_HELP}")
+
+
+def _detector_index(spec: str, name: str, names: list[str]) -> int:
+    """The action of the detector ``name`` that ``--policy spec`` names (else an
+    :class:`InputError` with the buffet's detectors)."""
+    if name not in names:
+        raise InputError(
+            f"--policy {spec}: no detector {name!r} in the buffet{suggest(name, names)}; "
+            f"detectors: {', '.join(names)}"
+        )
+    return names.index(name)
+
+
+def _best_policy(spec: str, arg: str, names: list[str], seed: int) -> PolicyChoice:
+    """``best:A.onnx[,B.onnx...]``: the best of those policies and the single detectors by
+    their recorded validation AP, with the pick as its note."""
+    from edge_buffet.policies import pick_best
+
+    chosen, _, line = pick_best([a for a in arg.split(",") if a], names)
+    choice = make_policy(chosen, names, seed)
+    choice.note = line
+    choice.spec = f"{spec} (picked {chosen})"
+    return choice
+
+
+def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
+    """An exported ONNX policy (warmed up before the first frame) that ranks the actions by
+    its Q-values; its note warns when it lost to a single detector on validation."""
+    from edge_buffet.policies import OnnxPolicy, lost_on_validation
+
+    pol = OnnxPolicy(spec, names)
+    channels = int(pol.meta.get("channels", 3))
+    pol.q_values(np.zeros((channels, 84, 84), np.uint8))  # warm up before the first frame
+
+    def rank(obs: Any, info: dict[str, Any], allowed: np.ndarray) -> list[int]:
+        q = pol.q_values(obs)
+        return [int(a) for a in np.argsort(-q, kind="stable")]
+
+    scale = pol.meta.get("age_scale")
+    loser = lost_on_validation(pol.meta)
+    note = (
+        f"warning: {spec} lost to {loser} alone on its own validation sequences "
+        f"({float(pol.meta['val_ap']):.4f} < {float(pol.meta['val_singles'][loser]):.4f}); "
+        f"--policy single:{loser} or best:{spec} would do better there"
+        if loser
+        else None
+    )
+    return PolicyChoice(
+        pol, pol.observation, rank, None if scale is None else float(scale), note, spec=spec
+    )
+
+
+def _single_policy(spec: str, arg: str, names: list[str]) -> PolicyChoice:
+    """``single:NAME``: that detector on every frame."""
+    from edge_buffet.policies import SinglePolicy
+
+    i = _detector_index(spec, arg, names)
+    return PolicyChoice(SinglePolicy(i, arg), "none", named=(i,), spec=spec)
+
+
+def _random_policy(spec: str, arg: str, names: list[str], seed: int) -> PolicyChoice:
+    """``random[:SEED]``: a detector at random per decision (the run's seed by default)."""
+    from edge_buffet.policies import RandomPolicy
+
+    try:
+        number = int(arg, 10) if arg else seed
+    except ValueError:
+        number = -1
+    if not 0 <= number <= 2**63 - 1 or not (arg.isascii() or not arg):
+        raise InputError(
+            f"--policy {brief(spec)}: random:SEED takes a seed in [0, 2**63 - 1], "
+            f"got {brief(arg)!r}"
+        )
+    policy = RandomPolicy(range(len(names)), number)
+    return PolicyChoice(policy, "none", spec=spec)
+
+
+def _alternating_policy(spec: str, names: list[str]) -> PolicyChoice:
+    """``alternating``: the detectors in turn."""
+    from edge_buffet.policies import AlternatingPolicy
+
+    return PolicyChoice(AlternatingPolicy(range(len(names))), "none", spec=spec)
+
+
+def _lighting_policy(spec: str, arg: str, names: list[str]) -> PolicyChoice:
+    """``lighting:DARK,BRIGHT[,THRESHOLD]``: DARK below the mean pixel value THRESHOLD
+    (85 by default), BRIGHT otherwise."""
+    from edge_buffet.policies import LightingPolicy
+
+    parts = arg.split(",")
+    if len(parts) not in (2, 3):
+        raise InputError(f"--policy {spec}: use lighting:DARK,BRIGHT[,THRESHOLD]")
+    try:
+        threshold = float(parts[2]) if len(parts) == 3 else 85.0
+    except ValueError:
+        threshold = math.nan
+    if not 0.0 <= threshold <= 255.0:  # a mean pixel value; nan fails too
+        raise InputError(
+            f"--policy {spec}: the threshold must be a mean pixel value in 0..255, got {parts[2]!r}"
+        )
+    dark, bright = _detector_index(spec, parts[0], names), _detector_index(spec, parts[1], names)
+    return PolicyChoice(
+        LightingPolicy(dark, bright, threshold),
+        "none",
+        named=tuple(dict.fromkeys((dark, bright))),
+        spec=spec,
+    )
 
 
 # ---------------------------------------------------------------------------- summary
@@ -402,16 +438,52 @@ def run(
     ``"stopped_by"``. A second signal raises :class:`KeyboardInterrupt` where the run is
     stuck; the summary is still written (``"interrupted": "second signal"``). ``log``:
     say the fallbacks, the first discontinuity and a lost source on stderr."""
-    from edge_buffet.runtime.outputs import (
-        CocoSink,
-        ConsoleSink,
-        JsonlSink,
-        MotSink,
-        RunFolder,
-        VideoSink,
-    )
+    from edge_buffet.runtime.outputs import ConsoleSink, RunFolder
 
     folder = RunFolder(out_dir, mot=mot, coco=coco, video=video, overwrite=overwrite)
+    notes = _check_source(source, detectors, choice, video, allow_fallback)
+    rate = fps or source.info.fps
+    names = class_names or (source.info.classes.names if source.info.classes else None)
+    rt = _runtime(
+        source,
+        detectors,
+        choice,
+        profile,
+        rate,
+        log=log,
+        clock=clock,
+        latency_mode=latency_mode,
+        seed=seed,
+        extrapolation=extrapolation,
+        classes=classes or (len(names) if names else 1),
+        timeout_ms=timeout_ms,
+        cooldown=cooldown,
+        realtime=realtime,
+    )
+    if log:
+        _say_fallbacks(source, notes)
+    folder.claim()  # from here on the folder is this run's
+    files = _open_files(folder, names, rate, mot=mot, coco=coco, video=video)
+    scorer = Scorer(extrapolation)
+    rt.sinks = [*files, *([ConsoleSink()] if console else []), *sinks, scorer]
+    stream = _frames(source, rt, rate, limit, pace=clock == "wall" and not source.info.live)
+    with _RunLifecycle(rt, source, scorer, files, notes) as life:
+        # the handlers stay until the summary is written: a signal then cannot lose it
+        life.drive(stream, folder)
+        return life.conclude(folder, finish=finish, log=log)
+
+
+def _check_source(
+    source: Source,
+    detectors: Sequence[Any],
+    choice: PolicyChoice,
+    video: Path | None,
+    allow_fallback: bool,
+) -> list[str]:
+    """Check the run against its source before the first frame: refuse (one-line
+    :class:`InputError`) a policy that looks at the RGB frame of a source without one,
+    ``--video`` for a source with no images to draw on, then :func:`check_fit` (its
+    fallback notes are returned)."""
     if (
         choice.observation != "none"
         and parse_observation(choice.observation).needs_images
@@ -425,10 +497,29 @@ def run(
         raise InputError(
             f"--video {video}: the source {source.info.name} has no images to draw the boxes on"
         )
-    notes = check_fit(source, detectors, choice, allow_fallback)
-    rate = fps or source.info.fps
-    names = class_names or (source.info.classes.names if source.info.classes else None)
-    n_classes = classes or (len(names) if names else 1)
+    return check_fit(source, detectors, choice, allow_fallback)
+
+
+def _runtime(
+    source: Source,
+    detectors: Sequence[Any],
+    choice: PolicyChoice,
+    profile: Any,
+    rate: float,
+    *,
+    log: bool,
+    clock: str,
+    latency_mode: str,
+    seed: int,
+    extrapolation: str,
+    classes: int,
+    timeout_ms: float | None,
+    cooldown: int,
+    realtime: bool,
+) -> Runtime:
+    """The run's :class:`Runtime` for the policy ``choice``, counting with the source's
+    counter (``log``: it says the first discontinuity); a live source's wait wakes on its
+    stop."""
     rt = Runtime(
         detectors,
         choice.policy,
@@ -439,7 +530,7 @@ def run(
         seed=seed,
         extrapolation=extrapolation,
         observation=choice.observation,
-        classes=n_classes,
+        classes=classes,
         timeout_ms=timeout_ms,
         cooldown=cooldown,
         realtime=realtime,
@@ -449,19 +540,38 @@ def run(
     rt.counter = source.counter
     rt.log = log
     source.link_stop(rt.stop_event)  # a live source's wait wakes on the run's stop
-    if log:
-        for note in notes:
-            print(f"edge-buffet: fallback (--allow-fallback): {note}", file=sys.stderr)
-        if isinstance(source, MergedSource):
-            for m, s in source.extra.items():
-                if source.info.frames and s.info.frames and s.info.frames < source.info.frames:
-                    print(
-                        f"edge-buffet: warning: --modality-source {m} has {s.info.frames} frames, "
-                        f"the main source {source.info.frames}: the run ends after "
-                        f"{s.info.frames}",
-                        file=sys.stderr,
-                    )
-    folder.claim()  # from here on the folder is this run's
+    return rt
+
+
+def _say_fallbacks(source: Source, notes: Sequence[str]) -> None:
+    """Say on stderr the fallbacks :func:`check_fit` chose and each ``--modality-source``
+    shorter than the main source (the run ends after it)."""
+    for note in notes:
+        print(f"edge-buffet: fallback (--allow-fallback): {note}", file=sys.stderr)
+    if isinstance(source, MergedSource):
+        for m, s in source.extra.items():
+            if source.info.frames and s.info.frames and s.info.frames < source.info.frames:
+                print(
+                    f"edge-buffet: warning: --modality-source {m} has {s.info.frames} frames, "
+                    f"the main source {source.info.frames}: the run ends after "
+                    f"{s.info.frames}",
+                    file=sys.stderr,
+                )
+
+
+def _open_files(
+    folder: Any,
+    names: tuple[str, ...] | None,
+    rate: float,
+    *,
+    mot: Path | None,
+    coco: Path | None,
+    video: Path | None,
+) -> list[Any]:
+    """The run's file sinks (frames.jsonl, then the optional MOT, COCO and video outputs);
+    if one cannot be opened, those opened are discarded and the folder abandoned."""
+    from edge_buffet.runtime.outputs import CocoSink, JsonlSink, MotSink, VideoSink
+
     files: list[Any] = []
     try:
         files.append(JsonlSink(folder.frames, names))
@@ -476,127 +586,217 @@ def run(
             sink.discard()
         folder.abandon()
         raise
-    scorer = Scorer(extrapolation)
-    rt.sinks = [*files, *([ConsoleSink()] if console else []), *sinks, scorer]
+    return files
 
-    def frames() -> Any:
-        base = iter(source)
-        it = base
-        if limit:
-            import itertools
 
-            it = itertools.islice(it, limit)
-        if clock == "wall" and not source.info.live:
-            it = paced(it, rate, source.counter, rt.stop_event, rt.discontinuity)
-        try:
-            yield from it
-        finally:  # a live reader ends now (not when garbage collected): --frames is no loss
-            close = getattr(base, "close", None)
-            if close is not None:
-                close()
+def _frames(
+    source: Source, rt: Runtime, rate: float, limit: int | None, pace: bool
+) -> Generator[Any, None, None]:
+    """The source's frames, at most ``limit``, paced to ``rate`` when ``pace`` (a recorded
+    source on the wall clock); the source's reader is closed when the stream ends."""
+    base = iter(source)
+    it = base
+    if limit:
+        import itertools
 
-    signals: list[str] = []  # the signals the run got, in order
-    #: finishing: the loop is over, the summary is being written (a signal only counts);
-    #: interrupted: a second signal ended the run where it was stuck
-    state = {"finishing": False, "interrupted": False}
+        it = itertools.islice(it, limit)
+    if pace:
+        it = paced(it, rate, source.counter, rt.stop_event, rt.discontinuity)
+    try:
+        yield from it
+    finally:  # a live reader ends now (not when garbage collected): --frames is no loss
+        close = getattr(base, "close", None)
+        if close is not None:
+            close()
 
-    def summary(error: BaseException | None = None) -> dict[str, Any]:
-        doc = summarize(rt, source, scorer)
-        doc["wall_s"] = round(time.perf_counter() - start, 3)
-        doc["stopped_early"] = rt._stop.is_set()
-        if signals and rt._stop.is_set():
-            doc["stopped_by"] = signals[0]
-        if state["interrupted"]:
-            doc["interrupted"] = "second signal"
-        lost = source.lost
-        if lost is not None:
-            doc["source_lost"] = {
-                "time": round(max(0.0, lost.at - start_mono), 3),
-                "frames": lost.frames,
-            }
-            if lost.error:
-                doc["source_lost"]["error"] = lost.error
-        ended = getattr(source, "ended", None)
-        if ended:
-            doc["ended_early"] = (
-                f"--modality-source {ended['modality']} ended after {ended['frames']} frames, "
-                "before the main source"
-            )
-        fallback = list(notes)
-        for m, n in getattr(source, "resized", {}).items():
-            if not any(note.startswith(f"--modality-source {m}:") for note in notes):
-                fallback.append(
-                    f"--modality-source {m}: {n} frames of another size scaled to the main source's"
-                )
-        if fallback:
-            doc["fallback"] = "; ".join(fallback)
-        doc["complete"] = error is None and not rt._stop.is_set() and lost is None and not ended
-        if error is not None and not state["interrupted"]:
-            doc["error"] = f"{type(error).__name__}: {error}".rstrip(": ").splitlines()[0]
-        for sink in files:
-            if isinstance(sink, VideoSink):
-                doc["video"] = sink.summary()
-            elif isinstance(sink, MotSink | CocoSink):
-                doc["mot" if isinstance(sink, MotSink) else "coco"] = str(sink.path)
-        return doc
 
-    previous = {}
+class _RunLifecycle:
+    """A run's signal handling and summary (what :func:`run` does around
+    :meth:`Runtime.run`): a context manager that installs the SIGINT/SIGTERM handlers (in
+    the main thread) and starts the run's clocks, and restores the handlers on exit.
 
-    def stop(signum: int, _frame: Any) -> None:
-        signals.append(signal.Signals(signum).name)
-        if state["finishing"]:  # the summary is being written: the run ends at once anyway
+    The first signal stops the run after the current frame; a second one, while the run
+    goes, raises :class:`KeyboardInterrupt` where it is stuck (``interrupted``); once the
+    summary is being written (``finishing``) a signal only counts."""
+
+    def __init__(
+        self,
+        rt: Runtime,
+        source: Source,
+        scorer: Scorer,
+        files: Sequence[Any],
+        notes: Sequence[str],
+    ) -> None:
+        """The run's pieces the summary reads (``notes``: :func:`check_fit`'s fallbacks)."""
+        self.rt, self.source, self.scorer = rt, source, scorer
+        self.files, self.notes = files, notes
+        self.signals: list[str] = []  # the signals the run got, in order
+        #: the loop is over, the summary is being written (a signal only counts)
+        self.finishing = False
+        #: a second signal ended the run where it was stuck
+        self.interrupted = False
+        self.previous: dict[signal.Signals, Any] = {}
+        self.start = self.start_mono = 0.0
+
+    def __enter__(self) -> _RunLifecycle:
+        """Install the handlers (in the main thread only), then start the run's clocks."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self.previous[sig] = signal.signal(sig, self._on_signal)
+            except ValueError:  # not the main thread: no signal handling
+                pass
+        self.start = time.perf_counter()
+        self.start_mono = time.monotonic()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Restore the handlers that were there before the run."""
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        """The handler: the first signal stops the run, a second one ends it at once."""
+        self.signals.append(signal.Signals(signum).name)
+        if self.finishing:  # the summary is being written: the run ends at once anyway
             return
-        if len(signals) > 1:  # a second signal: the run is stuck somewhere; end it there
-            state["interrupted"] = True
-            raise KeyboardInterrupt(f"second signal ({signals[-1]})")
-        rt.stop()
+        if len(self.signals) > 1:  # a second signal: the run is stuck somewhere; end it there
+            self.interrupted = True
+            raise KeyboardInterrupt(f"second signal ({self.signals[-1]})")
+        self.rt.stop()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    def drive(self, stream: Generator[Any, None, None], folder: Any) -> None:
+        """Run the runtime over ``stream``, then close the stream and the source; a run
+        that raises writes the summary it got to (with its error) before raising on."""
         try:
-            previous[sig] = signal.signal(sig, stop)
-        except ValueError:  # not the main thread: no signal handling
-            pass
-    start = time.perf_counter()
-    start_mono = time.monotonic()
-    stream = frames()
-    try:  # the handlers stay until the summary is written: a signal then cannot lose it
-        try:
-            rt.run(stream)
+            self.rt.run(stream)
         except BaseException as exc:
-            state["finishing"] = True
+            self.finishing = True
             # the sinks are closed (Runtime.run); the summary says how far it got, if it
             # can be written (if not, the marker stays: a reader sees an unfinished run)
             with contextlib.suppress(Exception):
-                folder.finish(summary(exc))
+                folder.finish(self.summary(exc))
             raise
         finally:
-            state["finishing"] = True
+            self.finishing = True
             stream.close()
-            source.close()
-        doc = summary()
-        if doc.get("ended_early") and log:
-            print(f"edge-buffet: {doc['ended_early']}: the run ended there", file=sys.stderr)
+            self.source.close()
+
+    def summary(self, error: BaseException | None = None) -> dict[str, Any]:
+        """:func:`summarize` plus how the run went: its wall time, how it stopped, a lost
+        source, an ended ``--modality-source``, the fallbacks, whether it is complete, its
+        error, and the optional outputs."""
+        rt, source = self.rt, self.source
+        doc = summarize(rt, source, self.scorer)
+        doc["wall_s"] = round(time.perf_counter() - self.start, 3)
+        doc["stopped_early"] = rt._stop.is_set()
+        if self.signals and rt._stop.is_set():
+            doc["stopped_by"] = self.signals[0]
+        if self.interrupted:
+            doc["interrupted"] = "second signal"
         lost = source.lost
-        if lost is not None and log:
-            print(
-                f"edge-buffet: the live source {source.info.name} was lost after "
-                f"{lost.frames} frames ({doc['source_lost']['time']:.1f} s): "
-                f"{lost.error or 'the stream ended'}; the run is not complete",
-                file=sys.stderr,
-            )
-        empty = doc["frames"] == 0 and not rt._stop.is_set() and lost is None
-        if empty:  # a file that opens but holds no frame it can read is no run
-            skipped = f" ({doc['unreadable']} unreadable)" if doc.get("unreadable") else ""
-            doc["complete"] = False
-            doc["error"] = f"no frame could be read from {source.info.name}{skipped}"
+        if lost is not None:
+            doc["source_lost"] = _lost_entry(lost, self.start_mono)
+        ended = _ended_early(source)
+        if ended:
+            doc["ended_early"] = ended
+        fallback = _fallbacks(source, self.notes)
+        if fallback:
+            doc["fallback"] = "; ".join(fallback)
+        doc["complete"] = error is None and not rt._stop.is_set() and lost is None and not ended
+        if error is not None and not self.interrupted:
+            doc["error"] = f"{type(error).__name__}: {error}".rstrip(": ").splitlines()[0]
+        doc.update(_output_entries(self.files))
+        return doc
+
+    def conclude(self, folder: Any, *, finish: bool, log: bool) -> dict[str, Any]:
+        """The summary of a run that ended (``log``: its lost source or ended modality said
+        on stderr), written when ``finish``; a run that read no frame is written anyway
+        and refused (:class:`InputError`)."""
+        doc = self.summary()
+        if log:
+            _say_end(doc, self.source)
+        empty = _mark_empty(doc, self.rt, self.source)
         if finish or empty:  # "a run that raises still finishes itself"
             folder.finish(doc)
         if empty:
             raise InputError(doc["error"])
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return doc
+        return doc
+
+
+def _lost_entry(lost: Any, start_mono: float) -> dict[str, Any]:
+    """The summary's ``"source_lost"``: when (seconds into the run), after how many
+    frames, and the reader's error if any."""
+    entry: dict[str, Any] = {
+        "time": round(max(0.0, lost.at - start_mono), 3),
+        "frames": lost.frames,
+    }
+    if lost.error:
+        entry["error"] = lost.error
+    return entry
+
+
+def _ended_early(source: Source) -> str | None:
+    """The summary's ``"ended_early"``: a ``--modality-source`` that ended before the main
+    source (None if none did)."""
+    ended = getattr(source, "ended", None)
+    if not ended:
+        return None
+    return (
+        f"--modality-source {ended['modality']} ended after {ended['frames']} frames, "
+        "before the main source"
+    )
+
+
+def _fallbacks(source: Source, notes: Sequence[str]) -> list[str]:
+    """The fallbacks the run took: :func:`check_fit`'s notes, then each
+    ``--modality-source`` whose frames were scaled without a note of their own."""
+    fallback = list(notes)
+    for m, n in getattr(source, "resized", {}).items():
+        if not any(note.startswith(f"--modality-source {m}:") for note in notes):
+            fallback.append(
+                f"--modality-source {m}: {n} frames of another size scaled to the main source's"
+            )
+    return fallback
+
+
+def _output_entries(files: Sequence[Any]) -> dict[str, Any]:
+    """The summary's entries for the optional outputs: the video's summary, the MOT and
+    COCO files' paths (in the order of the sinks)."""
+    from edge_buffet.runtime.outputs import CocoSink, MotSink, VideoSink
+
+    entries: dict[str, Any] = {}
+    for sink in files:
+        if isinstance(sink, VideoSink):
+            entries["video"] = sink.summary()
+        elif isinstance(sink, MotSink | CocoSink):
+            entries["mot" if isinstance(sink, MotSink) else "coco"] = str(sink.path)
+    return entries
+
+
+def _say_end(doc: dict[str, Any], source: Source) -> None:
+    """Say on stderr a ``--modality-source`` that ended the run early and a live source
+    that was lost."""
+    if doc.get("ended_early"):
+        print(f"edge-buffet: {doc['ended_early']}: the run ended there", file=sys.stderr)
+    lost = source.lost
+    if lost is not None:
+        print(
+            f"edge-buffet: the live source {source.info.name} was lost after "
+            f"{lost.frames} frames ({doc['source_lost']['time']:.1f} s): "
+            f"{lost.error or 'the stream ended'}; the run is not complete",
+            file=sys.stderr,
+        )
+
+
+def _mark_empty(doc: dict[str, Any], rt: Runtime, source: Source) -> bool:
+    """Whether the run read no frame (not stopped, source not lost): a file that opens but
+    holds no frame it can read is no run, so ``doc`` is marked incomplete with the error."""
+    empty = doc["frames"] == 0 and not rt._stop.is_set() and source.lost is None
+    if empty:
+        skipped = f" ({doc['unreadable']} unreadable)" if doc.get("unreadable") else ""
+        doc["complete"] = False
+        doc["error"] = f"no frame could be read from {source.info.name}{skipped}"
+    return empty
 
 
 def compare_singles(
