@@ -13,6 +13,7 @@ policy down by condition, with the best single and the best fixed pattern of eac
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,45 @@ def _schedules(env: BuffetEnv, plans: Sequence[Sequence[int]]) -> dict[str, list
     return out
 
 
+#: the row of the lighting heuristic, its threshold tuned on the evaluated data
+LIGHTING_ROW = "lighting heuristic (tuned on this data)"
+ORACLE_ROW = "oracle (hindsight bound)"
+
+#: per IoU setting: each frame's credited AP under the singles, patterns and other policies
+PerFrame = dict[str, dict[str, dict[str, np.ndarray]]]
+#: per policy and sequence: [frame, action, frames covered] of every decision
+Schedules = dict[str, dict[str, list[list[int]]]]
+
+
+@dataclass(frozen=True)
+class _Buffet:
+    """What every environment of one evaluation shares (all but the setting and observation)."""
+
+    table: PredictionTable
+    profile: LatencyProfile
+    names: list[str]
+    accounting: str
+    extrapolation: str
+    sequences: Sequence[str] | None
+
+    def env(self, setting: str, observation: str = "raster84") -> BuffetEnv:
+        """The evaluated sequences at IoU ``setting``, seen as ``observation``."""
+        return BuffetEnv(
+            self.table,
+            self.profile,
+            self.names,
+            setting,
+            self.accounting,
+            observation=observation,
+            extrapolation=self.extrapolation,
+            sequences=self.sequences,
+        )
+
+    def frames(self) -> np.ndarray:
+        """A per-frame AP array to fill (NaN where a frame is not evaluated)."""
+        return np.full(self.table.num_frames, np.nan)
+
+
 def evaluate(
     table: PredictionTable,
     profile: LatencyProfile,
@@ -70,10 +110,10 @@ def evaluate(
     ``probe_train``: the sequences the learnability probe (:func:`edge_buffet.learn.fit_probe`)
     is fitted on (every fifth of them validates), ``"rest"`` for the table's sequences that
     are not evaluated, None for no probe row."""
-    from edge_buffet.policies import OnnxPolicy, lost_on_validation, pick_best
-
     names = list(detectors) if detectors else list(table.detector_names)
+    buffet = _Buffet(table, profile, names, accounting, extrapolation, sequences)
     has_images = bool(np.isfinite(table.mean_pixel).all())
+    regime = bool(table.conditions)
     out: dict[str, Any] = {
         "accounting": accounting,
         "extrapolation": extrapolation,
@@ -81,67 +121,16 @@ def evaluate(
         "settings": list(table.settings),
         "rows": {},
     }
-    #: per policy and sequence: [frame, action, frames covered] of every decision
-    schedules: dict[str, dict[str, list[list[int]]]] = {}
-    from edge_buffet.regime import pattern_scores, schedule_scores
-
-    regime = bool(table.conditions)
-    #: per setting: each frame's credited AP under the singles, patterns and other policies
-    per_frame: dict[str, dict[str, dict[str, np.ndarray]]] = {}
-
-    def frames() -> np.ndarray:
-        return np.full(table.num_frames, np.nan)
-
+    schedules: Schedules = {}
+    per_frame: PerFrame = {}
     for s in table.settings:
         pf = per_frame[s] = {"singles": {}, "fixed": {}, "others": {}}
-        env = BuffetEnv(
-            table,
-            profile,
-            names,
-            s,
-            accounting,
-            observation="raster84",
-            extrapolation=extrapolation,
-            sequences=sequences,
-        )
-        res: dict[str, Any] = {}
-        for i, n in enumerate(names):
-            pf["singles"][n] = frames()
-            res[n] = run_policy(env, SinglePolicy(i, n), pf["singles"][n])[0]
-        if regime:
-            pf["fixed"] = pattern_scores(env)
-        res["random"] = run_policy(env, RandomPolicy(range(len(names)), seed))[0]
-        res["alternating"] = run_policy(env, AlternatingPolicy(range(len(names))))[0]
-        if without is not None and without in names and len(names) > 2:
-            keep = [i for i, n in enumerate(names) if n != without]
-            res[f"random w/o {without}"] = run_policy(env, RandomPolicy(keep, seed))[0]
-            res[f"alternating w/o {without}"] = run_policy(env, AlternatingPolicy(keep))[0]
+        env = buffet.env(s)
+        res = _baseline_rows(buffet, env, seed, without, pf, regime)
         if lighting is not None and has_images:
-            dark, bright = names.index(lighting[0]), names.index(lighting[1])
-            scores = [
-                run_policy(env, LightingPolicy(dark, bright, float(th)))[0]
-                for th in LIGHTING_THRESHOLDS
-            ]
-            best = int(np.argmax(scores))
-            res["lighting heuristic (tuned on this data)"] = scores[best]
-            out.setdefault("lighting_threshold", {})[s] = float(LIGHTING_THRESHOLDS[best])
-            pf["others"]["lighting"] = frames()
-            _, _, plan = run_policy(
-                env,
-                LightingPolicy(dark, bright, LIGHTING_THRESHOLDS[best]),
-                pf["others"]["lighting"],
-            )
-            schedules[f"lighting heuristic ({s})"] = _schedules(env, plan)
-        probe = _probe_row(table, profile, names, s, accounting, extrapolation, env, probe_train)
-        if probe is not None:
-            res[probe[0]] = probe[1]
-            out.setdefault("probe", {})[s] = probe[2]
-            pf["others"]["probe"] = probe[3]
-        totals = [oracle(env, q) for q in range(len(env.seqs))]
-        res["oracle (hindsight bound)"] = sum(t[0] for t in totals) / sum(t[2] for t in totals)
-        schedules[f"oracle ({s})"] = _schedules(env, [t[1] for t in totals])
-        if regime:
-            pf["others"]["oracle"] = schedule_scores(env, [t[1] for t in totals])
+            res[LIGHTING_ROW] = _lighting_row(buffet, env, lighting, pf, out, schedules)
+        res.update(_probe_rows(buffet, env, probe_train, pf, out))
+        res[ORACLE_ROW] = _oracle_row(env, pf, schedules, regime)
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
     if probe_train is not None and "probe" not in out:
@@ -149,66 +138,173 @@ def evaluate(
             "no probe row: it needs at least 2 training sequences that are not evaluated "
             "(evaluate a subset with --sequences, or name them with --probe-train)"
         )
-    best_single = {s: max(out["rows"][n][s] for n in names) for s in table.settings}
-    out["best_single"] = best_single
+    out["best_single"] = {s: max(out["rows"][n][s] for n in names) for s in table.settings}
     for path in policies:
-        if str(path).startswith("best:"):
-            chosen, _, line = pick_best([a for a in str(path)[5:].split(",") if a], names)
-            out.setdefault("notes", []).append(line)
-            if chosen.startswith("single:"):
-                first = OnnxPolicy(str(path)[5:].split(",")[0], names)
-                s = table.settings[table.setting(first.meta["setting"])]
-                single = chosen.split(":", 1)[1]
-                out["rows"].setdefault(f"best by validation: {single} ({s})", {})[s] = out["rows"][
-                    single
-                ][s]
-                continue
-            path = chosen
-        pol = OnnxPolicy(path, names, name=Path(path).stem)
-        loser = lost_on_validation(pol.meta)
-        if loser:
-            out.setdefault("notes", []).append(
-                f"warning: {path} lost to {loser} alone on its own validation sequences"
-            )
-        s = table.settings[table.setting(pol.meta["setting"])]
-        for what, used in (("accounting", accounting), ("extrapolation", extrapolation)):
-            trained = pol.meta.get(what, "hold")
-            if trained != used:
-                out.setdefault("notes", []).append(f"{path}: trained with {trained} {what}")
-        env = BuffetEnv(
-            table,
-            profile,
-            names,
-            s,
-            accounting,
-            observation=pol.observation,
-            extrapolation=extrapolation,
-            sequences=sequences,
-        )
-        pf_learned = frames()
-        value, counts, plan = run_policy(env, pol, pf_learned)
-        label = f"learned {pol.name} ({s})"
-        per_frame[s]["others"][pol.name] = pf_learned
-        schedules[label] = _schedules(env, plan)
-        out["rows"].setdefault(label, {})[s] = float(value)
-        gap = out["rows"]["oracle (hindsight bound)"][s] - best_single[s]
-        out.setdefault("learned", {})[label] = {
-            "setting": s,
-            "ap": float(value),
-            "usage": {
-                n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)
-            },
-            "gap_closed": float((value - best_single[s]) / gap) if gap > 0 else float("nan"),
-        }
+        chosen = _pick_best(buffet, str(path), out) if str(path).startswith("best:") else path
+        if chosen is not None:
+            _learned_row(buffet, chosen, out, per_frame, schedules)
     if regime:
-        from edge_buffet.regime import by_condition
-
-        out["regime"] = {
-            s: by_condition(table.conditions, v["singles"], v["fixed"], v["others"])
-            for s, v in per_frame.items()
-        }
+        out["regime"] = _regime(table, per_frame)
     out["schedules"] = schedules
     return out
+
+
+def _baseline_rows(
+    buffet: _Buffet,
+    env: BuffetEnv,
+    seed: int,
+    without: str | None,
+    pf: dict[str, dict[str, np.ndarray]],
+    regime: bool,
+) -> dict[str, float]:
+    """Every single detector, random and alternating (also without ``without``, where that
+    leaves at least two detectors) on ``env``; fills ``pf``'s singles (and, with ``regime``,
+    its fixed patterns)."""
+    from edge_buffet.regime import pattern_scores
+
+    names = buffet.names
+    res: dict[str, float] = {}
+    for i, n in enumerate(names):
+        pf["singles"][n] = buffet.frames()
+        res[n] = run_policy(env, SinglePolicy(i, n), pf["singles"][n])[0]
+    if regime:
+        pf["fixed"] = pattern_scores(env)
+    res["random"] = run_policy(env, RandomPolicy(range(len(names)), seed))[0]
+    res["alternating"] = run_policy(env, AlternatingPolicy(range(len(names))))[0]
+    if without is not None and without in names and len(names) > 2:
+        keep = [i for i, n in enumerate(names) if n != without]
+        res[f"random w/o {without}"] = run_policy(env, RandomPolicy(keep, seed))[0]
+        res[f"alternating w/o {without}"] = run_policy(env, AlternatingPolicy(keep))[0]
+    return res
+
+
+def _lighting_row(
+    buffet: _Buffet,
+    env: BuffetEnv,
+    lighting: tuple[str, str],
+    pf: dict[str, dict[str, np.ndarray]],
+    out: dict[str, Any],
+    schedules: Schedules,
+) -> float:
+    """The lighting heuristic at the best of :data:`LIGHTING_THRESHOLDS` on ``env`` (tuned on
+    the evaluated data); records its threshold, per-frame AP and schedule."""
+    names, s = buffet.names, env.setting_name
+    dark, bright = names.index(lighting[0]), names.index(lighting[1])
+    scores = [
+        run_policy(env, LightingPolicy(dark, bright, float(th)))[0] for th in LIGHTING_THRESHOLDS
+    ]
+    best = int(np.argmax(scores))
+    out.setdefault("lighting_threshold", {})[s] = float(LIGHTING_THRESHOLDS[best])
+    pf["others"]["lighting"] = buffet.frames()
+    _, _, plan = run_policy(
+        env, LightingPolicy(dark, bright, LIGHTING_THRESHOLDS[best]), pf["others"]["lighting"]
+    )
+    schedules[f"lighting heuristic ({s})"] = _schedules(env, plan)
+    return scores[best]
+
+
+def _oracle_row(
+    env: BuffetEnv, pf: dict[str, dict[str, np.ndarray]], schedules: Schedules, regime: bool
+) -> float:
+    """The hindsight oracle's mean per-frame AP on ``env``; records its schedule (and, with
+    ``regime``, its per-frame AP)."""
+    from edge_buffet.regime import schedule_scores
+
+    totals = [oracle(env, q) for q in range(len(env.seqs))]
+    schedules[f"oracle ({env.setting_name})"] = _schedules(env, [t[1] for t in totals])
+    if regime:
+        pf["others"]["oracle"] = schedule_scores(env, [t[1] for t in totals])
+    return sum(t[0] for t in totals) / sum(t[2] for t in totals)
+
+
+def _pick_best(buffet: _Buffet, spec: str, out: dict[str, Any]) -> str | None:
+    """``best:A.onnx,B.onnx``: the best of the policies and the singles by their recorded
+    validation (noted in ``out``); a single detector gets its row here (then None), a
+    policy's path is returned to be evaluated."""
+    from edge_buffet.policies import OnnxPolicy, pick_best
+
+    paths = spec[5:]
+    chosen, _, line = pick_best([a for a in paths.split(",") if a], buffet.names)
+    out.setdefault("notes", []).append(line)
+    if not chosen.startswith("single:"):
+        return chosen
+    table = buffet.table
+    first = OnnxPolicy(paths.split(",")[0], buffet.names)
+    s = table.settings[table.setting(first.meta["setting"])]
+    single = chosen.split(":", 1)[1]
+    out["rows"].setdefault(f"best by validation: {single} ({s})", {})[s] = out["rows"][single][s]
+    return None
+
+
+def _learned_row(
+    buffet: _Buffet,
+    path: str | Path,
+    out: dict[str, Any],
+    per_frame: PerFrame,
+    schedules: Schedules,
+) -> None:
+    """An exported policy at its own IoU setting and observation: its row, detector usage and
+    share of the best-single-to-oracle gap closed, its schedule and per-frame AP, and notes
+    where it lost on validation or was trained with other accounting or extrapolation."""
+    from edge_buffet.policies import OnnxPolicy, lost_on_validation
+
+    table, names = buffet.table, buffet.names
+    pol = OnnxPolicy(path, names, name=Path(path).stem)
+    loser = lost_on_validation(pol.meta)
+    if loser:
+        out.setdefault("notes", []).append(
+            f"warning: {path} lost to {loser} alone on its own validation sequences"
+        )
+    s = table.settings[table.setting(pol.meta["setting"])]
+    for what, used in (("accounting", buffet.accounting), ("extrapolation", buffet.extrapolation)):
+        trained = pol.meta.get(what, "hold")
+        if trained != used:
+            out.setdefault("notes", []).append(f"{path}: trained with {trained} {what}")
+    env = buffet.env(s, pol.observation)
+    pf_learned = buffet.frames()
+    value, counts, plan = run_policy(env, pol, pf_learned)
+    label = f"learned {pol.name} ({s})"
+    per_frame[s]["others"][pol.name] = pf_learned
+    schedules[label] = _schedules(env, plan)
+    out["rows"].setdefault(label, {})[s] = float(value)
+    best_single = out["best_single"][s]
+    gap = out["rows"][ORACLE_ROW][s] - best_single
+    out.setdefault("learned", {})[label] = {
+        "setting": s,
+        "ap": float(value),
+        "usage": {n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)},
+        "gap_closed": float((value - best_single) / gap) if gap > 0 else float("nan"),
+    }
+
+
+def _regime(table: PredictionTable, per_frame: PerFrame) -> dict[str, Any]:
+    """Per setting, every policy's AP by condition (:func:`edge_buffet.regime.by_condition`)."""
+    from edge_buffet.regime import by_condition
+
+    return {
+        s: by_condition(table.conditions, v["singles"], v["fixed"], v["others"])
+        for s, v in per_frame.items()
+    }
+
+
+def _probe_rows(
+    buffet: _Buffet,
+    env: BuffetEnv,
+    probe_train: Sequence[str] | str | None,
+    pf: dict[str, dict[str, np.ndarray]],
+    out: dict[str, Any],
+) -> dict[str, float]:
+    """The probe's row on ``env`` where it can be fitted (:func:`_probe_row`), its details
+    and per-frame AP recorded; else none."""
+    b, s = buffet, env.setting_name
+    probe = _probe_row(
+        b.table, b.profile, b.names, s, b.accounting, b.extrapolation, env, probe_train
+    )
+    if probe is None:
+        return {}
+    out.setdefault("probe", {})[s] = probe[2]
+    pf["others"]["probe"] = probe[3]
+    return {probe[0]: probe[1]}
 
 
 def _probe_row(

@@ -529,43 +529,212 @@ def _restore(
     return int(st["step"]), float(st["best"]), int(st["episode"])
 
 
-def train(
-    env: Any,
-    val_env: Any,
-    cfg: RainbowConfig,
-    out: str | Path,
-    resume: bool = False,
-    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
-    meta: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Train on ``env``'s sequences, evaluate on ``val_env``'s; write ``out``/last.pt, best.pt, log.csv."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads)
-    rng = np.random.default_rng(cfg.seed)
-    z = value_support(env, cfg)
-    channels = env.obs_shape[0]
-    net = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
-    target = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
-    target.load_state_dict(net.state_dict())
-    opt = make_optimizer(net, cfg)
-    replay = Replay(min(cfg.buffer, max(cfg.steps, cfg.batch_size + cfg.n_step + 1)))
-    step, best, episode = 0, -1.0, 0
-    last = out / "last.pt"
-    if resume:
+def _epsilon(cfg: RainbowConfig, step: int) -> float:
+    """The exploration rate at ``step``: linear from eps_start to eps_end over eps_steps."""
+    return max(
+        cfg.eps_end,
+        cfg.eps_start + (cfg.eps_end - cfg.eps_start) * step / max(1, cfg.eps_steps),
+    )
+
+
+class _Log:
+    """log.csv: one row per evaluation, appended to on a resume (a fresh run starts it anew)."""
+
+    def __init__(self, path: Path, names: Sequence[str], resume: bool) -> None:
+        self.path = path
+        new_log = not path.exists() or not resume
+        self.fh = path.open("w" if new_log else "a", newline="", encoding="utf-8")
+        self.writer = csv.writer(self.fh)
+        if new_log:
+            self.writer.writerow(
+                [
+                    "step",
+                    "episode",
+                    "epsilon",
+                    "loss",
+                    "eval_ap",
+                    "steps_per_s",
+                    *[f"use_{n}" for n in names],
+                ]
+            )
+
+    def write(self, row: Sequence[Any]) -> None:
+        """One row, flushed (a run stopped later keeps it)."""
+        self.writer.writerow(row)
+        self.fh.flush()
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class _Progress:
+    """The caller's progress bar over the steps still to run (none: every call does nothing)."""
+
+    def __init__(
+        self,
+        progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None,
+        start: int,
+        steps: int,
+    ) -> None:
+        self.bar: Any = None
+        if progress is not None:
+            self.bar = iter(progress(range(start, steps), steps - start, "steps"))
+
+    def tick(self) -> None:
+        """One environment step done."""
+        if self.bar is not None:
+            next(self.bar, None)
+
+    def show(self, eps: float, ap: float) -> None:
+        """The latest evaluation beside the bar, where it can show one."""
+        if self.bar is not None and hasattr(self.bar, "set_postfix"):
+            self.bar.set_postfix(eps=f"{eps:.2f}", ap=f"{ap:.3f}")
+
+
+class _Run:
+    """One training run's state: the networks, optimizer, replay, random generator and
+    counters, which the checkpoints save and a resume restores."""
+
+    def __init__(
+        self, env: Any, val_env: Any, cfg: RainbowConfig, out: Path, meta: dict[str, Any] | None
+    ) -> None:
+        self.env, self.val_env, self.cfg, self.out = env, val_env, cfg, out
+        torch.manual_seed(cfg.seed)
+        torch.set_num_threads(cfg.threads)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.z = value_support(env, cfg)
+        channels = env.obs_shape[0]
+        self.net = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
+        self.target = QNetwork(channels, len(env.names), cfg.atoms, cfg.hidden)
+        self.target.load_state_dict(self.net.state_dict())
+        self.opt = make_optimizer(self.net, cfg)
+        self.replay = Replay(min(cfg.buffer, max(cfg.steps, cfg.batch_size + cfg.n_step + 1)))
+        self.step, self.best, self.episode = 0, -1.0, 0
+        self.losses: list[float] = []
+        #: each state's outcome under every action (``targets: all``), read from the table once
+        self.outcomes: dict[tuple[int, ...], list[Outcome]] = {}
+        self.meta = _run_meta(env, cfg, self.z, channels, meta)
+
+    def resume(self, last: Path) -> None:
+        """Continue from the checkpoint ``last``; the random draws go on from its step."""
         if not last.is_file():
             raise InputError(f"--resume: no checkpoint at {last}")
         st = read_checkpoint(last)
         try:
-            step, best, episode = _restore(st, cfg, z, net, target, opt, replay, last)
+            self.step, self.best, self.episode = _restore(
+                st, self.cfg, self.z, self.net, self.target, self.opt, self.replay, last
+            )
         except InputError:
             raise
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
             raise InputError(
                 f"--resume: {last}: not a checkpoint of this run ({_first(exc)})"
             ) from None
-        rng = np.random.default_rng([cfg.seed, step])
+        self.rng = np.random.default_rng([self.cfg.seed, self.step])
+
+    def act(self, obs: np.ndarray, eps: float) -> int:
+        """Epsilon-greedy: a uniform random action with probability ``eps``, else the one of
+        the highest expected return."""
+        if self.rng.random() < eps:
+            return int(self.rng.integers(len(self.env.names)))
+        with torch.no_grad():
+            return int((self.net(torch.from_numpy(obs[None])).exp() * self.z).sum(-1).argmax(1))
+
+    def learning_due(self) -> bool:
+        """Whether this step updates: past the learning start, every ``update_every`` steps,
+        once the replay holds a batch and its n-step spans."""
+        cfg = self.cfg
+        return (
+            self.step >= cfg.learning_starts
+            and self.step % cfg.update_every == 0
+            and self.replay.size > cfg.batch_size + cfg.n_step
+        )
+
+    def learn(self) -> float:
+        """One update on a sampled batch: n-step targets of the actions taken, or (``targets:
+        all``) every action's one-step target from the table; returns the loss."""
+        cfg, replay = self.cfg, self.replay
+        idx, rets, discs, boot = replay.sample(
+            self.rng, cfg.batch_size, cfg.n_step, cfg.gamma, cfg.discount == "frame"
+        )
+        if cfg.targets == "all":
+            return _all_action_update(
+                self.env,
+                self.net,
+                self.target,
+                self.opt,
+                self.z,
+                cfg,
+                replay.keys[idx],
+                self.outcomes,
+            )
+        return update(
+            self.net,
+            self.target,
+            self.opt,
+            self.z,
+            _batch_obs(self.env, replay.keys[idx]),
+            torch.from_numpy(replay.actions[idx]),
+            torch.from_numpy(rets).float(),
+            torch.from_numpy(discs).float(),
+            _batch_obs(self.env, boot),
+            bf16=cfg.precision == "bf16",
+        )
+
+    def evaluate(self, eps: float, log: _Log, t0: float, s0: int) -> dict[str, Any]:
+        """The greedy policy on the validation sequences: best.pt when it is the best yet, a
+        log row, last.pt; returns the run's record (steps per second since ``t0``, step ``s0``)."""
+        ap, counts = evaluate_greedy(self.val_env, greedy(self.net, self.z))
+        if ap > self.best:
+            self.best = ap
+            self.save(self.out / "best.pt")
+        sps = (self.step - s0) / max(1e-9, time.perf_counter() - t0)
+        losses = self.losses
+        log.write(
+            [
+                self.step,
+                self.episode,
+                round(eps, 4),
+                round(float(np.mean(losses[-500:])), 5) if losses else "",
+                round(ap, 6),
+                round(sps, 1),
+                *counts.tolist(),
+            ]
+        )
+        record = {
+            "step": self.step,
+            "eval_ap": ap,
+            "best": self.best,
+            "usage": counts.tolist(),
+            "steps_per_s": sps,
+        }
+        self.save(self.out / "last.pt")
+        return record
+
+    def save(self, path: Path) -> None:
+        """A checkpoint of everything a resume needs, written atomically."""
+        state = {
+            "net": self.net.state_dict(),
+            "target": self.target.state_dict(),
+            "opt": self.opt.state_dict(),
+            "replay": self.replay.state(),
+            "step": self.step,
+            "best": self.best,
+            "episode": self.episode,
+            "config": asdict(self.cfg),
+            "meta": json.dumps(self.meta),
+            "z": self.z,
+        }
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+
+def _run_meta(
+    env: Any, cfg: RainbowConfig, z: torch.Tensor, channels: int, meta: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The metadata a checkpoint carries (the caller's ``meta``, then what the environment
+    and the agent settings say: actions, observation, accounting, value support, ...)."""
     info_meta = dict(meta or {})
     info_meta.update(
         {
@@ -581,133 +750,56 @@ def train(
             "discount": cfg.discount,
         }
     )
+    return info_meta
 
-    def save(path: Path) -> None:
-        state = {
-            "net": net.state_dict(),
-            "target": target.state_dict(),
-            "opt": opt.state_dict(),
-            "replay": replay.state(),
-            "step": step,
-            "best": best,
-            "episode": episode,
-            "config": asdict(cfg),
-            "meta": json.dumps(info_meta),
-            "z": z,
-        }
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
 
-    log_path = out / "log.csv"
-    new_log = not log_path.exists() or not resume
-    log_fh = log_path.open("w" if new_log else "a", newline="", encoding="utf-8")
-    log = csv.writer(log_fh)
-    if new_log:
-        log.writerow(
-            [
-                "step",
-                "episode",
-                "epsilon",
-                "loss",
-                "eval_ap",
-                "steps_per_s",
-                *[f"use_{n}" for n in env.names],
-            ]
-        )
-    obs, _ = env.reset(seed=cfg.seed + episode)
+def train(
+    env: Any,
+    val_env: Any,
+    cfg: RainbowConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+    meta: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train on ``env``'s sequences, evaluate on ``val_env``'s; write ``out``/last.pt, best.pt, log.csv."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = _Run(env, val_env, cfg, out, meta)  # seeds torch and numpy, builds the networks
+    if resume:
+        run.resume(out / "last.pt")
+    log = _Log(out / "log.csv", env.names, resume)
+    obs, _ = env.reset(seed=cfg.seed + run.episode)
     key = env.key()
-    losses: list[float] = []
-    t0, s0 = time.perf_counter(), step
-    bar: Any = None
-    if progress is not None:
-        bar = progress(range(step, cfg.steps), cfg.steps - step, "steps")
-        bar = iter(bar)
-    record: dict[str, Any] = _last_record(log_path, env.names, best) if resume else {}
-    outcomes: dict[tuple[int, ...], list[Outcome]] = {}
+    t0, s0 = time.perf_counter(), run.step
+    bar = _Progress(progress, run.step, cfg.steps)
+    record = _last_record(log.path, env.names, run.best) if resume else {}
     try:
-        while step < cfg.steps:
-            eps = max(
-                cfg.eps_end,
-                cfg.eps_start + (cfg.eps_end - cfg.eps_start) * step / max(1, cfg.eps_steps),
-            )
-            if rng.random() < eps:
-                a = int(rng.integers(len(env.names)))
-            else:
-                with torch.no_grad():
-                    a = int((net(torch.from_numpy(obs[None])).exp() * z).sum(-1).argmax(1))
+        while run.step < cfg.steps:
+            eps = _epsilon(cfg, run.step)
+            a = run.act(obs, eps)
             obs, r, done, _, info = env.step(a)
             # a terminal transition is never bootstrapped; past the sequence end there is no
             # frame to observe, so it keeps its own (valid) key
             next_key = env.key() if not done else key
-            replay.add(key, a, r, done, next_key, int(info.get("frames", 1)))
-            step += 1
-            if bar is not None:
-                next(bar, None)
+            run.replay.add(key, a, r, done, next_key, int(info.get("frames", 1)))
+            run.step += 1
+            bar.tick()
             if done:
-                episode += 1
+                run.episode += 1
                 obs, _ = env.reset()
             key = env.key()
-            if (
-                step >= cfg.learning_starts
-                and step % cfg.update_every == 0
-                and replay.size > cfg.batch_size + cfg.n_step
-            ):
-                idx, rets, discs, boot = replay.sample(
-                    rng, cfg.batch_size, cfg.n_step, cfg.gamma, cfg.discount == "frame"
-                )
-                if cfg.targets == "all":
-                    loss = _all_action_update(
-                        env, net, target, opt, z, cfg, replay.keys[idx], outcomes
-                    )
-                else:
-                    loss = update(
-                        net,
-                        target,
-                        opt,
-                        z,
-                        _batch_obs(env, replay.keys[idx]),
-                        torch.from_numpy(replay.actions[idx]),
-                        torch.from_numpy(rets).float(),
-                        torch.from_numpy(discs).float(),
-                        _batch_obs(env, boot),
-                        bf16=cfg.precision == "bf16",
-                    )
-                losses.append(loss)
-            if step % cfg.target_every == 0:
-                target.load_state_dict(net.state_dict())
-            if step % cfg.eval_every == 0 or step == cfg.steps:
-                ap, counts = evaluate_greedy(val_env, greedy(net, z))
-                if ap > best:
-                    best = ap
-                    save(out / "best.pt")
-                sps = (step - s0) / max(1e-9, time.perf_counter() - t0)
-                log.writerow(
-                    [
-                        step,
-                        episode,
-                        round(eps, 4),
-                        round(float(np.mean(losses[-500:])), 5) if losses else "",
-                        round(ap, 6),
-                        round(sps, 1),
-                        *counts.tolist(),
-                    ]
-                )
-                log_fh.flush()
-                record = {
-                    "step": step,
-                    "eval_ap": ap,
-                    "best": best,
-                    "usage": counts.tolist(),
-                    "steps_per_s": sps,
-                }
-                save(last)
-                if bar is not None and hasattr(bar, "set_postfix"):
-                    bar.set_postfix(eps=f"{eps:.2f}", ap=f"{ap:.3f}")
+            if run.learning_due():
+                run.losses.append(run.learn())
+            if run.step % cfg.target_every == 0:
+                run.target.load_state_dict(run.net.state_dict())
+            if run.step % cfg.eval_every == 0 or run.step == cfg.steps:
+                record = run.evaluate(eps, log, t0, s0)
+                bar.show(eps, record["eval_ap"])
     finally:
-        log_fh.close()
+        log.close()
     if record:
-        record["new_steps"] = step - s0
+        record["new_steps"] = run.step - s0
     return record
 
 
