@@ -192,3 +192,23 @@ def json_object(text: str, fail: Callable[[str], Exception]) -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise fail("must be a JSON object")
     return doc
+
+
+def load_torch_state(path: str | Path, what: str) -> dict[str, Any]:
+    """A torch checkpoint's saved dict, read with ``weights_only`` (no pickled objects);
+    ``what`` names it in the one-line :class:`InputError` of a missing, unreadable or
+    foreign file ("agent checkpoint", "detector checkpoint")."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        text = str(exc).strip()
+        first = text.splitlines()[0] if text else type(exc).__name__
+        raise InputError(f"{path}: not a loadable {what} ({first})") from None
+    if not isinstance(state, dict):
+        raise InputError(f"{path}: not an edge-buffet {what}")
+    return state

@@ -166,7 +166,7 @@ def test_paper_detectors_export_with_parity(tmp_path, arch):
 def test_load_checkpoint_rejects_other_files(tmp_path):
     bad = tmp_path / "x.pt"
     bad.write_bytes(b"nope")
-    with pytest.raises(InputError, match="not a loadable checkpoint"):
+    with pytest.raises(InputError, match="not a loadable detector checkpoint"):
         load_checkpoint(bad)
     torch.save({"weights": torch.zeros(2)}, tmp_path / "y.pt")
     with pytest.raises(InputError, match="not an edge-buffet detector checkpoint"):
@@ -222,3 +222,21 @@ def test_an_export_that_fails_its_parity_check_leaves_the_target_as_it_was(tmp_p
     with pytest.raises(InputError, match=r"failed the parity check.*det\.onnx was not written"):
         export_module.export_checkpoint("ckpt.pt", out)
     assert out.read_bytes() == good and temps_of(out) == [] and sorted(tmp_path.iterdir()) == [out]
+
+
+def test_resume_from_a_damaged_detector_checkpoint_is_one_line(tiny, tmp_path):
+    """`detector train --resume` over a checkpoint.pt that is not this training's (another
+    dict, or random bytes) ends in one line naming the file, never torch's KeyError."""
+    out = tmp_path / "run"
+    out.mkdir()
+    args = TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(out), epochs=1, max_iters=1)
+    for content in (b"\x00garbage" * 10, None):
+        ckpt = out / "checkpoint.pt"
+        if content is None:
+            torch.save({"model": {"nope": torch.zeros(1)}}, ckpt)
+        else:
+            ckpt.write_bytes(content)
+        with pytest.raises(InputError) as exc:
+            train(args, resume=True)
+        msg = str(exc.value)
+        assert "checkpoint.pt" in msg and "\n" not in msg, msg

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from edge_buffet.errors import InputError, shown, suggest
+from edge_buffet.fileio import load_torch_state
 from edge_buffet.rl.math import nstep, project, support
 
 
@@ -805,16 +806,7 @@ def train(
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """A policy checkpoint's saved state (``weights_only``: no pickled objects)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"agent checkpoint not found: {path}")
-    try:
-        st = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise InputError(f"{path}: not a loadable agent checkpoint ({_first(exc)})") from None
-    if not isinstance(st, dict):
-        raise InputError(f"{path}: not an edge-buffet agent checkpoint")
-    return st
+    return load_torch_state(path, "agent checkpoint")
 
 
 def load_agent(path: str | Path) -> tuple[QNetwork, torch.Tensor, dict[str, Any]]:

@@ -26,6 +26,7 @@ import torch
 
 from edge_buffet.data.types import Dataset, Frame
 from edge_buffet.errors import InputError
+from edge_buffet.fileio import load_torch_state
 
 
 @dataclass
@@ -210,10 +211,16 @@ def train(
         raise InputError(f"unknown optimizer {args.optimizer!r}; use adamw or sgd")
     start_epoch, iteration = 0, 0
     if resume and ckpt_path.is_file():
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        start_epoch, iteration = int(state["epoch"]), int(state["iteration"])
+        state = load_torch_state(ckpt_path, "detector checkpoint")
+        try:
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            start_epoch, iteration = int(state["epoch"]), int(state["iteration"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise InputError(
+                f"--resume: {ckpt_path}: not a checkpoint of this training ({first})"
+            ) from None
         rng = np.random.default_rng([args.seed, start_epoch])
     elif resume:
         raise InputError(f"--resume: no checkpoint at {ckpt_path}")
@@ -292,16 +299,7 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
     from edge_buffet.zoo.models import build_detector
 
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"checkpoint not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise InputError(
-            f"{path}: not a loadable checkpoint ({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__})"
-        ) from None
-    if not isinstance(state, dict):
-        raise InputError(f"{path}: not an edge-buffet detector checkpoint")
+    state = load_torch_state(path, "detector checkpoint")
     for key in ("model", "args", "classes", "image_size"):
         if key not in state:
             raise InputError(f"{path}: not an edge-buffet detector checkpoint (no {key!r})")
