@@ -96,6 +96,18 @@ class FrameCredit:
     before: tuple[int, int] = (-1, -1)
 
 
+def _check_choices(accounting: str, extrapolation: str) -> None:
+    """Refuse an unknown accounting or extrapolation, suggesting the nearest name."""
+    for value, allowed, what in (
+        (accounting, ACCOUNTINGS, "accounting"),
+        (extrapolation, EXTRAPOLATIONS, "extrapolation"),
+    ):
+        if value not in allowed:
+            raise InputError(
+                f"unknown {what} {value!r}{suggest(value, allowed)}; use {', '.join(allowed)}"
+            )
+
+
 class BuffetEnv(_Base):
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (an instance attribute in gymnasium)
 
@@ -120,14 +132,7 @@ class BuffetEnv(_Base):
             super().__init__()
         self.obs_spec = parse_observation(observation)
         observation = self.obs_spec.name
-        for value, allowed, what in (
-            (accounting, ACCOUNTINGS, "accounting"),
-            (extrapolation, EXTRAPOLATIONS, "extrapolation"),
-        ):
-            if value not in allowed:
-                raise InputError(
-                    f"unknown {what} {value!r}{suggest(value, allowed)}; use {', '.join(allowed)}"
-                )
+        _check_choices(accounting, extrapolation)
         self.table = table
         names = list(detectors) if detectors is not None else list(table.detector_names)
         self.det_index = np.array([table.detector(n) for n in names], np.int64)
@@ -141,32 +146,10 @@ class BuffetEnv(_Base):
             observation,
             extrapolation,
         )
-        seqs = (
-            [table.sequence(n) for n in sequences]
-            if sequences is not None
-            else list(table.sequences)
-        )
-        if not seqs:
-            raise InputError("BuffetEnv needs at least one sequence")
-        self.seqs = seqs
-        rates = {s.fps for s in seqs}
-        self.fps = float(fps) if fps is not None else float(next(iter(rates)))
-        if fps is None and len(rates) > 1:
-            raise InputError(f"sequences have different frame rates {sorted(rates)}: pass fps")
-        self.latency = LatencyModel(profile, self.fps, latency_mode, quantile)
-        self.fixed_k = (
-            None
-            if latency_mode == "sampled"
-            else np.array([self.latency.blocked_frames(n) for n in names])
-        )
-        if (
-            self.obs_spec.needs_images
-            and (table.obs_index[np.concatenate([s.rows for s in seqs])] < 0).any()
-        ):
-            raise InputError(
-                f"observation {observation} needs an image for every frame; this table has frames "
-                "without one (use raster84, with the features prev, age and boxes at most)"
-            )
+        self.seqs = self._select_sequences(sequences)
+        self.fps = self._frame_rate(fps)
+        self._set_latency(latency_mode, quantile)
+        self._check_images()
         self.classes = len(table.classes)
         channels = self.obs_spec.channels(self.classes, len(names))
         #: the age feature's scale (a policy's own value when it is evaluated)
@@ -175,25 +158,79 @@ class BuffetEnv(_Base):
             if age_scale is not None
             else default_age_scale(profile, self.fps, names, quantile)
         )
-        #: blocked frames of each action for transition(): fixed, or at the quantile
-        quantile_k = LatencyModel(profile, self.fps, "quantile", quantile)
+        self._set_transition_k(quantile)
+        self._set_spaces(channels)
+        self._cache = table.ap_cache[self.s]  # (D, F, A + 1)
+        self._max_age = table.max_age
+        self._sizes = [self._image_size(s) for s in self.seqs]
+        self.shuffle, self.record = shuffle, record
+        self._init_episode_state()
+
+    # ---------------------------------------------------------------- construction
+
+    def _select_sequences(self, sequences: Sequence[str] | None) -> list[Any]:
+        """The table's sequences named in ``sequences`` (all of them for None); at least one."""
+        table = self.table
+        seqs = (
+            [table.sequence(n) for n in sequences]
+            if sequences is not None
+            else list(table.sequences)
+        )
+        if not seqs:
+            raise InputError("BuffetEnv needs at least one sequence")
+        return seqs
+
+    def _frame_rate(self, fps: float | None) -> float:
+        """``fps``, else the sequences' common frame rate (an error where they differ)."""
+        rates = {s.fps for s in self.seqs}
+        value = float(fps) if fps is not None else float(next(iter(rates)))
+        if fps is None and len(rates) > 1:
+            raise InputError(f"sequences have different frame rates {sorted(rates)}: pass fps")
+        return value
+
+    def _set_latency(self, latency_mode: str, quantile: float) -> None:
+        """The latency model and, unless it is sampled, each action's fixed blocked frames."""
+        self.latency = LatencyModel(self.profile, self.fps, latency_mode, quantile)
+        self.fixed_k = (
+            None
+            if latency_mode == "sampled"
+            else np.array([self.latency.blocked_frames(n) for n in self.names])
+        )
+
+    def _check_images(self) -> None:
+        """Refuse an image observation where a frame of the sequences has no image."""
+        if not self.obs_spec.needs_images:
+            return
+        observation = self.observation_kind
+        if (self.table.obs_index[np.concatenate([s.rows for s in self.seqs])] < 0).any():
+            raise InputError(
+                f"observation {observation} needs an image for every frame; this table has frames "
+                "without one (use raster84, with the features prev, age and boxes at most)"
+            )
+
+    def _set_transition_k(self, quantile: float) -> None:
+        """Blocked frames of each action for transition() (fixed, or at the quantile) and
+        the map from table detector index to action (-1: not in this buffet)."""
+        quantile_k = LatencyModel(self.profile, self.fps, "quantile", quantile)
         self._fixed_or_quantile_k = (
             self.fixed_k
             if self.fixed_k is not None
-            else np.array([quantile_k.blocked_frames(n) for n in names])
+            else np.array([quantile_k.blocked_frames(n) for n in self.names])
         )
-        #: table detector index -> action (-1: not in this buffet)
-        self._action_of = np.full(len(table.detector_names), -1, np.int64)
-        self._action_of[self.det_index] = np.arange(len(names))
-        self.action_space: Any = gym.spaces.Discrete(len(names)) if gym else _Discrete(len(names))
+        self._action_of = np.full(len(self.table.detector_names), -1, np.int64)
+        self._action_of[self.det_index] = np.arange(len(self.names))
+
+    def _set_spaces(self, channels: int) -> None:
+        """The action space (one action per detector) and the observation space."""
+        n = len(self.names)
+        self.action_space: Any = gym.spaces.Discrete(n) if gym else _Discrete(n)
         self.obs_shape = (channels, OBS_SIZE, OBS_SIZE)
         self.observation_space: Any = (
             gym.spaces.Box(0, 255, self.obs_shape, np.uint8) if gym else _Box(self.obs_shape)
         )
-        self._cache = table.ap_cache[self.s]  # (D, F, A + 1)
-        self._max_age = table.max_age
-        self._sizes = [self._image_size(s) for s in seqs]
-        self.shuffle, self.record = shuffle, record
+
+    def _init_episode_state(self) -> None:
+        """Caches and the state of the episode in progress (none yet)."""
         self._raster_cache: dict[
             int, tuple[np.ndarray, list[tuple[int, int, int, int, int, int]]]
         ] = {}
@@ -204,7 +241,7 @@ class BuffetEnv(_Base):
         self._prev = (-1, -1)  # (table detector index, row) of the last available prediction
         self._prev2 = (-1, -1)  # and of the one before it (for constant-velocity)
         self._cv_memo: dict[tuple[int, int, int, int, int], float] = {}
-        self._row_seq = table.sequence_of_rows()
+        self._row_seq = self.table.sequence_of_rows()
         self._table_sizes: list[tuple[float, float]] | None = None
         self.credits: list[FrameCredit] = []
 

@@ -431,54 +431,106 @@ def ego_motion(rng: np.random.Generator, frames: int, driving: Driving | None = 
     return Motion(s, v, stops)
 
 
+_CAR, _PED, _CYC = (SYNTH_CLASSES.label(c) for c in SYNTH_CLASSES.names)
+
+
+@dataclass
+class _Placing:
+    """What placing one sequence's road users needs: the frame count, the frame times, the
+    traffic clock (it stands still while the ego waits at a light), the stretch of road the
+    drive sees and the counter of track ids."""
+
+    n: int
+    t: np.ndarray
+    tau: np.ndarray
+    span: tuple[float, float]
+    track: Iterator[int]
+
+    @property
+    def length(self) -> float:
+        """Length of the stretch of road the drive sees, metres."""
+        return self.span[1] - self.span[0]
+
+
 def populate(rng: np.random.Generator, road: Road, motion: Motion) -> list[Thing]:
     """Road users and scenery for one sequence (positions per frame)."""
     ego_s = motion.s
     n = ego_s.size
-    t = np.arange(n) * DT
-    tau = motion.traffic_time  # vehicles stand still while the ego waits at a light
     span = (float(ego_s[0]) - 20, float(ego_s[-1]) + 140)
-    things: list[Thing] = []
-    track = iter(range(1, 1_000_000))
-    car, ped, cyc = (SYNTH_CLASSES.label(c) for c in SYNTH_CLASSES.names)
+    pl = _Placing(n, np.arange(n) * DT, motion.traffic_time, span, iter(range(1, 1_000_000)))
+    things = _cars_ahead(rng, pl, ego_s)
+    things += _oncoming_cars(rng, pl)
+    things += _parked_cars(rng, pl)
+    things += _sidewalk_people(rng, pl)
+    things += _crossing_people(rng, pl, motion.stops)
+    things += _people_by_parked_cars(rng, pl)
+    things += _cyclists(rng, pl)
+    things += scenery(rng, road, span, n)
+    return things
 
-    # cars ahead in the ego lane keep a varying gap (they stop when the ego stops)
+
+def _cars_ahead(rng: np.random.Generator, pl: _Placing, ego_s: np.ndarray) -> list[Thing]:
+    """Cars ahead in the ego lane keeping a varying gap (they stop when the ego stops)."""
+    n, t, tau = pl.n, pl.t, pl.tau
+    out: list[Thing] = []
     for _ in range(int(rng.integers(0, 3))):
         base = rng.uniform(10, 45)
         gap = np.maximum(
             7.0, base + np.interp(tau, t, _smooth_noise(rng, n, rng.uniform(2, 10), 25))
         )
-        things.append(
-            Thing(car, next(track), _car_parts(rng), ego_s + gap, np.zeros(n), 0.0, "tail")
+        out.append(
+            Thing(_CAR, next(pl.track), _car_parts(rng), ego_s + gap, np.zeros(n), 0.0, "tail")
         )
-    # oncoming cars
-    speed_span = span[1] - span[0]
-    for _ in range(int(rng.poisson(speed_span / 45))):
+    return out
+
+
+def _oncoming_cars(rng: np.random.Generator, pl: _Placing) -> list[Thing]:
+    """Cars in the oncoming lane, their lights on."""
+    n, span = pl.n, pl.span
+    out: list[Thing] = []
+    for _ in range(int(rng.poisson(pl.length / 45))):
         sp = rng.uniform(7, 14)
         s0 = rng.uniform(span[0], span[1] + sp * n * DT)
-        things.append(
+        out.append(
             Thing(
-                car, next(track), _car_parts(rng), s0 - sp * tau, np.full(n, LANE), math.pi, "head"
+                _CAR,
+                next(pl.track),
+                _car_parts(rng),
+                s0 - sp * pl.tau,
+                np.full(n, LANE),
+                math.pi,
+                "head",
             )
         )
-    # parked cars on the right, some gaps
-    pos = span[0]
-    while pos < span[1]:
+    return out
+
+
+def _parked_cars(rng: np.random.Generator, pl: _Placing) -> list[Thing]:
+    """Cars parked on the right, with some gaps."""
+    n = pl.n
+    out: list[Thing] = []
+    pos = pl.span[0]
+    while pos < pl.span[1]:
         pos += rng.uniform(5.5, 30)
         if rng.random() < 0.55:
             d = -LANE / 2 - 1.3 + rng.normal(0, 0.1)
-            things.append(
+            out.append(
                 Thing(
-                    car,
-                    next(track),
+                    _CAR,
+                    next(pl.track),
                     _car_parts(rng),
                     np.full(n, pos),
                     np.full(n, d),
                     float(rng.normal(0, 0.03)),
                 )
             )
-    # pedestrians on the sidewalks
-    for _ in range(int(rng.poisson(speed_span * SIDEWALK_DENSITY))):
+    return out
+
+
+def _sidewalk_people(rng: np.random.Generator, pl: _Placing) -> list[Thing]:
+    """Pedestrians on the sidewalks, walking either way or standing."""
+    out: list[Thing] = []
+    for _ in range(int(rng.poisson(pl.length * SIDEWALK_DENSITY))):
         side = rng.choice([-1, 1])
         d = (
             (ROAD_RIGHT - rng.uniform(0.5, SIDEWALK - 0.5))
@@ -488,22 +540,30 @@ def populate(rng: np.random.Generator, road: Road, motion: Motion) -> list[Thing
         sp = rng.choice([-1, 1]) * rng.uniform(0.7, 1.7)
         if rng.random() < SIDEWALK_STANDING:
             sp = 0.0 * sp  # keeps the sign: the way they face
-        s0 = rng.uniform(*span)
-        things.append(
+        s0 = rng.uniform(*pl.span)
+        out.append(
             Thing(
-                ped,
-                next(track),
+                _PED,
+                next(pl.track),
                 _person_parts(rng),
-                s0 + sp * t,
-                np.full(n, d),
+                s0 + sp * pl.t,
+                np.full(pl.n, d),
                 0.0 if math.copysign(1.0, sp) > 0 else math.pi,
             )
         )
-    # pedestrians crossing at the crosswalk in front of each stop while the ego waits,
-    # and a few elsewhere at any time
-    walks = [(at + 6.0, a * DT, b * DT) for at, a, b in motion.stops] + [
-        (float(c), 0.0, n * DT) for c in rng.uniform(*span, size=int(rng.integers(0, 3)))
+    return out
+
+
+def _crossing_people(
+    rng: np.random.Generator, pl: _Placing, stops: list[tuple[float, int, int]]
+) -> list[Thing]:
+    """Pedestrians crossing at the crosswalk in front of each stop while the ego waits, and
+    a few elsewhere at any time."""
+    n, t = pl.n, pl.t
+    walks = [(at + 6.0, a * DT, b * DT) for at, a, b in stops] + [
+        (float(c), 0.0, n * DT) for c in rng.uniform(*pl.span, size=int(rng.integers(0, 3)))
     ]
+    out: list[Thing] = []
     for c, t0, t1 in walks:
         for _ in range(int(rng.integers(*CROSSING))):
             sp = rng.uniform(1.0, 1.6) * rng.choice([-1, 1])
@@ -511,44 +571,53 @@ def populate(rng: np.random.Generator, road: Road, motion: Motion) -> list[Thing
             width = ROAD_LEFT - ROAD_RIGHT + 2.0
             phase = np.clip((t - start) * abs(sp) / width, 0, 1)
             d = ROAD_RIGHT - 1.0 + width * (phase if sp > 0 else 1 - phase)
-            things.append(
+            out.append(
                 Thing(
-                    ped,
-                    next(track),
+                    _PED,
+                    next(pl.track),
                     _person_parts(rng),
                     np.full(n, c + rng.uniform(-1.5, 1.5)),
                     d,
                     math.pi / 2 if sp > 0 else -math.pi / 2,
                 )
             )
-    # pedestrians between the parked cars, partly hidden by them
-    for _ in range(int(rng.poisson(speed_span / 50))):
+    return out
+
+
+def _people_by_parked_cars(rng: np.random.Generator, pl: _Placing) -> list[Thing]:
+    """Pedestrians between the parked cars, partly hidden by them."""
+    out: list[Thing] = []
+    for _ in range(int(rng.poisson(pl.length / 50))):
         sp = rng.choice([-1, 1]) * rng.uniform(0.0, 0.6)
-        things.append(
+        out.append(
             Thing(
-                ped,
-                next(track),
+                _PED,
+                next(pl.track),
                 _person_parts(rng),
-                rng.uniform(*span) + sp * t,
-                np.full(n, -LANE / 2 - rng.uniform(0.6, 2.2)),
+                rng.uniform(*pl.span) + sp * pl.t,
+                np.full(pl.n, -LANE / 2 - rng.uniform(0.6, 2.2)),
                 0.0 if sp >= 0 else math.pi,
             )
         )
-    # cyclists at the right edge of the ego lane (they wait at the lights too)
-    for _ in range(int(rng.poisson(speed_span / 100))):
+    return out
+
+
+def _cyclists(rng: np.random.Generator, pl: _Placing) -> list[Thing]:
+    """Cyclists at the right edge of the ego lane (they wait at the lights too)."""
+    out: list[Thing] = []
+    for _ in range(int(rng.poisson(pl.length / 100))):
         sp = rng.uniform(3.5, 6.5)
-        things.append(
+        out.append(
             Thing(
-                cyc,
-                next(track),
+                _CYC,
+                next(pl.track),
                 _cyclist_parts(rng),
-                rng.uniform(*span) + sp * tau,
-                np.full(n, -LANE / 2 + 0.1),
+                rng.uniform(*pl.span) + sp * pl.tau,
+                np.full(pl.n, -LANE / 2 + 0.1),
                 0.0,
             )
         )
-    things += scenery(rng, road, span, n)
-    return things
+    return out
 
 
 def scenery(rng: np.random.Generator, road: Road, span: tuple[float, float], n: int) -> list[Thing]:
@@ -847,9 +916,8 @@ class World:
         return out
 
     def render(self, i: int) -> tuple[np.ndarray, np.ndarray, GroundTruth, dict[str, Any]]:
-        cfg, cam = self.cfg, self.cam
-        H, W = cfg.height, cfg.width
-        to_ego, _ = self.ego_frame(i)
+        """Frame ``i``: RGB image, projected lidar, ground truth and condition tags."""
+        cfg = self.cfg
         s_e = float(self.ego_s[i])
         level, ambient = self.lighting(i)
         weather = self.weather(i)
@@ -857,8 +925,40 @@ class World:
         if tunnel:
             ambient = min(ambient, 0.22)
         rng = np.random.default_rng((self.cfg.seed, self.index, i))  # per-frame noise stream
+        img, depth, ids = self._background(i)
+        boxes_world, lights = self._draw_things(i, img, depth, ids)
+        img = self._shade(img, depth, level, ambient, tunnel, weather)
+        if ambient < 0.6 or tunnel:
+            for ox, oy, yaw, th in lights:
+                _lamps(img, self.cam, ox, oy, yaw, th, self.glare, ambient)
+        glare = self.veil is not None and level != "night" and not tunnel
+        if glare:
+            assert self.veil is not None
+            img *= 1 - self.veil
+            img += self.veil * np.array([1.0, 0.96, 0.85], np.float32)
+        rgb = self._expose(img, weather, ambient, rng)
+        lag = float(rng.uniform(0, cfg.lidar_lag)) if cfg.lidar_lag > 0 else 0.0
+        lag = lag if i > 0 else 0.0  # the first frame has no earlier scene
+        swept = self.boxes_at(i - lag / DT) if lag > 0 else boxes_world
+        lidar = self.lidar(swept, weather, rng)
+        gt = self.ground_truth(ids, boxes_world)
+        tags = {
+            "lighting": "tunnel" if tunnel else level,
+            "weather": weather,
+            "tunnel": tunnel,
+            "glare": bool(glare),
+            "ambient": round(float(ambient), 3),
+            "ego_speed": round(float(self.ego_v[i]), 2),
+            "lidar_lag": round(lag, 4),
+        }
+        return rgb, lidar, gt, tags
 
-        # ---- background: ground in road coordinates, sky above the horizon
+    def _background(self, i: int) -> tuple[F32, F32, npt.NDArray[np.int32]]:
+        """Frame ``i``'s background: ground in road coordinates and sky above the horizon;
+        its colours, depths and (zero) thing ids per pixel."""
+        H, W = self.cfg.height, self.cfg.width
+        to_ego, _ = self.ego_frame(i)
+        s_e = float(self.ego_s[i])
         img = np.empty((H, W, 3), np.float32)
         img[:] = self.sky
         r0 = self.r0
@@ -872,8 +972,14 @@ class World:
         depth = np.full((H, W), np.inf, np.float32)
         depth[r0:] = self.ground_x
         ids = np.zeros((H, W), np.int32)
+        return img, depth, ids
 
-        # ---- things in view, scenery first, then road users, far to near
+    def _draw_things(
+        self, i: int, img: np.ndarray, depth: np.ndarray, ids: np.ndarray
+    ) -> tuple[list[tuple[np.ndarray, Thing, Part, int]], list[tuple[float, float, float, Thing]]]:
+        """Paint the things in view at frame ``i`` into ``img``, ``depth`` and ``ids``
+        (scenery first, then road users, far to near); returns every part's corners (for
+        the lidar and the ground truth) and the road users with lights on."""
         near, oxs, oys, yaws, _ = self._poses(i)
         items = [
             (self.things[k].label < 0, float(ox), float(oy), float(yaw), int(k), self.things[k])
@@ -887,7 +993,7 @@ class World:
                 boxes_world.append((corners, th, p, k))
                 if corners[:, 0].min() < 0.5:
                     continue
-                u, v, _ = cam.project(corners)
+                u, v, _ = self.cam.project(corners)
                 pts = np.round(np.stack([u, v], -1) * 4).astype(np.int32)  # 2 fractional bits
                 dist = math.hypot(px, py)
                 for face, shade in _visible_faces(px, py, yaw, p):
@@ -897,9 +1003,21 @@ class World:
                     _fill(ids, poly, k + 1)
             if th.lights and th.label >= 0:
                 lights.append((ox, oy, yaw, th))
+        return boxes_world, lights
 
-        # ---- light, fog, glare, noise
-        head = np.zeros((H, W), np.float32)
+    def _shade(
+        self,
+        img: np.ndarray,
+        depth: np.ndarray,
+        level: str,
+        ambient: float,
+        tunnel: bool,
+        weather: str,
+    ) -> np.ndarray:
+        """Light the painted image: ambient light, the ego's headlights at night, the tint
+        of dusk or a tunnel, then fog or rain haze by depth."""
+        cam, W = self.cam, self.cfg.width
+        head = np.zeros(depth.shape, np.float32)
         if ambient < 0.6:  # ego headlights light the near road and what stands on it
             lat_pix = np.abs((cam.cu - np.arange(W)[None, :]) / cam.f) * np.minimum(depth, 200)
             head = (
@@ -923,41 +1041,24 @@ class World:
             trans = np.exp(-np.where(sky_mask, 400.0, depth) / vis)[..., None]
             fog_col = np.array([0.7, 0.72, 0.74], np.float32) * max(ambient, 0.1)
             img = img * trans + fog_col * (1 - trans)
-        if ambient < 0.6 or tunnel:
-            for ox, oy, yaw, th in lights:
-                _lamps(img, cam, ox, oy, yaw, th, self.glare, ambient)
-        glare = self.veil is not None and level != "night" and not tunnel
-        if glare:
-            assert self.veil is not None
-            img *= 1 - self.veil
-            img += self.veil * np.array([1.0, 0.96, 0.85], np.float32)
+        return img
+
+    def _expose(
+        self, img: np.ndarray, weather: str, ambient: float, rng: np.random.Generator
+    ) -> np.ndarray:
+        """The camera's 8-bit image of ``img`` (modified in place): rain streaks and sensor
+        noise, which grows as the auto-exposure raises the gain in the dark."""
+        H, W = self.cfg.height, self.cfg.width
         if weather == "rain":  # 60 short bright streaks
             xs, ys = rng.integers(0, W, 60), rng.integers(0, H, 60)
             for dy in range(7):
                 img[np.minimum(ys + dy, H - 1), xs] += 0.12 * max(ambient, 0.3)
-        # sensor noise grows as the auto-exposure raises the gain in the dark
         sigma = 0.012 + 0.07 * (1 - min(1.0, ambient / 0.5)) ** 2
         oy0, ox0 = int(rng.integers(0, H)), int(rng.integers(0, W))
         img += self.noise[oy0 : oy0 + H, ox0 : ox0 + W] * sigma
         img *= 255
         img += 0.5
-        rgb = np.clip(img, 0, 255, out=img).astype(np.uint8)
-
-        lag = float(rng.uniform(0, cfg.lidar_lag)) if cfg.lidar_lag > 0 else 0.0
-        lag = lag if i > 0 else 0.0  # the first frame has no earlier scene
-        swept = self.boxes_at(i - lag / DT) if lag > 0 else boxes_world
-        lidar = self.lidar(swept, weather, rng)
-        gt = self.ground_truth(ids, boxes_world)
-        tags = {
-            "lighting": "tunnel" if tunnel else level,
-            "weather": weather,
-            "tunnel": tunnel,
-            "glare": bool(glare),
-            "ambient": round(float(ambient), 3),
-            "ego_speed": round(float(self.ego_v[i]), 2),
-            "lidar_lag": round(lag, 4),
-        }
-        return rgb, lidar, gt, tags
+        return np.clip(img, 0, 255, out=img).astype(np.uint8)
 
     def ground_truth(
         self, ids: np.ndarray, boxes_world: list[tuple[np.ndarray, Thing, Part, int]]
@@ -1007,42 +1108,44 @@ class World:
         weather: str,
         rng: np.random.Generator,
     ) -> np.ndarray:
-        cam, H, W = self.cam, self.cfg.height, self.cfg.width
+        """The lidar sweep of ``boxes_world`` in ``weather``, projected onto the image as
+        depth, height and intensity channels (zero where there is no return)."""
+        max_range = LIDAR_WEATHER_RANGE.get(weather, LIDAR_RANGE)
+        t, refl = self._cast(boxes_world, max_range)
+        keep, pts, refl = self._returns(t, refl, weather, max_range, rng)
+        sel = keep & (pts[..., 0] > 0.5) & self.beam_on[:, None]
+        hits = pts[sel]
+        refl_sel = refl[sel]
+        if weather == "rain":  # spray: a cloud of returns behind the wheels of cars ahead
+            spray = self._spray(boxes_world, rng)
+            hits = np.concatenate([hits, *spray])
+            refl_sel = np.concatenate([refl_sel, *(np.full(len(s), 0.05) for s in spray)])
+        return self._project_returns(hits, refl_sel, rng)
+
+    def _cast(
+        self, boxes_world: list[tuple[np.ndarray, Thing, Part, int]], max_range: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ray-cast every beam against the ground and the boxes: the range of the first hit
+        (inf: none) and its reflectivity, per (beam, azimuth)."""
         ray = self.ray  # (B, A, 3)
         B, A = ray.shape[:2]
-        max_range = LIDAR_WEATHER_RANGE.get(weather, LIDAR_RANGE)
         t = np.full((B, A), np.inf)
         refl = np.zeros((B, A))
         down = ray[..., 2] < -1e-6
         t = np.where(down, LIDAR_HEIGHT / np.where(down, -ray[..., 2], 1), np.inf)
         refl[:] = 0.12
         origin = np.array([LIDAR_FORWARD, 0.0, LIDAR_HEIGHT])
-        az_of = np.arctan2
         for corners, _, p, _ in boxes_world:
             bx, by = corners[:4, 0], corners[:4, 1]
             centre = (corners[0] + corners[6]) / 2
             if bx.max() < 0.3 or math.hypot(centre[0], centre[1]) > max_range + 10:
                 continue
-            az = az_of(by, np.maximum(bx - LIDAR_FORWARD, 1e-3))  # seen from the lidar
+            az = np.arctan2(by, np.maximum(bx - LIDAR_FORWARD, 1e-3))  # seen from the lidar
             lo, hi = az.min() - 0.01, az.max() + 0.01
             cols = np.flatnonzero((self.az >= lo) & (self.az <= hi))
             if cols.size == 0:
                 continue
-            r = ray[:, cols]  # (B, c, 3)
-            ex = corners[0] - corners[3]
-            ex_xy = ex[:2] / max(np.linalg.norm(ex[:2]), 1e-9)
-            axes = np.array(
-                [[ex_xy[0], ex_xy[1], 0.0], [-ex_xy[1], ex_xy[0], 0.0], [0.0, 0.0, 1.0]]
-            )
-            half = np.array([p.length / 2, p.width / 2, p.height / 2])
-            o = axes @ (origin - centre)
-            dloc = r @ axes.T
-            inv = 1.0 / np.where(dloc == 0, 1e-12, dloc)  # slab test; no NaN from 0 * inf
-            t1 = (-half - o) * inv
-            t2 = (half - o) * inv
-            tmin = np.minimum(t1, t2).max(axis=-1)
-            tmax = np.maximum(t1, t2).min(axis=-1)
-            hit = (tmax >= np.maximum(tmin, 0)) & (tmin > 0)
+            tmin, hit = _slab_hits(ray[:, cols], corners, centre, p, origin)
             sub = t[:, cols]
             closer = hit & (tmin < sub)
             sub[closer] = tmin[closer]
@@ -1050,6 +1153,22 @@ class World:
             rsub = refl[:, cols]
             rsub[closer] = p.reflect
             refl[:, cols] = rsub
+        return t, refl
+
+    def _returns(
+        self,
+        t: np.ndarray,
+        refl: np.ndarray,
+        weather: str,
+        max_range: float,
+        rng: np.random.Generator,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Which casts return (dropouts, fading with range and reflectivity), their points
+        with range noise, plus the spurious near returns of rain; returns the kept mask,
+        the points and the reflectivities."""
+        ray = self.ray
+        B, A = ray.shape[:2]
+        origin = np.array([LIDAR_FORWARD, 0.0, LIDAR_HEIGHT])
         drop = LIDAR_WEATHER_DROPOUT.get(weather, 0.04)
         # an echo's power falls with reflectivity / range^2, so the range at which returns
         # fade out grows with sqrt(reflectivity): dark cars and the ground vanish first
@@ -1066,32 +1185,45 @@ class World:
             pts = np.where(spur[..., None], origin + ray * tt[..., None], pts)
             keep |= spur
             refl = np.where(spur, 0.05, refl)
+        return keep, pts, refl
+
+    def _spray(
+        self, boxes_world: list[tuple[np.ndarray, Thing, Part, int]], rng: np.random.Generator
+    ) -> list[np.ndarray]:
+        """Rain spray: per car ahead within 35 m, the returns of a cloud of drops behind its
+        wheels that lie on the beams' elevations."""
+        origin = np.array([LIDAR_FORWARD, 0.0, LIDAR_HEIGHT])
+        clouds = [
+            c
+            for c, th, part, _ in boxes_world
+            if th.lights == "tail" and part is th.parts[0] and 2 < c[:, 0].min() < 35
+        ]
+        out = []
+        for c in clouds:
+            m = 80
+            rear = c[:, 0].min()
+            sp = np.column_stack(
+                [
+                    rear - rng.uniform(0.0, 3.0, m) ** 1.5,
+                    rng.uniform(c[:, 1].min(), c[:, 1].max(), m),
+                    rng.uniform(0.05, 1.0, m) ** 2,
+                ]
+            )
+            look = sp - origin  # only where the beams' elevations reach
+            el = np.arctan2(look[:, 2], np.hypot(look[:, 0], look[:, 1]))
+            beam = np.abs(el[:, None] - LIDAR_BEAMS[self.beam_on][None, :]).min(1) < 0.004
+            out.append(sp[beam])
+        return out
+
+    def _project_returns(
+        self, hits: np.ndarray, refl_sel: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
+        """Draw lidar returns onto the image plane: 2-pixel-wide dots coding depth, height
+        above ground and intensity, near points over far ones."""
+        H, W = self.cfg.height, self.cfg.width
+        origin = np.array([LIDAR_FORWARD, 0.0, LIDAR_HEIGHT])
         out = np.zeros((H, W, 3), np.uint8)
-        sel = keep & (pts[..., 0] > 0.5) & self.beam_on[:, None]
-        hits = pts[sel]
-        refl_sel = refl[sel]
-        if weather == "rain":  # spray: a cloud of returns behind the wheels of cars ahead
-            clouds = [
-                c
-                for c, th, part, _ in boxes_world
-                if th.lights == "tail" and part is th.parts[0] and 2 < c[:, 0].min() < 35
-            ]
-            for c in clouds:
-                m = 80
-                rear = c[:, 0].min()
-                sp = np.column_stack(
-                    [
-                        rear - rng.uniform(0.0, 3.0, m) ** 1.5,
-                        rng.uniform(c[:, 1].min(), c[:, 1].max(), m),
-                        rng.uniform(0.05, 1.0, m) ** 2,
-                    ]
-                )
-                look = sp - origin  # only where the beams' elevations reach
-                el = np.arctan2(look[:, 2], np.hypot(look[:, 0], look[:, 1]))
-                beam = np.abs(el[:, None] - LIDAR_BEAMS[self.beam_on][None, :]).min(1) < 0.004
-                hits = np.concatenate([hits, sp[beam]])
-                refl_sel = np.concatenate([refl_sel, np.full(int(beam.sum()), 0.05)])
-        u, v, _ = cam.project(hits)
+        u, v, _ = self.cam.project(hits)
         ui, vi = np.round(u).astype(int), np.round(v).astype(int)
         ok = (ui >= 0) & (ui < W - 1) & (vi >= 0) & (vi < H)
         rng_m = np.linalg.norm(hits - origin, axis=1)
@@ -1106,6 +1238,26 @@ class World:
         out[vo, uo] = vals
         out[vo, uo + 1] = vals
         return out
+
+
+def _slab_hits(
+    r: np.ndarray, corners: np.ndarray, centre: np.ndarray, p: Part, origin: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Slab test of rays ``r`` (B, c, 3) from ``origin`` against a part's box (its corners
+    and centre): the entry range of each ray and whether it hits the box."""
+    ex = corners[0] - corners[3]
+    ex_xy = ex[:2] / max(np.linalg.norm(ex[:2]), 1e-9)
+    axes = np.array([[ex_xy[0], ex_xy[1], 0.0], [-ex_xy[1], ex_xy[0], 0.0], [0.0, 0.0, 1.0]])
+    half = np.array([p.length / 2, p.width / 2, p.height / 2])
+    o = axes @ (origin - centre)
+    dloc = r @ axes.T
+    inv = 1.0 / np.where(dloc == 0, 1e-12, dloc)  # slab test; no NaN from 0 * inf
+    t1 = (-half - o) * inv
+    t2 = (half - o) * inv
+    tmin = np.minimum(t1, t2).max(axis=-1)
+    tmax = np.maximum(t1, t2).min(axis=-1)
+    hit = (tmax >= np.maximum(tmin, 0)) & (tmin > 0)
+    return tmin, hit
 
 
 _ZONE_EDGES = np.array([ROAD_RIGHT - SIDEWALK, ROAD_RIGHT, ROAD_LEFT, ROAD_LEFT + SIDEWALK])
