@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -142,49 +143,54 @@ class NetPolicy:
         pass
 
 
-def train_guided(
-    env: Any,
-    val_env: Any,
-    cfg: GuidedConfig,
-    out: str | Path,
-    meta: dict[str, Any] | None = None,
-    progress: bool = False,
-) -> dict[str, Any]:
-    """Fit the guided learner on ``env``'s sequences, pick the round on ``val_env``'s;
-    write ``out``/best.pt and log.csv. Returns the best round's record."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads)
-    rng = np.random.default_rng(cfg.seed)
-    channels, n_act = env.obs_shape[0], len(env.names)
-    cache: dict[str, Any] = {}
-    t0 = time.perf_counter()
+class _Fitter:
+    """What one guided run's rounds share: the env, the settings, the random generator (its
+    draws: the state subset, then each epoch's order) and the observations of the latest
+    keys (policy iteration asks for the same keys again within a round)."""
 
-    def obs_of(keys: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
+    def __init__(self, env: Any, cfg: GuidedConfig) -> None:
+        """A run on ``env`` with ``cfg``; its generator is seeded with ``cfg.seed``."""
+        self.env, self.cfg = env, cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        self.channels, self.n_act = env.obs_shape[0], len(env.names)
+        self._tag: bytes | None = None
+        self._obs: npt.NDArray[np.uint8] = np.zeros((0, *env.obs_shape), np.uint8)
+
+    def obs_of(self, keys: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
+        """The observations of the states ``keys`` (rendered once for the latest keys)."""
         tag = keys.tobytes()
-        if cache.get("tag") != tag:
-            cache["tag"], cache["obs"] = tag, _observations(env, keys)
-        return cache["obs"]
+        if self._tag != tag:
+            self._tag, self._obs = tag, _observations(self.env, keys)
+        return self._obs
 
-    def fit(keys: Any, regret: np.ndarray, weights: np.ndarray, prev: Any) -> PolicyNet:
-        net = PolicyNet(channels, n_act, cfg.hidden, cfg.members)
-        if prev is not None:  # warm start from the previous round
-            net.load_state_dict(prev.state_dict())
-        obs = obs_of(keys)
-        idx_all = np.arange(len(keys))
-        if len(idx_all) > cfg.max_states:
-            idx_all = rng.choice(idx_all, cfg.max_states, replace=False)
+    def _subset(
+        self, n: int, regret: np.ndarray, weights: np.ndarray
+    ) -> tuple[npt.NDArray[np.int64], torch.Tensor]:
+        """The training states (a random ``max_states`` of ``n`` beyond that) and their loss
+        weights, normalised to mean 1."""
+        idx_all = np.arange(n)
+        if len(idx_all) > self.cfg.max_states:
+            idx_all = self.rng.choice(idx_all, self.cfg.max_states, replace=False)
         # cost-sensitive classification (learn.weighted_ce): states where the choice matters
         # carry the loss, the rest only dilute it
         w_all = state_weights(regret[idx_all]) * weights[idx_all]
         w_all = w_all / max(float(w_all.mean()), 1e-12)
+        return idx_all, torch.from_numpy(w_all.astype(np.float32))
+
+    def fit(self, keys: Any, regret: np.ndarray, weights: np.ndarray, prev: Any) -> PolicyNet:
+        """One round's network: warm-started from ``prev``, ``epochs`` passes of the weighted
+        cross-entropy to each state's best action."""
+        cfg = self.cfg
+        net = PolicyNet(self.channels, self.n_act, cfg.hidden, cfg.members)
+        if prev is not None:  # warm start from the previous round
+            net.load_state_dict(prev.state_dict())
+        obs = self.obs_of(keys)
+        idx_all, wt = self._subset(len(keys), regret, weights)
         best = torch.from_numpy(regret.argmin(axis=1))
         opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        wt = torch.from_numpy(w_all.astype(np.float32))
         net.train()
         for _ in range(cfg.epochs):
-            order = rng.permutation(len(idx_all))
+            order = self.rng.permutation(len(idx_all))
             for b in range(0, len(order), cfg.batch_size):
                 sel = order[b : b + cfg.batch_size]
                 rows = idx_all[sel]
@@ -195,49 +201,50 @@ def train_guided(
                 opt.step()
         return net
 
-    def act_keys(net: PolicyNet, keys: Any) -> npt.NDArray[np.int64]:
-        return np.argmax(_scores(net, obs_of(keys)), axis=1).astype(np.int64)
+    def act_keys(self, net: PolicyNet, keys: Any) -> npt.NDArray[np.int64]:
+        """``net``'s choice in each of the states ``keys``."""
+        return np.argmax(_scores(net, self.obs_of(keys)), axis=1).astype(np.int64)
 
-    log_path = out / "log.csv"
-    log_fh = log_path.open("w", newline="", encoding="utf-8")
-    log = csv.writer(log_fh)
-    log.writerow(
-        ["round", "target", "train_ap", "eval_ap", "seconds", *[f"use_{n}" for n in env.names]]
-    )
 
-    def on_round(rec: Round) -> None:
-        log.writerow(
+class _RoundLog:
+    """log.csv (one row a round, flushed as written) and, with ``progress``, a line a round."""
+
+    def __init__(self, path: Path, names: Sequence[str], t0: float, progress: bool) -> None:
+        """Open ``path`` and write the header (a column per action of ``names``)."""
+        self._fh = path.open("w", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._fh)
+        self._csv.writerow(
+            ["round", "target", "train_ap", "eval_ap", "seconds", *[f"use_{n}" for n in names]]
+        )
+        self.t0, self.progress = t0, progress
+
+    def __call__(self, rec: Round) -> None:
+        """Log one round's record."""
+        self._csv.writerow(
             [
                 rec.round,
                 rec.target,
                 round(rec.train_ap, 6),
                 round(rec.val_ap, 6),
-                round(time.perf_counter() - t0, 1),
+                round(time.perf_counter() - self.t0, 1),
                 *rec.usage,
             ]
         )
-        log_fh.flush()
-        if progress:
+        self._fh.flush()
+        if self.progress:
             print(
                 f"round {rec.round}: training AP {rec.train_ap:.4f} (exact), validation "
                 f"{rec.val_ap:.4f}, usage {rec.usage}",
                 flush=True,
             )
 
-    try:
-        net, history = policy_iteration(
-            env,
-            val_env,
-            fit,
-            act_keys,
-            NetPolicy,
-            target=cfg.target,
-            rounds=cfg.rounds,
-            log=on_round,
-        )
-    finally:
-        log_fh.close()
-    best = max(history, key=lambda r: r.val_ap)
+    def close(self) -> None:
+        """Close log.csv."""
+        self._fh.close()
+
+
+def _run_meta(env: Any, channels: int, best: Round, meta: dict[str, Any] | None) -> dict[str, Any]:
+    """The checkpoint's metadata: the caller's ``meta``, the env's interface, the best round."""
     info = dict(meta or {})
     info.update(
         {
@@ -253,6 +260,11 @@ def train_guided(
             "best_round": best.round,
         }
     )
+    return info
+
+
+def _save_best(out: Path, net: PolicyNet, cfg: GuidedConfig, info: dict[str, Any]) -> None:
+    """Write ``out``/best.pt (through best.tmp, so a crash leaves no half-written file)."""
     state = {
         "kind": "guided",
         "net": net.state_dict(),
@@ -264,6 +276,40 @@ def train_guided(
     tmp = out / "best.tmp"
     torch.save(state, tmp)
     tmp.replace(out / "best.pt")
+
+
+def train_guided(
+    env: Any,
+    val_env: Any,
+    cfg: GuidedConfig,
+    out: str | Path,
+    meta: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Fit the guided learner on ``env``'s sequences, pick the round on ``val_env``'s;
+    write ``out``/best.pt and log.csv. Returns the best round's record."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    fitter = _Fitter(env, cfg)
+    t0 = time.perf_counter()
+    log = _RoundLog(out / "log.csv", env.names, t0, progress)
+    try:
+        net, history = policy_iteration(
+            env,
+            val_env,
+            fitter.fit,
+            fitter.act_keys,
+            NetPolicy,
+            target=cfg.target,
+            rounds=cfg.rounds,
+            log=log,
+        )
+    finally:
+        log.close()
+    best = max(history, key=lambda r: r.val_ap)
+    _save_best(out, net, cfg, _run_meta(env, fitter.channels, best, meta))
     return {
         "round": best.round,
         "eval_ap": best.val_ap,

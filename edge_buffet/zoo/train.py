@@ -171,6 +171,153 @@ def learning_rate(args: TrainArgs, iteration: int, total: int) -> float:
     return args.lr * 0.5 * (1.0 + math.cos(math.pi * done))
 
 
+def _check_args(args: TrainArgs) -> None:
+    """Reject a schedule or RoI sample count that training cannot use."""
+    if args.schedule not in ("constant", "cosine"):
+        raise InputError(f"schedule must be constant or cosine, got {args.schedule!r}")
+    if args.roi_samples < 1:
+        raise InputError(f"roi_samples must be >= 1, got {args.roi_samples}")
+
+
+def _optimizer(args: TrainArgs, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    """AdamW or SGD (momentum 0.9) over ``params``, as ``args.optimizer`` says."""
+    if args.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
+    raise InputError(f"unknown optimizer {args.optimizer!r}; use adamw or sgd")
+
+
+def _resume(ckpt_path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer) -> tuple[int, int]:
+    """Load the model and optimiser state saved at ``ckpt_path``; returns the epochs done and
+    the iteration reached. A missing or foreign checkpoint is a one-line InputError."""
+    if not ckpt_path.is_file():
+        raise InputError(f"--resume: no checkpoint at {ckpt_path}")
+    state = load_torch_state(ckpt_path, "detector checkpoint")
+    try:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        return int(state["epoch"]), int(state["iteration"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise InputError(
+            f"--resume: {ckpt_path}: not a checkpoint of this training ({first})"
+        ) from None
+
+
+def _spread(frames: list[Frame], most: int) -> list[Frame]:
+    """At most ``most`` of ``frames``, evenly spread."""
+    if len(frames) <= most:
+        return frames
+    return [frames[i] for i in np.linspace(0, len(frames) - 1, most).round().astype(int)]
+
+
+class _Loop:
+    """One run's training loop: the model on its device, its optimiser, the random generator
+    (its draws: each epoch's order, then each frame's flip and photometric factors) and the
+    iteration count, which goes on across epochs."""
+
+    def __init__(
+        self,
+        args: TrainArgs,
+        model: torch.nn.Module,
+        opt: torch.optim.Optimizer,
+        frames: list[Frame],
+        rng: np.random.Generator,
+        iteration: int,
+    ) -> None:
+        """Move ``model`` to the GPU if there is one; ``iteration`` is where a resumed run
+        left off."""
+        self.args, self.model, self.opt, self.frames = args, model, opt, frames
+        self.rng, self.iteration = rng, iteration
+        self.params = [p for g in opt.param_groups for p in g["params"]]
+        self.use_amp = torch.cuda.is_available()
+        self.device = torch.device("cuda" if self.use_amp else "cpu")
+        model.to(self.device).train()
+        self.photometric = args.modality == "rgb"
+        self.per_epoch = math.ceil(len(frames) / args.batch_size)
+        self.total = args.max_iters or self.per_epoch * args.epochs
+
+    def done(self) -> bool:
+        """Whether ``max_iters`` (if set) is reached."""
+        return bool(self.args.max_iters and self.iteration >= self.args.max_iters)
+
+    def _step(self, idx: np.ndarray) -> float:
+        """One optimiser step on the frames ``idx`` (each flipped with probability 1/2);
+        returns the loss."""
+        args = self.args
+        items = [
+            _tensor(
+                self.frames[i],
+                args.modality,
+                bool(self.rng.random() < 0.5),
+                self.rng,
+                self.photometric,
+            )
+            for i in idx
+        ]
+        images = [x.to(self.device) for x, _ in items]
+        targets = [{k: v.to(self.device) for k, v in t.items()} for _, t in items]
+        for g in self.opt.param_groups:
+            g["lr"] = learning_rate(args, self.iteration, self.total)
+        with torch.autocast("cuda", enabled=self.use_amp):
+            loss_dict = self.model(images, targets)
+            loss = sum(loss_dict.values())
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, 10.0)
+        self.opt.step()
+        self.iteration += 1
+        return float(loss.detach())
+
+    def epoch(
+        self, epoch: int, progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None
+    ) -> tuple[list[float], float]:
+        """One pass over the frames in a random order (cut short at ``max_iters``); returns
+        its losses and the time it started."""
+        args = self.args
+        order = self.rng.permutation(len(self.frames))
+        batches: Iterable[int] = range(self.per_epoch)
+        if progress is not None:
+            batches = progress(batches, self.per_epoch, f"epoch {epoch + 1}/{args.epochs}")
+        losses: list[float] = []
+        t0 = time.perf_counter()
+        for b in batches:
+            losses.append(self._step(order[b * args.batch_size : (b + 1) * args.batch_size]))
+            if hasattr(batches, "set_postfix"):
+                batches.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            if self.done():
+                break
+        return losses, t0
+
+    def save(self, path: Path, epoch: int, dataset: Dataset, size: tuple[int, int]) -> None:
+        """Write the checkpoint after ``epoch`` epochs (through a .tmp file)."""
+        state = {
+            "model": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "epoch": epoch,
+            "iteration": self.iteration,
+            "args": asdict(self.args),
+            "classes": list(dataset.classes.names),
+            "image_size": list(size),
+        }
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+
+def _epoch_record(epoch: int, iteration: int, losses: list[float], t0: float) -> dict[str, Any]:
+    """The record of an epoch (validation AP is added to it)."""
+    return {
+        "epoch": epoch,
+        "iteration": iteration,
+        "loss_first": losses[0] if losses else None,
+        "loss_last": losses[-1] if losses else None,
+        "losses": losses,
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+
+
 def train(
     args: TrainArgs,
     resume: bool = False,
@@ -179,10 +326,7 @@ def train(
     """Train; returns the final record (epoch, iteration, losses, validation AP)."""
     from edge_buffet.zoo.models import build_detector
 
-    if args.schedule not in ("constant", "cosine"):
-        raise InputError(f"schedule must be constant or cosine, got {args.schedule!r}")
-    if args.roi_samples < 1:
-        raise InputError(f"roi_samples must be >= 1, got {args.roi_samples}")
+    _check_args(args)
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
@@ -200,96 +344,23 @@ def train(
         roi_samples=args.roi_samples,
         input_scale=args.input_scale,
     )
-    params = [p for p in model.parameters() if p.requires_grad]
-    if args.optimizer == "adamw":
-        opt: torch.optim.Optimizer = torch.optim.AdamW(
-            params, lr=args.lr, weight_decay=args.weight_decay
-        )
-    elif args.optimizer == "sgd":
-        opt = torch.optim.SGD(params, lr=args.lr, momentum=0.9, weight_decay=args.weight_decay)
-    else:
-        raise InputError(f"unknown optimizer {args.optimizer!r}; use adamw or sgd")
+    opt = _optimizer(args, [p for p in model.parameters() if p.requires_grad])
     start_epoch, iteration = 0, 0
-    if resume and ckpt_path.is_file():
-        state = load_torch_state(ckpt_path, "detector checkpoint")
-        try:
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["optimizer"])
-            start_epoch, iteration = int(state["epoch"]), int(state["iteration"])
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-            raise InputError(
-                f"--resume: {ckpt_path}: not a checkpoint of this training ({first})"
-            ) from None
+    if resume:
+        start_epoch, iteration = _resume(ckpt_path, model, opt)
         rng = np.random.default_rng([args.seed, start_epoch])
-    elif resume:
-        raise InputError(f"--resume: no checkpoint at {ckpt_path}")
-    use_amp = torch.cuda.is_available()
-    device = torch.device("cuda" if use_amp else "cpu")
-    model.to(device).train()
-    photometric = args.modality == "rgb"
-    per_epoch = math.ceil(len(train_frames) / args.batch_size)
-    total = args.max_iters or per_epoch * args.epochs
+    loop = _Loop(args, model, opt, train_frames, rng, iteration)
     record: dict[str, Any] = {}
-    log = out / "log.jsonl"
-    val = val_frames
-    if len(val) > args.val_frames:
-        val = [val[i] for i in np.linspace(0, len(val) - 1, args.val_frames).round().astype(int)]
+    val = _spread(val_frames, args.val_frames)
     for epoch in range(start_epoch, args.epochs):
-        order = rng.permutation(len(train_frames))
-        batches: Iterable[int] = range(per_epoch)
-        if progress is not None:
-            batches = progress(batches, per_epoch, f"epoch {epoch + 1}/{args.epochs}")
-        losses: list[float] = []
-        t0 = time.perf_counter()
-        for b in batches:
-            idx = order[b * args.batch_size : (b + 1) * args.batch_size]
-            items = [
-                _tensor(train_frames[i], args.modality, bool(rng.random() < 0.5), rng, photometric)
-                for i in idx
-            ]
-            images = [x.to(device) for x, _ in items]
-            targets = [{k: v.to(device) for k, v in t.items()} for _, t in items]
-            for g in opt.param_groups:
-                g["lr"] = learning_rate(args, iteration, total)
-            with torch.autocast("cuda", enabled=use_amp):
-                loss_dict = model(images, targets)
-                loss = sum(loss_dict.values())
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 10.0)
-            opt.step()
-            losses.append(float(loss.detach()))
-            iteration += 1
-            if hasattr(batches, "set_postfix"):
-                batches.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
-            if args.max_iters and iteration >= args.max_iters:
-                break
-        state = {
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "epoch": epoch + 1,
-            "iteration": iteration,
-            "args": asdict(args),
-            "classes": list(dataset.classes.names),
-            "image_size": [h, w],
-        }
-        tmp = ckpt_path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(ckpt_path)
-        record = {
-            "epoch": epoch + 1,
-            "iteration": iteration,
-            "loss_first": losses[0] if losses else None,
-            "loss_last": losses[-1] if losses else None,
-            "losses": losses,
-            "seconds": round(time.perf_counter() - t0, 2),
-        }
+        losses, t0 = loop.epoch(epoch, progress)
+        loop.save(ckpt_path, epoch + 1, dataset, (h, w))
+        record = _epoch_record(epoch + 1, loop.iteration, losses, t0)
         if val:
             record["val"] = evaluate(model, val, args.modality)
-        with log.open("a", encoding="utf-8") as fh:
+        with (out / "log.jsonl").open("a", encoding="utf-8") as fh:
             fh.write(json.dumps({k: v for k, v in record.items() if k != "losses"}) + "\n")
-        if args.max_iters and iteration >= args.max_iters:
+        if loop.done():
             break
     return record
 
