@@ -44,7 +44,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -112,6 +112,15 @@ def carry(
     if method == "hold" or before is None:
         return latest.dets
     return extrapolate(method, before.dets, before.frame, latest.dets, latest.frame, frame, size)
+
+
+class Sink(Protocol):
+    """What a runtime hands every frame's output to (a file writer, a scorer, a display):
+    ``frame`` is called once per frame, in order, on the scheduler's thread. A sink may
+    also have ``start(rt)`` (before the first frame), ``event(dict)`` (a detector fault)
+    and ``close(rt)`` (after the last frame, also when the run raises)."""
+
+    def frame(self, rt: Runtime, out: FrameOutput, cap: Capture) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -295,7 +304,7 @@ class Runtime:
         timeout_ms: float | None = None,
         cooldown: int = 50,
         realtime: bool = False,
-        sinks: Iterable[Any] = (),
+        sinks: Iterable[Sink] = (),
         rank: Callable[[Any, dict[str, Any], np.ndarray], list[int]] | None = None,
         keep_outputs: bool = False,
         age_scale: float | None = None,
