@@ -111,6 +111,37 @@ def _carried(table, credit, extrapolation: str, size) -> Detections:
     return extrapolate(extrapolation, older, g0, newer, credit.pred_row, credit.row, size)
 
 
+def _play_keeping_credits(env, act):
+    """``play(env, act)`` (a recording env) and each sequence's frame credits, in order."""
+    per_seq, reset = [], env.reset
+
+    def keep_and_reset(*a, **kw):
+        if env.credits:
+            per_seq.append(list(env.credits))
+        return reset(*a, **kw)
+
+    env.reset = keep_and_reset
+    ap, _, schedules = play(env, act)
+    per_seq.append(list(env.credits))
+    return ap, schedules, [sorted(c, key=lambda c: c.row) for c in per_seq]
+
+
+def _assert_emitted_is_carried(table, seq, credits, outputs, extrapolation) -> int:
+    """The runtime emitted, frame by frame, the boxes the env credits (streaming); returns
+    how many frames' boxes the extrapolation moved away from the prediction it carried."""
+    size, moved = image_size(table, seq), 0
+    for c, o in zip(credits, outputs, strict=True):
+        assert c.row - seq.start == o.frame
+        want = _carried(table, c, extrapolation, size)
+        assert np.array_equal(o.dets.xyxy, want.xyxy), (seq.name, o.frame)
+        assert np.array_equal(o.dets.scores, want.scores)
+        assert np.array_equal(o.dets.labels, want.labels)
+        if c.detector >= 0:
+            held = table.prediction(c.detector, c.pred_row).xyxy
+            moved += want.xyxy.shape != held.shape or not np.array_equal(want.xyxy, held)
+    return moved
+
+
 @pytest.mark.parametrize("extrapolation", ["hold", "constant-velocity"])
 @pytest.mark.parametrize("mode", ["quantile", "sampled"])
 @pytest.mark.parametrize("policy", ["random:3", "alternating", "single:mid"])
@@ -143,41 +174,20 @@ def test_device_clock_equals_the_env_frame_by_frame(table, policy, mode, extrapo
         scored.append(scorer.result())
     for acc, e in env.items():
         policy_again = make_policy(policy, table.detector_names, 0).policy
-        got_credits = []
-        reset = e.reset
-
-        def keep_and_reset(*a, e=e, got=got_credits, reset=reset, **kw):
-            if e.credits:
-                got.append(list(e.credits))
-            return reset(*a, **kw)
-
-        e.reset = keep_and_reset
-        ap, _, schedules = play(e, policy_again.act)
-        got_credits.append(list(e.credits))
+        ap, schedules, got_credits = _play_keeping_credits(e, policy_again.act)
         total, moved = 0.0, 0
-        for seq, (cr, decisions, outputs), env_credits, actions in zip(
+        for seq, (cr, decisions, outputs), env_frames, actions in zip(
             table.sequences, per_seq, got_credits, schedules, strict=True
         ):
             assert [d.action for d in decisions] == actions  # same choices
-            env_frames = sorted(env_credits, key=lambda c: c.row)
             assert [c.row - seq.start for c in env_frames] == [o.frame for o in outputs]
             for c, (_, latest, _) in zip(env_frames, cr[acc], strict=True):
                 want = (c.detector, c.pred_row - seq.start) if c.detector >= 0 else (-1, -1)
                 have = (latest.action, latest.frame) if latest else (-1, -1)
                 assert have == want, (acc, seq.name, c)
-            total += sum(c.ap for c in env_credits)
+            total += sum(c.ap for c in env_frames)
             if acc == "streaming":  # the boxes it emitted are the env's carried prediction
-                size = image_size(table, seq)
-                for c, o in zip(env_frames, outputs, strict=True):
-                    want = _carried(table, c, extrapolation, size)
-                    assert np.array_equal(o.dets.xyxy, want.xyxy), (seq.name, o.frame)
-                    assert np.array_equal(o.dets.scores, want.scores)
-                    assert np.array_equal(o.dets.labels, want.labels)
-                    if c.detector >= 0:
-                        held = table.prediction(c.detector, c.pred_row).xyxy
-                        moved += want.xyxy.shape != held.shape or not np.array_equal(
-                            want.xyxy, held
-                        )
+                moved += _assert_emitted_is_carried(table, seq, env_frames, outputs, extrapolation)
         assert ap == pytest.approx(total / table.num_frames, abs=1e-12)
         # and the same AP from the runtime's own scorer (its metric on the boxes it
         # emitted / was credited with; rounded to 1e-6 per sequence)
@@ -974,26 +984,11 @@ def test_onnx_and_lighting_policies_run_the_same_in_the_env_and_the_runtime(
             latency_mode=mode,
             record=True,
         )
-        credits: list = []
-        reset = env.reset
-
-        def keep_and_reset(*a, env=env, credits=credits, reset=reset, **kw):
-            if env.credits:
-                credits.append(list(env.credits))
-            return reset(*a, **kw)
-
-        env.reset = keep_and_reset
-        ap, _, schedules = play(env, env_policy().act)
-        credits.append(list(env.credits))
+        ap, schedules, credits = _play_keeping_credits(env, env_policy().act)
         assert schedules == actions, acc
         if acc == "streaming":  # per frame, the emitted boxes are the env's carried ones
             for seq, cs, outs in zip(tab.sequences, credits, emitted, strict=True):
-                size = image_size(tab, seq)
-                for c, o in zip(sorted(cs, key=lambda c: c.row), outs, strict=True):
-                    want = _carried(tab, c, extrapolation, size)
-                    assert c.row - seq.start == o.frame
-                    assert np.array_equal(o.dets.xyxy, want.xyxy), (seq.name, o.frame)
-                    assert np.array_equal(o.dets.labels, want.labels)
+                _assert_emitted_is_carried(tab, seq, cs, outs, extrapolation)
         mine = sum(
             r[acc]["AP@0.5:0.95"] * s.length for r, s in zip(scored, tab.sequences, strict=True)
         )
