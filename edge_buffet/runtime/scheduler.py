@@ -702,29 +702,12 @@ class Runtime:
                 got = self._result(self._worker, max(0.0, deadline - time.monotonic()))
                 out, ms = (None, 0.0) if got is None else got[1:]
                 if got is None and not self._stop.is_set():
-                    limit = self.timeouts_s[pending.action]
-                    if time.monotonic() - started > limit:
-                        pending.error = "timeout"
-                        pending.latency_ms = limit * 1e3
-                        self.stats.latency(self.names[pending.action], pending.latency_ms)
-                        self._fault(
-                            pending.action,
-                            cap.index,
-                            "timeout",
-                            self._timeout_detail(pending.action),
-                        )
-                        self._abandon(pending.action, self._worker)
-                        self._worker = Worker()
+                    if time.monotonic() - started > self.timeouts_s[pending.action]:
+                        self._timed_out(pending, cap.index)
                         pending = None
                 if out is not None and pending is not None:
-                    pending.latency_ms = ms
                     pending.blocked = cap.index - pending.frame
-                    self.stats.latency(self.names[pending.action], ms)
-                    if isinstance(out, Exception):
-                        kind, pending.error = describe_fault(out)
-                        self._fault(pending.action, cap.index, kind, pending.error)
-                    else:
-                        pending.result = Prediction(pending.action, pending.frame, out)
+                    if self._returned(pending, out, ms, cap.index):
                         pending.used_from = cap.index
                         before, latest = latest, pending.result
                     pending = None
@@ -746,22 +729,33 @@ class Runtime:
         limit = self.timeouts_s[pending.action]
         left = limit - (time.monotonic() - started)
         got = self._result(worker, 0.0 if stopped else max(0.0, left))
-        name = self.names[pending.action]
         if got is None:
             if stopped or self._stop.is_set():
                 pending.error = pending.error or "unfinished"
-                return
-            pending.error, pending.latency_ms = "timeout", limit * 1e3
-            self.stats.latency(name, pending.latency_ms)
-            self._fault(pending.action, last, "timeout", self._timeout_detail(pending.action))
-            self._abandon(pending.action, worker)
-            self._worker = Worker()
+            else:
+                self._timed_out(pending, last)
             return
-        out, ms = got[1:]
+        self._returned(pending, got[1], got[2], last)
+
+    def _timed_out(self, pending: Decision, frame: int) -> None:
+        """``pending`` overran its timeout (seen on ``frame``): timed at the timeout,
+        counted as a fault, its worker abandoned to the call and a fresh one started."""
+        assert self._worker is not None
+        limit = self.timeouts_s[pending.action]
+        pending.error, pending.latency_ms = "timeout", limit * 1e3
+        self.stats.latency(self.names[pending.action], pending.latency_ms)
+        self._fault(pending.action, frame, "timeout", self._timeout_detail(pending.action))
+        self._abandon(pending.action, self._worker)
+        self._worker = Worker()
+
+    def _returned(self, pending: Decision, out: Any, ms: float, frame: int) -> bool:
+        """``pending``'s call returned ``out`` after ``ms`` (seen on ``frame``): timed, and
+        either its result kept (True) or its exception counted as a fault (False)."""
         pending.latency_ms = ms
-        self.stats.latency(name, ms)
+        self.stats.latency(self.names[pending.action], ms)
         if isinstance(out, Exception):
             kind, pending.error = describe_fault(out)
-            self._fault(pending.action, last, kind, pending.error)
-        else:
-            pending.result = Prediction(pending.action, pending.frame, out)
+            self._fault(pending.action, frame, kind, pending.error)
+            return False
+        pending.result = Prediction(pending.action, pending.frame, out)
+        return True
