@@ -4,7 +4,7 @@ Inputs: (1) 1000 synthetic frames x 10 ground-truth boxes x 50 detections (seede
 (2) the KITTI tracking frames with the recorded RRC detections. For each, the same
 (gt, prediction) pairs go through pycocotools' COCOeval one image at a time (evaluate +
 accumulate with imgIds=[image], as the paper's metric needs) and through
-``edge_buffet.metrics`` one call per frame and batched. Prints ms/frame, the speed-up
+``edge_buffet.core.metrics`` one call per frame and batched. Prints ms/frame, the speed-up
 ratios and the largest absolute difference from pycocotools. Target: batched >= 4x.
 
     .venv/bin/python bench/bench_ap.py [--kitti DIR] [--frames 1000] [--repeat 3]
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from coco_ref import build_coco, coco_frame_ap
 
 from edge_buffet import Detections, GroundTruth
-from edge_buffet.metrics import COCO_IOU_THRESHOLDS, frame_ap, frame_ap_batch
+from edge_buffet.core.metrics import COCO_IOU_THRESHOLDS, frame_ap, frame_ap_batch
 
 
 def synthetic(n: int, n_gt: int = 10, n_dt: int = 50, seed: int = 0):

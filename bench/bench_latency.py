@@ -21,7 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from edge_buffet.profiles import LatencyProfile, Timing, load_profile
+from edge_buffet.core.latency import LatencyProfile, Timing, load_profile
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "edge_buffet" / "assets" / "demo"

@@ -5,7 +5,7 @@
 The fixed split of examples/kitti (train 0000-0004, validate 0005-0006; the bundled subset
 of tests/data when the full folder is not given), AP@0.5:0.95, `raster84+state-noimage`:
 
-1. the learnability probe (`edge_buffet.learn.fit_probe`, 3 rounds), whole fit;
+1. the learnability probe (`edge_buffet.lab.learn.fit_probe`, 3 rounds), whole fit;
 2. the guided learner (`train --learner guided` defaults: 3 rounds of 12 epochs), whole fit;
 3. Rainbow (`--learner rainbow`, 1 torch thread) and the all-action Rainbow
    (`--learner rainbow-all`): ``--steps`` environment steps with the examples/kitti
@@ -24,10 +24,10 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from edge_buffet.env import BuffetEnv
+from edge_buffet.core.latency import load_profile
 from edge_buffet.lab.build import build_from_kitti
-from edge_buffet.learn import fit_probe
-from edge_buffet.profiles import load_profile
+from edge_buffet.lab.env import BuffetEnv
+from edge_buffet.lab.learn import fit_probe
 from edge_buffet.rl.agent import RainbowConfig, train
 from edge_buffet.rl.guided import GuidedConfig, train_guided
 

@@ -26,13 +26,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 import torch
 
+from edge_buffet.core.latency import load_profile, parse_profile
 from edge_buffet.data.synth import preset, with_overrides, write_dataset
-from edge_buffet.env import BuffetEnv
+from edge_buffet.data.table import PredictionTable
 from edge_buffet.lab.build import build_from_kitti
-from edge_buffet.profiles import load_profile, parse_profile
+from edge_buffet.lab.env import BuffetEnv
 from edge_buffet.rl.agent import QNetwork, RainbowConfig, make_optimizer, update
 from edge_buffet.rl.math import support
-from edge_buffet.table import PredictionTable
 
 
 def steps_per_s(env: BuffetEnv, seconds: float) -> float:
@@ -128,7 +128,7 @@ def updates_per_s(threads: int, precision: str, seconds: float) -> float:
 
 
 def _as_dets(gt):  # a perfect detector: ground truth as detections
-    from edge_buffet.detections import Detections
+    from edge_buffet.core.detections import Detections
 
     keep = ~gt.ignore
     return Detections(gt.xyxy[keep], np.ones(int(keep.sum()), np.float32), gt.labels[keep])

@@ -23,16 +23,16 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections, GroundTruth
+from edge_buffet.core.latency import load_profile, parse_profile
+from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.detections import Detections, GroundTruth
 from edge_buffet.detectors.recorded import RecordedDetector
 from edge_buffet.lab.build import build_from_kitti
-from edge_buffet.profiles import load_profile, parse_profile
-from edge_buffet.runtime import Runtime, Scorer, make_policy
-from edge_buffet.runtime.outputs import JsonlSink
-from edge_buffet.runtime.sources import Capture, TableSource
-from edge_buffet.table import PredictionTable
+from edge_buffet.stream.runner import Runtime, Scorer, make_policy
+from edge_buffet.stream.sinks import JsonlSink
+from edge_buffet.stream.sources import Capture, TableSource
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -30,6 +30,9 @@ import time
 import cv2
 import numpy as np
 
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.metrics import frame_ap_batch
+from edge_buffet.core.report import format_rows
 from edge_buffet.data.difficulty import baseline_report
 from edge_buffet.data.synth import (
     Conditions,
@@ -40,9 +43,6 @@ from edge_buffet.data.synth import (
     with_overrides,
     write_dataset,
 )
-from edge_buffet.detections import Detections
-from edge_buffet.metrics import frame_ap_batch
-from edge_buffet.report import format_rows
 
 
 def main() -> None:

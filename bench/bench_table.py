@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from edge_buffet import ClassList, Detections, GroundTruth
-from edge_buffet.table import (
+from edge_buffet.data.table import (
     DEFAULT_MAX_AGE,
     DetectorInfo,
     PredictionTable,

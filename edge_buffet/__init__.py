@@ -36,24 +36,24 @@ __all__ = [
 ]
 
 _LAZY = {
-    "ANY_CLASS": "edge_buffet.detections",
-    "Detections": "edge_buffet.detections",
-    "GroundTruth": "edge_buffet.detections",
-    "ClassList": "edge_buffet.classes",
-    "InputError": "edge_buffet.errors",
+    "ANY_CLASS": "edge_buffet.core.detections",
+    "Detections": "edge_buffet.core.detections",
+    "GroundTruth": "edge_buffet.core.detections",
+    "ClassList": "edge_buffet.core.classes",
+    "InputError": "edge_buffet.core.errors",
     "Dataset": "edge_buffet.data.types",
     "Frame": "edge_buffet.data.types",
     "PredictionSet": "edge_buffet.data.types",
     "Sequence": "edge_buffet.data.types",
-    "PredictionTable": "edge_buffet.table",
+    "PredictionTable": "edge_buffet.data.table",
 }
 
 if TYPE_CHECKING:
-    from edge_buffet.classes import ClassList
+    from edge_buffet.core.classes import ClassList
+    from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
+    from edge_buffet.core.errors import InputError
+    from edge_buffet.data.table import PredictionTable
     from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-    from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
-    from edge_buffet.errors import InputError
-    from edge_buffet.table import PredictionTable
 
 
 def __getattr__(name: str) -> Any:

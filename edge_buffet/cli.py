@@ -17,7 +17,7 @@ from typing import Any
 from edge_buffet import __version__
 from edge_buffet import cli_options as opts
 from edge_buffet.cli_types import Parser, from_args, one_line, progress
-from edge_buffet.errors import InputError
+from edge_buffet.core.errors import InputError
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -43,7 +43,7 @@ def _stderr(message: str) -> None:
 
 @_handles("table", "build")
 def _table_build(args: argparse.Namespace) -> int:
-    from edge_buffet.fileio import check_writable
+    from edge_buffet.core.fileio import check_writable
     from edge_buffet.lab.build import build_table
 
     check_writable(args.out)  # before minutes of work, not after
@@ -73,8 +73,8 @@ def _table_build(args: argparse.Namespace) -> int:
 
 @_handles("table", "merge")
 def _table_merge(args: argparse.Namespace) -> int:
-    from edge_buffet.fileio import check_writable
-    from edge_buffet.table import PredictionTable, merge
+    from edge_buffet.core.fileio import check_writable
+    from edge_buffet.data.table import PredictionTable, merge
 
     check_writable(args.out)
     if args.prefix and len(args.prefix) != len(args.tables):
@@ -95,8 +95,8 @@ def _table_merge(args: argparse.Namespace) -> int:
 
 @_handles("table", "show")
 def _table_show(args: argparse.Namespace) -> int:
-    from edge_buffet.report import format_table_summary
-    from edge_buffet.table import PredictionTable
+    from edge_buffet.core.report import format_table_summary
+    from edge_buffet.data.table import PredictionTable
 
     summary = PredictionTable.load(args.table).summary(dataset_level=not args.no_dataset_ap)
     if args.json:
@@ -110,8 +110,8 @@ def _table_show(args: argparse.Namespace) -> int:
 def _dataset_synth(args: argparse.Namespace) -> int:
     import time
 
+    from edge_buffet.core.fileio import check_writable
     from edge_buffet.data import synth
-    from edge_buffet.fileio import check_writable
 
     config = synth.configure(
         args.preset,
@@ -142,7 +142,7 @@ def _dataset_synth(args: argparse.Namespace) -> int:
 def _dataset_check(args: argparse.Namespace) -> int:
     from edge_buffet.data.coco import read_coco_dataset
     from edge_buffet.data.difficulty import baseline_report, format_baseline_report
-    from edge_buffet.evaluate import table_regime
+    from edge_buffet.lab.evaluate import table_regime
 
     path = args.data / "annotations.json" if args.data.is_dir() else args.data
     report = baseline_report(read_coco_dataset(path), max_frames=args.max_frames)
@@ -155,7 +155,7 @@ def _dataset_check(args: argparse.Namespace) -> int:
         return 0
     print(format_baseline_report(report, str(path)))
     if regime is not None:
-        from edge_buffet.regime import format_regime
+        from edge_buffet.lab.regime import format_regime
 
         print(
             f"\nThe buffet's regime on {args.table} ({args.profile} profile, paper accounting, "
@@ -180,8 +180,8 @@ def _dataset_export(args: argparse.Namespace) -> int:
 
 @_handles("profile", "show")
 def _profile_show(args: argparse.Namespace) -> int:
-    from edge_buffet.profiles import load_profile, profile_rows, profile_to_doc
-    from edge_buffet.report import format_profile
+    from edge_buffet.core.latency import load_profile, profile_rows, profile_to_doc
+    from edge_buffet.core.report import format_profile
 
     profile = load_profile(args.profile)
     rows = profile_rows(profile, args.fps, args.mode, args.quantile)
@@ -195,7 +195,7 @@ def _profile_show(args: argparse.Namespace) -> int:
 
 @_handles("profile", "list")
 def _profile_list(args: argparse.Namespace) -> int:
-    from edge_buffet.profiles import available_profiles, load_profile
+    from edge_buffet.core.latency import available_profiles, load_profile
 
     for name, path in available_profiles().items():
         p = load_profile(path)
@@ -205,10 +205,10 @@ def _profile_list(args: argparse.Namespace) -> int:
 
 @_handles("calibrate")
 def _calibrate(args: argparse.Namespace) -> int:
-    from edge_buffet.calibrate import calibrate, models_to_time, plot_latencies
-    from edge_buffet.fileio import check_writable
-    from edge_buffet.profiles import profile_rows, save_profile
-    from edge_buffet.report import format_profile
+    from edge_buffet.core.fileio import check_writable
+    from edge_buffet.core.latency import profile_rows, save_profile
+    from edge_buffet.core.report import format_profile
+    from edge_buffet.lab.calibrate import calibrate, models_to_time, plot_latencies
 
     models = models_to_time(args.model, args.portfolio, report=_stderr)
     check_writable(args.out)
@@ -285,7 +285,7 @@ def _detector_train(args: argparse.Namespace) -> int:
 @_handles("detector", "export")
 def _detector_export(args: argparse.Namespace) -> int:
     _need_torch()
-    from edge_buffet.fileio import check_writable
+    from edge_buffet.core.fileio import check_writable
     from edge_buffet.zoo.export import export_checkpoint
 
     check_writable(args.out)
@@ -300,10 +300,10 @@ def _detector_export(args: argparse.Namespace) -> int:
 
 @_handles("evaluate")
 def _evaluate(args: argparse.Namespace) -> int:
-    from edge_buffet.evaluate import evaluate, format_results, lighting_pair, write_results
-    from edge_buffet.learn import expand_sequences
-    from edge_buffet.profiles import load_profile
-    from edge_buffet.table import PredictionTable
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.data.table import PredictionTable
+    from edge_buffet.lab.evaluate import evaluate, format_results, lighting_pair, write_results
+    from edge_buffet.lab.learn import expand_sequences
 
     table = PredictionTable.load(args.table)
     profile = load_profile(args.profile)
@@ -324,7 +324,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.out is not None:
         write_results(res, args.out)
         if not args.no_plots:
-            from edge_buffet.plots import write_plots
+            from edge_buffet.lab.plots import write_plots
 
             try:
                 write_plots(res, table, args.out)
@@ -370,7 +370,7 @@ def _train_agent(args: argparse.Namespace) -> int:
 @_handles("export", "policy")
 def _export_policy(args: argparse.Namespace) -> int:
     _need_torch()
-    from edge_buffet.fileio import check_writable
+    from edge_buffet.core.fileio import check_writable
     from edge_buffet.rl.export import export_policy
 
     check_writable(args.out)
@@ -398,8 +398,8 @@ def _export_policy(args: argparse.Namespace) -> int:
 
 @_handles("run")
 def _run(args: argparse.Namespace) -> int:
-    from edge_buffet.runtime import EXIT_SOURCE_LOST, format_comparison, format_summary
-    from edge_buffet.runtime.assemble import RunConfig, run_config
+    from edge_buffet.stream.config import RunConfig, run_config
+    from edge_buffet.stream.runner import EXIT_SOURCE_LOST, format_comparison, format_summary
 
     doc = run_config(from_args(RunConfig, args, console=not args.quiet), report=_stderr)
     if args.json:

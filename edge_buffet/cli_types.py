@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from edge_buffet.errors import InputError
+from edge_buffet.core.errors import InputError
 
 _T = TypeVar("_T")
 
@@ -59,8 +59,8 @@ def bounded(kind: type, lo: float, hi: float, what: str) -> Any:
 
 def output_file(value: str) -> Path:
     """An argparse type for a file to write: an existing device, pipe or socket is refused
-    (:func:`~edge_buffet.fileio.refuse_special`)."""
-    from edge_buffet.fileio import refuse_special
+    (:func:`~edge_buffet.core.fileio.refuse_special`)."""
+    from edge_buffet.core.fileio import refuse_special
 
     try:
         refuse_special(value)

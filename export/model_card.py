@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_buffet.core.metrics import dataset_ap_settings
+from edge_buffet.core.report import format_rows
 from edge_buffet.data.coco import read_coco_dataset
-from edge_buffet.metrics import dataset_ap_settings
-from edge_buffet.report import format_rows
-from edge_buffet.table import PredictionTable
+from edge_buffet.data.table import PredictionTable
 
 #: portfolio name -> (run folder, zoo arch, modality)
 MODELS = {

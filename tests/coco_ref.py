@@ -10,7 +10,7 @@ import numpy as np
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
-from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
 
 
 def _xywh(box: np.ndarray) -> list[float]:

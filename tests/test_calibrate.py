@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from onnx_models import cheap_image_model, costly_image_model, vector_model
 
-from edge_buffet.calibrate import calibrate, device_fingerprint
 from edge_buffet.cli import main
-from edge_buffet.errors import InputError
-from edge_buffet.onnxrt import create_session, provider_name
-from edge_buffet.profiles import LatencyModel, load_profile
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import LatencyModel, load_profile
+from edge_buffet.detectors.onnxrt import create_session, provider_name
+from edge_buffet.lab.calibrate import calibrate, device_fingerprint
 
 
 @pytest.fixture(scope="module")

@@ -166,7 +166,7 @@ def test_errors_are_one_line_exit_2(tmp_path, capsys, monkeypatch, argv, message
 
 
 def test_debug_shows_traceback(tmp_path):
-    from edge_buffet.errors import InputError
+    from edge_buffet.core.errors import InputError
 
     with pytest.raises(InputError):
         main(["--debug", "table", "show", str(tmp_path / "missing.npz")])

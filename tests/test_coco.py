@@ -15,7 +15,10 @@ import pytest
 from coco_ref import coco_eval
 from pycocotools.coco import COCO
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.metrics import COCO_IOU_THRESHOLDS, frame_ap
 from edge_buffet.data.coco import (
     IMAGE_ID_TAG,
     coco_image_ids,
@@ -25,9 +28,6 @@ from edge_buffet.data.coco import (
     write_coco_results,
 )
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.errors import InputError
-from edge_buffet.metrics import COCO_IOU_THRESHOLDS, frame_ap
 
 CLASSES = ClassList(("car", "pedestrian", "cyclist"), (3, 7, 12))
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from cli_helpers import run
 
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.metrics import frame_ap_batch
 from edge_buffet.data.coco import read_coco_dataset
-from edge_buffet.detections import Detections
-from edge_buffet.metrics import frame_ap_batch
 
 CARD = Path(__file__).parents[1] / "edge_buffet" / "assets" / "demo" / "MODEL_CARD.md"
 

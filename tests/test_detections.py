@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from edge_buffet import ANY_CLASS, ClassList, Detections, GroundTruth
-from edge_buffet.detections import box_iou
-from edge_buffet.errors import InputError
+from edge_buffet.core.detections import box_iou
+from edge_buffet.core.errors import InputError
 
 
 def test_detections_types_and_len():

@@ -6,15 +6,15 @@ from onnx import TensorProto
 from onnx_models import fake_detector
 
 from edge_buffet import ClassList, Detections
+from edge_buffet.core.errors import InputError
 from edge_buffet.data.kitti import KITTI_CLASSES, read_kitti_tracking
 from edge_buffet.detectors import KINDS, build_detector, build_portfolio
 from edge_buffet.detectors.base import Detector
 from edge_buffet.detectors.hog import OpenCvHogDetector
 from edge_buffet.detectors.onnx import OnnxDetector
+from edge_buffet.detectors.portfolio import parse_portfolio
 from edge_buffet.detectors.recorded import RecordedDetector
-from edge_buffet.errors import InputError
 from edge_buffet.lab.build import build_from_kitti
-from edge_buffet.portfolio import parse_portfolio
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 
@@ -172,8 +172,8 @@ def test_portfolio_validation(tmp_path, doc, message):
 def test_table_from_running_a_portfolio(tmp_path, monkeypatch, capsys):
     from edge_buffet.cli import main
     from edge_buffet.data.synth import preset, write_dataset
+    from edge_buffet.data.table import PredictionTable
     from edge_buffet.lab.build import build_from_portfolio
-    from edge_buffet.table import PredictionTable
 
     data = tmp_path / "data"
     write_dataset(preset("tiny", seed=2), data)

@@ -8,13 +8,13 @@ gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from edge_buffet import ClassList, Detections, GroundTruth  # noqa: E402
+from edge_buffet.core.errors import InputError  # noqa: E402
+from edge_buffet.core.latency import load_profile, parse_profile  # noqa: E402
+from edge_buffet.core.metrics import frame_ap  # noqa: E402
+from edge_buffet.data.table import PredictionTable  # noqa: E402
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence  # noqa: E402
-from edge_buffet.env import BuffetEnv  # noqa: E402
-from edge_buffet.errors import InputError  # noqa: E402
 from edge_buffet.lab.build import build_from_kitti  # noqa: E402
-from edge_buffet.metrics import frame_ap  # noqa: E402
-from edge_buffet.profiles import load_profile, parse_profile  # noqa: E402
-from edge_buffet.table import PredictionTable  # noqa: E402
+from edge_buffet.lab.env import BuffetEnv  # noqa: E402
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 
@@ -131,7 +131,8 @@ def test_blocking_is_cut_at_the_end_and_mean_ap(toy):
     env.step(0)  # fast at 0 -> next decision at 1
     _, _, done, _, info = env.step(1)  # slow blocks 4, only 4 frames are left after frame 1
     assert info["blocked"] == 4 and done
-    from edge_buffet.policies import SinglePolicy, run_policy
+    from edge_buffet.lab.oracle import run_policy
+    from edge_buffet.stream.policies import SinglePolicy
 
     ap_fast, counts, _ = run_policy(env, SinglePolicy(0, "fast"))
     assert ap_fast == pytest.approx(table.fresh_ap("fast", "AP@0.5:0.95").mean(), abs=1e-12)

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from edge_buffet.detections import Detections
-from edge_buffet.errors import InputError
-from edge_buffet.extrapolate import (
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError
+from edge_buffet.stream.extrapolate import (
     MAX_HORIZON,
     check_extrapolation,
     constant_velocity,

@@ -13,12 +13,12 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import parse_profile
 from edge_buffet.data.coco import read_coco_dataset, read_coco_results
 from edge_buffet.data.kitti import read_kitti_detections, read_kitti_tracking
 from edge_buffet.detectors.metadata import parse_metadata
-from edge_buffet.errors import InputError
-from edge_buffet.portfolio import parse_portfolio
-from edge_buffet.profiles import parse_profile
+from edge_buffet.detectors.portfolio import parse_portfolio
 
 FUZZ = settings(
     max_examples=int(os.environ.get("FUZZ_EXAMPLES", "100")),
@@ -45,7 +45,7 @@ values = st.recursive(
 
 def _one_line(exc: InputError, name: str) -> None:
     """One line that names the file ``name`` (and is not a quoted 10 MB value)."""
-    from edge_buffet.errors import MAX_MESSAGE
+    from edge_buffet.core.errors import MAX_MESSAGE
 
     msg = str(exc)
     assert msg and "\n" not in msg and "\r" not in msg, msg
@@ -204,8 +204,8 @@ def test_onnx_metadata(text):
 @given(text=st.text(max_size=80))
 def test_yaml_files_through_the_loaders(tmp_path, text):
     """Raw text (often not YAML at all) given as a profile or a portfolio file."""
-    from edge_buffet.portfolio import load_portfolio
-    from edge_buffet.profiles import load_profile
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.detectors.portfolio import load_portfolio
 
     path = tmp_path / "x.yaml"
     path.write_text(text)
@@ -300,7 +300,7 @@ def test_table_meta_documents(doc):
     """A prediction table's ``meta`` entry: checked key by key, one line naming the file."""
     import numpy as np
 
-    from edge_buffet.table import _parse_meta
+    from edge_buffet.data.table import _parse_meta
 
     raw = np.frombuffer(json.dumps(doc, allow_nan=True).encode(), np.uint8)
     try:
@@ -331,7 +331,7 @@ def test_table_meta_documents(doc):
 def test_policy_metadata_documents(doc):
     """An exported policy's ``edge_buffet_policy`` metadata, then what `--policy best:`
     and the lost-on-validation warning read from it."""
-    from edge_buffet.policies import _policy_meta, lost_on_validation
+    from edge_buffet.stream.policies import _policy_meta, lost_on_validation
 
     try:
         meta = _policy_meta(json.dumps(doc, allow_nan=True), "policy.onnx")
@@ -343,7 +343,7 @@ def test_policy_metadata_documents(doc):
 
 def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
     """Outputs go through atomic_write: an error midway leaves the old file untouched."""
-    from edge_buffet.fileio import atomic_write
+    from edge_buffet.core.fileio import atomic_write
 
     target = tmp_path / "out.json"
     target.write_text("old")
@@ -358,7 +358,7 @@ def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
 def test_a_device_or_pipe_is_never_replaced_by_an_output(tmp_path):
     """Every writer renames a finished temporary file onto its target: a pipe (or
     /dev/null) there is refused in one line, and stays what it was."""
-    from edge_buffet.fileio import atomic_write, check_writable, replacing
+    from edge_buffet.core.fileio import atomic_write, check_writable, replacing
 
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)

@@ -100,7 +100,7 @@ def world(tmp_path_factory) -> SimpleNamespace:
     ONNX model and a policy for it."""
     from onnx_models import cheap_image_model, fake_detector, fake_policy
 
-    from edge_buffet.profiles import parse_profile, profile_to_doc
+    from edge_buffet.core.latency import parse_profile, profile_to_doc
 
     d = tmp_path_factory.mktemp("world")
     data = d / "data"

@@ -26,9 +26,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from edge_buffet import ClassList, Detections, GroundTruth
+from edge_buffet.core.errors import MAX_MESSAGE, InputError
+from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.errors import MAX_MESSAGE, InputError
-from edge_buffet.table import PredictionTable
 
 sys.path.insert(0, str(Path(__file__).parent))
 from onnx_models import fake_detector, fake_policy
@@ -309,7 +309,7 @@ def test_table_huge_claims_keep_memory_bounded(tmp_path, table_file, monkeypatch
     import io
     import zipfile
 
-    import edge_buffet.table as table_module
+    import edge_buffet.data.table as table_module
 
     monkeypatch.setattr(table_module, "memory_limit", lambda: 10**8)
 
@@ -370,7 +370,7 @@ detectors:
 
 def _use_profile(path: Path) -> Any:
     """What `profile show` does: load, then the blocked frames at a few frame rates."""
-    from edge_buffet.profiles import load_profile, profile_rows
+    from edge_buffet.core.latency import load_profile, profile_rows
 
     profile = load_profile(path)
     rows = profile_rows(profile, [10.0, 30.0])
@@ -381,7 +381,7 @@ def _use_profile(path: Path) -> Any:
 
 
 def _use_portfolio(path: Path) -> Any:
-    from edge_buffet.portfolio import load_portfolio
+    from edge_buffet.detectors.portfolio import load_portfolio
 
     return load_portfolio(path)
 
@@ -537,7 +537,7 @@ def test_portfolio_values_out_of_range(tmp_path):
 def test_portfolio_detector_options_name_the_portfolio(tmp_path, options):
     """Options are the detector's (checked where it is made), the error names the portfolio."""
     from edge_buffet.detectors import build_portfolio
-    from edge_buffet.portfolio import load_portfolio
+    from edge_buffet.detectors.portfolio import load_portfolio
 
     path = tmp_path / "buffet.yaml"
     path.write_text(
@@ -898,7 +898,7 @@ def _build_detector(model: Path, options: str = "") -> Any:
     """`run --portfolio`: the portfolio's detectors are made (and warmed up) before the
     first frame; then one frame of a size the model does not take."""
     from edge_buffet.detectors import build_portfolio
-    from edge_buffet.portfolio import load_portfolio
+    from edge_buffet.detectors.portfolio import load_portfolio
 
     buffet = model.with_suffix(".yaml")
     buffet.write_text(
@@ -1083,7 +1083,7 @@ def test_detector_options_out_of_range(tmp_path, detector_file, options):
 
 def _make_policy(path: Path, names: tuple[str, ...] = ("a", "b")) -> Any:
     """`run --policy FILE`: loaded, checked against the buffet and warmed up."""
-    from edge_buffet.runtime import make_policy
+    from edge_buffet.stream.runner import make_policy
 
     choice = make_policy(str(path), list(names))
     return choice
@@ -1165,7 +1165,7 @@ def test_policy_metadata_and_shapes(tmp_path, policy_file):
 
 def _read_source(spec: Path) -> tuple[int, int, list[str]]:
     """`run --source SPEC`: (frames read, frames skipped as unreadable, their messages)."""
-    from edge_buffet.runtime.sources import open_source
+    from edge_buffet.stream.sources import open_source
 
     source = open_source(str(spec))
     try:
@@ -1226,7 +1226,7 @@ def test_video_files_of_random_bytes_and_truncated(tmp_path):
 def test_calibrate_inputs_and_models(tmp_path, detector_file):
     """`calibrate --inputs FRAMES`: an unreadable frame is an error naming it; a model that
     cannot be loaded or run is reported by name, the others are still calibrated."""
-    from edge_buffet.calibrate import calibrate
+    from edge_buffet.lab.calibrate import calibrate
 
     frames = tmp_path / "frames"
     frames.mkdir()
@@ -1303,8 +1303,8 @@ def test_agent_checkpoints(tmp_path):
 def test_train_resume_from_a_damaged_checkpoint(tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("gymnasium")
-    from edge_buffet.env import BuffetEnv
-    from edge_buffet.profiles import parse_profile
+    from edge_buffet.core.latency import parse_profile
+    from edge_buffet.lab.env import BuffetEnv
     from edge_buffet.rl.agent import RainbowConfig, train
 
     table = _small_table()

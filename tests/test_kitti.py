@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from edge_buffet import ANY_CLASS
+from edge_buffet.core.errors import InputError
 from edge_buffet.data.kitti import (
     KITTI_CLASSES,
     kitti_detectors,
@@ -11,7 +12,6 @@ from edge_buffet.data.kitti import (
     read_kitti_tracking,
     read_seqmap,
 )
-from edge_buffet.errors import InputError
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 

@@ -9,7 +9,11 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "edge_buffet"
 #: what a run on the device must not load
-OFFLINE = ("edge_buffet.lab", "edge_buffet.rl", "edge_buffet.zoo", "edge_buffet.env")
+OFFLINE = ("edge_buffet.lab", "edge_buffet.rl", "edge_buffet.zoo")
+#: the layers, bottom up: a module imports (anywhere in it) only its own layer and those below
+LAYERS = ("core", "data", "detectors", "stream", "lab", "rl", "zoo")
+#: layers that do not import each other although they share a rank
+PEERS = {("rl", "zoo"), ("zoo", "rl")}
 
 
 def _modules() -> dict[str, Path]:
@@ -93,9 +97,44 @@ def test_the_cycle_finder_finds_a_cycle():
 def test_no_import_cycle_in_the_package():
     mods = _modules()
     edges = _imports(mods)
-    assert len(mods) > 40 and edges["edge_buffet.env"]  # the graph is read
-    assert "edge_buffet.core.timeline" in edges["edge_buffet.env"]
+    assert len(mods) > 40 and edges["edge_buffet.lab.env"]  # the graph is read
+    assert "edge_buffet.core.timeline" in edges["edge_buffet.lab.env"]
     assert _cycles(edges) == []
+
+
+def _layer_breaches(edges: dict[str, set[str]]) -> list[str]:
+    def rank(module: str) -> int | None:
+        parts = module.split(".")
+        return LAYERS.index(parts[1]) if len(parts) > 1 and parts[1] in LAYERS else None
+
+    out = []
+    for mod in sorted(edges):
+        for target in sorted(edges[mod]):
+            a, b = rank(mod), rank(target)
+            layer_a, layer_b = mod.split(".")[1:2], target.split(".")[1:2]
+            if a is None:
+                continue  # the CLI and the package root sit above every layer
+            if b is None or b > a or (tuple(layer_a + layer_b) in PEERS):
+                out.append(f"{mod} -> {target}")
+    return out
+
+
+def test_the_layer_check_finds_an_upward_import():
+    edges = {"edge_buffet.core.x": {"edge_buffet.stream.y"}, "edge_buffet.stream.y": set()}
+    assert _layer_breaches(edges) == ["edge_buffet.core.x -> edge_buffet.stream.y"]
+    assert _layer_breaches({"edge_buffet.lab.a": {"edge_buffet.core.b"}}) == []
+    assert _layer_breaches({"edge_buffet.rl.a": {"edge_buffet.cli"}}) == [
+        "edge_buffet.rl.a -> edge_buffet.cli"
+    ]
+
+
+def test_each_layer_imports_only_those_below_it():
+    """core < data < detectors < stream < lab < rl, zoo: the live path (stream) imports
+    nothing of the lab, the agent or the zoo, and nothing below it imports the live path,
+    even inside a function."""
+    edges = _imports(_modules())
+    assert {m.split(".")[1] for m in edges if m.count(".")} >= set(LAYERS)
+    assert _layer_breaches(edges) == []
 
 
 def test_a_live_run_loads_nothing_offline(tmp_path):

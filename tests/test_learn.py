@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 from edge_buffet import ClassList, Detections, GroundTruth
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import parse_profile
+from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.env import BuffetEnv, play
-from edge_buffet.errors import InputError
-from edge_buffet.learn import (
+from edge_buffet.lab.env import BuffetEnv, play
+from edge_buffet.lab.learn import (
     ProbePolicy,
     action_values,
     fit_probe,
@@ -18,10 +20,9 @@ from edge_buffet.learn import (
     split_sequences,
     weighted_ce,
 )
-from edge_buffet.policies import lost_on_validation, oracle, q_sweep
-from edge_buffet.policies import states as states_of
-from edge_buffet.profiles import parse_profile
-from edge_buffet.table import PredictionTable
+from edge_buffet.lab.oracle import oracle, q_sweep
+from edge_buffet.lab.oracle import states as states_of
+from edge_buffet.stream.policies import lost_on_validation
 
 PROFILE = parse_profile(
     {
@@ -169,7 +170,7 @@ def test_guided_learner_trains_exports_and_runs_with_safe_deployment(world, tmp_
     import yaml
     from cli_helpers import run as cli
 
-    from edge_buffet.profiles import profile_to_doc
+    from edge_buffet.core.latency import profile_to_doc
 
     world.save(tmp_path / "w.npz")
     (tmp_path / "toy.yaml").write_text(yaml.safe_dump(profile_to_doc(PROFILE)))
@@ -252,7 +253,7 @@ def _with_record(path, **record):
 def test_policy_best_picks_by_the_recorded_validation(tmp_path):
     from onnx_models import fake_policy
 
-    from edge_buffet.policies import pick_best
+    from edge_buffet.stream.policies import pick_best
 
     names = ["fast", "slow"]
     a = _with_record(

@@ -9,9 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from edge_buffet import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.data.kitti import read_kitti_detections, read_kitti_tracking
-from edge_buffet.errors import InputError
-from edge_buffet.metrics import (
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.metrics import (
     COCO_IOU_THRESHOLDS,
     dataset_ap,
     dataset_ap_settings,
@@ -20,6 +19,7 @@ from edge_buffet.metrics import (
     frame_ap_settings,
     iou_thresholds,
 )
+from edge_buffet.data.kitti import read_kitti_detections, read_kitti_tracking
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 A = [0, 0, 100, 100]

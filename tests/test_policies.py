@@ -9,15 +9,14 @@ pytest.importorskip("gymnasium")
 from test_env import _profile, toy  # noqa: F401  (fixture)
 
 from edge_buffet.cli import main
-from edge_buffet.env import BuffetEnv
-from edge_buffet.evaluate import evaluate
-from edge_buffet.policies import (
+from edge_buffet.lab.env import BuffetEnv
+from edge_buffet.lab.evaluate import evaluate
+from edge_buffet.lab.oracle import oracle, run_policy
+from edge_buffet.stream.policies import (
     AlternatingPolicy,
     LightingPolicy,
     RandomPolicy,
     SinglePolicy,
-    oracle,
-    run_policy,
 )
 
 
@@ -79,7 +78,7 @@ def test_evaluate_table_and_cli(toy, tmp_path, capsys):  # noqa: F811
     table, _, _ = toy
     import yaml
 
-    from edge_buffet.profiles import profile_to_doc
+    from edge_buffet.core.latency import profile_to_doc
 
     res = evaluate(table, _profile())
     assert set(res["rows"]) >= {"fast", "slow", "random", "alternating", "oracle (hindsight bound)"}

@@ -6,9 +6,8 @@ import pytest
 import yaml
 
 from edge_buffet.cli import main
-from edge_buffet.errors import InputError
-from edge_buffet.portfolio import parse_portfolio
-from edge_buffet.profiles import (
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import (
     LatencyModel,
     blocked_frames,
     load_profile,
@@ -16,6 +15,7 @@ from edge_buffet.profiles import (
     profile_to_doc,
     save_profile,
 )
+from edge_buffet.detectors.portfolio import parse_portfolio
 
 REPO = Path(__file__).resolve().parents[1]
 XAVIER = REPO / "profiles" / "jetson-agx-xavier.yaml"

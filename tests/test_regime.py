@@ -5,11 +5,11 @@ import pytest
 
 from edge_buffet import ClassList, Detections, GroundTruth
 from edge_buffet.cli import main
+from edge_buffet.core.latency import parse_profile
+from edge_buffet.data.table import PredictionTable, frame_conditions, merge
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.evaluate import evaluate, format_results
-from edge_buffet.profiles import parse_profile
-from edge_buffet.regime import patterns
-from edge_buffet.table import PredictionTable, frame_conditions, merge
+from edge_buffet.lab.evaluate import evaluate, format_results
+from edge_buffet.lab.regime import patterns
 
 
 def _profile():
@@ -102,7 +102,7 @@ def test_regime_by_condition(drive):
 def test_regime_in_evaluate_cli_outputs(drive, tmp_path, capsys):
     import yaml
 
-    from edge_buffet.profiles import profile_to_doc
+    from edge_buffet.core.latency import profile_to_doc
 
     drive.save(tmp_path / "t.npz")
     (tmp_path / "p.yaml").write_text(yaml.safe_dump(profile_to_doc(_profile())))
@@ -117,8 +117,8 @@ def test_regime_in_evaluate_cli_outputs(drive, tmp_path, capsys):
 def test_dataset_check_shows_the_regime(tmp_path, capsys):
     import yaml
 
+    from edge_buffet.core.latency import profile_to_doc
     from edge_buffet.data.synth import preset, write_dataset
-    from edge_buffet.profiles import profile_to_doc
 
     ds = write_dataset(preset("tiny", seed=3), tmp_path / "data")
     exact = {

@@ -10,9 +10,8 @@ pytest.importorskip("gymnasium")
 
 from test_env import _profile, toy  # noqa: E402, F401  (fixture)
 
-from edge_buffet.env import BuffetEnv, play  # noqa: E402
-from edge_buffet.errors import InputError  # noqa: E402
-from edge_buffet.policies import OnnxPolicy  # noqa: E402
+from edge_buffet.core.errors import InputError  # noqa: E402
+from edge_buffet.lab.env import BuffetEnv, play  # noqa: E402
 from edge_buffet.rl.agent import (  # noqa: E402
     QNetwork,
     RainbowConfig,
@@ -24,6 +23,7 @@ from edge_buffet.rl.agent import (  # noqa: E402
 )
 from edge_buffet.rl.export import export_policy  # noqa: E402
 from edge_buffet.rl.math import nstep, project, support  # noqa: E402
+from edge_buffet.stream.policies import OnnxPolicy  # noqa: E402
 
 
 def test_projection_hand_computed():
@@ -154,7 +154,7 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     )
     # an export that fails its check leaves the earlier policy as it was, and no temp file
     import edge_buffet.rl.export as rl_export
-    from edge_buffet.fileio import temps_of
+    from edge_buffet.core.fileio import temps_of
 
     before = (tmp_path / "policy.onnx").read_bytes()
     bad = {"max_q_diff": 1.0, "max_q": 1.0, "relative_diff": 1.0, "argmax_equal": False}
@@ -170,7 +170,7 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     policy = OnnxPolicy(tmp_path / "policy.onnx", ["fast", "slow"])
     obs, _ = val.reset()
     assert policy.act(obs) in (0, 1) and policy.q_values(obs).shape == (2,)
-    from edge_buffet.evaluate import evaluate
+    from edge_buffet.lab.evaluate import evaluate
 
     res = evaluate(table, _profile(), policies=[tmp_path / "policy.onnx"])
     label = next(iter(res["learned"]))
@@ -182,7 +182,7 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
         (info["ap"] - res["best_single"]["AP@0.5:0.95"])
         / (oracle_ap - res["best_single"]["AP@0.5:0.95"])
     )
-    from edge_buffet.evaluate import write_results
+    from edge_buffet.lab.evaluate import write_results
 
     write_results(res, tmp_path / "eval")
     md = (tmp_path / "eval" / "results.md").read_text().splitlines()
@@ -284,8 +284,8 @@ def _discounted_single_returns(steps: int = 400, gamma: float = 0.99) -> dict[st
     always-slow on a hand-made table: one box drifting 1 px a frame, both detectors exact
     on their own frame, 'slow' blocking 2 frames (its held boxes lag 1-2 px)."""
     from edge_buffet import ClassList, Detections, GroundTruth
+    from edge_buffet.data.table import PredictionTable
     from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-    from edge_buffet.table import PredictionTable
 
     frames, exact = [], []
     for i in range(steps):

@@ -19,12 +19,12 @@ import cv2
 import numpy as np
 import pytest
 
-from edge_buffet.classes import ClassList
-from edge_buffet.detections import Detections
-from edge_buffet.profiles import parse_profile
-from edge_buffet.runtime import Runtime, make_policy
-from edge_buffet.runtime.scheduler import TIMEOUT_FACTOR, TIMEOUT_FLOOR_MS, default_timeout_ms
-from edge_buffet.runtime.sources import (
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.latency import parse_profile
+from edge_buffet.stream.dispatch import TIMEOUT_FACTOR, TIMEOUT_FLOOR_MS, default_timeout_ms
+from edge_buffet.stream.runner import Runtime, make_policy
+from edge_buffet.stream.sources import (
     Capture,
     RedactedOutput,
     Source,
@@ -278,7 +278,7 @@ _MEASURE = textwrap.dedent(
     import json, resource, sys, time, tracemalloc
     limit = 3 << 30
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-    from edge_buffet.errors import InputError
+    from edge_buffet.core.errors import InputError
     kind, path = sys.argv[1], sys.argv[2]
     if kind == "kitti":
         from edge_buffet.data.kitti import read_kitti_tracking as read

@@ -19,17 +19,17 @@ import pytest
 import yaml
 from cli_helpers import run as cli
 
-import edge_buffet.runtime
-from edge_buffet.classes import ClassList
+import edge_buffet.stream.runner
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections, GroundTruth
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.fileio import TEMP_TAG, atomic_write, create_temp_beside, temps_of
+from edge_buffet.core.latency import parse_profile, profile_to_doc
+from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.detections import Detections, GroundTruth
-from edge_buffet.errors import InputError
-from edge_buffet.fileio import TEMP_TAG, atomic_write, create_temp_beside, temps_of
-from edge_buffet.profiles import parse_profile, profile_to_doc
-from edge_buffet.runtime import make_policy, run
-from edge_buffet.runtime.outputs import VideoSink, letterbox
-from edge_buffet.runtime.sources import Capture, Source, SourceInfo
-from edge_buffet.table import PredictionTable
+from edge_buffet.stream.runner import make_policy, run
+from edge_buffet.stream.sinks import VideoSink, letterbox
+from edge_buffet.stream.sources import Capture, Source, SourceInfo
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 FRAMES_DIR = KITTI / "image_02" / "0001"  # 3 real frames
@@ -326,7 +326,7 @@ def test_a_failure_before_the_first_frame_leaves_the_folder_as_it_was(tmp_path, 
     assert not out.exists()
     # a sink that cannot be made: what was already made (frames.jsonl, the MOT temporary
     # file, the marker) is removed again
-    import edge_buffet.runtime.outputs as outputs
+    import edge_buffet.stream.sinks as outputs
 
     def broken(self, path):
         raise OSError(28, "No space left on device")
@@ -348,7 +348,7 @@ def test_compare_keeps_the_marker_until_the_summary_with_the_comparison(
         seen.append(((out / "RUNNING").exists(), (out / "summary.json").exists()))
         return {"a": {}, "b": {}}
 
-    monkeypatch.setattr(edge_buffet.runtime, "compare_singles", compare_singles)
+    monkeypatch.setattr(edge_buffet.stream.runner, "compare_singles", compare_singles)
     assert cli(f"run {args} --out {out} --json") == 0
     assert json.loads(capsys.readouterr().out)["singles"] == {"a": {}, "b": {}}
     assert seen == [(True, False)]
@@ -359,7 +359,7 @@ def test_compare_keeps_the_marker_until_the_summary_with_the_comparison(
     def interrupted(reopen, detectors, profile, **kw):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(edge_buffet.runtime, "compare_singles", interrupted)
+    monkeypatch.setattr(edge_buffet.stream.runner, "compare_singles", interrupted)
     assert cli(f"run {args} --out {out} --overwrite") == 130
     saved = json.loads((out / "summary.json").read_text())
     assert "singles" not in saved and saved["complete"] is True
@@ -436,8 +436,8 @@ _SINK_WRITER = """
 import sys, numpy as np
 from pathlib import Path
 from types import SimpleNamespace
-from edge_buffet.detections import Detections
-from edge_buffet.runtime.outputs import VideoSink
+from edge_buffet.core.detections import Detections
+from edge_buffet.stream.sinks import VideoSink
 sink = VideoSink(Path(sys.argv[1]), 10.0)
 rng = np.random.default_rng(0)
 rt = SimpleNamespace(names=["x"])
@@ -599,7 +599,7 @@ def test_temporary_files_are_recognisable_and_atomic_write_uses_them(tmp_path):
 
 
 def test_an_unwritable_video_size_is_an_error_not_silence(tmp_path, monkeypatch):
-    import edge_buffet.runtime.outputs as outputs
+    import edge_buffet.stream.sinks as outputs
 
     class Closed:
         def isOpened(self):

@@ -21,12 +21,12 @@ import pytest
 import yaml
 from cli_helpers import run as cli
 
-from edge_buffet.classes import ClassList
-from edge_buffet.detections import Detections
-from edge_buffet.errors import InputError
-from edge_buffet.profiles import parse_profile
-from edge_buffet.runtime import EXIT_SOURCE_LOST, make_policy, open_source, run
-from edge_buffet.runtime.sources import (
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import parse_profile
+from edge_buffet.stream.runner import EXIT_SOURCE_LOST, make_policy, open_source, run
+from edge_buffet.stream.sources import (
     Capture,
     Counter,
     ImageFolderSource,
@@ -334,8 +334,8 @@ def test_sigint_stops_a_run_on_a_stalled_tcp_stream_at_once(tmp_path):
 STUCK = """
 import sys, threading
 import numpy as np
-import edge_buffet.runtime
-from edge_buffet.runtime.sources import Capture, Source, SourceInfo
+import edge_buffet.stream.runner
+from edge_buffet.stream.sources import Capture, Source, SourceInfo
 
 class Stuck(Source):
     '''A plugin source whose read hangs in code that does not look at the stop.'''
@@ -348,7 +348,7 @@ class Stuck(Source):
             yield Capture(i, i / 10, {"rgb": img}, width=64.0, height=48.0)
         threading.Event().wait()
 
-edge_buffet.runtime.open_source = lambda *a, **k: Stuck()
+edge_buffet.stream.runner.open_source = lambda *a, **k: Stuck()
 from edge_buffet.cli import main
 sys.exit(main(sys.argv[1:]))
 """

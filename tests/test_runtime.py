@@ -16,17 +16,17 @@ import pytest
 import yaml
 from cli_helpers import run as cli
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections, GroundTruth
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import parse_profile, profile_to_doc
+from edge_buffet.data.table import PredictionTable, image_size
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.detections import Detections, GroundTruth
 from edge_buffet.detectors.recorded import RecordedDetector
-from edge_buffet.env import BuffetEnv, play
-from edge_buffet.errors import InputError
-from edge_buffet.extrapolate import extrapolate
-from edge_buffet.profiles import parse_profile, profile_to_doc
-from edge_buffet.runtime import Runtime, Scorer, make_policy, summarize
-from edge_buffet.runtime.sources import TableSource, redact
-from edge_buffet.table import PredictionTable, image_size
+from edge_buffet.lab.env import BuffetEnv, play
+from edge_buffet.stream.extrapolate import extrapolate
+from edge_buffet.stream.runner import Runtime, Scorer, make_policy, summarize
+from edge_buffet.stream.sources import TableSource, redact
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 NAMES = ("fast", "mid", "slow")
@@ -505,7 +505,7 @@ def test_sigint_mid_run_keeps_every_line_and_writes_the_summary(tmp_path):
 
 
 def test_live_raster_observation_equals_the_env_observation(table):
-    from edge_buffet.observe import build_observation
+    from edge_buffet.stream.observe import build_observation
 
     env = BuffetEnv(table, _profile(), observation="raster84")
     rng = np.random.default_rng(0)
@@ -538,7 +538,7 @@ class Slow:
 
 
 def test_wall_clock_uses_results_from_the_first_deadline_they_beat(table, tmp_path):
-    from edge_buffet.runtime.outputs import JsonlSink
+    from edge_buffet.stream.sinks import JsonlSink
 
     scorer = Scorer("hold", record=True)
     inner = [RecordedDetector(table, n) for n in NAMES]
@@ -654,7 +654,7 @@ def test_soak_short_run_emits_every_frame_in_flat_memory(tmp_path):
     and no memory growth after warm-up."""
     import psutil
 
-    from edge_buffet.runtime.outputs import JsonlSink
+    from edge_buffet.stream.sinks import JsonlSink
 
     rng = np.random.default_rng(0)
     n = 3000
@@ -735,7 +735,7 @@ def test_a_failed_decision_frame_keeps_the_latest_prediction_in_both_accountings
 def test_merged_source_pairs_by_frame_number(tmp_path):
     import shutil
 
-    from edge_buffet.runtime.sources import ImageFolderSource, MergedSource
+    from edge_buffet.stream.sources import ImageFolderSource, MergedSource
 
     rgb, lidar = tmp_path / "rgb", tmp_path / "lidar"
     shutil.copytree(KITTI / "image_02" / "0001", rgb)
@@ -840,8 +840,13 @@ def test_decision_state_observations_equal_the_env_at_every_decision(
 
 
 def test_decision_state_planes_hand_computed_and_bad_variants():
-    from edge_buffet.errors import InputError
-    from edge_buffet.observe import DecisionState, parse_observation, state_planes, state_values
+    from edge_buffet.core.errors import InputError
+    from edge_buffet.stream.observe import (
+        DecisionState,
+        parse_observation,
+        state_planes,
+        state_values,
+    )
 
     spec = parse_observation("raster84+boxes+state-noimage")
     assert spec.name == "raster84+prev+age+boxes"  # canonical order, no repeats
@@ -875,7 +880,7 @@ def test_decision_state_planes_hand_computed_and_bad_variants():
 def test_a_policy_of_another_state_variant_is_refused_in_one_line(tmp_path, table):
     from onnx_models import fake_policy
 
-    from edge_buffet.errors import InputError
+    from edge_buffet.core.errors import InputError
 
     path = fake_policy(tmp_path / "p.onnx", list(NAMES), observation="raster84+prev", channels=4)
     choice = make_policy(str(path), NAMES)
@@ -900,7 +905,8 @@ def test_run_compares_the_policy_with_each_detector_alone(table, tmp_path, capsy
     import yaml
 
     from edge_buffet.cli import main
-    from edge_buffet.policies import SinglePolicy, run_policy
+    from edge_buffet.lab.oracle import run_policy
+    from edge_buffet.stream.policies import SinglePolicy
 
     table.save(tmp_path / "t.npz")
     (tmp_path / "p.yaml").write_text(yaml.safe_dump(profile_to_doc(_profile())))
@@ -936,7 +942,7 @@ def test_onnx_and_lighting_policies_run_the_same_in_the_env_and_the_runtime(
     env's AP in both accountings."""
     from onnx_models import fake_policy
 
-    from edge_buffet.policies import OnnxPolicy
+    from edge_buffet.stream.policies import OnnxPolicy
 
     tab = table if kind == "raster84" else image_table
     if kind == "lighting":  # on the mean pixel value of each decision frame

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from edge_buffet.errors import InputError
-from edge_buffet.runtime.sources import VideoSource, redact
+from edge_buffet.core.errors import InputError
+from edge_buffet.stream.sources import VideoSource, redact
 
 SOURCES = sorted((Path(__file__).resolve().parent.parent / "edge_buffet").rglob("*.py"))
 

@@ -6,6 +6,8 @@ import pytest
 from cli_helpers import run
 
 from edge_buffet.cli import main
+from edge_buffet.core.detections import box_iou
+from edge_buffet.core.errors import InputError
 from edge_buffet.data.coco import read_coco_dataset
 from edge_buffet.data.difficulty import baseline_report
 from edge_buffet.data.synth import (
@@ -29,8 +31,6 @@ from edge_buffet.data.synth import (
     write_dataset,
 )
 from edge_buffet.data.types import read_image
-from edge_buffet.detections import box_iou
-from edge_buffet.errors import InputError
 
 
 def _digest(root: Path) -> dict[str, str]:

@@ -5,12 +5,11 @@ import numpy as np
 import pytest
 
 from edge_buffet import ClassList, Detections, GroundTruth
-from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.errors import InputError
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.metrics import frame_ap
+from edge_buffet.data.table import PredictionTable, merge
+from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence, observation
 from edge_buffet.lab.build import build_from_kitti, parse_prediction_spec
-from edge_buffet.metrics import frame_ap
-from edge_buffet.observe import observation
-from edge_buffet.table import PredictionTable, merge
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
 

@@ -7,9 +7,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from edge_buffet.core.errors import InputError  # noqa: E402
 from edge_buffet.data.synth import preset, write_dataset  # noqa: E402
 from edge_buffet.detectors.onnx import OnnxDetector  # noqa: E402
-from edge_buffet.errors import InputError  # noqa: E402
 from edge_buffet.zoo.export import export_detector, parity  # noqa: E402
 from edge_buffet.zoo.models import ARCHS, build_detector, count_parameters  # noqa: E402
 from edge_buffet.zoo.train import (  # noqa: E402
@@ -201,7 +201,7 @@ def test_an_export_that_fails_its_parity_check_leaves_the_target_as_it_was(tmp_p
     earlier model stays, with no temporary file beside it."""
     import edge_buffet.zoo.export as export_module
     import edge_buffet.zoo.train as detector_module
-    from edge_buffet.fileio import temps_of
+    from edge_buffet.core.fileio import temps_of
 
     torch.manual_seed(0)
     model = build_detector("fbnet-fpn-lite", 3, (96, 160), score_threshold=0.0)

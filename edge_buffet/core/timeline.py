@@ -13,11 +13,11 @@ accounting:
   after the sequence's last frame never counts.
 
 Predictions are opaque handles (a (detector, row) pair in the env and the oracle, a
-:class:`~edge_buffet.runtime.scheduler.Prediction` in the runtime); each frame also gets
+:class:`~edge_buffet.stream.dispatch.Prediction` in the runtime); each frame also gets
 the prediction before the credited one, which sets constant-velocity motion
-(:mod:`edge_buffet.extrapolate`). Used by :class:`~edge_buffet.env.BuffetEnv`, the oracle
-(:func:`edge_buffet.policies.action_values`), the runtime's dispatch
-(:func:`ready_frame`) and its scorer (:class:`~edge_buffet.runtime.score.Scorer`).
+(:mod:`edge_buffet.stream.extrapolate`). Used by :class:`~edge_buffet.lab.env.BuffetEnv`, the oracle
+(:func:`edge_buffet.stream.policies.action_values`), the runtime's dispatch
+(:func:`ready_frame`) and its scorer (:class:`~edge_buffet.stream.score.Scorer`).
 """
 
 from __future__ import annotations

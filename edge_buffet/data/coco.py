@@ -24,7 +24,7 @@ file with a ``videos`` table and a video position on every image::
 
 Reading (:func:`read_coco_dataset`):
 
-* ``categories`` (non-empty) becomes the :class:`~edge_buffet.classes.ClassList` in file
+* ``categories`` (non-empty) becomes the :class:`~edge_buffet.core.classes.ClassList` in file
   order: label ``i`` is ``categories[i]``, whose ``id`` (any integer, e.g. 3, 7) is kept
   in ``ClassList.ids``. Names and ids must be unique.
 * Each entry of ``videos`` becomes a :class:`~edge_buffet.data.types.Sequence`, in file
@@ -48,7 +48,7 @@ Reading (:func:`read_coco_dataset`):
 * Other keys (``licenses``, ``segmentation``, ...) are ignored. Every error in the file
   (malformed JSON, a missing key, a wrong type, NaN or infinity, a negative width or
   height, a duplicate id, an ``image_id`` / ``category_id`` / ``video_id`` that names
-  nothing) is an :class:`~edge_buffet.errors.InputError` of one line that names the file
+  nothing) is an :class:`~edge_buffet.core.errors.InputError` of one line that names the file
   and the item, e.g. ``data.json: annotations[12]: bbox has negative width: [...]``.
 
 Writing (:func:`write_coco_dataset`) is the inverse, atomically (a failed write leaves no
@@ -56,7 +56,7 @@ partial file). Categories are ``dataset.classes`` (names and ids); videos get id
 in sequence order; annotations get ids ``1..M``; images get ids from
 :func:`coco_image_ids`. Boxes are written as float64 ``[x1, y1, x2 - x1, y2 - y1]`` with
 ``area = w * h``; an ignore box is written ``iscrowd: 1``. A box of label
-:data:`~edge_buffet.detections.ANY_CLASS` (an all-class ignore region such as KITTI
+:data:`~edge_buffet.core.detections.ANY_CLASS` (an all-class ignore region such as KITTI
 ``DontCare``) has no COCO equivalent and is written as one ``iscrowd: 1`` annotation per
 category, which ``COCOeval`` scores identically; it reads back as one ignore box per
 class. ``track_id`` is written only when it is not -1; ``tags`` only when non-empty
@@ -77,7 +77,7 @@ mapping, so ids are consistent for one dataset.
 Predictions use the standard COCO results format, a JSON list of
 ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}`` (what ``COCO.loadRes``
 reads). :func:`read_coco_results` aligns it with a dataset's frames (a frame with no
-result gets an empty :class:`~edge_buffet.detections.Detections`);
+result gets an empty :class:`~edge_buffet.core.detections.Detections`);
 :func:`write_coco_results` writes a :class:`~edge_buffet.data.types.PredictionSet`.
 """
 
@@ -94,11 +94,11 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.core.errors import InputError, suggest, where
+from edge_buffet.core.fileio import atomic_write
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.errors import InputError, suggest, where
-from edge_buffet.fileio import atomic_write
 
 __all__ = [
     "IMAGE_ID_TAG",
@@ -249,7 +249,7 @@ class _Check:
 
 
 def _load_json(path: Path) -> Any:
-    from edge_buffet.fileio import read_text
+    from edge_buffet.core.fileio import read_text
 
     text = read_text(path, encoding="utf-8-sig")
     try:

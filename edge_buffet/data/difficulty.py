@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.metrics import frame_ap_settings
 from edge_buffet.data.types import Dataset, Frame, read_image
-from edge_buffet.detections import Detections
-from edge_buffet.metrics import frame_ap_settings
 
 #: the synthetic lidar's height channel: value = (z + 0.5) / 4.5 * 254 + 1
 _HEIGHT_03M = int((0.3 + 0.5) / 4.5 * 254 + 1)
@@ -140,7 +140,7 @@ def baseline_report(dataset: Dataset, max_frames: int = 400) -> dict[str, Any]:
 def format_baseline_report(report: dict[str, Any], title: str) -> str:
     """:func:`baseline_report` as text: a line about ``title``, then a row for all frames,
     each lighting condition and each size."""
-    from edge_buffet.report import format_rows
+    from edge_buffet.core.report import format_rows
 
     d = report["detectability"]
     keys = ("frames", "objects", "lidar_components_ap50", "rgb_sees", "lidar_sees")

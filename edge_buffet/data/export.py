@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
-from edge_buffet.errors import InputError
+from edge_buffet.core.errors import InputError
 
 
 def export_kitti_as_coco(

@@ -48,11 +48,11 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.core.errors import InputError, brief, shown, suggest, where
+from edge_buffet.core.fileio import read_text
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.errors import InputError, brief, shown, suggest, where
-from edge_buffet.fileio import read_text
 
 KITTI_CLASSES = ClassList(("car", "pedestrian"))
 KITTI_FPS = 10.0

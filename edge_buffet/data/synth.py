@@ -44,10 +44,10 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import GroundTruth
+from edge_buffet.core.errors import InputError
 from edge_buffet.data.types import Dataset, Frame, Sequence
-from edge_buffet.detections import GroundTruth
-from edge_buffet.errors import InputError
 
 SYNTH_CLASSES = ClassList(("car", "pedestrian", "cyclist"))
 FPS = 10.0
@@ -1462,8 +1462,8 @@ def contact_sheet(
     """RGB | lidar | ground truth boxes, side by side, for ``rows`` frames of a sequence."""
     import cv2
 
+    from edge_buffet.core.fileio import atomic_write
     from edge_buffet.data.types import read_image
-    from edge_buffet.fileio import atomic_write
 
     seq = dataset.sequence(sequence) if sequence else dataset.sequences[0]
     idx = np.linspace(0, len(seq) - 1, min(rows, len(seq))).round().astype(int)

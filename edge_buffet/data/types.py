@@ -15,13 +15,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.classes import ClassList
-from edge_buffet.detections import Detections, GroundTruth
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections, GroundTruth
+from edge_buffet.core.errors import InputError, suggest
 
 #: the image size assumed for a sequence that records none and has no boxes to bound it
 #: (KITTI's 1242 x 375, the data set the recorded outputs come from)
 FALLBACK_IMAGE_SIZE = (1242.0, 375.0)
+#: the side of the paper's state image (84 x 84, as in DQN's Atari input)
+OBS_SIZE = 84
 
 
 @dataclass(frozen=True)
@@ -172,3 +174,11 @@ class PredictionSet:
                 f"of sequence {seq.name}"
             )
         return preds
+
+
+def observation(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """The paper's state: the RGB frame downsampled to 84x84, uint8, channels first."""
+    import cv2
+
+    small = cv2.resize(rgb, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(small.transpose(2, 0, 1))

@@ -8,10 +8,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.errors import InputError
 from edge_buffet.detectors.base import Detector, LabelMap, frame_image
-from edge_buffet.errors import InputError
-from edge_buffet.portfolio import DetectorSpec, Portfolio
+from edge_buffet.detectors.portfolio import DetectorSpec, Portfolio
 
 
 def _onnx(spec: DetectorSpec, classes: ClassList | None, context: dict[str, Any]) -> Detector:

@@ -8,10 +8,10 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError, shown
 from edge_buffet.data.types import Frame
-from edge_buffet.detections import Detections
-from edge_buffet.errors import InputError, shown
 
 Image = npt.NDArray[np.uint8]
 

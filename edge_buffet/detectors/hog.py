@@ -11,11 +11,11 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError, suggest
 from edge_buffet.data.types import Frame
-from edge_buffet.detections import Detections
 from edge_buffet.detectors.base import Image, LabelMap, frame_image, option
-from edge_buffet.errors import InputError, suggest
 
 #: the people detector's window (width, height)
 WINDOW = (64, 128)

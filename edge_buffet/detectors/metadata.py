@@ -23,8 +23,8 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from edge_buffet.errors import InputError, shown
-from edge_buffet.fileio import finite_number, json_object
+from edge_buffet.core.errors import InputError, shown
+from edge_buffet.core.fileio import finite_number, json_object
 
 KEY = "edge_buffet"
 FORMAT = "edge-buffet-detector/1"

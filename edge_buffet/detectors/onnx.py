@@ -8,13 +8,13 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError
 from edge_buffet.data.types import Frame
-from edge_buffet.detections import Detections
 from edge_buffet.detectors.base import Image, LabelMap, frame_image, option
 from edge_buffet.detectors.metadata import KEY, DetectorMetadata, parse_metadata
-from edge_buffet.errors import InputError
-from edge_buffet.onnxrt import create_session
+from edge_buffet.detectors.onnxrt import create_session
 
 _DTYPES = {"float32": ("tensor(float)", np.float32), "uint8": ("tensor(uint8)", np.uint8)}
 

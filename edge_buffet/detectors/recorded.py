@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError
+from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Frame
-from edge_buffet.detections import Detections
 from edge_buffet.detectors.base import Image
-from edge_buffet.errors import InputError
-from edge_buffet.table import PredictionTable
 
 
 class RecordedDetector:

@@ -1,7 +1,7 @@
 """Building prediction tables: every detector of a buffet on every frame of a data set
 (recorded KITTI or COCO-style outputs, or a portfolio of detectors run here, with a
 per-sequence cache so an interrupted build goes on where it stopped). The table's
-storage, loading and merging are :mod:`edge_buffet.table`; this is the offline lab that
+storage, loading and merging are :mod:`edge_buffet.data.table`; this is the offline lab that
 fills it (it imports the detectors, which the table does not)."""
 
 from __future__ import annotations
@@ -15,17 +15,17 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.data.types import PredictionSet
-from edge_buffet.detections import Detections
-from edge_buffet.errors import InputError
-from edge_buffet.fileio import atomic_write
-from edge_buffet.table import (
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.fileio import atomic_write
+from edge_buffet.data.table import (
     DEFAULT_MAX_AGE,
     PredictionTable,
     _pack_dets,
     _Ragged,
     _read_npz,
 )
+from edge_buffet.data.types import PredictionSet
 
 
 def build_from_kitti(
@@ -99,7 +99,7 @@ def build_from_portfolio(
     from edge_buffet.data.coco import read_coco_dataset
     from edge_buffet.data.types import Dataset as _Dataset
     from edge_buffet.detectors import build_portfolio
-    from edge_buffet.portfolio import load_portfolio
+    from edge_buffet.detectors.portfolio import load_portfolio
 
     spec = load_portfolio(portfolio)
     path = Path(data)

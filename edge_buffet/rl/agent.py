@@ -28,8 +28,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge_buffet.errors import InputError, shown, suggest
-from edge_buffet.fileio import load_torch_state
+from edge_buffet.core.errors import InputError, shown, suggest
+from edge_buffet.core.fileio import load_torch_state
 from edge_buffet.rl.math import nstep, project, support
 
 
@@ -124,7 +124,7 @@ class RainbowConfig:
         values: dict[str, Any] = {}
         fields = {f.name: f for f in dataclasses.fields(cls)}
         if path is not None:
-            from edge_buffet.fileio import load_yaml
+            from edge_buffet.core.fileio import load_yaml
 
             p = Path(path)
             if not p.is_file():
@@ -467,7 +467,7 @@ def greedy(net: QNetwork, z: torch.Tensor) -> Callable[[np.ndarray], int]:
 
 def evaluate_greedy(env: Any, act: Callable[[np.ndarray], int]) -> tuple[float, np.ndarray]:
     """Mean per-frame AP and action counts of a greedy policy on every sequence of ``env``."""
-    from edge_buffet.env import play
+    from edge_buffet.lab.env import play
 
     ap, counts, _ = play(env, lambda obs, info: act(obs))
     return ap, counts

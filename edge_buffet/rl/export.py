@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from edge_buffet.errors import InputError
-from edge_buffet.fileio import replacing
-from edge_buffet.policies import lost_on_validation
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.fileio import replacing
 from edge_buffet.rl.agent import QValues, agent_from_state, read_checkpoint
+from edge_buffet.stream.policies import lost_on_validation
 
 KEY = "edge_buffet_policy"
 FORMAT = "edge-buffet-policy/1"
@@ -174,7 +174,7 @@ def export_policy(
 
 def _match_torch(model: Any, path: Path, c: int, samples: int, seed: int) -> dict[str, Any]:
     """The ONNX model at ``path`` against torch on ``samples`` random observations."""
-    from edge_buffet.onnxrt import create_session
+    from edge_buffet.detectors.onnxrt import create_session
 
     sess = create_session(path, threads=1)
     rng = np.random.default_rng(seed)

@@ -1,6 +1,6 @@
 """``edge-buffet train --learner guided``: a policy network fitted to exact action values.
 
-The table-aware learner of :mod:`edge_buffet.learn` with a small convolutional network
+The table-aware learner of :mod:`edge_buffet.lab.learn` with a small convolutional network
 on the env's observation (any kind, decision-state planes included): DAgger-style rounds
 on the hindsight oracle's values (``target="oracle"``, the default) or approximate policy
 iteration from the best single detector (``target="rollout"``), the round picked on the
@@ -29,8 +29,8 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from edge_buffet.errors import InputError
-from edge_buffet.learn import Round, policy_iteration, state_weights
+from edge_buffet.core.errors import InputError
+from edge_buffet.lab.learn import Round, policy_iteration, state_weights
 
 
 @dataclass

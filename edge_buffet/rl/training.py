@@ -2,7 +2,7 @@
 settings (:class:`PolicyTraining`) to the run folder (:func:`train_policy`).
 
 The training and validation environments come from the table's sequences
-(:func:`~edge_buffet.learn.split_sequences`: validation is never trained on), and each
+(:func:`~edge_buffet.lab.learn.split_sequences`: validation is never trained on), and each
 single detector's validation AP is recorded beside the run, so a policy that loses to one
 is flagged. The learner is the paper's Rainbow agent (:mod:`edge_buffet.rl.agent`) or the
 guided learner (:mod:`edge_buffet.rl.guided`).
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from edge_buffet.errors import InputError
+from edge_buffet.core.errors import InputError
 
 Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
 
@@ -87,10 +87,10 @@ def make_envs(
     """The training environment (shuffled), the validation one, and the run's metadata
     (table, profile, sequences, each single detector's validation AP); ``report`` is told
     the split."""
-    from edge_buffet.env import BuffetEnv, play
-    from edge_buffet.learn import split_sequences
-    from edge_buffet.profiles import load_profile
-    from edge_buffet.table import PredictionTable
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.data.table import PredictionTable
+    from edge_buffet.lab.env import BuffetEnv, play
+    from edge_buffet.lab.learn import split_sequences
 
     table = PredictionTable.load(t.table)
     profile = load_profile(t.profile)

@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.fileio import replacing
 from edge_buffet.detectors.metadata import DetectorMetadata, InputSpec, attach_metadata
-from edge_buffet.errors import InputError
-from edge_buffet.fileio import replacing
 
 BOX_TOL_PX = 0.5
 SCORE_TOL = 1e-4
@@ -124,7 +124,7 @@ class ParityReport:
 
 def parity(model: nn.Module, onnx_path: str | Path, frames: Sequence[np.ndarray]) -> ParityReport:
     """Eager PyTorch vs ONNX Runtime on the same RGB frames (H x W x 3 uint8)."""
-    from edge_buffet.onnxrt import create_session
+    from edge_buffet.detectors.onnxrt import create_session
 
     if not frames:
         raise InputError("parity needs at least one frame")

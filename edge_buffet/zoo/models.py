@@ -36,7 +36,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.ops import FeaturePyramidNetwork, MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.core.errors import InputError, suggest
 
 
 @dataclass(frozen=True)

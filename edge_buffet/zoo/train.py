@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.fileio import load_torch_state
 from edge_buffet.data.types import Dataset, Frame
-from edge_buffet.errors import InputError
-from edge_buffet.fileio import load_torch_state
 
 
 @dataclass
@@ -136,8 +136,8 @@ def _tensor(
 
 def evaluate(model: torch.nn.Module, frames: Sequence[Frame], modality: str) -> dict[str, float]:
     """Mean per-frame AP and dataset AP at the paper's settings on ``frames``."""
-    from edge_buffet.detections import Detections
-    from edge_buffet.metrics import dataset_ap_settings, frame_ap_settings
+    from edge_buffet.core.detections import Detections
+    from edge_buffet.core.metrics import dataset_ap_settings, frame_ap_settings
 
     model.eval()
     preds = []

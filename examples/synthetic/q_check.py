@@ -16,10 +16,10 @@ import argparse
 
 import numpy as np
 
-from edge_buffet.env import BuffetEnv
-from edge_buffet.policies import OnnxPolicy
-from edge_buffet.profiles import load_profile
-from edge_buffet.table import PredictionTable
+from edge_buffet.core.latency import load_profile
+from edge_buffet.data.table import PredictionTable
+from edge_buffet.lab.env import BuffetEnv
+from edge_buffet.stream.policies import OnnxPolicy
 
 
 def check(

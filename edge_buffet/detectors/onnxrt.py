@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.core.errors import InputError, suggest
 
 #: short names accepted on the command line, in the usual precedence order
 PROVIDER_ALIASES = {

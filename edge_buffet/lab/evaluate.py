@@ -7,7 +7,7 @@ spaced thresholds in [0, 255], **tuned on the evaluated data**, as in the paper)
 hindsight oracle, an upper bound. The report says which accounting it uses. Where the
 table's frames carry conditions (lighting, weather, moving / stopped), it also breaks every
 policy down by condition, with the best single and the best fixed pattern of each
-(:mod:`edge_buffet.regime`).
+(:mod:`edge_buffet.lab.regime`).
 """
 
 from __future__ import annotations
@@ -19,19 +19,18 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.env import BuffetEnv
-from edge_buffet.errors import InputError, shown, suggest
-from edge_buffet.policies import (
+from edge_buffet.core.errors import InputError, shown, suggest
+from edge_buffet.core.latency import LatencyProfile
+from edge_buffet.core.report import format_rows, markdown_table
+from edge_buffet.data.table import PredictionTable
+from edge_buffet.lab.env import BuffetEnv
+from edge_buffet.lab.oracle import oracle, run_policy
+from edge_buffet.stream.policies import (
     AlternatingPolicy,
     LightingPolicy,
     RandomPolicy,
     SinglePolicy,
-    oracle,
-    run_policy,
 )
-from edge_buffet.profiles import LatencyProfile
-from edge_buffet.report import format_rows, markdown_table
-from edge_buffet.table import PredictionTable
 
 LIGHTING_THRESHOLDS = np.linspace(0, 255, 10)
 
@@ -107,7 +106,7 @@ def evaluate(
     observation (as trained), with its detector usage (paper Table IV) and the share of the
     gap between the best single detector and the oracle that it closes.
 
-    ``probe_train``: the sequences the learnability probe (:func:`edge_buffet.learn.fit_probe`)
+    ``probe_train``: the sequences the learnability probe (:func:`edge_buffet.lab.learn.fit_probe`)
     is fitted on (every fifth of them validates), ``"rest"`` for the table's sequences that
     are not evaluated, None for no probe row."""
     names = list(detectors) if detectors else list(table.detector_names)
@@ -160,7 +159,7 @@ def _baseline_rows(
     """Every single detector, random and alternating (also without ``without``, where that
     leaves at least two detectors) on ``env``; fills ``pf``'s singles (and, with ``regime``,
     its fixed patterns)."""
-    from edge_buffet.regime import pattern_scores
+    from edge_buffet.lab.regime import pattern_scores
 
     names = buffet.names
     res: dict[str, float] = {}
@@ -208,7 +207,7 @@ def _oracle_row(
 ) -> float:
     """The hindsight oracle's mean per-frame AP on ``env``; records its schedule (and, with
     ``regime``, its per-frame AP)."""
-    from edge_buffet.regime import schedule_scores
+    from edge_buffet.lab.regime import schedule_scores
 
     totals = [oracle(env, q) for q in range(len(env.seqs))]
     schedules[f"oracle ({env.setting_name})"] = _schedules(env, [t[1] for t in totals])
@@ -221,7 +220,7 @@ def _pick_best(buffet: _Buffet, spec: str, out: dict[str, Any]) -> str | None:
     """``best:A.onnx,B.onnx``: the best of the policies and the singles by their recorded
     validation (noted in ``out``); a single detector gets its row here (then None), a
     policy's path is returned to be evaluated."""
-    from edge_buffet.policies import OnnxPolicy, pick_best
+    from edge_buffet.stream.policies import OnnxPolicy, pick_best
 
     paths = spec[5:]
     chosen, _, line = pick_best([a for a in paths.split(",") if a], buffet.names)
@@ -246,7 +245,7 @@ def _learned_row(
     """An exported policy at its own IoU setting and observation: its row, detector usage and
     share of the best-single-to-oracle gap closed, its schedule and per-frame AP, and notes
     where it lost on validation or was trained with other accounting or extrapolation."""
-    from edge_buffet.policies import OnnxPolicy, lost_on_validation
+    from edge_buffet.stream.policies import OnnxPolicy, lost_on_validation
 
     table, names = buffet.table, buffet.names
     pol = OnnxPolicy(path, names, name=Path(path).stem)
@@ -278,8 +277,8 @@ def _learned_row(
 
 
 def _regime(table: PredictionTable, per_frame: PerFrame) -> dict[str, Any]:
-    """Per setting, every policy's AP by condition (:func:`edge_buffet.regime.by_condition`)."""
-    from edge_buffet.regime import by_condition
+    """Per setting, every policy's AP by condition (:func:`edge_buffet.lab.regime.by_condition`)."""
+    from edge_buffet.lab.regime import by_condition
 
     return {
         s: by_condition(table.conditions, v["singles"], v["fixed"], v["others"])
@@ -319,8 +318,8 @@ def _probe_row(
 ) -> tuple[str, float, dict[str, Any], np.ndarray] | None:
     """The learnability probe's row: fitted on the training sequences, scored on ``env``'s
     (label, mean per-frame AP, details, each table row's credited AP)."""
-    from edge_buffet.env import play
-    from edge_buffet.learn import ProbePolicy, fit_probe, probe_spec, split_sequences
+    from edge_buffet.lab.env import play
+    from edge_buffet.lab.learn import ProbePolicy, fit_probe, probe_spec, split_sequences
 
     if probe_train is None:
         return None
@@ -362,7 +361,7 @@ def format_results(res: dict[str, Any]) -> str:
         text += f"\n{label}: usage {usage}; closes {100 * info['gap_closed']:.0f}% of the best-single-to-oracle gap"
     for note in res.get("notes", []):
         text += f"\nnote: {note}"
-    from edge_buffet.regime import format_regime
+    from edge_buffet.lab.regime import format_regime
 
     for s, rows in res.get("regime", {}).items():
         text += "\n\n" + format_regime(rows, f"By condition, {s} (blocking counted)")
@@ -374,7 +373,7 @@ def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
     learned, lighting and oracle schedules, compact) in ``out``."""
     import json
 
-    from edge_buffet.fileio import atomic_write
+    from edge_buffet.core.fileio import atomic_write
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -431,7 +430,7 @@ def markdown_results(res: dict[str, Any]) -> str:
             "\nGap closed: (learned - best single detector) / (oracle - best single detector), "
             "at the policy's own IoU setting.\n"
         )
-    from edge_buffet.regime import markdown_regime
+    from edge_buffet.lab.regime import markdown_regime
 
     for s, rows in res.get("regime", {}).items():
         text += "\n" + markdown_regime(rows, f"By condition, {s} (blocking counted)")
@@ -466,8 +465,8 @@ def table_regime(
     the probe fitted on the table's other sequences): :func:`evaluate`'s results, whose
     ``"regime"`` holds it. ``lighting``: DARK,BRIGHT (:func:`lighting_pair`); ``sequences``:
     names or globs (default all). A table whose frames carry no conditions is refused."""
-    from edge_buffet.learn import expand_sequences
-    from edge_buffet.profiles import load_profile
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.lab.learn import expand_sequences
 
     table = PredictionTable.load(path)
     if not table.conditions:

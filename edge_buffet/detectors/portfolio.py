@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.core.errors import InputError, suggest
 
 SCHEMA = "edge-buffet-portfolio/1"
 KINDS = ("onnx", "recorded", "opencv-hog")
@@ -72,7 +72,7 @@ class Portfolio:
 
 
 def load_portfolio(path: str | Path) -> Portfolio:
-    from edge_buffet.fileio import load_yaml
+    from edge_buffet.core.fileio import load_yaml
 
     path = Path(path)
     if not path.is_file():

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge_buffet.detections import Detections, box_iou
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.core.detections import Detections, box_iou
+from edge_buffet.core.errors import InputError, suggest
 
 EXTRAPOLATIONS = ("hold", "constant-velocity")
 #: boxes of two predictions are the same object when their IoU reaches this

@@ -30,21 +30,21 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.errors import InputError
-from edge_buffet.onnxrt import (
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import (
+    Device,
+    LatencyProfile,
+    LatencySummary,
+    Provenance,
+    Timing,
+)
+from edge_buffet.detectors.onnxrt import (
     Session,
     create_session,
     image_feed,
     image_input_layout,
     provider_name,
     synthetic_feed,
-)
-from edge_buffet.profiles import (
-    Device,
-    LatencyProfile,
-    LatencySummary,
-    Provenance,
-    Timing,
 )
 
 Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
@@ -237,7 +237,7 @@ def models_to_time(
             raise InputError(f"--model name {name.strip()!r} given twice")
         models[name.strip()] = path.strip()
     if portfolio is not None:
-        from edge_buffet.portfolio import load_portfolio
+        from edge_buffet.detectors.portfolio import load_portfolio
 
         for det in load_portfolio(portfolio).detectors:
             if det.kind == "onnx" and det.model is not None:
@@ -364,7 +364,7 @@ def plot_latencies(profile: LatencyProfile, path: str | Path) -> None:
         ax.legend(fontsize=7)
     fig.suptitle(f"{profile.name}: latency per run", fontsize=10)
     fig.tight_layout()
-    from edge_buffet.fileio import atomic_write
+    from edge_buffet.core.fileio import atomic_write
 
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png", dpi=100)

@@ -53,8 +53,8 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.errors import InputError, shown, suggest
-from edge_buffet.fileio import atomic_write
+from edge_buffet.core.errors import InputError, shown, suggest
+from edge_buffet.core.fileio import atomic_write
 
 SCHEMA = "edge-buffet-profile/1"
 MODES = ("quantile", "mean", "sampled")
@@ -551,7 +551,10 @@ def profile_search_path() -> list[Path]:
     ``./profiles``, then the profiles that ship with the package (``edge_buffet/assets/
     profiles``, which the source tree's ``profiles/`` links to)."""
     dirs = [Path(p) for p in os.environ.get("EDGE_BUFFET_PROFILE_PATH", "").split(os.pathsep) if p]
-    dirs += [Path.cwd() / "profiles", Path(__file__).resolve().parent / "assets" / "profiles"]
+    dirs += [
+        Path.cwd() / "profiles",
+        Path(__file__).resolve().parent.parent / "assets" / "profiles",
+    ]
     seen, out = set(), []
     for d in dirs:
         key = d.resolve() if d.exists() else d
@@ -589,7 +592,7 @@ def resolve_profile(name_or_path: str | Path) -> Path:
 
 def load_profile(name_or_path: str | Path) -> LatencyProfile:
     """Load a profile by name (on the search path) or by file path, with ``yaml.safe_load``."""
-    from edge_buffet.fileio import load_yaml
+    from edge_buffet.core.fileio import load_yaml
 
     path = resolve_profile(name_or_path)
     return parse_profile(load_yaml(path), path)

@@ -23,7 +23,7 @@ or -1), ``obs`` (K, 3, 84, 84) uint8, ``gt_offsets``/``gt_xyxy``/``gt_labels``/
 ``_labels``, ``ap`` (S, D, F, max_age + 1) float64 and ``empty_ap`` (F,); and, where the
 data tags its frames, ``cond_<group>`` (F,) unicode: each frame's condition in a group
 (``lighting``, ``weather``, ``glare``, ``motion``; see :func:`frame_conditions`), for
-per-condition reports (:mod:`edge_buffet.regime`).
+per-condition reports (:mod:`edge_buffet.lab.regime`).
 """
 
 from __future__ import annotations
@@ -40,19 +40,24 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.classes import ClassList
-from edge_buffet.data.types import FALLBACK_IMAGE_SIZE, Dataset, PredictionSet
-from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.errors import InputError, shown, suggest
-from edge_buffet.fileio import atomic_write, finite_number
-from edge_buffet.metrics import (
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.core.errors import InputError, shown, suggest
+from edge_buffet.core.fileio import atomic_write, finite_number
+from edge_buffet.core.metrics import (
     PAPER_SETTINGS,
     IouSetting,
     dataset_ap_settings,
     frame_ap_settings,
     iou_thresholds,
 )
-from edge_buffet.observe import OBS_SIZE, observation
+from edge_buffet.data.types import (
+    FALLBACK_IMAGE_SIZE,
+    OBS_SIZE,
+    Dataset,
+    PredictionSet,
+    observation,
+)
 
 FORMAT = "edge-buffet-table"
 VERSION = 1

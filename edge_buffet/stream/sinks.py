@@ -13,7 +13,7 @@ flushed) when the frame is answered, so a crash or Ctrl-C loses nothing already 
 that frame's deadline (the paper's accounting credits the frame with it), and
 ``{"type": "fault", ...}`` lines the detector faults. The MOT and COCO files are written to a
 temporary file beside the target and renamed into place at the end (a killed run leaves no
-partial file there, only a recognisable temporary one, see :mod:`edge_buffet.fileio`). The
+partial file there, only a recognisable temporary one, see :mod:`edge_buffet.core.fileio`). The
 video is written in place as AVI or Matroska (both play after a kill, up to what reached the
 disk: see :data:`VIDEO_FORMATS`) or, as MP4, through a temporary file renamed at the end.
 """
@@ -35,9 +35,9 @@ from typing import IO, Any
 
 import numpy as np
 
-from edge_buffet.detections import Detections
-from edge_buffet.errors import InputError
-from edge_buffet.fileio import atomic_write, check_writable, create_temp_beside, temps_of
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.fileio import atomic_write, check_writable, create_temp_beside, temps_of
 
 MARKER = "RUNNING"
 FRAMES = "frames.jsonl"

@@ -33,10 +33,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.detections import Detections
+from edge_buffet.core.detections import Detections
+from edge_buffet.data.types import OBS_SIZE, observation
 
-#: the side of the paper's square observation (84 x 84, as in DQN on Atari)
-OBS_SIZE = 84
 OBSERVATIONS = ("rgb84", "raster84", "both")
 BASES = (*OBSERVATIONS, "none")
 FEATURES = ("prev", "age", "boxes", "bright", "motion")
@@ -69,7 +68,7 @@ class ObservationSpec:
 
 def parse_observation(kind: str) -> ObservationSpec:
     """``BASE[+FEATURE...]`` (see the module docstring); features in canonical order."""
-    from edge_buffet.errors import InputError, suggest
+    from edge_buffet.core.errors import InputError, suggest
 
     base, *rest = str(kind).split("+")
     if base not in BASES:
@@ -111,7 +110,7 @@ def default_age_scale(
 ) -> float:
     """The ``age`` feature's scale for a buffet: its largest blocked frames at the
     profile's ``quantile`` latency, + 1 (the env and the runtime both use this)."""
-    from edge_buffet.profiles import LatencyModel
+    from edge_buffet.core.latency import LatencyModel
 
     model = LatencyModel(profile, fps, "quantile", quantile)
     return 1.0 + max(model.blocked_frames(n) for n in names)
@@ -125,7 +124,7 @@ def state_values(spec: ObservationSpec, st: DecisionState) -> U8:
 
 def state_planes(spec: ObservationSpec, st: DecisionState) -> U8:
     """The decision-state planes of ``spec`` (F, 84, 84), uint8."""
-    from edge_buffet.errors import InputError
+    from edge_buffet.core.errors import InputError
 
     planes: list[np.ndarray] = []
     none = st.prev_action < 0
@@ -209,7 +208,7 @@ def build_observation(
         parts.append(rgb84)
     elif spec.base in ("rgb84", "both"):
         if rgb is None:
-            from edge_buffet.errors import InputError
+            from edge_buffet.core.errors import InputError
 
             raise InputError(f"observation {kind} needs the frame's RGB image")
         parts.append(observation(rgb))
@@ -220,11 +219,3 @@ def build_observation(
             raise ValueError(f"observation {kind} needs the decision state")
         parts.append(state_planes(spec, state))
     return np.concatenate(parts) if len(parts) > 1 else parts[0]
-
-
-def observation(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
-    """The paper's state: the RGB frame downsampled to 84x84, uint8, channels first."""
-    import cv2
-
-    small = cv2.resize(rgb, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(small.transpose(2, 0, 1))

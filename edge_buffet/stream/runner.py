@@ -1,7 +1,7 @@
 """``edge-buffet run``: the buffet on a live stream (runtime dependencies only, no torch).
 
 :func:`make_policy` turns a ``--policy`` value into a policy, :func:`summarize` reports a
-run (its per-frame AP from :class:`~edge_buffet.runtime.score.Scorer`), and
+run (its per-frame AP from :class:`~edge_buffet.stream.score.Scorer`), and
 :func:`run` wires a source, a portfolio, a policy, a profile and the outputs together.
 
 Before the first frame :func:`run` refuses (one-line :class:`InputError`) a policy or
@@ -30,11 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.errors import InputError, brief, suggest
-from edge_buffet.observe import parse_observation
-from edge_buffet.runtime.scheduler import Decision, FrameOutput, Prediction, Runtime
-from edge_buffet.runtime.score import Scorer
-from edge_buffet.runtime.sources import Capture, MergedSource, Source, open_source, paced
+from edge_buffet.core.errors import InputError, brief, suggest
+from edge_buffet.stream.dispatch import Decision, FrameOutput, Prediction, Runtime
+from edge_buffet.stream.observe import parse_observation
+from edge_buffet.stream.score import Scorer
+from edge_buffet.stream.sources import Capture, MergedSource, Source, open_source, paced
 
 __all__ = [
     "Capture",
@@ -113,7 +113,7 @@ def _detector_index(spec: str, name: str, names: list[str]) -> int:
 def _best_policy(spec: str, arg: str, names: list[str], seed: int) -> PolicyChoice:
     """``best:A.onnx[,B.onnx...]``: the best of those policies and the single detectors by
     their recorded validation AP, with the pick as its note."""
-    from edge_buffet.policies import pick_best
+    from edge_buffet.stream.policies import pick_best
 
     chosen, _, line = pick_best([a for a in arg.split(",") if a], names)
     choice = make_policy(chosen, names, seed)
@@ -125,7 +125,7 @@ def _best_policy(spec: str, arg: str, names: list[str], seed: int) -> PolicyChoi
 def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
     """An exported ONNX policy (warmed up before the first frame) that ranks the actions by
     its Q-values; its note warns when it lost to a single detector on validation."""
-    from edge_buffet.policies import OnnxPolicy, lost_on_validation
+    from edge_buffet.stream.policies import OnnxPolicy, lost_on_validation
 
     pol = OnnxPolicy(spec, names)
     channels = int(pol.meta.get("channels", 3))
@@ -151,7 +151,7 @@ def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
 
 def _single_policy(spec: str, arg: str, names: list[str]) -> PolicyChoice:
     """``single:NAME``: that detector on every frame."""
-    from edge_buffet.policies import SinglePolicy
+    from edge_buffet.stream.policies import SinglePolicy
 
     i = _detector_index(spec, arg, names)
     return PolicyChoice(SinglePolicy(i, arg), "none", named=(i,), spec=spec)
@@ -159,7 +159,7 @@ def _single_policy(spec: str, arg: str, names: list[str]) -> PolicyChoice:
 
 def _random_policy(spec: str, arg: str, names: list[str], seed: int) -> PolicyChoice:
     """``random[:SEED]``: a detector at random per decision (the run's seed by default)."""
-    from edge_buffet.policies import RandomPolicy
+    from edge_buffet.stream.policies import RandomPolicy
 
     try:
         number = int(arg, 10) if arg else seed
@@ -176,7 +176,7 @@ def _random_policy(spec: str, arg: str, names: list[str], seed: int) -> PolicyCh
 
 def _alternating_policy(spec: str, names: list[str]) -> PolicyChoice:
     """``alternating``: the detectors in turn."""
-    from edge_buffet.policies import AlternatingPolicy
+    from edge_buffet.stream.policies import AlternatingPolicy
 
     return PolicyChoice(AlternatingPolicy(range(len(names))), "none", spec=spec)
 
@@ -184,7 +184,7 @@ def _alternating_policy(spec: str, names: list[str]) -> PolicyChoice:
 def _lighting_policy(spec: str, arg: str, names: list[str]) -> PolicyChoice:
     """``lighting:DARK,BRIGHT[,THRESHOLD]``: DARK below the mean pixel value THRESHOLD
     (85 by default), BRIGHT otherwise."""
-    from edge_buffet.policies import LightingPolicy
+    from edge_buffet.stream.policies import LightingPolicy
 
     parts = arg.split(",")
     if len(parts) not in (2, 3):
@@ -310,13 +310,13 @@ def check_outputs(
     first; the CLI calls it before it opens the source): a one-line :class:`InputError` for
     a folder or file that cannot be written, two outputs on one file, an unknown video
     format, or an earlier run's outputs without ``overwrite``."""
-    from edge_buffet.runtime.outputs import RunFolder
+    from edge_buffet.stream.sinks import RunFolder
 
     RunFolder(out_dir, mot=mot, coco=coco, video=video, overwrite=overwrite)
 
 
 def can_feed(detector: Any, info: Any) -> bool:
-    """Whether a source (its :class:`~edge_buffet.runtime.sources.SourceInfo`) gives
+    """Whether a source (its :class:`~edge_buffet.stream.sources.SourceInfo`) gives
     ``detector`` its input: a recorded detector replays data set frames, any other needs
     its modality."""
     if getattr(detector, "replays", False):
@@ -418,14 +418,14 @@ def run(
     """Run the buffet over ``source``; writes ``out_dir``/frames.jsonl and summary.json
     (plus the optional outputs) and returns the summary.
 
-    The run owns ``out_dir`` (see :class:`~edge_buffet.runtime.outputs.RunFolder`): every
+    The run owns ``out_dir`` (see :class:`~edge_buffet.stream.sinks.RunFolder`): every
     output is checked before the first frame (an earlier run's outputs are refused unless
     ``overwrite``, which removes exactly them), a ``RUNNING`` marker stays in the folder
     while the run goes, and the summary is written at the end, ``"complete": false`` when
     the run was stopped (a signal, :meth:`Runtime.stop`), failed, lost its live source
     (``"source_lost"``) or ran out of a ``--modality-source`` (``"ended_early"``), then the
     marker is removed. With ``finish=False`` the run's end (stopped or not) leaves both to
-    the caller (:func:`~edge_buffet.runtime.outputs.finish_run`, e.g. after a comparison);
+    the caller (:func:`~edge_buffet.stream.sinks.finish_run`, e.g. after a comparison);
     a run that raises still finishes itself. Extra ``sinks`` get every frame too (after the
     files, before the scorer).
 
@@ -434,11 +434,11 @@ def run(
 
     Stopping: SIGINT/SIGTERM (in the main thread) stop the run after the current frame;
     every wait (live reader, pacing, detector) wakes on it within
-    :data:`~edge_buffet.runtime.sources.STOP_POLL_S`, and the summary says
+    :data:`~edge_buffet.stream.sources.STOP_POLL_S`, and the summary says
     ``"stopped_by"``. A second signal raises :class:`KeyboardInterrupt` where the run is
     stuck; the summary is still written (``"interrupted": "second signal"``). ``log``:
     say the fallbacks, the first discontinuity and a lost source on stderr."""
-    from edge_buffet.runtime.outputs import ConsoleSink, RunFolder
+    from edge_buffet.stream.sinks import ConsoleSink, RunFolder
 
     folder = RunFolder(out_dir, mot=mot, coco=coco, video=video, overwrite=overwrite)
     notes = _check_source(source, detectors, choice, video, allow_fallback)
@@ -570,7 +570,7 @@ def _open_files(
 ) -> list[Any]:
     """The run's file sinks (frames.jsonl, then the optional MOT, COCO and video outputs);
     if one cannot be opened, those opened are discarded and the folder abandoned."""
-    from edge_buffet.runtime.outputs import CocoSink, JsonlSink, MotSink, VideoSink
+    from edge_buffet.stream.sinks import CocoSink, JsonlSink, MotSink, VideoSink
 
     files: list[Any] = []
     try:
@@ -762,7 +762,7 @@ def _fallbacks(source: Source, notes: Sequence[str]) -> list[str]:
 def _output_entries(files: Sequence[Any]) -> dict[str, Any]:
     """The summary's entries for the optional outputs: the video's summary, the MOT and
     COCO files' paths (in the order of the sinks)."""
-    from edge_buffet.runtime.outputs import CocoSink, MotSink, VideoSink
+    from edge_buffet.stream.sinks import CocoSink, MotSink, VideoSink
 
     entries: dict[str, Any] = {}
     for sink in files:
@@ -842,7 +842,7 @@ def format_comparison(
     doc: dict[str, Any], singles: dict[str, dict[str, dict[str, float]]], accounting: str = "paper"
 ) -> str:
     """The run's mean per-frame AP beside each single detector's on the same stream."""
-    from edge_buffet.report import format_rows
+    from edge_buffet.core.report import format_rows
 
     mine = doc.get("frame_ap", {}).get(accounting)
     if not mine or not singles:

@@ -1,6 +1,6 @@
 """The buffet's regime per condition: where each detector is best, once blocking counts.
 
-For a table whose frames carry conditions (:func:`edge_buffet.table.frame_conditions`:
+For a table whose frames carry conditions (:func:`edge_buffet.data.table.frame_conditions`:
 lighting, weather, glare, moving / stopped), every policy is played over the evaluated
 sequences once, with the env's accounting (a slow detector's blocked frames get the held,
 or extrapolated, prediction), and each frame's credited AP is kept. The frames of a
@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.env import BuffetEnv, play
-from edge_buffet.report import format_rows, markdown_table
+from edge_buffet.core.report import format_rows, markdown_table
+from edge_buffet.lab.env import BuffetEnv, play
 
 F64 = npt.NDArray[np.float64]
 
@@ -83,7 +83,7 @@ def pattern_name(pattern: Sequence[int], names: Sequence[str]) -> str:
 
 def pattern_scores(env: BuffetEnv, max_length: int = 3) -> dict[str, F64]:
     """Per-row credited AP of every fixed pattern (:func:`patterns`) over ``env``."""
-    from edge_buffet.policies import AlternatingPolicy
+    from edge_buffet.stream.policies import AlternatingPolicy
 
     out = {}
     for p in patterns(len(env.names), max_length):

@@ -3,9 +3,9 @@
 Timeline (the streaming accounting of :mod:`edge_buffet.core.timeline`): a detector dispatched on
 frame t that blocks k frames is ready by frame t+k's deadline (the arrival of frame
 t+k+1), so frames t .. t+k-1 are answered with the latest earlier prediction carried
-forward (:mod:`edge_buffet.extrapolate`), frame t+k with the new one, and the device is
+forward (:mod:`edge_buffet.stream.extrapolate`), frame t+k with the new one, and the device is
 free again for a decision on frame t+k+1. With ``clock="device"`` k comes from a latency
-profile (:class:`~edge_buffet.profiles.LatencyModel`, the same draws as ``BuffetEnv``),
+profile (:class:`~edge_buffet.core.latency.LatencyModel`, the same draws as ``BuffetEnv``),
 whatever the detector really took here; with ``clock="wall"`` a worker thread runs the
 detector and the result is used from the first deadline it beats.
 
@@ -28,10 +28,10 @@ The default timeout is the same rule on both clocks (:func:`default_timeout_ms`)
 
 Stopping (:meth:`Runtime.stop`, which a signal handler calls) ends the loop after the
 current frame, and every wait of the loop wakes on it within
-:data:`~edge_buffet.runtime.sources.STOP_POLL_S`: the wait on the detector worker (a
+:data:`~edge_buffet.stream.sources.STOP_POLL_S`: the wait on the detector worker (a
 detection under way is abandoned, not counted as a fault), the pacing sleep of
 ``realtime``, and the wait for a frame that is not due yet. A capture time that jumps by
-more than :func:`~edge_buffet.runtime.sources.max_gap` is a discontinuity: not slept
+more than :func:`~edge_buffet.stream.sources.max_gap` is a discontinuity: not slept
 through, counted (``stats.discontinuities``) and said once on stderr.
 """
 
@@ -48,21 +48,21 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.errors import InputError
+from edge_buffet.core.latency import LatencyModel, LatencyProfile
 from edge_buffet.core.timeline import ready_frame
-from edge_buffet.detections import Detections
 from edge_buffet.detectors.base import Detector
-from edge_buffet.errors import InputError
-from edge_buffet.extrapolate import check_extrapolation, extrapolate
-from edge_buffet.observe import (
+from edge_buffet.stream.extrapolate import check_extrapolation, extrapolate
+from edge_buffet.stream.observe import (
     DecisionState,
     build_observation,
     default_age_scale,
     observation,
     parse_observation,
 )
-from edge_buffet.policies import Policy
-from edge_buffet.profiles import LatencyModel, LatencyProfile
-from edge_buffet.runtime.sources import STOP_POLL_S, Capture, Source, max_gap, wait_for
+from edge_buffet.stream.policies import Policy
+from edge_buffet.stream.sources import STOP_POLL_S, Capture, Source, max_gap, wait_for
 
 #: the error of a decision whose detection was abandoned because the run stopped
 STOPPED = "stopped"

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from edge_buffet.errors import InputError, suggest
+from edge_buffet.core.errors import InputError, suggest
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.errors import InputError
-from edge_buffet.table import PredictionTable
+from edge_buffet.core.errors import InputError
+from edge_buffet.data.table import PredictionTable
 
 #: sequences drawn in the timeline at most (the first ones)
 TIMELINE_SEQUENCES = 6
@@ -33,7 +33,7 @@ def _pyplot() -> Any:
 
 
 def write_plots(res: dict[str, Any], table: PredictionTable, out: str | Path) -> list[Path]:
-    """Write the figures of ``res`` (from :func:`edge_buffet.evaluate.evaluate`) into ``out``."""
+    """Write the figures of ``res`` (from :func:`edge_buffet.lab.evaluate.evaluate`) into ``out``."""
     plt = _pyplot()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -46,7 +46,7 @@ def write_plots(res: dict[str, Any], table: PredictionTable, out: str | Path) ->
 
 
 def _save(plt: Any, fig: Any, path: Path) -> Path:
-    from edge_buffet.fileio import atomic_write
+    from edge_buffet.core.fileio import atomic_write
 
     fig.tight_layout()
     with atomic_write(path, "wb") as fh:

@@ -1,8 +1,8 @@
 """``BuffetEnv``: the paper's decision problem as a gymnasium environment.
 
-Built from a :class:`~edge_buffet.table.PredictionTable` and a latency profile. Each
+Built from a :class:`~edge_buffet.data.table.PredictionTable` and a latency profile. Each
 sequence is an episode. At decision frame t the agent picks a detector (the action); with
-k blocked frames (:class:`~edge_buffet.profiles.LatencyModel`, cut to the frames left) the
+k blocked frames (:class:`~edge_buffet.core.latency.LatencyModel`, cut to the frames left) the
 next decision frame is t + k + 1 (paper Fig. 3). Rewards come from the table's AP cache,
 so the inner loop never computes AP.
 
@@ -16,7 +16,7 @@ Accounting (which prediction each frame is credited with):
 Every frame is credited exactly once, so a policy's mean per-frame AP is the sum of its
 rewards divided by the number of frames. The previous prediction at the start of a
 sequence is empty (AP 1 on frames without ground truth, else 0). Extrapolation
-(:mod:`edge_buffet.extrapolate`) is ``hold`` (copy, the paper; served from the AP cache)
+(:mod:`edge_buffet.stream.extrapolate`) is ``hold`` (copy, the paper; served from the AP cache)
 or ``constant-velocity`` (the latest prediction moved on at the velocity seen since the
 one before it; its AP is computed on first use and remembered, so steps are slower).
 
@@ -35,11 +35,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from edge_buffet.core.errors import InputError, suggest
+from edge_buffet.core.latency import LatencyModel, LatencyProfile
+from edge_buffet.core.metrics import frame_ap_settings
 from edge_buffet.core.timeline import ACCOUNTINGS, credits
-from edge_buffet.errors import InputError, suggest
-from edge_buffet.extrapolate import EXTRAPOLATIONS, constant_velocity
-from edge_buffet.metrics import frame_ap_settings
-from edge_buffet.observe import (
+from edge_buffet.data.table import PredictionTable, image_size
+from edge_buffet.stream.extrapolate import EXTRAPOLATIONS, constant_velocity
+from edge_buffet.stream.observe import (
     OBS_SIZE,
     DecisionState,
     default_age_scale,
@@ -47,8 +49,6 @@ from edge_buffet.observe import (
     raster_cells,
     state_planes,
 )
-from edge_buffet.profiles import LatencyModel, LatencyProfile
-from edge_buffet.table import PredictionTable, image_size
 
 try:  # training uses gymnasium; evaluation and the runtime work without it
     import gymnasium as gym

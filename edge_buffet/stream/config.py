@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from edge_buffet.errors import InputError
+from edge_buffet.core.errors import InputError
 
 #: the bundled demo's portfolio and policy
 DEMO_DIR = Path(__file__).parent.parent / "assets" / "demo"
@@ -65,7 +65,7 @@ class RunConfig:
         return self.source is None and self.table is None
 
     def outputs(self) -> dict[str, Any]:
-        """The optional outputs, as :func:`~edge_buffet.runtime.run` takes them."""
+        """The optional outputs, as :func:`~edge_buffet.stream.runner.run` takes them."""
         return dict(mot=self.mot, coco=self.coco, video=self.video, overwrite=self.overwrite)
 
     def clock_and_profile(self) -> tuple[str, str]:
@@ -79,11 +79,11 @@ class RunConfig:
 def open_stream(cfg: RunConfig, table: Any = None) -> Any:
     """The run's source (opened anew at each call): the demo stream, or ``cfg.source``
     merged with its ``modality_source`` items."""
-    from edge_buffet.runtime import open_source
+    from edge_buffet.stream.runner import open_source
 
     if cfg.source is None and table is None:  # the demo: day-to-night, both modalities
         from edge_buffet.data import synth
-        from edge_buffet.runtime.sources import SynthStreamSource
+        from edge_buffet.stream.sources import SynthStreamSource
 
         config = synth.with_overrides(
             synth.preset("stream", cfg.seed), frames=cfg.frames or DEMO_FRAMES
@@ -91,7 +91,7 @@ def open_stream(cfg: RunConfig, table: Any = None) -> Any:
         return SynthStreamSource(config)
     source = open_source(cfg.source, cfg.fps, cfg.sequence, table)
     if cfg.modality_source:
-        from edge_buffet.runtime.sources import MergedSource
+        from edge_buffet.stream.sources import MergedSource
 
         extra = {}
         for item in cfg.modality_source:
@@ -112,9 +112,9 @@ def build_buffet(
         from edge_buffet.detectors.recorded import RecordedDetector
 
         return [RecordedDetector(table, n) for n in table.detector_names], table.classes
-    from edge_buffet.classes import ClassList
+    from edge_buffet.core.classes import ClassList
     from edge_buffet.detectors import build_portfolio
-    from edge_buffet.portfolio import load_portfolio
+    from edge_buffet.detectors.portfolio import load_portfolio
 
     portfolio = load_portfolio(cfg.portfolio or DEMO_DIR / "portfolio.yaml")
     portfolio.check_profile(profile)
@@ -125,7 +125,7 @@ def build_buffet(
 def default_policy(cfg: RunConfig, detectors: Sequence[Any], source: Any, table: Any) -> str:
     """The policy when none is given: the demo's (demo buffet, no table), else the lighting
     heuristic where the source feeds both its detectors, else the first detector it feeds."""
-    from edge_buffet.runtime import can_feed
+    from edge_buffet.stream.runner import can_feed
 
     demo_policy = DEMO_DIR / "policy.onnx"
     fed = [d.name for d in detectors if can_feed(d, source.info)] or [d.name for d in detectors]
@@ -139,11 +139,11 @@ def default_policy(cfg: RunConfig, detectors: Sequence[Any], source: Any, table:
 def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the buffet as ``cfg`` says and return the summary (also in ``cfg.out``/
     summary.json), with ``"policy"`` (the policy run) and, with the comparison,
-    ``"singles"`` (:func:`~edge_buffet.runtime.compare_singles`). The outputs are checked
+    ``"singles"`` (:func:`~edge_buffet.stream.runner.compare_singles`). The outputs are checked
     before anything is read; ``report`` gets the policy's note, if any."""
-    from edge_buffet.profiles import load_profile
-    from edge_buffet.runtime import check_outputs, compare_singles, make_policy, run
-    from edge_buffet.runtime.outputs import finish_run
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.stream.runner import check_outputs, compare_singles, make_policy, run
+    from edge_buffet.stream.sinks import finish_run
 
     # the outputs first: nothing is read (source, table) before they are known to be fine
     check_outputs(cfg.out, **cfg.outputs())
@@ -151,7 +151,7 @@ def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> d
     profile = load_profile(profile_name)
     table = None
     if cfg.table is not None:
-        from edge_buffet.table import PredictionTable
+        from edge_buffet.data.table import PredictionTable
 
         table = PredictionTable.load(cfg.table)
     source = open_stream(cfg, table)

@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from edge_buffet.errors import InputError
+from edge_buffet.core.errors import InputError
 
 #: what every temporary file of ours has after its target's name and a random part
 TEMP_TAG = ".edge-buffet-tmp"

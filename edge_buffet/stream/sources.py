@@ -39,13 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from edge_buffet.classes import ClassList
+from edge_buffet.core.classes import ClassList
+from edge_buffet.core.detections import GroundTruth
+from edge_buffet.core.errors import InputError
 from edge_buffet.data.types import FALLBACK_IMAGE_SIZE, Frame
-from edge_buffet.detections import GroundTruth
-from edge_buffet.errors import InputError
 
 #: how often a wait of a run looks at its stop event (seconds): a stop (a signal,
-#: :meth:`~edge_buffet.runtime.scheduler.Runtime.stop`) ends any wait within this
+#: :meth:`~edge_buffet.stream.dispatch.Runtime.stop`) ends any wait within this
 STOP_POLL_S = 0.05
 #: a jump between consecutive capture times longer than ``max(MAX_GAP_S, MAX_GAP_FRAMES
 #: frame periods)`` (forward or back) is a discontinuity of the source's clock (a gap in a
@@ -453,7 +453,7 @@ class TableSource(Source):
         )
 
     def __iter__(self) -> Iterator[Capture]:
-        from edge_buffet.table import image_size
+        from edge_buffet.data.table import image_size
 
         t, s = self.table, self.seq
         w, h = image_size(t, s)  # the env's size, so observations and clipping agree

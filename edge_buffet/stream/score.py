@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
+from edge_buffet.core.detections import Detections
+from edge_buffet.core.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
 from edge_buffet.core.timeline import ACCOUNTINGS, credit_at
-from edge_buffet.detections import Detections
-from edge_buffet.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
-from edge_buffet.runtime.scheduler import carry
+from edge_buffet.stream.dispatch import carry
 
 BATCH = 256
 

@@ -2,7 +2,7 @@
 policy iteration on them, and the learnability probe (issue 14; beyond the paper).
 
 The environment is a lookup table, so at every state the reward and successor of *every*
-action are known, and :func:`~edge_buffet.policies.q_sweep` gives the exact action values
+action are known, and :func:`~edge_buffet.stream.policies.q_sweep` gives the exact action values
 of every state under any continuation. A learner here fits a policy to those values:
 
 * ``target="rollout"`` (approximate policy iteration): round 0 fits the action values of
@@ -32,15 +32,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.errors import InputError, suggest
-from edge_buffet.observe import (
+from edge_buffet.core.errors import InputError, suggest
+from edge_buffet.lab.oracle import ActionValues, q_sweep
+from edge_buffet.stream.observe import (
     FEATURES,
     IMAGE_FEATURES,
     DecisionState,
     parse_observation,
     state_values,
 )
-from edge_buffet.policies import ActionValues, q_sweep
 
 F64 = npt.NDArray[np.float64]
 TARGETS = ("rollout", "oracle")
@@ -76,7 +76,7 @@ def split_by_sequence(states: StateSet) -> list[slice]:
 
 def visits(states: StateSet, env: Any, actions: npt.NDArray[np.int64]) -> F64:
     """Which states a policy that takes ``actions`` (one per state) visits (0/1)."""
-    from edge_buffet.policies import follow_schedule
+    from edge_buffet.lab.oracle import follow_schedule
 
     out = np.zeros(len(states.keys))
     for i, sl in enumerate(split_by_sequence(states)):
@@ -136,7 +136,7 @@ def policy_iteration(
     its actions at those states of ``env``; ``make_policy(model)``: a policy (``act``) for ``play``.
     ``base`` (rollout): the detector whose values round 0 fits (default: the best single
     on the training sequences)."""
-    from edge_buffet.env import play
+    from edge_buffet.lab.env import play
 
     if target not in TARGETS:
         raise InputError(f"unknown target {target!r}; use {', '.join(TARGETS)}")

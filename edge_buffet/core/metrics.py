@@ -17,7 +17,7 @@ Rules, as ``COCOeval`` applies them:
   may it match an ignore region, which can absorb any number of detections. A detection
   matched to an ignore region is neither true nor false positive.
 * Ignore regions behave like COCO crowd regions: their "IoU" is intersection over the
-  detection's own area. A KITTI DontCare box (label :data:`~edge_buffet.detections.ANY_CLASS`)
+  detection's own area. A KITTI DontCare box (label :data:`~edge_buffet.core.detections.ANY_CLASS`)
   is an ignore region for every class.
 * **Class averaging**: a frame's AP is the mean, over the classes that have at least
   one non-ignored ground-truth box *in that frame*, of the class AP averaged over the IoU
@@ -45,8 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from edge_buffet.detections import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.errors import InputError
+from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
+from edge_buffet.core.errors import InputError
 
 IouSetting = str | float | Sequence[float] | npt.NDArray[np.float64]
 
