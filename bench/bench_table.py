@@ -17,14 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from edge_buffet import ClassList, Detections, GroundTruth
-from edge_buffet.data.table import (
-    DEFAULT_MAX_AGE,
-    DetectorInfo,
-    PredictionTable,
-    SequenceInfo,
-    _pack_dets,
-    _pack_gt,
-)
+from edge_buffet.data.ragged import pack_dets, pack_gt
+from edge_buffet.data.table import DEFAULT_MAX_AGE, PredictionTable
+from edge_buffet.data.types import DetectorInfo, SequenceInfo
 
 
 def synthetic_table(n: int, n_det: int, seed: int = 0) -> PredictionTable:
@@ -55,8 +50,8 @@ def synthetic_table(n: int, n_det: int, seed: int = 0) -> PredictionTable:
         mean_pixel=rng.uniform(0, 255, n).astype(np.float32),
         obs_index=np.arange(n),
         obs=rng.integers(0, 256, (n, 3, 84, 84), dtype=np.uint8),
-        gt_rows=_pack_gt(gts),
-        pred_rows=tuple(_pack_dets(p) for p in preds),
+        gt_rows=pack_gt(gts),
+        pred_rows=tuple(pack_dets(p) for p in preds),
         ap_cache=rng.random((3, n_det, n, DEFAULT_MAX_AGE + 1)),
         empty_ap=np.zeros(n),
     )

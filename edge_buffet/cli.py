@@ -74,7 +74,8 @@ def _table_build(args: argparse.Namespace) -> int:
 @_handles("table", "merge")
 def _table_merge(args: argparse.Namespace) -> int:
     from edge_buffet.core.fileio import check_writable
-    from edge_buffet.data.table import PredictionTable, merge
+    from edge_buffet.data.merge import merge
+    from edge_buffet.data.table import PredictionTable
 
     check_writable(args.out)
     if args.prefix and len(args.prefix) != len(args.tables):

@@ -300,11 +300,11 @@ def test_table_meta_documents(doc):
     """A prediction table's ``meta`` entry: checked key by key, one line naming the file."""
     import numpy as np
 
-    from edge_buffet.data.table import _parse_meta
+    from edge_buffet.data.tablefile import parse_meta
 
     raw = np.frombuffer(json.dumps(doc, allow_nan=True).encode(), np.uint8)
     try:
-        _parse_meta(Path("t.npz"), raw)
+        parse_meta(Path("t.npz"), raw)
     except InputError as exc:
         _one_line(exc, "t.npz")
 

@@ -309,7 +309,7 @@ def test_table_huge_claims_keep_memory_bounded(tmp_path, table_file, monkeypatch
     import io
     import zipfile
 
-    import edge_buffet.data.table as table_module
+    import edge_buffet.data.tablefile as table_module
 
     monkeypatch.setattr(table_module, "memory_limit", lambda: 10**8)
 

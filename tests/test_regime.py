@@ -6,7 +6,8 @@ import pytest
 from edge_buffet import ClassList, Detections, GroundTruth
 from edge_buffet.cli import main
 from edge_buffet.core.latency import parse_profile
-from edge_buffet.data.table import PredictionTable, frame_conditions, merge
+from edge_buffet.data.merge import merge
+from edge_buffet.data.table import PredictionTable, frame_conditions
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.lab.evaluate import evaluate, format_results
 from edge_buffet.lab.regime import patterns

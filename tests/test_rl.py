@@ -210,7 +210,7 @@ def test_config_file_and_overrides(tmp_path):
     assert cfg.steps == 500 and cfg.lr == 0.001 and cfg.atoms == 51 and cfg.n_step == 3
     path.write_text("stepz: 10\n")
     with pytest.raises(
-        InputError, match=r"unknown agent setting 'stepz' \(did you mean 'steps'\?\)"
+        InputError, match=r"c.yaml: agent settings: unknown key 'stepz' \(did you mean 'steps'\?\)"
     ):
         RainbowConfig.from_file(path)
     path.write_text("precision: fp16\n")

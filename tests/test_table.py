@@ -7,7 +7,8 @@ import pytest
 from edge_buffet import ClassList, Detections, GroundTruth
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.metrics import frame_ap
-from edge_buffet.data.table import PredictionTable, merge
+from edge_buffet.data.merge import merge
+from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence, observation
 from edge_buffet.lab.build import build_from_kitti, parse_prediction_spec
 

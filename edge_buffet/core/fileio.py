@@ -9,13 +9,11 @@ usual permissions (``0666 & ~umask``, like :func:`open`), not ``mkstemp``'s 0600
 from __future__ import annotations
 
 import contextlib
-import json
-import math
 import os
 import re
 import secrets
 import stat
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -169,29 +167,6 @@ def load_yaml(path: str | Path) -> Any:
         raise InputError(f"{path}: not valid YAML: nested too deeply") from None
     except (ValueError, OverflowError) as exc:  # int() of a number of 10,000 digits
         raise InputError(f"{path}: not valid YAML: {str(exc).split(';')[0]}") from None
-
-
-def finite_number(value: Any) -> bool:
-    """A finite JSON number: an int of any size or a float, not a bool, not NaN or inf."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
-    try:
-        return math.isfinite(float(value))
-    except OverflowError:  # an int of 400 digits
-        return False
-
-
-def json_object(text: str, fail: Callable[[str], Exception]) -> dict[str, Any]:
-    """``text`` parsed as a JSON object; anything else raises ``fail(what is wrong)``."""
-    try:
-        doc = json.loads(text)
-    except ValueError as exc:  # also int() of a number of 10,000 digits
-        raise fail(f"not JSON ({exc})") from None
-    except RecursionError:
-        raise fail("not JSON (nested too deeply)") from None
-    if not isinstance(doc, dict):
-        raise fail("must be a JSON object")
-    return doc
 
 
 def load_torch_state(path: str | Path, what: str) -> dict[str, Any]:

@@ -55,6 +55,7 @@ import numpy as np
 
 from edge_buffet.core.errors import InputError, shown, suggest
 from edge_buffet.core.fileio import atomic_write
+from edge_buffet.core.schema import Reader, finite_number, whole_number
 
 SCHEMA = "edge-buffet-profile/1"
 MODES = ("quantile", "mean", "sampled")
@@ -291,14 +292,6 @@ class LatencyModel:
 # ------------------------------------------------------------------------------ lognormal
 
 
-def _finite(value: float) -> bool:
-    """Whether a number (an int of any size too) is a finite float."""
-    try:
-        return math.isfinite(float(value))
-    except OverflowError:
-        return False
-
-
 def _lognormal_params(mean: float, std: float) -> tuple[float, float]:
     if mean <= 0:
         return (-math.inf, 0.0)
@@ -335,36 +328,21 @@ def summary_from_moments(mean: float, std: float) -> tuple[LatencySummary, tuple
 # ------------------------------------------------------------------------------- loading
 
 
-class _Reader:
-    """Validates a parsed YAML document, naming the file and key in every error."""
+class _Reader(Reader):
+    """A :class:`~edge_buffet.core.schema.Reader` with a latency profile's own values:
+    latencies in ms, sample lists, summaries and timings."""
 
-    def __init__(self, path: Path | str) -> None:
-        self.path = path
-
-    def fail(self, where: str, what: str) -> InputError:
-        return InputError(f"{self.path}: {where}: {what}")
-
-    def mapping(
-        self, value: Any, where: str, allowed: Sequence[str], required: Sequence[str] = ()
-    ) -> dict[str, Any]:
-        if not isinstance(value, Mapping):
-            raise self.fail(where, f"must be a mapping, got {type(value).__name__}")
-        for key in value:
-            if key not in allowed:
-                raise self.fail(where, f"unknown key {key!r}{suggest(str(key), allowed)}")
-        for key in required:
-            if key not in value:
-                raise self.fail(where, f"missing key {key!r}")
-        return dict(value)
-
-    def text(self, value: Any, where: str) -> str:
-        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+    def text(self, value: Any, where: str, name: str = "", empty_ok: bool = True) -> str:
+        """Text, where YAML may have written a number or a date unquoted (``date: 2026-12-13``)."""
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
             return str(value)
         if value is None:
             return ""
-        if isinstance(value, (datetime.date, datetime.datetime)):  # date: 2026-12-13 unquoted
+        if isinstance(value, (datetime.date, datetime.datetime)):
             return value.isoformat()
-        raise self.fail(where, f"must be text, got {type(value).__name__}")
+        if not isinstance(value, str):
+            raise self.fail(where, f"must be text, got {type(value).__name__}")
+        return value
 
     def latency(self, value: Any, where: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -450,38 +428,42 @@ class _Reader:
         e2e = LatencySummary.of(e2e_samples) if e2e_samples else None
         if e2e is None and "end_to_end" in m:
             e2e, _ = self.summary(m["end_to_end"], f"{where}.end_to_end")
-        size = None
-        if m.get("input_size") is not None:
-            raw = m["input_size"]
-            if not (
-                isinstance(raw, list)
-                and len(raw) == 2
-                and all(
-                    isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_INPUT_SIDE
-                    for v in raw
-                )
-            ):
-                raise self.fail(
-                    f"{where}.input_size",
-                    f"must be [height, width] in pixels (1..{MAX_INPUT_SIDE}), got {shown(raw)}",
-                )
-            size = (int(raw[0]), int(raw[1]))
-        extra: dict[str, float] = {}
-        if m.get("extra") is not None:
-            if not isinstance(m["extra"], Mapping):
-                raise self.fail(f"{where}.extra", "must be a mapping of name to number")
-            for k, v in m["extra"].items():
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
-                    raise self.fail(
-                        f"{where}.extra.{k}", f"must be a finite number, got {shown(v)}"
-                    )
-                extra[str(k)] = float(v)
+        size = self.input_size(m.get("input_size"), f"{where}.input_size")
+        extra = self.extra(m.get("extra"), f"{where}.extra")
         provider = (
             self.text(m["provider"], f"{where}.provider") if m.get("provider") is not None else None
         )
         return Timing(
             name, summary, samples, e2e, e2e_samples, size, provider, tuple(assumed), extra
         )
+
+    def input_size(self, raw: Any, where: str) -> tuple[int, int] | None:
+        """``[height, width]`` in pixels, or None."""
+        if raw is None:
+            return None
+        if not (
+            isinstance(raw, list)
+            and len(raw) == 2
+            and all(whole_number(v, 1, MAX_INPUT_SIDE) for v in raw)
+        ):
+            raise self.fail(
+                where,
+                f"must be [height, width] in pixels (1..{MAX_INPUT_SIDE}), got {shown(raw)}",
+            )
+        return int(raw[0]), int(raw[1])
+
+    def extra(self, value: Any, where: str) -> dict[str, float]:
+        """Named extra figures (a mapping of name to finite number)."""
+        if value is None:
+            return {}
+        if not isinstance(value, Mapping):
+            raise self.fail(where, "must be a mapping of name to number")
+        out: dict[str, float] = {}
+        for k, v in value.items():
+            if not finite_number(v):
+                raise self.fail(f"{where}.{k}", f"must be a finite number, got {shown(v)}")
+            out[str(k)] = float(v)
+        return out
 
 
 def parse_profile(doc: Any, path: Path | str = "<profile>") -> LatencyProfile:

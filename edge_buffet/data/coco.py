@@ -96,8 +96,9 @@ import numpy as np
 
 from edge_buffet.core.classes import ClassList
 from edge_buffet.core.detections import ANY_CLASS, Detections, GroundTruth
-from edge_buffet.core.errors import InputError, suggest, where
+from edge_buffet.core.errors import InputError, where
 from edge_buffet.core.fileio import atomic_write
+from edge_buffet.core.schema import Reader, show_json
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 
 __all__ = [
@@ -121,15 +122,6 @@ Box = tuple[float, float, float, float]
 # --------------------------------------------------------------------------- validation
 
 
-def _show(value: Any, limit: int = 40) -> str:
-    """A short rendering of a JSON value for an error message."""
-    try:
-        text = json.dumps(value)
-    except (TypeError, ValueError):
-        text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def _known_ids(ids: Mapping[int, Any]) -> str:
     keys = sorted(ids)
     if not keys:
@@ -142,47 +134,13 @@ def _known_ids(ids: Mapping[int, Any]) -> str:
     return f" ({len(keys)} ids from {keys[0]} to {keys[-1]})"
 
 
-class _Check:
-    """Checks on one JSON file's values; every failure names the file and the item."""
+class _Check(Reader):
+    """The :class:`~edge_buffet.core.schema.Reader` of one COCO JSON file, with its own
+    values (ids, bounding boxes, references between entries); every failure names the file
+    and the item."""
 
     def __init__(self, path: str | Path) -> None:
-        self.file = where(path)
-
-    def fail(self, item: str, message: str) -> InputError:
-        return InputError(f"{self.file}: {item}: {message}" if item else f"{self.file}: {message}")
-
-    def obj(self, value: Any, item: str) -> dict[str, Any]:
-        if not isinstance(value, dict):
-            raise self.fail(item, f"must be a JSON object, got {_show(value)}")
-        return value
-
-    def array(self, value: Any, item: str) -> list[Any]:
-        if not isinstance(value, list):
-            raise self.fail(item, f"must be a JSON list, got {_show(value)}")
-        return value
-
-    def key(self, obj: Mapping[str, Any], key: str, item: str) -> Any:
-        if key not in obj:
-            raise self.fail(item, f"missing key {key!r}{suggest(key, [str(k) for k in obj])}")
-        return obj[key]
-
-    def integer(self, value: Any, item: str, name: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(item, f"{name} must be an integer, got {_show(value)}")
-        if not -(2**63) <= value < 2**63:  # ids, indices and track ids are stored as int64
-            raise self.fail(item, f"{name} is out of the int64 range: {_show(value)}")
-        return value
-
-    def number(self, value: Any, item: str, name: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(item, f"{name} must be a number, got {_show(value)}")
-        try:
-            out = float(value)
-        except OverflowError:
-            raise self.fail(item, f"{name} is out of range: {_show(value)}") from None
-        if not math.isfinite(out):
-            raise self.fail(item, f"{name} must be finite, got {out}")
-        return out
+        super().__init__(where(path), json=True)
 
     def positive_int(self, obj: Mapping[str, Any], key: str, item: str) -> int | None:
         value = obj.get(key)
@@ -193,33 +151,24 @@ class _Check:
             raise self.fail(item, f"{key} must be positive, got {n}")
         return n
 
-    def flag(self, obj: Mapping[str, Any], key: str, item: str) -> bool:
-        value = obj.get(key, 0)
-        if value is None:
-            return False
-        if isinstance(value, int) and value in (0, 1):  # bool is an int
-            return bool(value)
-        raise self.fail(item, f"{key} must be 0 or 1, got {_show(value)}")
-
-    def text(self, value: Any, item: str, name: str, empty_ok: bool = False) -> str:
-        if not isinstance(value, str):
-            raise self.fail(item, f"{name} must be a string, got {_show(value)}")
-        if not value and not empty_ok:
-            raise self.fail(item, f"{name} is empty")
-        return value
+    def flag_in(self, obj: Mapping[str, Any], key: str, item: str) -> bool:
+        """``obj[key]`` as 0/1 (missing or null: 0)."""
+        return self.flag(obj.get(key, 0), item, key)
 
     def bbox(self, value: Any, item: str) -> Box:
         """A COCO ``[x, y, w, h]`` as float64 ``(x1, y1, x2, y2)``."""
         if not isinstance(value, list) or len(value) != 4:
-            raise self.fail(item, f"bbox must be a list [x, y, width, height], got {_show(value)}")
+            raise self.fail(
+                item, f"bbox must be a list [x, y, width, height], got {show_json(value)}"
+            )
         x, y, w, h = (self.number(v, item, f"bbox[{i}]") for i, v in enumerate(value))
         if w < 0:
-            raise self.fail(item, f"bbox has negative width: {_show(value)}")
+            raise self.fail(item, f"bbox has negative width: {show_json(value)}")
         if h < 0:
-            raise self.fail(item, f"bbox has negative height: {_show(value)}")
+            raise self.fail(item, f"bbox has negative height: {show_json(value)}")
         box = (x, y, x + w, y + h)
         if not all(abs(v) <= _F32_MAX for v in box):
-            raise self.fail(item, f"bbox is out of the float32 range: {_show(value)}")
+            raise self.fail(item, f"bbox is out of the float32 range: {show_json(value)}")
         return box
 
     def ref(
@@ -301,7 +250,7 @@ def _read_categories(chk: _Check, top: Mapping[str, Any]) -> ClassList:
     ids: dict[int, int] = {}
     for i, raw in enumerate(items):
         item = f"categories[{i}]"
-        cat = chk.obj(raw, item)
+        cat = chk.mapping(raw, item)
         ident = chk.integer(chk.key(cat, "id", item), item, "id")
         name = chk.text(chk.key(cat, "name", item), item, "name")
         if ident in ids:
@@ -321,7 +270,7 @@ def _read_videos(chk: _Check, top: Mapping[str, Any]) -> dict[int, _Video]:
     where_name: dict[str, str] = {}
     for i, raw in enumerate(items):
         item = f"videos[{i}]"
-        vid = chk.obj(raw, item)
+        vid = chk.mapping(raw, item)
         ident = chk.integer(chk.key(vid, "id", item), item, "id")
         name = chk.text(chk.key(vid, "name", item), item, "name")
         fps = chk.number(chk.key(vid, "fps", item), item, "fps")
@@ -346,7 +295,7 @@ def _read_images(
     images: dict[int, _Image] = {}
     for i, raw in enumerate(items):
         item = f"images[{i}]"
-        img = chk.obj(raw, item)
+        img = chk.mapping(raw, item)
         ident = chk.integer(chk.key(img, "id", item), item, "id")
         if ident in images:
             raise chk.fail(item, f"duplicate image id {ident} (also {images[ident].item})")
@@ -360,12 +309,12 @@ def _read_images(
         paths = {"rgb": root / file_name} if file_name else {}
         mods = img.get("modalities")
         if mods is not None:
-            for name, rel in chk.obj(mods, f"{item}.modalities").items():
+            for name, rel in chk.mapping(mods, f"{item}.modalities").items():
                 if name == "rgb":
                     raise chk.fail(item, "modalities must not name 'rgb' (that is file_name)")
                 paths[name] = root / chk.text(rel, item, f"modalities[{name!r}]")
         tags_raw = img.get("tags")
-        tags = dict(chk.obj(tags_raw, f"{item}.tags")) if tags_raw is not None else {}
+        tags = dict(chk.mapping(tags_raw, f"{item}.tags")) if tags_raw is not None else {}
         tags[IMAGE_ID_TAG] = ident
         stamp = img.get("timestamp")
         timestamp = index / video.fps if stamp is None else chk.number(stamp, item, "timestamp")
@@ -388,7 +337,7 @@ def _read_annotations(
     seen: dict[int, int] = {}
     for i, raw in enumerate(items):
         item = f"annotations[{i}]"
-        ann = chk.obj(raw, item)
+        ann = chk.mapping(raw, item)
         ident = chk.integer(chk.key(ann, "id", item), item, "id")
         if ident in seen:
             raise chk.fail(
@@ -402,7 +351,7 @@ def _read_annotations(
         box = chk.bbox(chk.key(ann, "bbox", item), item)
         if ann.get("area") is not None:
             chk.number(ann["area"], item, "area")
-        ignore = chk.flag(ann, "iscrowd", item) | chk.flag(ann, "ignore", item)
+        ignore = chk.flag_in(ann, "iscrowd", item) | chk.flag_in(ann, "ignore", item)
         track = ann.get("track_id")
         image.boxes.append(box)
         image.labels.append(label)
@@ -444,7 +393,7 @@ def read_coco_dataset(path: str | Path, image_root: str | Path | None = None) ->
             "", f"must hold a JSON object with categories, videos, images and annotations{hint}"
         )
     if doc.get("info") is not None:
-        chk.obj(doc["info"], "info")
+        chk.mapping(doc["info"], "info")
     root = Path(image_root) if image_root is not None else path.parent
     classes = _read_categories(chk, doc)
     videos = _read_videos(chk, doc)
@@ -492,7 +441,7 @@ def read_coco_results(
     found: dict[tuple[int, int], tuple[list[Box], list[float], list[int]]] = {}
     for i, raw in enumerate(doc):
         item = f"results[{i}]"
-        res = chk.obj(raw, item)
+        res = chk.mapping(raw, item)
         slot = slots[chk.ref(res, "image_id", item, slots, "image of the dataset")]
         label = category_ids[
             chk.ref(res, "category_id", item, category_ids, "category", category_names)
@@ -608,54 +557,8 @@ def dataset_to_coco(dataset: Dataset, image_root: str | Path) -> dict[str, Any]:
         for frame in seq.frames:
             what = f"frame {seq.name}/{frame.index}"
             image_id = ids[(seq.name, int(frame.index))]
-            timestamp = float(frame.timestamp)
-            if not math.isfinite(timestamp):
-                raise InputError(f"{what}: timestamp must be finite, got {timestamp}")
-            rgb = frame.image_paths.get("rgb")
-            image: dict[str, Any] = {
-                "id": image_id,
-                "video_id": v,
-                "frame_index": int(frame.index),
-                "file_name": _relative(rgb, root) if rgb is not None else "",
-                **size,
-                "timestamp": timestamp,
-            }
-            tags = {k: t for k, t in frame.tags.items() if k != IMAGE_ID_TAG}
-            if any(not isinstance(k, str) for k in tags):
-                raise InputError(f"{what}: tag names must be strings, got {list(tags)}")
-            if tags:
-                image["tags"] = _jsonable(tags, f"{what}: tags")
-            mods = {m: _relative(p, root) for m, p in frame.image_paths.items() if m != "rgb"}
-            if mods:
-                image["modalities"] = mods
-            images.append(image)
-            gt = frame.gt
-            for box, label, ignore, track in zip(
-                gt.xyxy.tolist(),
-                gt.labels.tolist(),
-                gt.ignore.tolist(),
-                gt.track_ids.tolist(),
-                strict=True,
-            ):
-                if label >= len(classes):
-                    raise InputError(
-                        f"{what}: ground-truth label {label} is outside the class list "
-                        f"(0..{len(classes) - 1})"
-                    )
-                bbox = _xywh(box)
-                cats = classes.ids if label == ANY_CLASS else (classes.ids[label],)
-                for cat in cats:
-                    ann: dict[str, Any] = {
-                        "id": len(annotations) + 1,
-                        "image_id": image_id,
-                        "category_id": cat,
-                        "bbox": bbox,
-                        "area": bbox[2] * bbox[3],
-                        "iscrowd": int(ignore),
-                    }
-                    if track != -1:
-                        ann["track_id"] = track
-                    annotations.append(ann)
+            images.append(_image_entry(frame, image_id, v, size, root, what))
+            annotations += _annotations(frame.gt, classes, image_id, len(annotations), what)
     info = {"description": "COCO-style video JSON written by edge-buffet"}
     if dataset.source:
         info["source"] = dataset.source
@@ -666,6 +569,65 @@ def dataset_to_coco(dataset: Dataset, image_root: str | Path) -> dict[str, Any]:
         "images": images,
         "annotations": annotations,
     }
+
+
+def _image_entry(
+    frame: Frame, image_id: int, video: int, size: dict[str, Any], root: Path, what: str
+) -> dict[str, Any]:
+    """One frame's ``images`` entry: ids, file names relative to ``root``, size, timestamp,
+    tags and the other modalities' files."""
+    timestamp = float(frame.timestamp)
+    if not math.isfinite(timestamp):
+        raise InputError(f"{what}: timestamp must be finite, got {timestamp}")
+    rgb = frame.image_paths.get("rgb")
+    image: dict[str, Any] = {
+        "id": image_id,
+        "video_id": video,
+        "frame_index": int(frame.index),
+        "file_name": _relative(rgb, root) if rgb is not None else "",
+        **size,
+        "timestamp": timestamp,
+    }
+    tags = {k: t for k, t in frame.tags.items() if k != IMAGE_ID_TAG}
+    if any(not isinstance(k, str) for k in tags):
+        raise InputError(f"{what}: tag names must be strings, got {list(tags)}")
+    if tags:
+        image["tags"] = _jsonable(tags, f"{what}: tags")
+    mods = {m: _relative(p, root) for m, p in frame.image_paths.items() if m != "rgb"}
+    if mods:
+        image["modalities"] = mods
+    return image
+
+
+def _annotations(
+    gt: GroundTruth, classes: ClassList, image_id: int, first: int, what: str
+) -> list[dict[str, Any]]:
+    """A frame's ground truth as ``annotations`` (ids from ``first + 1``); an all-class box
+    becomes one crowd annotation per category."""
+    out: list[dict[str, Any]] = []
+    for box, label, ignore, track in zip(
+        gt.xyxy.tolist(), gt.labels.tolist(), gt.ignore.tolist(), gt.track_ids.tolist(), strict=True
+    ):
+        if label >= len(classes):
+            raise InputError(
+                f"{what}: ground-truth label {label} is outside the class list "
+                f"(0..{len(classes) - 1})"
+            )
+        bbox = _xywh(box)
+        cats = classes.ids if label == ANY_CLASS else (classes.ids[label],)
+        for cat in cats:
+            ann: dict[str, Any] = {
+                "id": first + len(out) + 1,
+                "image_id": image_id,
+                "category_id": cat,
+                "bbox": bbox,
+                "area": bbox[2] * bbox[3],
+                "iscrowd": int(ignore),
+            }
+            if track != -1:
+                ann["track_id"] = track
+            out.append(ann)
+    return out
 
 
 def write_coco_dataset(

@@ -27,6 +27,30 @@ OBS_SIZE = 84
 
 
 @dataclass(frozen=True)
+class SequenceInfo:
+    """Where a sequence's frames sit in a prediction table, its fps and image size."""
+
+    name: str
+    fps: float
+    start: int  # first row of the sequence in the table's frame arrays
+    length: int
+    width: int | None = None
+    height: int | None = None
+
+    @property
+    def rows(self) -> range:
+        return range(self.start, self.start + self.length)
+
+
+@dataclass(frozen=True)
+class DetectorInfo:
+    """A prediction table's detector: its name and the modality it reads."""
+
+    name: str
+    modality: str
+
+
+@dataclass(frozen=True)
 class Frame:
     """One frame of a sequence."""
 

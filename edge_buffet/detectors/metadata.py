@@ -23,8 +23,8 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from edge_buffet.core.errors import InputError, shown
-from edge_buffet.core.fileio import finite_number, json_object
+from edge_buffet.core.errors import shown
+from edge_buffet.core.schema import Reader, finite_number, json_object, whole_number
 
 KEY = "edge_buffet"
 FORMAT = "edge-buffet-detector/1"
@@ -32,10 +32,6 @@ FORMAT = "edge-buffet-detector/1"
 MAX_SIDE = 8_192
 #: the largest label offset (labels are int64)
 MAX_LABEL_OFFSET = 2**31 - 1
-
-
-def _whole(value: Any, lo: int, hi: int) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi
 
 
 @dataclass(frozen=True)
@@ -71,92 +67,78 @@ class DetectorMetadata:
 
 def parse_metadata(text: str, where: str) -> DetectorMetadata:
     """Validate the JSON of the ``edge_buffet`` metadata entry."""
-
-    def fail(what: str) -> InputError:
-        return InputError(f"{where}: edge_buffet metadata: {what}")
-
-    doc = json_object(text, fail)
+    r = Reader(where, "edge_buffet metadata", json=True)
+    doc = json_object(text, lambda what: r.fail("", what))
     if doc.get("format") != FORMAT:
-        raise fail(f"format must be {FORMAT!r}, got {doc.get('format')!r}")
-    classes = doc.get("classes")
-    if (
-        not isinstance(classes, list)
-        or not classes
-        or not all(isinstance(c, str) and c for c in classes)
-    ):
-        raise fail("classes must be a non-empty list of names")
-    if len(set(classes)) != len(classes):
-        raise fail("classes has duplicate names")
+        raise r.fail("", f"format must be {FORMAT!r}, got {doc.get('format')!r}")
+    classes = r.names(doc.get("classes"), "classes", "class names")
     modality = doc.get("modality")
     if not isinstance(modality, str) or not modality:
-        raise fail("modality must be a name such as rgb or lidar")
-    inp = doc.get("input")
-    if not isinstance(inp, dict) or not isinstance(inp.get("name"), str):
-        raise fail("input must be an object with a name")
-    known = {f for f in InputSpec.__dataclass_fields__}
-    unknown = set(inp) - known
-    if unknown:
-        raise fail(f"unknown input key(s): {', '.join(sorted(unknown))}")
-    if inp.get("layout", "nchw") not in ("nchw", "nhwc"):
-        raise fail(f"input layout must be nchw or nhwc, got {shown(inp.get('layout'))}")
-    if not any(_whole(inp.get("channels", 3), c, c) for c in (1, 3)):
-        raise fail(f"input channels must be 1 or 3, got {shown(inp.get('channels'))}")
-    if inp.get("dtype", "float32") not in ("float32", "uint8"):
-        raise fail(f"input dtype must be float32 or uint8, got {shown(inp.get('dtype'))}")
-    if inp.get("channel_order", "rgb") not in ("rgb", "bgr"):
-        raise fail(f"channel_order must be rgb or bgr, got {shown(inp.get('channel_order'))}")
-    size = inp.get("size")
-    if size is not None and not (
-        isinstance(size, list) and len(size) == 2 and all(_whole(v, 1, MAX_SIDE) for v in size)
-    ):
-        raise fail(
-            f"input size must be [height, width] (1..{MAX_SIDE} pixels) or null, got {shown(size)}"
-        )
-    nums: dict[str, Any] = {}
-    for key in ("scale",):
-        v = inp.get(key, 1 / 255)
-        if not finite_number(v) or v <= 0:
-            raise fail(f"input {key} must be a positive number, got {shown(v)}")
-        nums[key] = float(v)
-    channels = int(inp.get("channels", 3))
-    for key, default in (("mean", 0.0), ("std", 1.0)):
-        v = inp.get(key, [default] * channels)
-        if not (isinstance(v, list) and len(v) == channels and all(finite_number(x) for x in v)):
-            raise fail(f"input {key} must be {channels} numbers, got {shown(v)}")
-        if key == "std" and any(x <= 0 for x in v):
-            raise fail(f"input std must be > 0, got {shown(v)}")
-        nums[key] = tuple(float(x) for x in v)
+        raise r.fail("", "modality must be a name such as rgb or lidar")
     outputs = doc.get("outputs", {"boxes": "boxes", "scores": "scores", "labels": "labels"})
     if (
         not isinstance(outputs, dict)
         or set(outputs) != {"boxes", "scores", "labels"}
         or not all(isinstance(v, str) and v for v in outputs.values())
     ):
-        raise fail("outputs must name boxes, scores and labels (output names of the model)")
+        raise r.fail("", "outputs must name boxes, scores and labels (output names of the model)")
     offset = doc.get("label_offset", 0)
-    if not _whole(offset, 0, MAX_LABEL_OFFSET):
-        raise fail(
-            f"label_offset must be a whole number in [0, {MAX_LABEL_OFFSET}], got {shown(offset)}"
+    if not whole_number(offset, 0, MAX_LABEL_OFFSET):
+        raise r.fail(
+            "label_offset",
+            f"must be a whole number in [0, {MAX_LABEL_OFFSET}], got {shown(offset)}",
         )
-    spec = InputSpec(
-        name=inp["name"],
-        layout=inp.get("layout", "nchw"),
-        channels=channels,
-        dtype=inp.get("dtype", "float32"),
-        size=(int(size[0]), int(size[1])) if size else None,
-        scale=nums["scale"],
-        mean=nums["mean"],
-        std=nums["std"],
-        channel_order=inp.get("channel_order", "rgb"),
-    )
     extra = doc.get("extra", {})
     return DetectorMetadata(
-        tuple(classes),
+        classes,
         modality,
-        spec,
+        _input_spec(r, doc.get("input")),
         {k: str(v) for k, v in outputs.items()},
         offset,
         extra if isinstance(extra, dict) else {},
+    )
+
+
+def _input_spec(r: Reader, inp: Any) -> InputSpec:
+    """The ``input`` object: name, layout, channels, dtype, size and normalization."""
+    if not isinstance(inp, dict) or not isinstance(inp.get("name"), str):
+        raise r.fail("input", "must be an object with a name")
+    r.mapping(inp, "input", InputSpec.__dataclass_fields__)
+    layout = r.choice(inp.get("layout", "nchw"), "input.layout", ("nchw", "nhwc"))
+    dtype = r.choice(inp.get("dtype", "float32"), "input.dtype", ("float32", "uint8"))
+    order = r.choice(inp.get("channel_order", "rgb"), "input.channel_order", ("rgb", "bgr"))
+    channels = inp.get("channels", 3)
+    if not any(whole_number(channels, c, c) for c in (1, 3)):
+        raise r.fail("input.channels", f"must be 1 or 3, got {shown(channels)}")
+    size = inp.get("size")
+    if size is not None and not (
+        isinstance(size, list)
+        and len(size) == 2
+        and all(whole_number(v, 1, MAX_SIDE) for v in size)
+    ):
+        raise r.fail(
+            "input.size",
+            f"must be [height, width] (1..{MAX_SIDE} pixels) or null, got {shown(size)}",
+        )
+    scale = r.number(inp.get("scale", 1 / 255), "input.scale", positive=True)
+    norm: dict[str, tuple[float, ...]] = {}
+    for key, default in (("mean", 0.0), ("std", 1.0)):
+        v = inp.get(key, [default] * channels)
+        if not (isinstance(v, list) and len(v) == channels and all(finite_number(x) for x in v)):
+            raise r.fail(f"input.{key}", f"must be {channels} numbers, got {shown(v)}")
+        if key == "std" and any(x <= 0 for x in v):
+            raise r.fail("input.std", f"must be > 0, got {shown(v)}")
+        norm[key] = tuple(float(x) for x in v)
+    return InputSpec(
+        name=inp["name"],
+        layout=layout,
+        channels=channels,
+        dtype=dtype,
+        size=(int(size[0]), int(size[1])) if size else None,
+        scale=scale,
+        mean=norm["mean"],
+        std=norm["std"],
+        channel_order=order,
     )
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from edge_buffet.core.errors import InputError, suggest
+from edge_buffet.core.schema import Reader
 
 SCHEMA = "edge-buffet-portfolio/1"
 KINDS = ("onnx", "recorded", "opencv-hog")
@@ -81,64 +82,46 @@ def load_portfolio(path: str | Path) -> Portfolio:
 
 
 def parse_portfolio(doc: Any, path: Path) -> Portfolio:
-    def fail(where: str, what: str) -> InputError:
-        return InputError(f"{path}: {where}: {what}")
-
-    if not isinstance(doc, Mapping):
-        raise fail("top level", "must be a mapping with 'detectors'")
-    for key in doc:
-        if key not in ("schema", "classes", "detectors"):
-            raise fail(
-                "top level",
-                f"unknown key {key!r}{suggest(str(key), ['schema', 'classes', 'detectors'])}",
-            )
-    if doc.get("schema", SCHEMA) != SCHEMA:
-        raise fail("schema", f"expected {SCHEMA!r}, got {doc.get('schema')!r}")
-    classes = _names(doc.get("classes") or [], "classes", fail)
-    items = doc.get("detectors")
-    if not isinstance(items, list) or not items:
-        raise fail("detectors", "must be a non-empty list")
+    r = Reader(path)
+    top = r.mapping(doc, "top level", ("schema", "classes", "detectors"), required=("detectors",))
+    if top.get("schema", SCHEMA) != SCHEMA:
+        raise r.fail("schema", f"expected {SCHEMA!r}, got {top.get('schema')!r}")
+    classes = r.names(top.get("classes") or [], "classes", "class names", nonempty=False)
+    items = r.array(top["detectors"], "detectors", nonempty=True)
     specs: list[DetectorSpec] = []
     for i, item in enumerate(items):
-        where = f"detectors[{i}]"
-        if not isinstance(item, Mapping):
-            raise fail(where, "must be a mapping")
-        for key in item:
-            if key not in _DETECTOR_KEYS:
-                raise fail(where, f"unknown key {key!r}{suggest(str(key), _DETECTOR_KEYS)}")
-        for key in ("name", "modality", "kind"):
-            if not isinstance(item.get(key), str) or not item[key].strip():
-                raise fail(where, f"needs {key!r} (text)")
-        name, kind = item["name"].strip(), item["kind"].strip()
-        if name in (s.name for s in specs):
-            raise fail(where, f"duplicate detector name {name!r}")
-        if kind not in KINDS:
-            raise fail(
-                where, f"unknown kind {kind!r}{suggest(kind, KINDS)}; kinds: {', '.join(KINDS)}"
-            )
-        model = None
-        if item.get("model") is not None:
-            if not isinstance(item["model"], str) or not item["model"] or "\0" in item["model"]:
-                raise fail(where, "model must be a path")
-            model = Path(item["model"])
-            model = model if model.is_absolute() else path.parent / model
-        if kind == "onnx" and model is None:
-            raise fail(where, "an onnx detector needs 'model: FILE.onnx'")
-        options = item.get("options") or {}
-        if not isinstance(options, Mapping) or not all(isinstance(k, str) for k in options):
-            raise fail(where, "options must be a mapping of option name to value")
-        own = (
-            _names(item["classes"], f"{where}.classes", fail)
-            if item.get("classes") is not None
-            else None
-        )
-        specs.append(DetectorSpec(name, item["modality"].strip(), kind, model, own, dict(options)))
+        spec = _detector(r, item, f"detectors[{i}]", path)
+        if spec.name in (s.name for s in specs):
+            raise r.fail(f"detectors[{i}]", f"duplicate detector name {spec.name!r}")
+        specs.append(spec)
     return Portfolio(tuple(specs), classes, path)
 
 
-def _names(value: Any, where: str, fail: Any) -> tuple[str, ...]:
-    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-        raise fail(where, "must be a list of class names")
-    if len(set(value)) != len(value):
-        raise fail(where, "has duplicate class names")
-    return tuple(value)
+def _detector(r: Reader, item: Any, where: str, path: Path) -> DetectorSpec:
+    """One entry of ``detectors``; a relative ``model`` is relative to the portfolio file."""
+    m = r.mapping(item, where, _DETECTOR_KEYS)
+    for key in ("name", "modality", "kind"):
+        if not isinstance(m.get(key), str) or not m[key].strip():
+            raise r.fail(where, f"needs {key!r} (text)")
+    name, kind = m["name"].strip(), m["kind"].strip()
+    if kind not in KINDS:
+        raise r.fail(
+            where, f"unknown kind {kind!r}{suggest(kind, KINDS)}; kinds: {', '.join(KINDS)}"
+        )
+    model = None
+    if m.get("model") is not None:
+        if not isinstance(m["model"], str) or not m["model"] or "\0" in m["model"]:
+            raise r.fail(where, "model must be a path")
+        model = Path(m["model"])
+        model = model if model.is_absolute() else path.parent / model
+    if kind == "onnx" and model is None:
+        raise r.fail(where, "an onnx detector needs 'model: FILE.onnx'")
+    options = m.get("options") or {}
+    if not isinstance(options, Mapping) or not all(isinstance(k, str) for k in options):
+        raise r.fail(where, "options must be a mapping of option name to value")
+    own = (
+        r.names(m["classes"], f"{where}.classes", "class names", nonempty=False)
+        if m.get("classes") is not None
+        else None
+    )
+    return DetectorSpec(name, m["modality"].strip(), kind, model, own, dict(options))

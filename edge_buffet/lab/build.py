@@ -18,13 +18,9 @@ import numpy as np
 from edge_buffet.core.detections import Detections
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.fileio import atomic_write
-from edge_buffet.data.table import (
-    DEFAULT_MAX_AGE,
-    PredictionTable,
-    _pack_dets,
-    _Ragged,
-    _read_npz,
-)
+from edge_buffet.data.ragged import Ragged, pack_dets
+from edge_buffet.data.table import DEFAULT_MAX_AGE, PredictionTable
+from edge_buffet.data.tablefile import read_npz
 from edge_buffet.data.types import PredictionSet
 
 
@@ -176,7 +172,7 @@ def _save_partial(
         "digest": np.frombuffer(digest.encode(), np.uint8),
     }
     for k, p in enumerate(preds):
-        rows = _pack_dets(list(p))
+        rows = pack_dets(list(p))
         arrays[f"d{k}_offsets"] = rows.offsets
         arrays.update({f"d{k}_{f}": v for f, v in rows.fields.items()})
     with atomic_write(_partial_path(work, seq), "wb") as fh:
@@ -192,14 +188,14 @@ def _load_partial(
     if work is None or not _partial_path(work, seq).is_file():
         return None
     try:
-        z = _read_npz(_partial_path(work, seq))
+        z = read_npz(_partial_path(work, seq))
         if json.loads(z["names"].tobytes().decode()) != names:
             return None  # made with another portfolio: run again
         if "digest" not in z or z["digest"].tobytes().decode() != digest:
             return None  # other model files or other frames under the same names: run again
         out = []
         for k in range(len(names)):
-            rows = _Ragged(
+            rows = Ragged(
                 z[f"d{k}_offsets"], {f: z[f"d{k}_{f}"] for f in ("xyxy", "scores", "labels")}
             )
             if rows.offsets.shape != (n + 1,):

@@ -30,6 +30,7 @@ from torch import nn
 
 from edge_buffet.core.errors import InputError, shown, suggest
 from edge_buffet.core.fileio import load_torch_state
+from edge_buffet.core.schema import Reader
 from edge_buffet.rl.math import nstep, project, support
 
 
@@ -129,15 +130,8 @@ class RainbowConfig:
             p = Path(path)
             if not p.is_file():
                 raise InputError(f"config file not found: {p}")
-            doc = load_yaml(p)
-            doc = {} if doc is None else doc
-            if not isinstance(doc, dict):
-                raise InputError(f"{p}: must be a mapping of setting to value")
-            for k in doc:
-                if k not in fields:
-                    raise InputError(
-                        f"{p}: unknown agent setting {shown(k)}{suggest(str(k), fields)}"
-                    )
+            raw = load_yaml(p)
+            doc = Reader(p).mapping({} if raw is None else raw, "agent settings", fields)
             try:
                 cls(**doc)
             except InputError as exc:

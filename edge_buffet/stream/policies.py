@@ -14,12 +14,13 @@ hindsight oracle lives in the lab (:mod:`edge_buffet.lab.oracle`).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from edge_buffet.core.errors import InputError, shown
-from edge_buffet.core.fileio import finite_number, json_object
+from edge_buffet.core.schema import Reader, json_object
 
 
 class Policy(Protocol):
@@ -95,7 +96,7 @@ class LightingPolicy:
         pass
 
 
-def _policy_meta(text: str, path: Any) -> dict[str, Any]:
+def _policy_meta(text: str, path: str | Path) -> dict[str, Any]:
     """The ``edge_buffet_policy`` metadata of a policy file, checked: ``actions`` (unique
     names), ``observation`` (a valid kind), ``channels`` (if given, a count) and the
     validation record ``val_ap`` / ``val_singles`` / ``val_sequences`` (if given, numbers
@@ -103,45 +104,29 @@ def _policy_meta(text: str, path: Any) -> dict[str, Any]:
 
     from edge_buffet.stream.observe import parse_observation
 
-    def fail(what: str) -> InputError:
-        return InputError(f"{path}: malformed edge_buffet_policy metadata: {what}")
-
-    number = finite_number
-    meta = json_object(text, fail)
-    actions = meta.get("actions")
-    if (
-        not isinstance(actions, list)
-        or not actions
-        or not all(isinstance(a, str) and a for a in actions)
-        or len(set(actions)) != len(actions)
-    ):
-        raise fail(f"actions must be a list of unique detector names, got {shown(actions)}")
+    r = Reader(path, "malformed edge_buffet_policy metadata", json=True)
+    meta = json_object(text, lambda what: r.fail("", what))
+    r.names(meta.get("actions"), "actions", "unique detector names")
     kind = meta.get("observation")
     if not isinstance(kind, str):
-        raise fail(f"observation must be a kind such as rgb84, got {shown(kind)}")
+        raise r.fail("observation", f"must be a kind such as rgb84, got {shown(kind)}")
     try:
         parse_observation(kind)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
-    channels = meta.get("channels")
-    if channels is not None and not (
-        isinstance(channels, int) and not isinstance(channels, bool) and 1 <= channels <= 4096
-    ):
-        raise fail(f"channels must be a whole number in [1, 4096], got {shown(channels)}")
-    scale = meta.get("age_scale")
-    if scale is not None and not (number(scale) and 0 < scale <= 1e6):
-        raise fail(f"age_scale must be a positive number, got {shown(scale)}")
-    val = meta.get("val_ap")
-    if val is not None and not number(val):
-        raise fail(f"val_ap must be a number, got {shown(val)}")
+    if meta.get("channels") is not None:
+        r.integer(meta["channels"], "channels", lo=1, hi=4096)
+    if meta.get("age_scale") is not None:
+        r.number(meta["age_scale"], "age_scale", hi=1e6, positive=True)
+    if meta.get("val_ap") is not None:
+        r.number(meta["val_ap"], "val_ap")
     singles = meta.get("val_singles")
-    if singles is not None and not (
-        isinstance(singles, dict) and all(number(v) for v in singles.values())
-    ):
-        raise fail(f"val_singles must map detector names to numbers, got {shown(singles)}")
-    seqs = meta.get("val_sequences")
-    if seqs is not None and not (isinstance(seqs, list) and all(isinstance(q, str) for q in seqs)):
-        raise fail(f"val_sequences must be a list of names, got {shown(seqs)}")
+    if singles is not None:
+        for name, value in r.mapping(singles, "val_singles").items():
+            r.number(value, f"val_singles.{name}")
+    if meta.get("val_sequences") is not None:
+        for i, seq in enumerate(r.array(meta["val_sequences"], "val_sequences")):
+            r.text(seq, f"val_sequences[{i}]", empty_ok=True)
     return meta
 
 
