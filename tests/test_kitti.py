@@ -222,6 +222,11 @@ def test_detection_errors(tmp_path, dataset):
         ("0,1,1,5,5,nan\n", "invalid box"),
         ("0,1,1,5,5,0.5\n0,2,1,1,5,5,0.5,1,1,1,1,1,1,1,1\n", "0000.txt:2: line format changes"),
         ("0,1,1,5,5,abc\n", "not a number"),
+        # a PointRCNN line of another class's type, in the Car folder: said as such
+        (
+            "0,1,1,1,5,5,0.5,1,1,1,1,1,1,1,1\n",
+            r"0000.txt:1: type 1 \(pedestrian\) in the folder for class car",
+        ),
     ]:
         path.write_text(text)
         with pytest.raises(InputError, match=message):

@@ -138,8 +138,41 @@ def _match_class(
 ) -> _Matches:
     """COCOeval.evaluateImg for one class over a batch of pairs, vectorised over pairs
     and thresholds (the loop runs over detection ranks)."""
-    B, T = len(gts), thresholds.size
-    # ground truth of this class, plus all-class ignore regions
+    g = _padded_gt(gts, cls)
+    d = _padded_dt(preds, cls, max_dets)
+    npig = (g.valid & ~g.ignore).sum(axis=1).astype(np.int64)
+    ious = _coco_bbox_iou(d.xywh, g.xywh, g.crowd)  # (B, D, G)
+    dtm, dtig = _greedy_match(ious, thresholds, g, d.valid)
+    # unmatched detections outside the area range are ignored
+    d_area = d.xywh[..., 2] * d.xywh[..., 3]
+    out = (d_area < _AREA_ALL[0]) | (d_area > _AREA_ALL[1])
+    dtig |= ~dtm & out[:, None, :]
+    return _Matches(dtm, dtig, d.valid, d.scores, npig)
+
+
+@dataclass
+class _PaddedGt:
+    """One class's ground truth of a batch, padded to (B, G) in COCO's order."""
+
+    xywh: F64  # (B, G, 4) COCO xywh
+    valid: npt.NDArray[np.bool_]  # (B, G) position holds a box
+    ignore: npt.NDArray[np.bool_]  # (B, G) ignore region (crowd or outside the area range)
+    crowd: npt.NDArray[np.bool_]  # (B, G) crowd region (IoU over the detection's area)
+
+
+@dataclass
+class _PaddedDt:
+    """One class's detections of a batch, padded to (B, D) in rank order."""
+
+    xywh: F64  # (B, D, 4) COCO xywh
+    valid: npt.NDArray[np.bool_]  # (B, D) position holds a detection
+    scores: F64  # (B, D)
+
+
+def _padded_gt(gts: Sequence[GroundTruth], cls: int) -> _PaddedGt:
+    """Ground truth of class ``cls`` plus all-class ignore regions, ignore last (stable, as
+    COCOeval sorts), in COCO's xywh with x + w recomputed as bbIou does."""
+    B = len(gts)
     g_sel = [(g.labels == cls) | ((g.labels == ANY_CLASS) & g.ignore) for g in gts]
     g_len = np.array([int(s.sum()) for s in g_sel], np.int64)
     g_box = np.concatenate([g.xyxy[s] for g, s in zip(gts, g_sel, strict=True)]).astype(np.float64)
@@ -148,19 +181,7 @@ def _match_class(
     g_w, g_h = g_box[:, 2] - g_box[:, 0], g_box[:, 3] - g_box[:, 1]
     g_area = g_w * g_h
     g_ig = g_crowd | (g_area < _AREA_ALL[0]) | (g_area > _AREA_ALL[1])
-    # COCOeval sorts gt with ignore last (stable)
     g_order, g_pair, g_pos, G = _pack(g_len, [np.arange(g_len.sum()), g_ig], None)
-
-    d_sel = [p.labels == cls for p in preds]
-    d_len = np.array([int(s.sum()) for s in d_sel], np.int64)
-    d_box = np.concatenate([p.xyxy[s] for p, s in zip(preds, d_sel, strict=True)])
-    d_box = d_box.astype(np.float64).reshape(-1, 4)
-    d_score = np.concatenate([p.scores[s] for p, s in zip(preds, d_sel, strict=True)])
-    d_score = d_score.astype(np.float64)
-    # descending score, stable in input order, top max_dets per pair
-    d_order, d_pair, d_pos, D = _pack(d_len, [np.arange(d_len.sum()), -d_score], max_dets)
-
-    # padded (B, G) and (B, D) arrays in COCO's xywh with x + w recomputed, as bbIou does
     gx = np.zeros((B, G, 4))
     gvalid = np.zeros((B, G), bool)
     gig = np.zeros((B, G), bool)
@@ -169,22 +190,43 @@ def _match_class(
     gvalid[g_pair, g_pos] = True
     gig[g_pair, g_pos] = g_ig[g_order]
     gcrowd[g_pair, g_pos] = g_crowd[g_order]
+    return _PaddedGt(gx, gvalid, gig, gcrowd)
+
+
+def _padded_dt(preds: Sequence[Detections], cls: int, max_dets: int) -> _PaddedDt:
+    """Detections of class ``cls``: descending score, stable in input order, the top
+    ``max_dets`` per pair, in COCO's xywh."""
+    B = len(preds)
+    d_sel = [p.labels == cls for p in preds]
+    d_len = np.array([int(s.sum()) for s in d_sel], np.int64)
+    d_box = np.concatenate([p.xyxy[s] for p, s in zip(preds, d_sel, strict=True)])
+    d_box = d_box.astype(np.float64).reshape(-1, 4)
+    d_score = np.concatenate([p.scores[s] for p, s in zip(preds, d_sel, strict=True)])
+    d_score = d_score.astype(np.float64)
+    d_order, d_pair, d_pos, D = _pack(d_len, [np.arange(d_len.sum()), -d_score], max_dets)
     dx = np.zeros((B, D, 4))
     dvalid = np.zeros((B, D), bool)
     dscore = np.zeros((B, D))
     dx[d_pair, d_pos] = _xywh(d_box[d_order])
     dvalid[d_pair, d_pos] = True
     dscore[d_pair, d_pos] = d_score[d_order]
-    npig = (gvalid & ~gig).sum(axis=1).astype(np.int64)
+    return _PaddedDt(dx, dvalid, dscore)
 
-    ious = _coco_bbox_iou(dx, gx, gcrowd)  # (B, D, G)
+
+def _greedy_match(
+    ious: F64, thresholds: F64, g: _PaddedGt, dvalid: npt.NDArray[np.bool_]
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """COCOeval's greedy matching at every threshold at once, in rank order: (B, T, D)
+    detection matched, detection matched to an ignore region."""
+    B, D, G = ious.shape
+    T = thresholds.size
     thr = np.minimum(thresholds, 1 - 1e-10)[None, :, None]
     gtm = np.zeros((B, T, G), bool)
     dtm = np.zeros((B, T, D), bool)
     dtig = np.zeros((B, T, D), bool)
-    regular = (gvalid & ~gig)[:, None, :]
-    ignored = (gvalid & gig)[:, None, :]
-    crowd = gcrowd[:, None, :]
+    regular = (g.valid & ~g.ignore)[:, None, :]
+    ignored = (g.valid & g.ignore)[:, None, :]
+    crowd = g.crowd[:, None, :]
     # ranks with no IoU >= the lowest threshold to any gt stay unmatched at every threshold
     live: Iterable[int] = (
         np.flatnonzero(((ious >= thr.min()).any(axis=2) & dvalid).any(axis=0)) if G else []
@@ -206,11 +248,7 @@ def _match_class(
         dtig[:, :, d] = f_ign
         bi, ti = np.nonzero(matched)
         gtm[bi, ti, m[bi, ti]] = True
-    # unmatched detections outside the area range are ignored
-    d_area = dx[..., 2] * dx[..., 3]
-    out = (d_area < _AREA_ALL[0]) | (d_area > _AREA_ALL[1])
-    dtig |= ~dtm & out[:, None, :]
-    return _Matches(dtm, dtig, dvalid, dscore, npig)
+    return dtm, dtig
 
 
 def _xywh(xyxy: F64) -> F64:

@@ -218,58 +218,91 @@ def read_kitti_tracking(
     for array in (empty.xyxy, empty.labels, empty.ignore, empty.track_ids):
         array.flags.writeable = False
     for name, n_frames in _sequence_names(root, sequences).items():
-        path = root / "label_02" / f"{name}.txt"
-        rows = _parse_labels(path)
-        last = max((r[0] for r in rows), default=-1)
-        images_dir = root / "image_02" / name
-        images = (
-            {int(p.stem): p for p in images_dir.glob("*.png") if p.stem.isdigit()}
-            if images_dir.is_dir()
-            else {}
-        )
-        if n_frames is None:
-            top = max(images, default=-1)
-            if top >= MAX_FRAMES:
-                raise InputError(f"{images[top]}: {_too_many(f'image number {top:,}')}")
-            n_frames = max(last + 1, top + 1)
-            if total + n_frames > MAX_FRAMES:
-                raise InputError(
-                    f"{path}: "
-                    + _too_many(
-                        f"sequence {name} has {n_frames:,} frames ({total + n_frames:,} with "
-                        "the sequences before it)"
-                    )
-                )
-        elif last >= n_frames:
-            raise InputError(
-                f"{path}: frame {last} is beyond the {n_frames} frames seqmap.txt gives for {name}"
-            )
-        total += n_frames
-        per_frame: list[list[tuple[int, int, bool, list[float]]]] = [[] for _ in range(n_frames)]
-        for frame, track, kind, box in rows:
-            if kind not in _GT_TYPES:
-                continue
-            cls, ignore = _GT_TYPES[kind]
-            label = ANY_CLASS if cls is None else KITTI_CLASSES.label(cls)
-            per_frame[frame].append((label, track, ignore, box))
-        frames = []
-        for i, items in enumerate(per_frame):
-            if items:
-                gt = GroundTruth(
-                    np.array([it[3] for it in items], np.float32),
-                    np.array([it[0] for it in items], np.int64),
-                    np.array([it[2] for it in items], bool),
-                    np.array([it[1] for it in items], np.int64),
-                )
-            else:
-                gt = empty
-            paths = {"rgb": images[i]} if i in images else {}
-            frames.append(Frame(name, i, i / fps, gt, paths))
-        width = height = None
-        if images:
-            width, height = _image_size(next(iter(images.values())))
-        seqs.append(Sequence(name, fps, tuple(frames), width, height))
+        seq = _read_sequence(root, name, n_frames, total, fps, empty)
+        total += len(seq.frames)
+        seqs.append(seq)
     return Dataset(KITTI_CLASSES, tuple(seqs), source=f"kitti:{root}")
+
+
+def _read_sequence(
+    root: Path, name: str, n_frames: int | None, total: int, fps: float, empty: GroundTruth
+) -> Sequence:
+    """One sequence: its labels, its images where present; ``n_frames`` from seqmap.txt (None:
+    from the labels and images), ``total`` the frames of the sequences read before it."""
+    path = root / "label_02" / f"{name}.txt"
+    rows = _parse_labels(path)
+    last = max((r[0] for r in rows), default=-1)
+    images_dir = root / "image_02" / name
+    images = (
+        {int(p.stem): p for p in images_dir.glob("*.png") if p.stem.isdigit()}
+        if images_dir.is_dir()
+        else {}
+    )
+    n_frames = _frame_count(path, name, n_frames, last, images, total)
+    frames = _label_frames(name, n_frames, rows, images, fps, empty)
+    width = height = None
+    if images:
+        width, height = _image_size(next(iter(images.values())))
+    return Sequence(name, fps, tuple(frames), width, height)
+
+
+def _frame_count(
+    path: Path, name: str, n_frames: int | None, last: int, images: dict[int, Path], total: int
+) -> int:
+    """The frames of a sequence: seqmap.txt's count (``n_frames``), which must hold its last
+    labelled frame ``last``, or else as many as its labels and images reach, within
+    :data:`MAX_FRAMES` with the ``total`` frames before it."""
+    if n_frames is None:
+        top = max(images, default=-1)
+        if top >= MAX_FRAMES:
+            raise InputError(f"{images[top]}: {_too_many(f'image number {top:,}')}")
+        n_frames = max(last + 1, top + 1)
+        if total + n_frames > MAX_FRAMES:
+            raise InputError(
+                f"{path}: "
+                + _too_many(
+                    f"sequence {name} has {n_frames:,} frames ({total + n_frames:,} with "
+                    "the sequences before it)"
+                )
+            )
+    elif last >= n_frames:
+        raise InputError(
+            f"{path}: frame {last} is beyond the {n_frames} frames seqmap.txt gives for {name}"
+        )
+    return n_frames
+
+
+def _label_frames(
+    name: str,
+    n_frames: int,
+    rows: list[tuple[int, int, str, list[float]]],
+    images: dict[int, Path],
+    fps: float,
+    empty: GroundTruth,
+) -> list[Frame]:
+    """The frames of a sequence with their evaluated labels (``empty`` where there are none)
+    and camera images."""
+    per_frame: list[list[tuple[int, int, bool, list[float]]]] = [[] for _ in range(n_frames)]
+    for frame, track, kind, box in rows:
+        if kind not in _GT_TYPES:
+            continue
+        cls, ignore = _GT_TYPES[kind]
+        label = ANY_CLASS if cls is None else KITTI_CLASSES.label(cls)
+        per_frame[frame].append((label, track, ignore, box))
+    frames = []
+    for i, items in enumerate(per_frame):
+        if items:
+            gt = GroundTruth(
+                np.array([it[3] for it in items], np.float32),
+                np.array([it[0] for it in items], np.int64),
+                np.array([it[2] for it in items], bool),
+                np.array([it[1] for it in items], np.int64),
+            )
+        else:
+            gt = empty
+        paths = {"rgb": images[i]} if i in images else {}
+        frames.append(Frame(name, i, i / fps, gt, paths))
+    return frames
 
 
 def _image_size(path: Path) -> tuple[int | None, int | None]:
@@ -298,57 +331,19 @@ def _parse_detections(
         if not line:
             continue
         fields = line.split(",") if "," in line else line.split()
-        n = len(fields)
-        line_fmt = {6: "2d", 15: "pointrcnn", 18: "kitti"}.get(n)
-        if line_fmt is None:
-            raise InputError(
-                f"{where(path, lineno)}: {n} fields; expected 6 (frame,x1,y1,x2,y2,score), "
-                "15 (PointRCNN) or 18 (KITTI tracking results)"
-            )
-        if fmt and line_fmt != fmt:
-            raise InputError(f"{where(path, lineno)}: line format changes within the file")
-        fmt = line_fmt
+        fmt = _detection_format(fields, fmt, path, lineno)
         try:
-            if fmt == "2d":
-                frame, box, score = (
-                    int(fields[0]),
-                    [float(v) for v in fields[1:5]],
-                    float(fields[5]),
-                )
-            elif fmt == "pointrcnn":
-                frame, box, score = (
-                    int(fields[0]),
-                    [float(v) for v in fields[2:6]],
-                    float(fields[6]),
-                )
-                kind = _POINTRCNN_TYPES.get(int(fields[1]))
-                if kind != cls:
-                    raise InputError(
-                        f"{where(path, lineno)}: type {brief(fields[1])} ({kind}) in the folder "
-                        f"for class {cls}"
-                    )
-            else:
-                frame, box, score = (
-                    int(fields[0]),
-                    [float(v) for v in fields[6:10]],
-                    float(fields[17]),
-                )
-                if _KITTI_RESULT_TYPES.get(fields[2]) != cls:
-                    continue
+            parsed = _detection_fields(fields, fmt, cls, path, lineno)
+        except InputError:  # a ValueError too: its own message (a type of another class)
+            raise
         except ValueError:
             raise InputError(
                 f"{where(path, lineno)}: frame, box or score is not a number"
             ) from None
-        if not 0 <= frame < n_frames:
-            raise InputError(
-                f"{where(path, lineno)}: frame {shown(frame)} outside the sequence's "
-                f"0..{n_frames - 1}"
-            )
-        if not (_box_ok(box) and np.isfinite(score) and abs(score) <= _F32_MAX):
-            raise InputError(
-                f"{where(path, lineno)}: invalid box {box} or score {score} (need finite "
-                "x1<=x2, y1<=y2 and score within float32's range)"
-            )
+        if parsed is None:
+            continue
+        frame, box, score = parsed
+        _check_detection(frame, box, score, n_frames, path, lineno)
         frames.append(frame)
         boxes.append(box)
         scores.append(score)
@@ -358,6 +353,58 @@ def _parse_detections(
         np.array(scores, np.float32),
         fmt,
     )
+
+
+def _detection_format(fields: list[str], fmt: str, path: Path, lineno: int) -> str:
+    """The format of a detection line by its field count; it must be the file's ``fmt``
+    (``""`` before the first line)."""
+    n = len(fields)
+    line_fmt = {6: "2d", 15: "pointrcnn", 18: "kitti"}.get(n)
+    if line_fmt is None:
+        raise InputError(
+            f"{where(path, lineno)}: {n} fields; expected 6 (frame,x1,y1,x2,y2,score), "
+            "15 (PointRCNN) or 18 (KITTI tracking results)"
+        )
+    if fmt and line_fmt != fmt:
+        raise InputError(f"{where(path, lineno)}: line format changes within the file")
+    return line_fmt
+
+
+def _detection_fields(
+    fields: list[str], fmt: str, cls: str, path: Path, lineno: int
+) -> tuple[int, list[float], float] | None:
+    """(frame, box, score) of a detection line in format ``fmt``; None for a KITTI result of
+    another class. Raises ValueError for a field that is not a number."""
+    if fmt == "2d":
+        return int(fields[0]), [float(v) for v in fields[1:5]], float(fields[5])
+    if fmt == "pointrcnn":
+        frame, box, score = int(fields[0]), [float(v) for v in fields[2:6]], float(fields[6])
+        kind = _POINTRCNN_TYPES.get(int(fields[1]))
+        if kind != cls:
+            raise InputError(
+                f"{where(path, lineno)}: type {brief(fields[1])} ({kind}) in the folder "
+                f"for class {cls}"
+            )
+        return frame, box, score
+    frame, box, score = int(fields[0]), [float(v) for v in fields[6:10]], float(fields[17])
+    if _KITTI_RESULT_TYPES.get(fields[2]) != cls:
+        return None
+    return frame, box, score
+
+
+def _check_detection(
+    frame: int, box: list[float], score: float, n_frames: int, path: Path, lineno: int
+) -> None:
+    """Refuse a frame outside the sequence, or a box or score that float32 cannot hold."""
+    if not 0 <= frame < n_frames:
+        raise InputError(
+            f"{where(path, lineno)}: frame {shown(frame)} outside the sequence's 0..{n_frames - 1}"
+        )
+    if not (_box_ok(box) and np.isfinite(score) and abs(score) <= _F32_MAX):
+        raise InputError(
+            f"{where(path, lineno)}: invalid box {box} or score {score} (need finite "
+            "x1<=x2, y1<=y2 and score within float32's range)"
+        )
 
 
 def read_kitti_detections(

@@ -261,47 +261,69 @@ def calibrate(
     report: Callable[[str], None] | None = None,
 ) -> CalibrationResult:
     """Measure every model and return a ``measured`` profile (None if nothing was measured)."""
+    _check_settings(models, runs, warmup)
+    providers = [provider_name(p) for p in providers]  # a typo fails before any timing
+    say = report or (lambda msg: None)
+    frames = _calibration_frames(inputs)
+
+    def time_one(name: str, path: Path) -> tuple[Timing, list[str]]:
+        return calibrate_model(name, path, runs, warmup, frames, providers, image_size, progress)
+
+    result = CalibrationResult(None)
+    jobs: list[tuple[str, Path]] = [(n, Path(p)) for n, p in models.items()]
+    if policy is not None:
+        jobs.append(("policy", Path(policy)))
+    timings, policy_timing = _time_jobs(jobs, time_one, result, say)
+    if timings:
+        result.profile = _measured_profile(
+            device_name, description, timings, policy_timing, result.incomplete
+        )
+    return result
+
+
+def _check_settings(models: Mapping[str, str | Path], runs: int, warmup: int) -> None:
     if runs < 1:
         raise InputError(f"--runs must be >= 1, got {runs}")
     if warmup < 0:
         raise InputError(f"--warmup must be >= 0, got {warmup}")
     if not models:
         raise InputError("nothing to calibrate: give --model NAME=PATH.onnx or --portfolio FILE")
-    providers = [provider_name(p) for p in providers]  # a typo fails before any timing
-    say = report or (lambda msg: None)
-    frames: list[npt.NDArray[np.uint8]] = []
-    if inputs is not None:
-        from edge_buffet.data.images import load_frames
 
-        frames = load_frames(inputs, limit=16)
-    result = CalibrationResult(None)
+
+def _calibration_frames(inputs: str | Path | None) -> list[npt.NDArray[np.uint8]]:
+    """Up to 16 real frames from ``inputs`` (none without it)."""
+    if inputs is None:
+        return []
+    from edge_buffet.data.images import load_frames
+
+    return load_frames(inputs, limit=16)
+
+
+def _time_jobs(
+    jobs: Sequence[tuple[str, Path]],
+    time_one: Callable[[str, Path], tuple[Timing, list[str]]],
+    result: CalibrationResult,
+    say: Callable[[str], None],
+) -> tuple[dict[str, Timing], Timing | None]:
+    """Time each (name, path) in turn: the detectors' timings and the policy's. A failure
+    goes to ``result.failures``; Ctrl-C keeps what the interrupted model measured and
+    stops, marking ``result`` incomplete."""
     timings: dict[str, Timing] = {}
     policy_timing: Timing | None = None
-    jobs: list[tuple[str, Path]] = [(n, Path(p)) for n, p in models.items()]
-    if policy is not None:
-        jobs.append(("policy", Path(policy)))
     for name, path in jobs:
         try:
-            timing, warnings = calibrate_model(
-                name, path, runs, warmup, frames, providers, image_size, progress
-            )
+            timing, warnings = time_one(name, path)
         except InputError as exc:
             result.failures[name] = str(exc)
             say(f"{name}: FAILED: {exc}")
             continue
         except KeyboardInterrupt as exc:
             result.incomplete = True
-            partial = exc.args[0] if exc.args else None
-            if isinstance(partial, Timing):
-                timing, warnings = partial, []
-            elif partial:
-                timing, warnings = Timing(name, LatencySummary.of(partial), tuple(partial)), []
-            else:
-                break
-            if name == "policy":
-                policy_timing = timing
-            else:
-                timings[name] = timing
+            partial = _interrupted_timing(name, exc)
+            if partial is not None and name == "policy":
+                policy_timing = partial
+            elif partial is not None:
+                timings[name] = partial
             break
         result.warnings += warnings
         for w in warnings:
@@ -310,33 +332,53 @@ def calibrate(
             policy_timing = timing
         else:
             timings[name] = timing
-    if timings:
-        provenance = Provenance(
-            type="measured",
-            source="edge-buffet calibrate",
-            date=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            fingerprint=device_fingerprint(),
-            assumed=(),
-            incomplete=result.incomplete,
-        )
-        fp = provenance.fingerprint
-        desc = (
-            description
-            or f"{fp.get('cpu', '?')}, {fp.get('logical_cores', '?')} cores, onnxruntime {fp.get('onnxruntime', '?')}"
-        )
-        kind = (
-            "jetson"
-            if "board" in fp and "jetson" in str(fp["board"]).lower()
-            else (
-                "gpu"
-                if any(t.provider and "CPU" not in t.provider for t in timings.values())
-                else "cpu"
-            )
-        )
-        result.profile = LatencyProfile(
-            Device(device_name, kind, desc, provenance), timings, policy_timing
-        )
-    return result
+    return timings, policy_timing
+
+
+def _interrupted_timing(name: str, exc: KeyboardInterrupt) -> Timing | None:
+    """What a model measured before Ctrl-C: the Timing or the samples handed up in
+    ``exc.args`` (None when nothing was measured)."""
+    partial = exc.args[0] if exc.args else None
+    if isinstance(partial, Timing):
+        return partial
+    if partial:
+        return Timing(name, LatencySummary.of(partial), tuple(partial))
+    return None
+
+
+def _measured_profile(
+    device_name: str,
+    description: str,
+    timings: dict[str, Timing],
+    policy_timing: Timing | None,
+    incomplete: bool,
+) -> LatencyProfile:
+    """The ``measured`` profile of this machine from the timings."""
+    provenance = Provenance(
+        type="measured",
+        source="edge-buffet calibrate",
+        date=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        fingerprint=device_fingerprint(),
+        assumed=(),
+        incomplete=incomplete,
+    )
+    fp = provenance.fingerprint
+    desc = (
+        description
+        or f"{fp.get('cpu', '?')}, {fp.get('logical_cores', '?')} cores, onnxruntime {fp.get('onnxruntime', '?')}"
+    )
+    kind = _device_kind(fp, timings)
+    return LatencyProfile(Device(device_name, kind, desc, provenance), timings, policy_timing)
+
+
+def _device_kind(fp: Mapping[str, Any], timings: Mapping[str, Timing]) -> str:
+    """``jetson`` on a Jetson board, ``gpu`` when a model ran on another provider than the
+    CPU, else ``cpu``."""
+    if "board" in fp and "jetson" in str(fp["board"]).lower():
+        return "jetson"
+    if any(t.provider and "CPU" not in t.provider for t in timings.values()):
+        return "gpu"
+    return "cpu"
 
 
 def plot_latencies(profile: LatencyProfile, path: str | Path) -> None:

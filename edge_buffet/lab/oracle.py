@@ -61,26 +61,82 @@ def q_sweep(env: Any, sequence: int, follow: Any = None) -> ActionValues:
     """
     if env.fixed_k is None:
         raise InputError("exact action values need fixed latencies (latency mode quantile or mean)")
-    seq = env.seqs[sequence]
-    start, end = seq.start, seq.start + seq.length
-    n_act = len(env.names)
-    none = n_act  # "no prediction yet"
-    ks = [int(k) for k in env.fixed_k]
-    dets = [int(d) for d in env.det_index] + [-1]
-    two = env.extrapolation != "hold"
-    index, keys, pq = _state_index(env, sequence)
-    n = len(keys)
-    q_all = np.zeros((n, n_act))
-    value = np.zeros(n)
-    if isinstance(follow, (int, np.integer)):  # one action for every state
-        follow = np.full(n, int(follow), np.int64)
-    if follow is not None:
-        follow = np.asarray(follow, np.int64)
-        if follow.shape != (n,):
-            raise ValueError(f"follow needs one action per state ({n}), got {follow.shape}")
+    sweep = _Sweep.of(env, sequence, follow)
+    if sweep.two:  # one batch for every AP the sweep needs, instead of one AP at a time
+        needed: list[tuple[int, ...]] = []
 
-    def sweep(credit: Any) -> None:
-        for i in range(n - 1, -1, -1):  # states are ordered by t: successors come later
+        def record(*key: int) -> float:
+            needed.append(key)
+            return 0.0
+
+        sweep.run(record)
+        env.prefetch(needed)
+    sweep.run(env.credit_ap)
+    first = int(sweep.index[0, sweep.none, sweep.none if sweep.two else 0])
+    return ActionValues(sweep.keys, sweep.q, sweep.value, sweep.index, sweep.start, first)
+
+
+@dataclass
+class _Sweep:
+    """The dynamic programme of :func:`q_sweep` over the states of one sequence: ``q`` and
+    ``value`` are filled by :meth:`run`."""
+
+    env: Any
+    start: int
+    end: int
+    none: int  # the "no prediction yet" detector
+    ks: list[int]  # blocked frames per action
+    dets: list[int]  # table detector per action, and -1 for none
+    two: bool  # constant-velocity extrapolation: the state holds q too
+    index: npt.NDArray[np.int64]
+    keys: npt.NDArray[np.int64]
+    pq: npt.NDArray[np.int64]
+    follow: npt.NDArray[np.int64] | None
+    q: npt.NDArray[np.float64]
+    value: npt.NDArray[np.float64]
+
+    @classmethod
+    def of(cls, env: Any, sequence: int, follow: Any) -> _Sweep:
+        seq = env.seqs[sequence]
+        start, end = seq.start, seq.start + seq.length
+        n_act = len(env.names)
+        ks = [int(k) for k in env.fixed_k]
+        dets = [int(d) for d in env.det_index] + [-1]
+        two = env.extrapolation != "hold"
+        index, keys, pq = _state_index(env, sequence)
+        n = len(keys)
+        q_all = np.zeros((n, n_act))
+        value = np.zeros(n)
+        if isinstance(follow, (int, np.integer)):  # one action for every state
+            follow = np.full(n, int(follow), np.int64)
+        if follow is not None:
+            follow = np.asarray(follow, np.int64)
+            if follow.shape != (n,):
+                raise ValueError(f"follow needs one action per state ({n}), got {follow.shape}")
+        return cls(env, start, end, n_act, ks, dets, two, index, keys, pq, follow, q_all, value)
+
+    def run(self, credit: Any) -> None:
+        """One backward pass, ``credit(pred_det, pred_row, old_det, old_row, row)`` giving a
+        frame's AP."""
+        env, start, end, none, ks, dets, two = (
+            self.env,
+            self.start,
+            self.end,
+            self.none,
+            self.ks,
+            self.dets,
+            self.two,
+        )
+        index, keys, pq, follow, q_all, value = (
+            self.index,
+            self.keys,
+            self.pq,
+            self.follow,
+            self.q,
+            self.value,
+        )
+        n_act = q_all.shape[1]
+        for i in range(len(keys) - 1, -1, -1):  # states are ordered by t: successors come later
             t, _, prow, _ = (int(v) for v in keys[i])
             p, qq = int(pq[i, 0]), int(pq[i, 1])
             pdet, qdet = dets[p], dets[qq]
@@ -102,19 +158,6 @@ def q_sweep(env: Any, sequence: int, follow: Any = None) -> ActionValues:
                     r += value[j]
                 q_all[i, a] = r
             value[i] = q_all[i].max() if follow is None else q_all[i, follow[i]]
-
-    if two:  # one batch for every AP the sweep needs, instead of one AP at a time
-        needed: list[tuple[int, ...]] = []
-
-        def record(*key: int) -> float:
-            needed.append(key)
-            return 0.0
-
-        sweep(record)
-        env.prefetch(needed)
-    sweep(env.credit_ap)
-    first = int(index[0, none, none if two else 0])
-    return ActionValues(keys, q_all, value, index, start, first)
 
 
 def _state_index(

@@ -121,28 +121,7 @@ def export_policy(
     model, meta = _load_exportable(checkpoint)
     c = int(meta["channels"])
     out = Path(out)
-    doc = {
-        "format": FORMAT,
-        "actions": meta["actions"],
-        "observation": meta["observation"],
-        "channels": c,
-        "normalisation": "uint8 in, divided by 255 inside the graph",
-        "setting": meta["setting"],
-        "accounting": meta["accounting"],
-        "extrapolation": meta.get("extrapolation", "hold"),
-        "support": meta.get("support"),
-        "age_scale": meta.get("age_scale"),
-        "learner": meta.get("learner", "rainbow"),
-        "values": "scores"
-        if meta.get("learner") == "guided"
-        else "expected return (frame discount)"
-        if meta.get("discount", "decision") == "frame"
-        else "expected return",
-        "val_ap": meta.get("val_ap"),
-        "val_singles": meta.get("val_singles"),
-        "val_sequences": meta.get("val_sequences"),
-        "train_sequences": meta.get("train_sequences"),
-    }
+    doc = _policy_doc(meta, c)
     loser = lost_on_validation(doc)
     if safe and loser is not None:
         return {**export_single(out, doc, loser), "lost_to": loser}
@@ -170,6 +149,33 @@ def export_policy(
                 f"{check['argmax_equal']}; {out} was not written"
             )
     return {"path": str(out), **check, "lost_to": loser, **doc}
+
+
+def _policy_doc(meta: dict[str, Any], c: int) -> dict[str, Any]:
+    """The ``edge_buffet_policy`` metadata of a policy with ``c`` observation channels, from
+    its checkpoint's metadata."""
+    return {
+        "format": FORMAT,
+        "actions": meta["actions"],
+        "observation": meta["observation"],
+        "channels": c,
+        "normalisation": "uint8 in, divided by 255 inside the graph",
+        "setting": meta["setting"],
+        "accounting": meta["accounting"],
+        "extrapolation": meta.get("extrapolation", "hold"),
+        "support": meta.get("support"),
+        "age_scale": meta.get("age_scale"),
+        "learner": meta.get("learner", "rainbow"),
+        "values": "scores"
+        if meta.get("learner") == "guided"
+        else "expected return (frame discount)"
+        if meta.get("discount", "decision") == "frame"
+        else "expected return",
+        "val_ap": meta.get("val_ap"),
+        "val_singles": meta.get("val_singles"),
+        "val_sequences": meta.get("val_sequences"),
+        "train_sequences": meta.get("train_sequences"),
+    }
 
 
 def _match_torch(model: Any, path: Path, c: int, samples: int, seed: int) -> dict[str, Any]:

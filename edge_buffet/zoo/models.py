@@ -127,34 +127,9 @@ def build_detector(
     detector: the model resizes each frame by that factor before its backbone (the resize
     is part of the model, and of its ONNX graph) and returns boxes in input pixels.
     """
-    if not 0.1 <= input_scale <= 1.0:
-        raise InputError(f"input scale must lie in [0.1, 1], got {input_scale}")
-    if arch not in ARCHS:
-        raise InputError(
-            f"unknown detector architecture {arch!r}{suggest(arch, ARCHS)}; use {', '.join(ARCHS)}"
-        )
-    if num_classes < 1:
-        raise InputError(f"num_classes must be >= 1, got {num_classes}")
+    _check_build(arch, num_classes, input_scale)
     cfg = ARCHS[arch]
-    backbone: Any
-    if cfg.family == "resnet":
-        backbone = resnet_fpn_backbone(
-            backbone_name=cfg.backbone,
-            weights=None,
-            norm_layer=nn.BatchNorm2d,
-            trainable_layers=5,
-            returned_layers=[2, 3, 4],
-            extra_blocks=LastLevelMaxPool(),
-        )
-        # resnet_fpn_backbone fixes 256 FPN channels; rebuild the FPN at the configured width
-        if cfg.fpn_channels != 256:
-            in_list = [blk[0].in_channels for blk in backbone.fpn.inner_blocks]
-            backbone.fpn = FeaturePyramidNetwork(in_list, cfg.fpn_channels, LastLevelMaxPool())
-            backbone.out_channels = cfg.fpn_channels
-        names = ["0", "1", "2"]
-    else:
-        backbone = TimmFpnBackbone(cfg.backbone, cfg.width, cfg.fpn_channels, **dict(cfg.timm_args))
-        names = ["0", "1", "2"]
+    backbone, names = _backbone(cfg)
     # strides 8, 16, 32 and the pool level; anchors from 16 px for small, far objects
     anchors = AnchorGenerator(
         sizes=((16,), (32,), (64,), (128,)), aspect_ratios=((0.5, 1.0, 2.0),) * 4
@@ -182,6 +157,46 @@ def build_detector(
         box_batch_size_per_image=roi_samples,
     )
     return model
+
+
+def _check_build(arch: str, num_classes: int, input_scale: float) -> None:
+    """Refuse an input scale outside [0.1, 1], an unknown architecture or no classes."""
+    if not 0.1 <= input_scale <= 1.0:
+        raise InputError(f"input scale must lie in [0.1, 1], got {input_scale}")
+    if arch not in ARCHS:
+        raise InputError(
+            f"unknown detector architecture {arch!r}{suggest(arch, ARCHS)}; use {', '.join(ARCHS)}"
+        )
+    if num_classes < 1:
+        raise InputError(f"num_classes must be >= 1, got {num_classes}")
+
+
+def _backbone(cfg: ArchConfig) -> tuple[Any, list[str]]:
+    """The backbone with its FPN, and the names of the feature maps the box head pools."""
+    backbone: Any
+    if cfg.family == "resnet":
+        backbone = _resnet_backbone(cfg)
+    else:
+        backbone = TimmFpnBackbone(cfg.backbone, cfg.width, cfg.fpn_channels, **dict(cfg.timm_args))
+    return backbone, ["0", "1", "2"]
+
+
+def _resnet_backbone(cfg: ArchConfig) -> Any:
+    """A torchvision ResNet with an FPN of ``cfg.fpn_channels`` and a max-pool level."""
+    backbone = resnet_fpn_backbone(
+        backbone_name=cfg.backbone,
+        weights=None,
+        norm_layer=nn.BatchNorm2d,
+        trainable_layers=5,
+        returned_layers=[2, 3, 4],
+        extra_blocks=LastLevelMaxPool(),
+    )
+    # resnet_fpn_backbone fixes 256 FPN channels; rebuild the FPN at the configured width
+    if cfg.fpn_channels != 256:
+        in_list = [blk[0].in_channels for blk in backbone.fpn.inner_blocks]
+        backbone.fpn = FeaturePyramidNetwork(in_list, cfg.fpn_channels, LastLevelMaxPool())
+        backbone.out_channels = cfg.fpn_channels
+    return backbone
 
 
 def count_parameters(model: nn.Module) -> int:
