@@ -30,9 +30,9 @@ from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.detectors.recorded import RecordedDetector
 from edge_buffet.lab.build import build_from_kitti
-from edge_buffet.stream.runner import Runtime, Scorer, make_policy
+from edge_buffet.stream.runner import FrameOutput, Runtime, Scorer, Sink, make_policy
 from edge_buffet.stream.sinks import JsonlSink
-from edge_buffet.stream.sources import Capture, TableSource
+from edge_buffet.stream.sources import TableSource
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -84,12 +84,12 @@ def synthetic_table(frames: int) -> PredictionTable:
     return PredictionTable.build(ds, sets, max_age=0, images=False)
 
 
-class RssProbe:
+class RssProbe(Sink):
     def __init__(self, every: int = 1000) -> None:
         self.every, self.proc, self.samples = every, psutil.Process(), []
 
-    def frame(self, rt: object, out: object, cap: Capture) -> None:
-        if cap.index % self.every == 0:
+    def write(self, out: FrameOutput) -> None:
+        if out.frame % self.every == 0:
             self.samples.append(self.proc.memory_info().rss / 2**20)
 
 

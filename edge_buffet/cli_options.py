@@ -268,6 +268,23 @@ group(
     description="Train one detector (torchvision Faster R-CNN).",
 )
 def detector_train(p: Args) -> None:
+    _detector_train_data(p)
+    _detector_train_schedule(p)
+    _detector_train_model(p)
+    p.add_argument(
+        "--max-iters",
+        type=bounded(int, 0, 10**12, "--max-iters"),
+        default=0,
+        help="stop after N iterations (0: no limit)",
+    )
+    add_seed(p, default=0)
+    add_threads(p, default=2)
+    add_flag(p, "--resume", "continue from OUT/checkpoint.pt")
+    add_quiet(p)
+
+
+def _detector_train_data(p: Args) -> None:
+    """What to train and on what: architecture, modality, data, output, split and folds."""
     p.add_argument(
         "--arch", required=True, help="fbnet-fpn-lite, resnet18-fpn-lite, fbnet-fpn or resnet50-fpn"
     )
@@ -291,6 +308,10 @@ def detector_train(p: Args) -> None:
         default=0,
         help="the fold to leave out",
     )
+
+
+def _detector_train_schedule(p: Args) -> None:
+    """Epochs, batch size, optimiser and learning-rate schedule."""
     p.add_argument("--epochs", type=bounded(int, 1, 10**6, "--epochs"), default=10)
     p.add_argument("--batch-size", type=bounded(int, 1, 65536, "--batch-size"), default=4)
     p.add_argument(
@@ -312,6 +333,10 @@ def detector_train(p: Args) -> None:
         default="constant",
         help="learning rate after warm-up (cosine: decays to 0 at the last iteration)",
     )
+
+
+def _detector_train_model(p: Args) -> None:
+    """Box-head sampling and input resolution of the model."""
     p.add_argument(
         "--roi-samples",
         type=int,
@@ -325,16 +350,6 @@ def detector_train(p: Args) -> None:
         help="resize each frame by this factor inside the model (default 1; 0.5: a "
         "half-resolution detector, boxes still in frame pixels)",
     )
-    p.add_argument(
-        "--max-iters",
-        type=bounded(int, 0, 10**12, "--max-iters"),
-        default=0,
-        help="stop after N iterations (0: no limit)",
-    )
-    add_seed(p, default=0)
-    add_threads(p, default=2)
-    add_flag(p, "--resume", "continue from OUT/checkpoint.pt")
-    add_quiet(p)
 
 
 @command(
@@ -380,6 +395,16 @@ def train(p: Args) -> None:
     )
     add_seed(p)
     add_threads(p)
+    _train_updates(p)
+    _train_learner(p)
+    _train_buffet(p)
+    _train_sequences(p)
+    add_flag(p, "--resume")
+    add_quiet(p)
+
+
+def _train_updates(p: Args) -> None:
+    """How the updates run and what the values mean: precision, discount, value support."""
     p.add_argument(
         "--precision",
         choices=["float32", "bf16"],
@@ -398,6 +423,10 @@ def train(p: Args) -> None:
         help="C51 value support's upper end: (1 + k_max) / (1 - gamma) (reward, default), "
         "or that capped at the longest training sequence's frame count (frames)",
     )
+
+
+def _train_learner(p: Args) -> None:
+    """Which learner, and the guided learner's target, rounds, epochs and ensemble."""
     p.add_argument(
         "--learner",
         choices=["rainbow", "rainbow-all", "guided"],
@@ -423,6 +452,10 @@ def train(p: Args) -> None:
             type=bounded(int, 1, hi, f"--{name}"),
             help=f"guided: {what}, at most {hi})",
         )
+
+
+def _train_buffet(p: Args) -> None:
+    """The buffet and the environment: detectors, observation, accounting, extrapolation."""
     add_csv(p, "--detectors", "the buffet: a subset of the table's detectors")
     p.add_argument(
         "--observation",
@@ -433,14 +466,16 @@ def train(p: Args) -> None:
     )
     add_accounting(p)
     add_extrapolate(p)
+
+
+def _train_sequences(p: Args) -> None:
+    """Which sequences train and which validate."""
     add_csv(p, "--train-sequences", "names or prefixes ending in * (default: all but validation)")
     add_csv(
         p,
         "--val-sequences",
         "validation sequences, never trained on (default: every 5th training sequence)",
     )
-    add_flag(p, "--resume")
-    add_quiet(p)
 
 
 group("export", "export a trained policy to ONNX", "Export trained models to ONNX.", "WHAT")
@@ -480,6 +515,8 @@ def export_policy(p: Args) -> None:
     "was lost mid-run (summary: source_lost), 130 a second signal.",
 )
 def run(p: Args) -> None:
+    """The source, the buffet and the policy, the clock; then :func:`_run_timing`,
+    :func:`_run_outputs`, the comparison and what is printed."""
     p.add_argument(
         "--source",
         help="video file, camera (0, /dev/video0), RTSP/HTTP URL, image folder, or a data set "
@@ -503,6 +540,32 @@ def run(p: Args) -> None:
         help="device[:PROFILE] (simulated device: profile latencies, seeded; default) or wall "
         "(real inference times on this machine)",
     )
+    _run_timing(p)
+    _run_outputs(p)
+    add_seed(p, default=0)
+    p.add_argument(
+        "--compare",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="then replay the same stream with each detector alone and print their AP beside "
+        "the run's (default: on for the bundled demo and for --table sources; a file or "
+        "folder source is read again, a live one cannot be)",
+    )
+    add_flag(
+        p,
+        "--allow-fallback",
+        "run a policy or buffet that cannot act on the source anyway, with the fallback "
+        "(said on stderr and in the summary's fallback): a detector the source cannot feed is "
+        "masked (the first one it can feed runs instead); with none it can feed, every frame is "
+        "answered with no boxes; --modality-source frames of another size are scaled to the "
+        "main source's (default: refuse before the first frame)",
+    )
+    add_json(p, "print the summary as JSON")
+    add_quiet(p, "no live console line")
+
+
+def _run_timing(p: Args) -> None:
+    """``run``'s timing: latencies, extrapolation, frame rate and count, pacing, faults."""
     p.add_argument("--latency-mode", choices=["quantile", "mean", "sampled"], default="quantile")
     add_extrapolate(p)
     p.add_argument(
@@ -529,6 +592,10 @@ def run(p: Args) -> None:
         help="frames a faulty detector stays masked (50)",
     )
     add_providers(p, "ONNX Runtime providers")
+
+
+def _run_outputs(p: Args) -> None:
+    """``run``'s output folder and extra output files."""
     add_out(
         p,
         "output folder (default ./edge-buffet-out): frames.jsonl as it goes, summary.json "
@@ -555,26 +622,6 @@ def run(p: Args) -> None:
         "to its last 32 KiB), .mkv (smaller; a kill loses the last 256 KiB) or .mp4 (renamed "
         "into place at the end)",
     )
-    add_seed(p, default=0)
-    p.add_argument(
-        "--compare",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="then replay the same stream with each detector alone and print their AP beside "
-        "the run's (default: on for the bundled demo and for --table sources; a file or "
-        "folder source is read again, a live one cannot be)",
-    )
-    add_flag(
-        p,
-        "--allow-fallback",
-        "run a policy or buffet that cannot act on the source anyway, with the fallback "
-        "(said on stderr and in the summary's fallback): a detector the source cannot feed is "
-        "masked (the first one it can feed runs instead); with none it can feed, every frame is "
-        "answered with no boxes; --modality-source frames of another size are scaled to the "
-        "main source's (default: refuse before the first frame)",
-    )
-    add_json(p, "print the summary as JSON")
-    add_quiet(p, "no live console line")
 
 
 @command(

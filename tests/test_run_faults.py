@@ -23,7 +23,7 @@ from edge_buffet.core.classes import ClassList
 from edge_buffet.core.detections import Detections
 from edge_buffet.core.latency import parse_profile
 from edge_buffet.stream.dispatch import TIMEOUT_FACTOR, TIMEOUT_FLOOR_MS, default_timeout_ms
-from edge_buffet.stream.runner import Runtime, make_policy
+from edge_buffet.stream.runner import Runtime, RuntimeSettings, Sink, make_policy
 from edge_buffet.stream.sources import (
     Capture,
     RedactedOutput,
@@ -111,7 +111,7 @@ def _workers():
     return sum(t.name == "edge-buffet-worker" for t in threading.enumerate())
 
 
-class Threads:
+class Threads(Sink):
     """A sink that counts threads at every frame (the most seen), and can, at frame
     ``release_at``, let ``hangs`` return and wait until the runtime sees it returned."""
 
@@ -121,7 +121,11 @@ class Threads:
         self.base_threads = threading.active_count()
         self.max_workers = self.max_threads = 0
 
-    def frame(self, rt, out, cap):
+    def start(self, rt):
+        self.rt = rt
+
+    def write(self, out):
+        rt = self.rt
         self.max_workers = max(self.max_workers, _workers() - self.base_workers)
         self.max_threads = max(self.max_threads, threading.active_count() - self.base_threads)
         if out.frame == self.release_at:
@@ -139,11 +143,10 @@ def _runtime(detectors, clock, sinks=(), **kw):
         make_policy(f"single:{names[0]}", names).policy,
         _profile(dict.fromkeys(names, 5.0)),
         kw.pop("fps", 10.0),
-        clock=clock,
+        RuntimeSettings(clock=clock, **kw),
         observation="none",
         sinks=list(sinks),
         keep_outputs=True,
-        **kw,
     )
 
 
@@ -233,7 +236,7 @@ def test_the_default_timeout_comes_from_the_profile_on_both_clocks():
             make_policy("single:fast", ["fast", "slow"]).policy,
             profile,
             10.0,
-            clock=clock,
+            RuntimeSettings(clock=clock),
             observation="none",
         )
         # max(1 s floor, 5 x p99): 40 ms -> the floor; 400 ms -> 2 s (no 30 s default)
@@ -245,8 +248,8 @@ def test_the_default_timeout_comes_from_the_profile_on_both_clocks():
         make_policy("single:fast", ["fast", "slow"]).policy,
         profile,
         10.0,
+        RuntimeSettings(timeout_ms=250),
         observation="none",
-        timeout_ms=250,
     )
     assert rt.timeouts_s == pytest.approx([0.25, 0.25])  # --timeout-ms: every detector
 

@@ -27,7 +27,7 @@ from edge_buffet.core.fileio import TEMP_TAG, atomic_write, create_temp_beside, 
 from edge_buffet.core.latency import parse_profile, profile_to_doc
 from edge_buffet.data.table import PredictionTable
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
-from edge_buffet.stream.runner import make_policy, run
+from edge_buffet.stream.runner import RuntimeSettings, Sink, make_policy, run
 from edge_buffet.stream.sinks import VideoSink, letterbox
 from edge_buffet.stream.sources import Capture, Source, SourceInfo
 
@@ -83,12 +83,15 @@ def _profile(names=("box",)):
 
 def _run(out, source=None, **kw):
     kw.setdefault("console", False)
+    fields = set(RuntimeSettings.__dataclass_fields__)
+    settings = RuntimeSettings(**{k: kw.pop(k) for k in list(kw) if k in fields})
     return run(
         source or Frames([(64, 48)] * 6),
         [BoxDetector()],
         make_policy("single:box", ["box"]),
         _profile(),
         out,
+        settings,
         **kw,
     )
 
@@ -253,13 +256,16 @@ def test_a_folder_in_use_by_a_live_run_is_refused_even_with_overwrite(tmp_path, 
 # ------------------------------------------------- 2. the marker, complete true/false
 
 
-class Probe:
+class Probe(Sink):
     """A sink that looks at the folder during the run, and stops it at ``stop_at``."""
 
     def __init__(self, out, stop_at=None):
         self.out, self.stop_at, self.seen = out, stop_at, []
 
-    def frame(self, rt, out, cap):
+    def start(self, rt):
+        self.rt = rt
+
+    def write(self, out):
         marker = self.out / "RUNNING"
         self.seen.append(
             (
@@ -268,7 +274,7 @@ class Probe:
             )
         )
         if out.frame == self.stop_at:
-            rt.stop()  # what the SIGINT/SIGTERM handler does
+            self.rt.stop()  # what the SIGINT/SIGTERM handler does
 
 
 def test_the_marker_is_there_during_the_run_and_gone_after(tmp_path):
@@ -344,7 +350,7 @@ def test_compare_keeps_the_marker_until_the_summary_with_the_comparison(
     out = tmp_path / "o"
     seen = []
 
-    def compare_singles(reopen, detectors, profile, **kw):
+    def compare_singles(reopen, detectors, profile, settings, **kw):
         seen.append(((out / "RUNNING").exists(), (out / "summary.json").exists()))
         return {"a": {}, "b": {}}
 
@@ -356,7 +362,7 @@ def test_compare_keeps_the_marker_until_the_summary_with_the_comparison(
     assert saved["singles"] == {"a": {}, "b": {}} and saved["complete"] is True
     assert saved["policy"] == "alternating" and not (out / "RUNNING").exists()
 
-    def interrupted(reopen, detectors, profile, **kw):
+    def interrupted(reopen, detectors, profile, settings, **kw):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(edge_buffet.stream.runner, "compare_singles", interrupted)
@@ -440,11 +446,10 @@ from edge_buffet.core.detections import Detections
 from edge_buffet.stream.sinks import VideoSink
 sink = VideoSink(Path(sys.argv[1]), 10.0)
 rng = np.random.default_rng(0)
-rt = SimpleNamespace(names=["x"])
-out = SimpleNamespace(source=None, dets=Detections.empty(), age=None)
 for i in range(10_000):
     img = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)  # noise: big encoded frames
-    sink.frame(rt, out, SimpleNamespace(images={"rgb": img}))
+    cap = SimpleNamespace(images={"rgb": img})
+    sink.append(SimpleNamespace(source=None, dets=Detections.empty(), age=None, capture=cap))
     print(i + 1, flush=True)
 """
 
@@ -547,8 +552,8 @@ def test_outputs_get_the_usual_permissions(tmp_path, umask):
     out = tmp_path / "o"
     modes = {}
 
-    class Marker:
-        def frame(self, rt, o, cap):
+    class Marker(Sink):
+        def write(self, o):
             modes.setdefault("RUNNING", _mode(out / "RUNNING"))
 
     old = os.umask(umask)
@@ -612,6 +617,6 @@ def test_an_unwritable_video_size_is_an_error_not_silence(tmp_path, monkeypatch)
     monkeypatch.setattr(outputs, "_writer", lambda *a: Closed())
 
     cap = SimpleNamespace(images={"rgb": np.zeros((10, 10, 3), np.uint8)})
-    out = SimpleNamespace(source=None, dets=Detections.empty(), age=None)
+    out = SimpleNamespace(source=None, dets=Detections.empty(), age=None, capture=cap)
     with pytest.raises(InputError, match=r"--video .*v.avi: OpenCV cannot write 10x10 frames"):
-        sink.frame(SimpleNamespace(names=[]), out, cap)
+        sink.append(out)

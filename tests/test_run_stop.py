@@ -25,7 +25,14 @@ from edge_buffet.core.classes import ClassList
 from edge_buffet.core.detections import Detections
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.latency import parse_profile
-from edge_buffet.stream.runner import EXIT_SOURCE_LOST, make_policy, open_source, run
+from edge_buffet.stream.runner import (
+    EXIT_SOURCE_LOST,
+    RuntimeSettings,
+    Sink,
+    make_policy,
+    open_source,
+    run,
+)
 from edge_buffet.stream.sources import (
     Capture,
     Counter,
@@ -110,7 +117,7 @@ class FakeLive(LiveSource):
         self.released.append(self.reading)
 
 
-class Grab:
+class Grab(Sink):
     """A sink that hands the test the runtime (to stop it) once the run starts."""
 
     def __init__(self):
@@ -120,9 +127,6 @@ class Grab:
     def start(self, rt):
         self.rt = rt
         self.started.set()
-
-    def frame(self, rt, out, cap):
-        pass
 
 
 def _in_thread(fn, timeout=30.0):
@@ -145,7 +149,14 @@ def _run(source, out, detectors=None, policy="single:box", **kw):
     detectors = detectors or [BoxDetector()]
     names = [d.name for d in detectors]
     kw.setdefault("console", False)
-    return run(source, detectors, make_policy(policy, names), _profile(names), out, **kw)
+    settings = _settings(kw)
+    return run(source, detectors, make_policy(policy, names), _profile(names), out, settings, **kw)
+
+
+def _settings(kw):
+    """The runtime's settings among ``kw`` (taken out of it)."""
+    fields = set(RuntimeSettings.__dataclass_fields__)
+    return RuntimeSettings(**{k: kw.pop(k) for k in list(kw) if k in fields})
 
 
 def _frame_lines(out):
@@ -670,13 +681,13 @@ def test_a_lost_tcp_stream_exits_3_and_a_file_that_ends_is_no_loss(tmp_path):
 # ------------------------------------------------- wall clock: a consumer that falls behind
 
 
-class SlowSink:
+class SlowSink(Sink):
     """A sink that takes ``seconds`` per frame (a slow display or disk)."""
 
     def __init__(self, seconds):
         self.seconds = seconds
 
-    def frame(self, rt, out, cap):
+    def write(self, out):
         time.sleep(self.seconds)
 
 
@@ -720,7 +731,7 @@ def test_a_slow_policy_on_the_wall_clock_makes_late_outputs_that_are_counted(tmp
     choice = make_policy("single:box", ["box"])
     choice.policy = SlowPolicy(choice.policy, 0.12)  # 2.4 periods per decision at 20 fps
     src = ImageFolderSource(_folder(tmp_path), fps=20)
-    doc = run(src, [BoxDetector()], choice, _profile(), out, clock="wall", console=False)
+    doc = run(src, [BoxDetector()], choice, _profile(), out, RuntimeSettings("wall"), console=False)
     lines = _frame_lines(out)
     assert doc["outputs"] + doc["dropped"] == 20 and doc["deadline_misses"] >= 1
     assert sum(x["late"] for x in lines) == doc["deadline_misses"]

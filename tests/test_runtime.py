@@ -25,7 +25,7 @@ from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.detectors.recorded import RecordedDetector
 from edge_buffet.lab.env import BuffetEnv, play
 from edge_buffet.stream.extrapolate import extrapolate
-from edge_buffet.stream.runner import Runtime, Scorer, make_policy, summarize
+from edge_buffet.stream.runner import Runtime, RuntimeSettings, Scorer, Sink, make_policy, summarize
 from edge_buffet.stream.sources import TableSource, redact
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
@@ -86,10 +86,7 @@ def _runtime(table, profile, policy_spec, mode, extrapolation, seed=0, sinks=())
         choice.policy,
         profile,
         10.0,
-        clock="device",
-        latency_mode=mode,
-        seed=seed,
-        extrapolation=extrapolation,
+        RuntimeSettings(clock="device", latency_mode=mode, seed=seed, extrapolation=extrapolation),
         observation=choice.observation,
         classes=len(table.classes),
         rank=choice.rank,
@@ -242,14 +239,18 @@ class Flaky:
         return self.inner.detect(frame)
 
 
-class Release:
+class Release(Sink):
     """A sink that, at frame ``at``, lets ``flaky``'s hung call return and waits until the
     runtime sees it returned (so the test does not depend on thread timing)."""
 
     def __init__(self, flaky, at):
         self.flaky, self.at = flaky, at
 
-    def frame(self, rt, out, cap):
+    def start(self, rt):
+        self.rt = rt
+
+    def write(self, out):
+        rt = self.rt
         if out.frame == self.at:
             self.flaky.release.set()
             deadline = time.monotonic() + 10
@@ -266,9 +267,8 @@ def test_faults_mask_the_detector_and_every_frame_still_gets_its_output(table):
         make_policy("single:fast", NAMES).policy,
         profile,
         10.0,
+        RuntimeSettings(timeout_ms=300, cooldown=2),
         observation="none",
-        timeout_ms=300,
-        cooldown=2,
         keep_outputs=True,
         sinks=[Release(flaky, 24)],
     )
@@ -547,7 +547,7 @@ def test_wall_clock_uses_results_from_the_first_deadline_they_beat(table, tmp_pa
         make_policy("single:slow", NAMES).policy,
         _profile(),
         10.0,
-        clock="wall",
+        RuntimeSettings(clock="wall"),
         observation="none",
         sinks=[JsonlSink(tmp_path / "f.jsonl", ("car", "pedestrian")), scorer],
         keep_outputs=True,
@@ -675,9 +675,9 @@ def test_soak_short_run_emits_every_frame_in_flat_memory(tmp_path):
     )
     proc, rss = psutil.Process(), []
 
-    class Probe:
-        def frame(self, rt, out, cap):
-            if cap.index % 500 == 0:
+    class Probe(Sink):
+        def write(self, out):
+            if out.frame % 500 == 0:
                 rss.append(proc.memory_info().rss)
 
     rt = Runtime(
@@ -718,8 +718,8 @@ def test_a_failed_decision_frame_keeps_the_latest_prediction_in_both_accountings
         make_policy("single:fast", NAMES).policy,
         _profile(),
         10.0,
+        RuntimeSettings(cooldown=0),
         observation="none",
-        cooldown=0,
         sinks=[scorer],
         keep_outputs=True,
     )
@@ -819,7 +819,7 @@ def test_decision_state_observations_equal_the_env_at_every_decision(
         pol_rt,
         profile,
         10.0,
-        latency_mode=mode,
+        RuntimeSettings(latency_mode=mode),
         observation=kind,
         classes=classes,
         keep_outputs=True,

@@ -11,9 +11,18 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, TypedDict
 
 from edge_buffet.core.errors import InputError
+from edge_buffet.stream.dispatch import RuntimeSettings
+
+if TYPE_CHECKING:
+    from edge_buffet.core.classes import ClassList
+    from edge_buffet.core.latency import LatencyProfile
+    from edge_buffet.data.table import PredictionTable
+    from edge_buffet.detectors.base import Detector
+    from edge_buffet.stream.runner import RunSummary, StreamOptions
+    from edge_buffet.stream.sources import Source
 
 #: the bundled demo's portfolio and policy
 DEMO_DIR = Path(__file__).parent.parent / "assets" / "demo"
@@ -21,9 +30,20 @@ DEMO_DIR = Path(__file__).parent.parent / "assets" / "demo"
 DEMO_FRAMES = 600
 
 
+class Outputs(TypedDict):
+    """The optional outputs, as :func:`~edge_buffet.stream.runner.run` takes them."""
+
+    mot: Path | None
+    coco: Path | None
+    video: Path | None
+    overwrite: bool
+
+
 @dataclass
 class RunConfig:
-    """What a run needs: the options of ``edge-buffet run`` (the same names and defaults)."""
+    """What a run needs: the options of ``edge-buffet run`` (the same names and defaults;
+    the runtime's settings, :class:`~edge_buffet.stream.dispatch.RuntimeSettings`, come
+    from them by :meth:`settings`)."""
 
     source: str | None = None
     """video, camera, URL, image folder or data set; None (and no ``table``): the demo"""
@@ -64,9 +84,22 @@ class RunConfig:
         """No source and no table: the bundled demo."""
         return self.source is None and self.table is None
 
-    def outputs(self) -> dict[str, Any]:
+    def outputs(self) -> Outputs:
         """The optional outputs, as :func:`~edge_buffet.stream.runner.run` takes them."""
-        return dict(mot=self.mot, coco=self.coco, video=self.video, overwrite=self.overwrite)
+        return Outputs(mot=self.mot, coco=self.coco, video=self.video, overwrite=self.overwrite)
+
+    def settings(self) -> RuntimeSettings:
+        """The runtime's settings: the clock (its profile aside), the latency mode, the
+        seed, the extrapolation, the timeout, the cool-down, ``realtime``."""
+        return RuntimeSettings(
+            clock=self.clock_and_profile()[0],
+            latency_mode=self.latency_mode,
+            seed=self.seed,
+            extrapolation=self.extrapolate,
+            timeout_ms=self.timeout_ms,
+            cooldown=self.cooldown,
+            realtime=self.realtime,
+        )
 
     def clock_and_profile(self) -> tuple[str, str]:
         """``clock`` split into the clock and the profile it names (else ``profile``)."""
@@ -76,7 +109,7 @@ class RunConfig:
         return clock, clock_profile or self.profile
 
 
-def open_stream(cfg: RunConfig, table: Any = None) -> Any:
+def open_stream(cfg: RunConfig, table: PredictionTable | None = None) -> Source:
     """The run's source (opened anew at each call): the demo stream, or ``cfg.source``
     merged with its ``modality_source`` items."""
     from edge_buffet.stream.runner import open_source
@@ -93,7 +126,7 @@ def open_stream(cfg: RunConfig, table: Any = None) -> Any:
     if cfg.modality_source:
         from edge_buffet.stream.sources import MergedSource
 
-        extra = {}
+        extra: dict[str, Source] = {}
         for item in cfg.modality_source:
             modality, sep, spec = item.partition("=")
             if not sep or not modality or not spec:
@@ -104,8 +137,8 @@ def open_stream(cfg: RunConfig, table: Any = None) -> Any:
 
 
 def build_buffet(
-    cfg: RunConfig, profile: Any, source: Any, table: Any = None
-) -> tuple[list[Any], Any]:
+    cfg: RunConfig, profile: LatencyProfile, source: Source, table: PredictionTable | None = None
+) -> tuple[list[Detector], ClassList | None]:
     """The detectors and the class list: a table's recorded detectors (no portfolio
     given), else the portfolio's (the demo's by default), checked against ``profile``."""
     if table is not None and cfg.portfolio is None:
@@ -122,7 +155,12 @@ def build_buffet(
     return detectors, ClassList(portfolio.classes) if portfolio.classes else source.info.classes
 
 
-def default_policy(cfg: RunConfig, detectors: Sequence[Any], source: Any, table: Any) -> str:
+def default_policy(
+    cfg: RunConfig,
+    detectors: Sequence[Detector],
+    source: Source,
+    table: PredictionTable | None,
+) -> str:
     """The policy when none is given: the demo's (demo buffet, no table), else the lighting
     heuristic where the source feeds both its detectors, else the first detector it feeds."""
     from edge_buffet.stream.runner import can_feed
@@ -136,7 +174,7 @@ def default_policy(cfg: RunConfig, detectors: Sequence[Any], source: Any, table:
     return f"single:{fed[0]}"
 
 
-def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> RunSummary:
     """Run the buffet as ``cfg`` says and return the summary (also in ``cfg.out``/
     summary.json), with ``"policy"`` (the policy run) and, with the comparison,
     ``"singles"`` (:func:`~edge_buffet.stream.runner.compare_singles`). The outputs are checked
@@ -147,8 +185,8 @@ def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> d
 
     # the outputs first: nothing is read (source, table) before they are known to be fine
     check_outputs(cfg.out, **cfg.outputs())
-    clock, profile_name = cfg.clock_and_profile()
-    profile = load_profile(profile_name)
+    settings = cfg.settings()
+    profile = load_profile(cfg.clock_and_profile()[1])
     table = None
     if cfg.table is not None:
         from edge_buffet.data.table import PredictionTable
@@ -165,31 +203,31 @@ def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> d
     choice = make_policy(policy, [d.name for d in detectors], cfg.seed)
     if choice.note and report is not None:
         report(choice.note)
-    same = ("latency_mode", "seed", "fps", "realtime", "timeout_ms", "cooldown", "allow_fallback")
-    kw: dict[str, Any] = {name: getattr(cfg, name) for name in same}
-    kw.update(
-        clock=clock,
-        extrapolation=cfg.extrapolate,
-        class_names=classes.names if classes is not None else None,
-        limit=None if cfg.demo else cfg.frames,
-    )
+    stream: StreamOptions = {
+        "fps": cfg.fps,
+        "allow_fallback": cfg.allow_fallback,
+        "class_names": classes.names if classes is not None else None,
+        "limit": None if cfg.demo else cfg.frames,
+    }
     # finish=False: the RUNNING marker stays until the summary (with the comparison) is in
+    outputs = cfg.outputs()
     doc = run(
         source,
         detectors,
         choice,
         profile,
         cfg.out,
+        settings,
         console=cfg.console,
         finish=False,
-        **cfg.outputs(),
-        **kw,
+        **outputs,
+        **stream,
     )
     doc["policy"] = policy
     try:
         if compare and doc.get("frame_ap") and not doc["stopped_early"]:
             doc["singles"] = compare_singles(
-                lambda: open_stream(cfg, table), detectors, profile, **kw
+                lambda: open_stream(cfg, table), detectors, profile, settings, **stream
             )
     finally:
         finish_run(cfg.out, doc)

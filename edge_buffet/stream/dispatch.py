@@ -9,6 +9,16 @@ profile (:class:`~edge_buffet.core.latency.LatencyModel`, the same draws as ``Bu
 whatever the detector really took here; with ``clock="wall"`` a worker thread runs the
 detector and the result is used from the first deadline it beats.
 
+The per-frame logic is :meth:`Runtime.step` (one capture in, its :class:`FrameOutput`
+out; :meth:`Runtime.run` steps a stream between :meth:`~Runtime.begin` and
+:meth:`~Runtime.end`); what differs between the clocks is two small strategies,
+:class:`DeviceClock` and :class:`WallClock`: when a frame is there, how many frames a
+detection blocks, how it is dispatched (at once, or to the worker), when its result is
+usable, and when the frame is answered. The settings a runtime schedules with are a
+frozen :class:`RuntimeSettings`, which :func:`~edge_buffet.stream.runner.run` and
+:class:`~edge_buffet.stream.config.RunConfig` share; every output goes to the
+:class:`Sink` s, each output record carrying what a sink needs.
+
 The paper's accounting (eq. 1) credits a decision frame with its own prediction even when
 it came late; those credits are kept too (``paper`` fields), so a run can be scored both
 ways. One thread (the caller's) owns every piece of scheduler state; workers only run
@@ -44,9 +54,10 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TypedDict, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
 from edge_buffet.core.detections import Detections
 from edge_buffet.core.errors import InputError
@@ -55,6 +66,7 @@ from edge_buffet.core.timeline import ready_frame
 from edge_buffet.detectors.base import Detector
 from edge_buffet.stream.extrapolate import check_extrapolation, extrapolate
 from edge_buffet.stream.observe import (
+    U8,
     DecisionState,
     build_observation,
     default_age_scale,
@@ -62,7 +74,15 @@ from edge_buffet.stream.observe import (
     parse_observation,
 )
 from edge_buffet.stream.policies import Policy
-from edge_buffet.stream.sources import STOP_POLL_S, Capture, Source, max_gap, wait_for
+from edge_buffet.stream.sources import (
+    STOP_POLL_S,
+    Capture,
+    Counter,
+    Image,
+    Source,
+    max_gap,
+    wait_for,
+)
 
 #: the error of a decision whose detection was abandoned because the run stopped
 STOPPED = "stopped"
@@ -114,15 +134,6 @@ def carry(
     return extrapolate(method, before.dets, before.frame, latest.dets, latest.frame, frame, size)
 
 
-class Sink(Protocol):
-    """What a runtime hands every frame's output to (a file writer, a scorer, a display):
-    ``frame`` is called once per frame, in order, on the scheduler's thread. A sink may
-    also have ``start(rt)`` (before the first frame), ``event(dict)`` (a detector fault)
-    and ``close(rt)`` (after the last frame, also when the run raises)."""
-
-    def frame(self, rt: Runtime, out: FrameOutput, cap: Capture) -> None: ...
-
-
 @dataclass(frozen=True)
 class Prediction:
     """A detector's result: made by action ``action`` on frame ``frame``."""
@@ -134,7 +145,8 @@ class Prediction:
 
 @dataclass
 class FrameOutput:
-    """What one frame was answered with, at its deadline."""
+    """What one frame was answered with, at its deadline, and everything a sink needs to
+    write it (the record travels alone: a sink never reads the runtime)."""
 
     frame: int
     capture_time: float
@@ -145,10 +157,108 @@ class FrameOutput:
     decision: int | None  # action dispatched on this frame, if any
     blocked: int | None
     late: bool  # emitted after its deadline (wall clock)
+    #: the capture answered (its images, ground truth and size)
+    capture: Capture | None = None
+    #: the name of the detector whose prediction is carried (None: none yet)
+    detector: str | None = None
+    #: the name of the detector dispatched on this frame (None: no decision)
+    decision_name: str | None = None
+    #: the decision dispatched on this frame: its record, which the wall clock completes
+    #: later (its result, error and ``used_from``)
+    dispatched: Decision | None = None
+    #: the decision whose result became usable at this frame (None: none did)
+    ready: Decision | None = None
 
     @property
     def age(self) -> int | None:
         return None if self.source is None else self.frame - self.source.frame
+
+
+class FaultEvent(TypedDict):
+    """A detector fault, as the summary's events and ``frames.jsonl``'s fault lines hold it."""
+
+    frame: int
+    detector: str
+    fault: str
+    detail: str
+    masked_until: int
+
+
+_S = TypeVar("_S", bound="Sink")
+
+
+class Sink:
+    """What a runtime hands every frame's output to (a file writer, a scorer, a display),
+    on the scheduler's thread, in order: :meth:`start` before the first frame,
+    :meth:`append` once per frame, :meth:`event` per detector fault, :meth:`close` after
+    the last frame (also when the run raises). Every hook but :meth:`write` does nothing
+    here; a subclass writes each output in :meth:`write`.
+
+    A sink is also a context manager, for use without a runtime::
+
+        with JsonlSink(path, names) as sink:
+            sink.append(output)
+
+    Leaving the block closes it; an exception before the first :meth:`append` discards
+    it instead (:meth:`discard`: a file sink removes what it wrote)."""
+
+    #: outputs appended so far
+    appended: int = 0
+
+    def start(self, runtime: Runtime) -> None:
+        """The run is about to start (a sink that needs to stop it may keep ``runtime``)."""
+
+    def append(self, out: FrameOutput) -> None:
+        """One frame's output: counted, then :meth:`write`."""
+        self.appended += 1
+        self.write(out)
+
+    def write(self, out: FrameOutput) -> None:
+        """Write one frame's output (nothing here)."""
+
+    def event(self, event: FaultEvent) -> None:
+        """A detector fault (nothing here)."""
+
+    def close(self) -> None:
+        """After the last frame (nothing here)."""
+
+    def discard(self) -> None:
+        """A run that failed before its first frame: remove what was written (here: the
+        same as :meth:`close`)."""
+        self.close()
+
+    def __enter__(self: _S) -> _S:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if exc_type is not None and not self.appended:
+            self.discard()
+        else:
+            self.close()
+
+
+@dataclass(frozen=True)
+class RuntimeSettings:
+    """How a runtime schedules, whatever the buffet and the policy: what
+    :class:`Runtime`, :func:`~edge_buffet.stream.runner.run` and
+    :class:`~edge_buffet.stream.config.RunConfig` share."""
+
+    #: ``device`` (latencies drawn from the profile) or ``wall`` (real inference times)
+    clock: str = "device"
+    latency_mode: str = "quantile"
+    quantile: float = 0.99
+    seed: int = 0
+    extrapolation: str = "hold"
+    #: one timeout for every detector (None: each one's :func:`default_timeout_ms`)
+    timeout_ms: float | None = None
+    #: frames a faulty detector stays masked
+    cooldown: int = 50
+    #: device clock: pace at the frame rate
+    realtime: bool = False
+
+
+#: the settings of a runtime given none
+DEFAULT_SETTINGS = RuntimeSettings()
 
 
 @dataclass
@@ -181,7 +291,7 @@ class Stats:
     faults: dict[str, int] = field(default_factory=dict)
     #: jumps in capture times not slept through (see sources.max_gap)
     discontinuities: int = 0
-    events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=1000))
+    events: deque[FaultEvent] = field(default_factory=lambda: deque(maxlen=1000))
     overhead_ms: deque[float] = field(default_factory=_recent)
     policy_ms: deque[float] = field(default_factory=_recent)
     latency_ms: dict[str, deque[float]] = field(default_factory=dict)
@@ -200,16 +310,21 @@ class Health:
     def fail(self, action: int, frame: int) -> None:
         self.until[action] = frame + self.cooldown
 
-    def ok(self, frame: int) -> np.ndarray:
+    def ok(self, frame: int) -> npt.NDArray[np.bool_]:
         return self.until < frame
+
+
+#: a detection a worker runs, and what it gives back: (ticket, its boxes or exception, ms)
+Job = Callable[[], Detections]
+Result = tuple[int, "Detections | Exception", float]
 
 
 class Worker:
     """One thread that runs one detection at a time (the device) and queues the result."""
 
     def __init__(self) -> None:
-        self.jobs: queue.Queue[Any] = queue.Queue(maxsize=1)
-        self.results: queue.Queue[tuple[int, Any, float]] = queue.Queue()
+        self.jobs: queue.Queue[tuple[int, Job] | None] = queue.Queue(maxsize=1)
+        self.results: queue.Queue[Result] = queue.Queue()
         #: the action of the detection submitted and not returned yet (None: idle)
         self.action: int | None = None
         self._closing = False
@@ -224,7 +339,7 @@ class Worker:
             ticket, fn = job
             t0 = time.perf_counter()
             try:
-                out: Any = fn()
+                out: Detections | Exception = fn()
             except Exception as exc:  # any detector failure is a fault, not a crash
                 out = exc
             self.action = None  # before the result: whoever gets it may submit the next job
@@ -232,7 +347,7 @@ class Worker:
             if self._closing:
                 return
 
-    def submit(self, ticket: int, action: int, fn: Callable[[], Any]) -> None:
+    def submit(self, ticket: int, action: int, fn: Job) -> None:
         self.action = action
         self.jobs.put((ticket, fn))
 
@@ -256,11 +371,11 @@ class Worker:
 #: detector: ``id(detector) -> (detector, its worker)``. Shared by every runtime of the
 #: process (a comparison runs the same detector objects again): a detector in here is
 #: masked until its call returns, so it never has more than one abandoned worker.
-_ABANDONED: dict[int, tuple[Any, Worker]] = {}
+_ABANDONED: dict[int, tuple[Detector, Worker]] = {}
 _ABANDONED_LOCK = threading.Lock()
 
 
-def abandoned_worker(detector: Any) -> Worker | None:
+def abandoned_worker(detector: Detector) -> Worker | None:
     """The worker of ``detector``'s abandoned detection, while that call has not
     returned (None once it has, or if none was abandoned)."""
     with _ABANDONED_LOCK:
@@ -273,7 +388,7 @@ def abandoned_worker(detector: Any) -> Worker | None:
         return None
 
 
-def check_detections(dets: Any, size: tuple[float, float] | None) -> Detections:
+def check_detections(dets: object, size: tuple[float, float] | None) -> Detections:
     """A detector's output, or ValueError saying what is wrong with it."""
     if not isinstance(dets, Detections):
         raise ValueError(f"returned {type(dets).__name__}, not Detections")
@@ -284,8 +399,165 @@ def check_detections(dets: Any, size: tuple[float, float] | None) -> Detections:
     return dets
 
 
+#: a policy's actions in preference order for an observation, given the decision's info
+#: and the allowed actions (masking takes the first allowed one)
+Ranker = Callable[["U8 | None", dict[str, float], "npt.NDArray[np.bool_]"], list[int]]
+
+
+class DeviceClock:
+    """The device clock: a detection's blocked frames come from the latency profile, it
+    runs at once (on the worker, under its timeout) and its result is used from its ready
+    frame; with ``realtime`` each frame is answered no earlier than one period after its
+    capture (paced from the first capture time, discontinuities not slept through)."""
+
+    def __init__(self, rt: Runtime) -> None:
+        self.rt = rt
+        self.t_start = time.perf_counter()
+        self.first_time: float | None = None
+        self.prev_time: float | None = None
+        self.bound = max_gap(rt.fps)
+
+    def arrive(self, cap: Capture) -> None:
+        """Before the frame's decision: the pacing's reference times."""
+        rt = self.rt
+        if self.first_time is None:
+            self.first_time = cap.capture_time
+        if rt.settings.realtime and self.prev_time is not None:
+            gap = cap.capture_time - self.prev_time
+            if abs(gap) > self.bound:  # paced one period after the frame before
+                rt.discontinuity(cap, gap)
+                self.first_time += gap - 1 / rt.fps
+        self.prev_time = cap.capture_time
+
+    def blocked(self, name: str) -> int:
+        return self.rt.latency.blocked_frames(name)
+
+    def dispatch(self, made: Decision, cap: Capture) -> float:
+        """Run the detection now; returns the milliseconds it took (not the scheduler's)."""
+        rt = self.rt
+        dets, error, ms = rt._dispatch_sync(made.action, cap)
+        made.latency_ms = ms
+        if error != STOPPED:  # abandoned by the stop: no fault, no timing
+            rt.stats.latency(rt.names[made.action], ms)
+        if error == "timeout":
+            made.error = error
+            rt._fault(made.action, cap.index, "timeout", rt._timeout_detail(made.action))
+        elif error:
+            made.error = error
+            if error != STOPPED:
+                rt._fault(made.action, cap.index, error.split(":")[0], error)
+        else:
+            assert dets is not None
+            made.result = Prediction(made.action, cap.index, dets)
+            rt._pending = made
+        return ms
+
+    def collect(self, cap: Capture) -> Decision | None:
+        """The pending decision whose result is usable from this frame, if any."""
+        pending = self.rt._pending
+        # >=: a frame number the source skipped (unreadable, dropped) must not stall it
+        if pending is not None and ready_frame(pending.frame, pending.blocked) <= cap.index:
+            self.rt._use(pending, cap.index)
+            return pending
+        return None
+
+    def answer(self, cap: Capture) -> tuple[float, bool]:
+        """The frame's emit time (its deadline), after the ``realtime`` pacing."""
+        rt = self.rt
+        if rt.settings.realtime:
+            assert self.first_time is not None
+            elapsed = time.perf_counter() - self.t_start
+            wait = (cap.capture_time - self.first_time) + 1 / rt.fps - elapsed
+            if wait > 0:
+                wait_for(rt._stop, wait)
+        return cap.capture_time + 1 / rt.fps, False
+
+    def finish(self) -> None:
+        """After the last frame: nothing is in flight on the device clock."""
+
+
+class WallClock:
+    """The wall clock: a worker thread runs the detection and its result is used from the
+    first deadline it beats. Deadlines and emit times are seconds since the run started,
+    the base of the sources' capture times (paced files, live readers); a frame is
+    ``late`` when it is answered more than half a period after its deadline. A capture
+    more than ``max_gap`` ahead of the clock (an unpaced source whose times jump) is a
+    discontinuity: the clock is moved to it instead of sleeping."""
+
+    def __init__(self, rt: Runtime) -> None:
+        self.rt = rt
+        rt._worker = Worker()
+        self.period = 1 / rt.fps
+        self.t0 = time.monotonic()
+        self.bound = max_gap(rt.fps)
+        self.last = -1  # the latest frame's index
+        self.deadline = 0.0  # the latest frame's deadline (monotonic)
+        self.started = 0.0  # when the pending detection was submitted
+
+    def arrive(self, cap: Capture) -> None:
+        """A frame is not there before its time: wait for it, or move the clock to it."""
+        self.last = cap.index
+        early = self.t0 + cap.capture_time - time.monotonic()
+        if early > self.bound:  # a jump in an unpaced source's times: not slept through
+            self.rt.discontinuity(cap, early)
+            self.t0 -= early
+        elif early > 0:  # a source that is not paced: a frame is not there before its time
+            wait_for(self.rt._stop, early)
+        # one period after its capture, or after now for a frame that came over a period late
+        now = time.monotonic() - self.t0
+        self.deadline = self.t0 + max(cap.capture_time, now - self.period) + self.period
+
+    def blocked(self, name: str) -> int:
+        return 0  # known when the result comes
+
+    def dispatch(self, made: Decision, cap: Capture) -> float:
+        """Submit the detection to the worker; returns 0 (the scheduler does not wait)."""
+        rt = self.rt
+        assert rt._worker is not None
+        rt._ticket += 1
+        rt._worker.submit(rt._ticket, made.action, rt._run_detector(made.action, cap))
+        rt._pending, self.started = made, time.monotonic()
+        return 0.0
+
+    def collect(self, cap: Capture) -> Decision | None:
+        """Wait for the pending result until this frame's deadline: the decision whose
+        result is usable from this frame, if it came (a fault or a timeout: none)."""
+        rt = self.rt
+        pending = rt._pending
+        if pending is None:
+            return None
+        assert rt._worker is not None
+        got = rt._result(rt._worker, max(0.0, self.deadline - time.monotonic()))
+        if got is None:
+            if not rt._stop.is_set() and (
+                time.monotonic() - self.started > rt.timeouts_s[pending.action]
+            ):
+                rt._timed_out(pending, cap.index)
+                rt._pending = None
+            return None
+        rt._pending = None
+        pending.blocked = cap.index - pending.frame
+        if not rt._returned(pending, got[1], got[2], cap.index):
+            return None
+        rt._use(pending, cap.index)
+        return pending
+
+    def answer(self, cap: Capture) -> tuple[float, bool]:
+        """The frame's emit time (now, since the start) and whether it is late."""
+        now = time.monotonic()
+        return now - self.t0, now > self.deadline + 0.5 * self.period
+
+    def finish(self) -> None:
+        """The source ended with a detection in flight: :meth:`Runtime._drain` it."""
+        if self.rt._pending is not None:
+            self.rt._drain(self.rt._pending, self.started, self.last)
+            self.rt._pending = None
+
+
 class Runtime:
-    """Schedules a buffet over a stream of captures (see the module docstring)."""
+    """Schedules a buffet over a stream of captures (see the module docstring): the
+    per-frame logic is :meth:`step` (one capture in, its output out), whose timing is
+    the clock's (:class:`DeviceClock`, :class:`WallClock`); :meth:`run` steps a stream."""
 
     def __init__(
         self,
@@ -293,67 +565,81 @@ class Runtime:
         policy: Policy,
         profile: LatencyProfile,
         fps: float,
+        settings: RuntimeSettings = DEFAULT_SETTINGS,
         *,
-        clock: str = "device",
-        latency_mode: str = "quantile",
-        quantile: float = 0.99,
-        seed: int = 0,
-        extrapolation: str = "hold",
         observation: str = "raster84",
         classes: int = 1,
-        timeout_ms: float | None = None,
-        cooldown: int = 50,
-        realtime: bool = False,
-        sinks: Iterable[Sink] = (),
-        rank: Callable[[Any, dict[str, Any], np.ndarray], list[int]] | None = None,
-        keep_outputs: bool = False,
+        rank: Ranker | None = None,
         age_scale: float | None = None,
+        sinks: Iterable[Sink] = (),
+        keep_outputs: bool = False,
     ) -> None:
-        if clock not in ("device", "wall"):
-            raise InputError(f"unknown clock {clock!r}; use device or wall")
+        if settings.clock not in ("device", "wall"):
+            raise InputError(f"unknown clock {settings.clock!r}; use device or wall")
         self.detectors = list(detectors)
         self.names = [d.name for d in self.detectors]
         profile.require(self.names)
+        self.settings = settings
         self.policy, self.profile, self.fps = policy, profile, float(fps)
-        self.clock, self.realtime = clock, realtime
-        self.latency = LatencyModel(profile, self.fps, latency_mode, quantile, seed=seed)
-        self.extrapolation = check_extrapolation(extrapolation)
+        self.clock, self.realtime = settings.clock, settings.realtime
+        self.latency = LatencyModel(
+            profile, self.fps, settings.latency_mode, settings.quantile, seed=settings.seed
+        )
+        self.extrapolation = check_extrapolation(settings.extrapolation)
         self.observation, self.classes = observation, classes
         self._spec = parse_observation(observation) if observation != "none" else None
-        want = getattr(policy, "meta", {}).get("channels") if self._spec is not None else None
-        if self._spec is not None and want is not None:
-            have = self._spec.channels(classes, len(self.detectors))
-            if int(want) != have:
-                raise InputError(
-                    f"{getattr(policy, 'path', 'the policy')}: observes {want} channels of "
-                    f"{observation}, which for {classes} classes and {len(self.detectors)} "
-                    f"detectors has {have} (a policy of another buffet or class list)"
-                )
+        self._check_channels()
         #: the age feature's scale: the policy's recorded one, else the buffet's largest
         #: blocked frames + 1 at the profile's quantile (as BuffetEnv computes it)
         self.age_scale = (
             float(age_scale)
             if age_scale is not None
-            else default_age_scale(profile, self.fps, self.names, quantile)
+            else default_age_scale(profile, self.fps, self.names, settings.quantile)
         )
         #: 84x84 RGB of the latest decision frames (the motion feature's reference)
-        self._rgb84_at: dict[int, np.ndarray] = {}
+        self._rgb84_at: dict[int, U8] = {}
         self.sinks = list(sinks)
         self.rank = rank
-        self.health = Health(len(self.detectors), cooldown)
+        self.health = Health(len(self.detectors), settings.cooldown)
         #: per action: the timeout in seconds (``timeout_ms`` for every detector, or each
         #: one's default_timeout_ms), and whether it is the default (for the fault lines)
         self.timeouts_s = [
-            (default_timeout_ms(profile, n) if timeout_ms is None else float(timeout_ms)) / 1e3
+            (default_timeout_ms(profile, n) if settings.timeout_ms is None else settings.timeout_ms)
+            / 1e3
             for n in self.names
         ]
-        self._default_timeouts = timeout_ms is None
+        self._default_timeouts = settings.timeout_ms is None
         self.stats = Stats()
         #: the latest decisions (all of them with ``keep_outputs``)
         self.decisions: deque[Decision] = deque(maxlen=None if keep_outputs else 64)
         self.outputs: list[FrameOutput] = []
         self.keep_outputs = keep_outputs
-        self.counter: Any = None  # the source's skipped-frame counter, when run() sets it
+        self.counter: Counter | None = None  # the source's skipped-frame counter
+        self._init_scheduler()
+
+    def _check_channels(self) -> None:
+        """Refuse a policy that observes another number of channels than this buffet's."""
+        want = getattr(self.policy, "meta", {}).get("channels") if self._spec is not None else None
+        if self._spec is not None and want is not None:
+            have = self._spec.channels(self.classes, len(self.detectors))
+            if int(want) != have:
+                raise InputError(
+                    f"{getattr(self.policy, 'path', 'the policy')}: observes {want} channels "
+                    f"of {self.observation}, which for {self.classes} classes and "
+                    f"{len(self.detectors)} detectors has {have} (a policy of another buffet "
+                    "or class list)"
+                )
+
+    def _init_scheduler(self) -> None:
+        """The scheduler's state: the predictions carried, the detection in flight, the
+        workers (and the hung ones, from the process's _ABANDONED), the stop."""
+        #: the latest prediction usable, and the one before it (the velocity's)
+        self._latest: Prediction | None = None
+        self._before: Prediction | None = None
+        #: the decision dispatched whose result is not usable yet
+        self._pending: Decision | None = None
+        #: the clock's strategy, made when the run starts (:meth:`begin`)
+        self._timing: DeviceClock | WallClock | None = None
         #: workers abandoned with a detection that has not returned, by action: the
         #: action is masked until it returns (seeded from the process's _ABANDONED)
         self._hung: dict[int, Worker] = {}
@@ -420,7 +706,7 @@ class Runtime:
                 file=sys.stderr,
             )
 
-    def _result(self, worker: Worker, timeout: float) -> tuple[int, Any, float] | None:
+    def _result(self, worker: Worker, timeout: float) -> Result | None:
         """The worker's next result within ``timeout`` seconds, or None (timed out, or the
         run was stopped: the wait looks at the stop every STOP_POLL_S)."""
         end = time.monotonic() + timeout
@@ -432,10 +718,10 @@ class Runtime:
                 if left <= STOP_POLL_S or self._stop.is_set():
                     return None
 
-    def _choose(self, cap: Capture, latest: Prediction | None) -> tuple[int, float]:
-        t0 = time.perf_counter()
+    def _allowed(self, cap: Capture) -> npt.NDArray[np.bool_]:
+        """The actions that may run on ``cap``: healthy, not hung, and fed by it."""
         self._forget_returned()
-        allowed = self.health.ok(cap.index) & np.array(
+        return self.health.ok(cap.index) & np.array(
             [
                 a not in self._hung
                 and (
@@ -446,46 +732,20 @@ class Runtime:
                 for a, d in enumerate(self.detectors)
             ]
         )
+
+    def _choose(self, cap: Capture, latest: Prediction | None) -> tuple[int, float]:
+        """The action the policy picks for ``cap`` (-1: none is allowed), and the
+        milliseconds the choice took."""
+        t0 = time.perf_counter()
+        allowed = self._allowed(cap)
         if not allowed.any():
             return -1, (time.perf_counter() - t0) * 1e3
-        size = cap.size
-        age = 0 if latest is None else cap.index - latest.frame
-        obs = None
         rgb = cap.images.get("rgb")
         mean = cap.mean_pixel  # the sources compute it from the RGB frame they read
         if not np.isfinite(mean) and rgb is not None:  # RGB from a second source
             mean = float(rgb.mean())
-        if self._spec is not None:
-            state = None
-            rgb84 = cap.rgb84
-            if self._spec.features:
-                if rgb84 is None and rgb is not None and self._spec.needs_images:
-                    rgb84 = observation(rgb)
-                if rgb84 is not None and "motion" in self._spec.features:
-                    self._rgb84_at[cap.index] = rgb84
-                    for old in [f for f in self._rgb84_at if f < cap.index - 4 * self.age_scale]:
-                        del self._rgb84_at[old]
-                state = DecisionState(
-                    actions=len(self.detectors),
-                    age_scale=self.age_scale,
-                    prev_action=-1 if latest is None else latest.action,
-                    age=age,
-                    boxes=0 if latest is None else len(latest.dets),
-                    mean_pixel=mean,
-                    rgb84=rgb84,
-                    prev_rgb84=None if latest is None else self._rgb84_at.get(latest.frame),
-                )
-            obs = build_observation(
-                self.observation,
-                rgb,
-                None if latest is None else latest.dets,
-                size,
-                self.classes,
-                age,
-                rgb84,
-                state,
-            )
-        info = {"row": cap.index, "mean_pixel": mean}
+        obs = self._observe(cap, latest, rgb, mean) if self._spec is not None else None
+        info: dict[str, float] = {"row": cap.index, "mean_pixel": mean}
         if self.rank is not None:
             order = self.rank(obs, info, allowed)
         else:
@@ -494,30 +754,64 @@ class Runtime:
         action = next(a for a in order if allowed[a])
         return action, (time.perf_counter() - t0) * 1e3
 
+    def _observe(
+        self, cap: Capture, latest: Prediction | None, rgb: Image | None, mean: float
+    ) -> U8:
+        """The policy's observation of ``cap`` (its decision state from ``latest``)."""
+        assert self._spec is not None
+        age = 0 if latest is None else cap.index - latest.frame
+        state = None
+        rgb84 = cap.rgb84
+        if self._spec.features:
+            if rgb84 is None and rgb is not None and self._spec.needs_images:
+                rgb84 = observation(rgb)
+            if rgb84 is not None and "motion" in self._spec.features:
+                self._rgb84_at[cap.index] = rgb84
+                for old in [f for f in self._rgb84_at if f < cap.index - 4 * self.age_scale]:
+                    del self._rgb84_at[old]
+            state = DecisionState(
+                actions=len(self.detectors),
+                age_scale=self.age_scale,
+                prev_action=-1 if latest is None else latest.action,
+                age=age,
+                boxes=0 if latest is None else len(latest.dets),
+                mean_pixel=mean,
+                rgb84=rgb84,
+                prev_rgb84=None if latest is None else self._rgb84_at.get(latest.frame),
+            )
+        return build_observation(
+            self.observation,
+            rgb,
+            None if latest is None else latest.dets,
+            cap.size,
+            self.classes,
+            age,
+            rgb84,
+            state,
+        )
+
     def _fault(self, action: int, frame: int, kind: str, detail: str) -> None:
         self.health.fail(action, frame)
         self.stats.faults[kind] = self.stats.faults.get(kind, 0) + 1
-        event = {
-            "frame": frame,
-            "detector": self.names[action],
-            "fault": kind,
-            "detail": detail,
-            "masked_until": int(self.health.until[action]),
-        }
+        event = FaultEvent(
+            frame=frame,
+            detector=self.names[action],
+            fault=kind,
+            detail=detail,
+            masked_until=int(self.health.until[action]),
+        )
         self.stats.events.append(event)
         for s in self.sinks:
-            if hasattr(s, "event"):
-                s.event(event)
+            s.event(event)
 
-    def _run_detector(self, action: int, cap: Capture) -> Callable[[], Detections]:
+    def _run_detector(self, action: int, cap: Capture) -> Job:
         det = self.detectors[action]
-        target: Any = cap.images.get(det.modality)
-        if target is None:
-            target = cap.frame
+        image = cap.images.get(det.modality)
+        target = cap.frame if image is None else image
         size = cap.size
 
         def job() -> Detections:
-            return check_detections(det.detect(target), size)
+            return check_detections(det.detect(target), size)  # type: ignore[arg-type]
 
         return job
 
@@ -542,181 +836,122 @@ class Runtime:
 
     # --------------------------------------------------------------------- loop
 
+    def begin(self) -> None:
+        """Start the run: the sinks' :meth:`Sink.start`, then the clock (its reference
+        times; the wall clock's worker). :meth:`step` calls it if it was not."""
+        self._latest = self._before = self._pending = None  # a run starts afresh
+        for s in self.sinks:
+            s.start(self)
+        self._timing = DeviceClock(self) if self.clock == "device" else WallClock(self)
+
+    def step(self, cap: Capture) -> FrameOutput:
+        """One frame, on the clock's time: a decision when the device is free (the
+        detection dispatched), the result that became usable by this frame's deadline,
+        then the frame's output (handed to the sinks, and returned)."""
+        if self._timing is None:
+            self.begin()
+        timing = self._timing
+        assert timing is not None
+        timing.arrive(cap)
+        tick = time.perf_counter()
+        made = None
+        blocking_ms = 0.0
+        if self._pending is None:
+            made = self._decide(cap, timing)
+            if made is not None:
+                blocking_ms = timing.dispatch(made, cap)
+        self.stats.overhead_ms.append((time.perf_counter() - tick) * 1e3 - blocking_ms)
+        ready = timing.collect(cap)
+        emit_time, late = timing.answer(cap)
+        return self._emit(cap, made, ready, emit_time, late)
+
+    def end(self) -> None:
+        """End the run: a detection in flight when the source ended is waited for
+        (the wall clock), one still under way is abandoned, and the sinks are closed."""
+        try:
+            if self._timing is not None:
+                self._timing.finish()
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        """Abandon a detection still under way, stop the worker, close the sinks."""
+        if self._worker is not None:  # a detection still under way is abandoned
+            action = self._worker.action
+            if action is not None:
+                self._abandon(action, self._worker)
+            self._worker.stop()
+            self._worker = None
+        self._timing = None  # a later step begins a new run
+        for s in self.sinks:
+            s.close()
+
     def run(self, captures: Iterable[Capture]) -> None:
         """Process every capture; returns when the source ends or :meth:`stop` is called
         (a :class:`Source` passed here waits on this runtime's stop)."""
         if isinstance(captures, Source):
             captures.link_stop(self._stop)
-        for s in self.sinks:
-            if hasattr(s, "start"):
-                s.start(self)
+        self.begin()
         try:
-            if self.clock == "device":
-                self._run_device(captures)
-            else:
-                self._run_wall(captures)
+            for cap in captures:
+                self.step(cap)
+                if self._stop.is_set():
+                    break
+            assert self._timing is not None
+            self._timing.finish()
         finally:
-            if self._worker is not None:  # a detection still under way is abandoned
-                action = self._worker.action
-                if action is not None:
-                    self._abandon(action, self._worker)
-                self._worker.stop()
-                self._worker = None
-            for s in self.sinks:
-                if hasattr(s, "close"):
-                    s.close(self)
+            self._release()
+
+    def _use(self, decision: Decision, frame: int) -> None:
+        """``decision``'s result is usable from ``frame`` on: the latest prediction."""
+        decision.used_from = frame
+        assert decision.result is not None
+        self._before, self._latest = self._latest, decision.result
+        self._pending = None
 
     def _emit(
         self,
         cap: Capture,
-        latest: Prediction | None,
-        before: Prediction | None,
-        decision: Decision | None,
+        made: Decision | None,
+        ready: Decision | None,
         emit_time: float,
-        late: bool = False,
-    ) -> None:
-        dets = carry(self.extrapolation, latest, before, cap.index, cap.size)
+        late: bool,
+    ) -> FrameOutput:
+        latest = self._latest
+        dets = carry(self.extrapolation, latest, self._before, cap.index, cap.size)
         out = FrameOutput(
             cap.index,
             cap.capture_time,
             emit_time,
             dets,
             latest,
-            None if decision is None else decision.action,
-            None if decision is None else decision.blocked,
+            None if made is None else made.action,
+            None if made is None else made.blocked,
             late,
+            capture=cap,
+            detector=None if latest is None else self.names[latest.action],
+            decision_name=None if made is None else self.names[made.action],
+            dispatched=made,
+            ready=ready,
         )
         self.stats.frames += 1
         self.stats.deadline_misses += int(late)
         if self.keep_outputs:
             self.outputs.append(out)
         for s in self.sinks:
-            s.frame(self, out, cap)
+            s.append(out)
+        return out
 
-    def _decide(self, cap: Capture, latest: Prediction | None) -> Decision | None:
-        action, policy_ms = self._choose(cap, latest)
+    def _decide(self, cap: Capture, timing: DeviceClock | WallClock) -> Decision | None:
+        action, policy_ms = self._choose(cap, self._latest)
         self.stats.policy_ms.append(policy_ms)
         if action < 0:
             return None
-        name = self.names[action]
-        k = self.latency.blocked_frames(name) if self.clock == "device" else 0
-        d = Decision(cap.index, action, k, 0.0, policy_ms)
+        d = Decision(cap.index, action, timing.blocked(self.names[action]), 0.0, policy_ms)
         self.decisions.append(d)
         self.stats.decisions += 1
         self.stats.usage[action] = self.stats.usage.get(action, 0) + 1
         return d
-
-    def _run_device(self, captures: Iterable[Capture]) -> None:
-        latest: Prediction | None = None
-        before: Prediction | None = None
-        pending: Decision | None = None  # dispatched, result not yet usable
-        t_start = time.perf_counter()
-        first_time: float | None = None
-        prev_time: float | None = None
-        bound = max_gap(self.fps)
-        for cap in captures:
-            t0 = time.perf_counter()
-            if first_time is None:
-                first_time = cap.capture_time
-            if self.realtime and prev_time is not None:
-                gap = cap.capture_time - prev_time
-                if abs(gap) > bound:  # paced one period after the frame before
-                    self.discontinuity(cap, gap)
-                    first_time += gap - 1 / self.fps
-            prev_time = cap.capture_time
-            made = None
-            if pending is None:
-                made = self._decide(cap, latest)
-                if made is not None:
-                    dets, error, ms = self._dispatch_sync(made.action, cap)
-                    made.latency_ms = ms
-                    if error != STOPPED:  # abandoned by the stop: no fault, no timing
-                        self.stats.latency(self.names[made.action], ms)
-                    if error:
-                        made.error = error
-                        if error == "timeout":
-                            self._fault(
-                                made.action, cap.index, "timeout", self._timeout_detail(made.action)
-                            )
-                        elif error != STOPPED:
-                            self._fault(made.action, cap.index, error.split(":")[0], error)
-                    else:
-                        assert dets is not None
-                        made.result = Prediction(made.action, cap.index, dets)
-                        pending = made
-            # >=: a frame number the source skipped (unreadable, dropped) must not stall it
-            if pending is not None and ready_frame(pending.frame, pending.blocked) <= cap.index:
-                pending.used_from = cap.index
-                assert pending.result is not None
-                before, latest = latest, pending.result
-                pending = None
-            self.stats.overhead_ms.append(
-                (time.perf_counter() - t0) * 1e3 - (made.latency_ms if made else 0.0)
-            )
-            if self.realtime:
-                wait = (
-                    (cap.capture_time - first_time) + 1 / self.fps - (time.perf_counter() - t_start)
-                )
-                if wait > 0:
-                    wait_for(self._stop, wait)
-            self._emit(cap, latest, before, made, cap.capture_time + 1 / self.fps)
-            if self._stop.is_set():
-                break
-
-    def _run_wall(self, captures: Iterable[Capture]) -> None:
-        """Deadlines and emit times are seconds since the run started, the base of the
-        sources' capture times (paced files, live readers); a frame is ``late`` when it is
-        answered more than half a period after its deadline. A capture more than
-        ``max_gap`` ahead of the clock (an unpaced source whose times jump) is a
-        discontinuity: the clock is moved to it instead of sleeping."""
-        latest: Prediction | None = None
-        before: Prediction | None = None
-        pending: Decision | None = None
-        started = 0.0
-        self._worker = Worker()
-        period = 1 / self.fps
-        t0 = time.monotonic()
-        bound = max_gap(self.fps)
-        last = -1
-        for cap in captures:
-            last = cap.index
-            early = t0 + cap.capture_time - time.monotonic()
-            if early > bound:  # a jump in an unpaced source's times: not slept through
-                self.discontinuity(cap, early)
-                t0 -= early
-            elif early > 0:  # a source that is not paced: a frame is not there before its time
-                wait_for(self._stop, early)
-            tick = time.perf_counter()
-            deadline = t0 + max(cap.capture_time, time.monotonic() - t0 - period) + period
-            made = None
-            if pending is None:
-                made = self._decide(cap, latest)
-                if made is not None:
-                    self._ticket += 1
-                    self._worker.submit(
-                        self._ticket, made.action, self._run_detector(made.action, cap)
-                    )
-                    pending, started = made, time.monotonic()
-            self.stats.overhead_ms.append((time.perf_counter() - tick) * 1e3)
-            if pending is not None:  # wait for the result until this frame's deadline
-                got = self._result(self._worker, max(0.0, deadline - time.monotonic()))
-                out, ms = (None, 0.0) if got is None else got[1:]
-                if got is None and not self._stop.is_set():
-                    if time.monotonic() - started > self.timeouts_s[pending.action]:
-                        self._timed_out(pending, cap.index)
-                        pending = None
-                if out is not None and pending is not None:
-                    pending.blocked = cap.index - pending.frame
-                    if self._returned(pending, out, ms, cap.index):
-                        pending.used_from = cap.index
-                        before, latest = latest, pending.result
-                    pending = None
-            now = time.monotonic()
-            self._emit(cap, latest, before, made, now - t0, now > deadline + 0.5 * period)
-            if self._stop.is_set():
-                break
-        if pending is not None:
-            self._drain(pending, started, last)
 
     def _drain(self, pending: Decision, started: float, last: int) -> None:
         """The source ended with ``pending`` in flight: wait for it within its timeout (the
@@ -748,7 +983,9 @@ class Runtime:
         self._abandon(pending.action, self._worker)
         self._worker = Worker()
 
-    def _returned(self, pending: Decision, out: Any, ms: float, frame: int) -> bool:
+    def _returned(
+        self, pending: Decision, out: Detections | Exception, ms: float, frame: int
+    ) -> bool:
         """``pending``'s call returned ``out`` after ``ms`` (seen on ``frame``): timed, and
         either its result kept (True) or its exception counted as a fault (False)."""
         pending.latency_ms = ms

@@ -18,6 +18,7 @@ target frame); frames are indices, so velocities are in pixels per frame.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from edge_buffet.core.detections import Detections, box_iou
 from edge_buffet.core.errors import InputError, suggest
@@ -38,7 +39,9 @@ def check_extrapolation(name: str) -> str:
     return name
 
 
-def match_boxes(older: Detections, newer: Detections, min_iou: float = MIN_IOU) -> np.ndarray:
+def match_boxes(
+    older: Detections, newer: Detections, min_iou: float = MIN_IOU
+) -> npt.NDArray[np.int64]:
     """For each box of ``newer``, the index of its match in ``older`` or -1 (greedy by IoU,
     same label only; ties broken by the lower index, so the result is deterministic)."""
     out = np.full(len(newer), -1, np.int64)

@@ -28,13 +28,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from edge_buffet.core.detections import Detections
 from edge_buffet.data.types import OBS_SIZE, observation
+
+if TYPE_CHECKING:
+    from edge_buffet.core.latency import LatencyProfile
 
 OBSERVATIONS = ("rgb84", "raster84", "both")
 BASES = (*OBSERVATIONS, "none")
@@ -44,6 +47,7 @@ IMAGE_FEATURES = ("bright", "motion")
 ALIASES = {"state": FEATURES, "state-noimage": ("prev", "age", "boxes")}
 BOX_SCALE = 8
 U8 = npt.NDArray[np.uint8]
+Ints = npt.NDArray[np.int_]
 
 
 @dataclass(frozen=True)
@@ -106,7 +110,7 @@ class DecisionState:
 
 
 def default_age_scale(
-    profile: Any, fps: float, names: Sequence[str], quantile: float = 0.99
+    profile: LatencyProfile, fps: float, names: Sequence[str], quantile: float = 0.99
 ) -> float:
     """The ``age`` feature's scale for a buffet: its largest blocked frames at the
     profile's ``quantile`` latency, + 1 (the env and the runtime both use this)."""
@@ -126,7 +130,7 @@ def state_planes(spec: ObservationSpec, st: DecisionState) -> U8:
     """The decision-state planes of ``spec`` (F, 84, 84), uint8."""
     from edge_buffet.core.errors import InputError
 
-    planes: list[np.ndarray] = []
+    planes: list[U8] = []
     none = st.prev_action < 0
     for f in spec.features:
         if f == "prev":
@@ -160,7 +164,7 @@ def state_planes(spec: ObservationSpec, st: DecisionState) -> U8:
 
 def raster_cells(
     xyxy: npt.NDArray[np.float32], wh: npt.NDArray[np.float32], scores: npt.NDArray[np.float32]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[Ints, Ints, Ints, Ints, Ints]:
     """Boxes in 84x84 cells: x1, y1, x2, y2 (exclusive, at least one cell) and values."""
     b = np.clip(xyxy / np.maximum(wh, 1) * OBS_SIZE, 0, OBS_SIZE)
     x1, y1 = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)

@@ -23,18 +23,48 @@ import math
 import signal
 import sys
 import time
-from collections.abc import Callable, Generator, Sequence
+from collections.abc import Callable, Collection, Generator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
+import numpy.typing as npt
 
 from edge_buffet.core.errors import InputError, brief, suggest
-from edge_buffet.stream.dispatch import Decision, FrameOutput, Prediction, Runtime
-from edge_buffet.stream.observe import parse_observation
+from edge_buffet.core.latency import LatencyProfile
+from edge_buffet.detectors.base import Detector
+from edge_buffet.stream.dispatch import (
+    DEFAULT_SETTINGS,
+    Decision,
+    FrameOutput,
+    Prediction,
+    Ranker,
+    Runtime,
+    RuntimeSettings,
+    Sink,
+)
+from edge_buffet.stream.observe import U8, parse_observation
+from edge_buffet.stream.policies import Policy
 from edge_buffet.stream.score import Scorer
-from edge_buffet.stream.sources import Capture, MergedSource, Source, open_source, paced
+from edge_buffet.stream.sources import (
+    Capture,
+    MergedSource,
+    Source,
+    SourceInfo,
+    SourceLoss,
+    open_source,
+    paced,
+)
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
+
+    from edge_buffet.stream.sinks import RunFolder
+
+#: a signal handler, as :func:`signal.signal` takes and returns it
+_Handler = Callable[[int, FrameType | None], object] | int | signal.Handlers | None
 
 __all__ = [
     "Capture",
@@ -42,7 +72,9 @@ __all__ = [
     "FrameOutput",
     "Prediction",
     "Runtime",
+    "RuntimeSettings",
     "Scorer",
+    "Sink",
     "Source",
     "can_feed",
     "check_fit",
@@ -64,12 +96,79 @@ POLICY_HELP = (
 EXIT_SOURCE_LOST = 3
 
 
+#: per-setting mean per-frame AP, per accounting (a summary's ``frame_ap``)
+FrameAp = dict[str, dict[str, float]]
+
+
+class Percentiles(TypedDict, total=False):
+    p50: float
+    p99: float
+
+
+class LostEntry(TypedDict, total=False):
+    """The summary's ``source_lost``."""
+
+    time: float
+    frames: int
+    error: str
+
+
+class RunSummary(TypedDict, total=False):
+    """A run's summary (``summary.json``): :func:`summarize`'s counts, then how the run
+    went (:func:`run`), then what :func:`~edge_buffet.stream.config.run_config` adds."""
+
+    source: str
+    clock: str
+    profile: str
+    latency_mode: str
+    fps: float
+    extrapolation: str
+    detectors: list[str]
+    frames: int
+    outputs: int
+    dropped: int
+    unreadable: int
+    deadline_misses: int
+    decisions: int
+    usage: dict[str, float]
+    policy_ms: Percentiles
+    scheduler_ms: Percentiles
+    detector_ms: dict[str, Percentiles]
+    faults: dict[str, int]
+    discontinuities: int
+    frame_ap: FrameAp
+    wall_s: float
+    stopped_early: bool
+    stopped_by: str
+    interrupted: str
+    source_lost: LostEntry
+    ended_early: str
+    fallback: str
+    complete: bool
+    error: str
+    video: dict[str, object]
+    mot: str
+    coco: str
+    policy: str
+    singles: dict[str, FrameAp]
+
+
+class StreamOptions(TypedDict, total=False):
+    """What :func:`run` and :func:`compare_singles` read of the stream besides the
+    runtime's settings."""
+
+    fps: float | None
+    class_names: tuple[str, ...] | None
+    limit: int | None
+    allow_fallback: bool
+
+
 @dataclass
 class PolicyChoice:
-    policy: Any
+    policy: Policy
     observation: str  # what the policy looks at: rgb84, raster84, both or none
     #: actions in preference order for an observation (masking takes the next one)
-    rank: Any = None
+    rank: Ranker | None = None
     #: the age feature's scale the policy was trained with (None: the buffet's own)
     age_scale: float | None = None
     #: a line for the user (the pick of --policy best, a policy that lost on validation)
@@ -131,7 +230,8 @@ def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
     channels = int(pol.meta.get("channels", 3))
     pol.q_values(np.zeros((channels, 84, 84), np.uint8))  # warm up before the first frame
 
-    def rank(obs: Any, info: dict[str, Any], allowed: np.ndarray) -> list[int]:
+    def rank(obs: U8 | None, info: dict[str, float], allowed: npt.NDArray[np.bool_]) -> list[int]:
+        assert obs is not None  # an ONNX policy always observes
         q = pol.q_values(obs)
         return [int(a) for a in np.argsort(-q, kind="stable")]
 
@@ -209,18 +309,18 @@ def _lighting_policy(spec: str, arg: str, names: list[str]) -> PolicyChoice:
 # ---------------------------------------------------------------------------- summary
 
 
-def summarize(rt: Runtime, source: Source, scorer: Scorer | None = None) -> dict[str, Any]:
+def summarize(rt: Runtime, source: Source, scorer: Scorer | None = None) -> RunSummary:
     """The run's summary: counts, usage, overheads, faults, and per-frame AP in both
     accountings when the source has ground truth (from ``scorer``)."""
     usage = np.array([rt.stats.usage.get(i, 0) for i in range(len(rt.names))])
 
-    def pct(values: Any) -> dict[str, float]:
+    def pct(values: Collection[float]) -> Percentiles:
         if not values:
             return {}
         p50, p99 = np.percentile(np.asarray(values), [50, 99])
         return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
 
-    doc: dict[str, Any] = {
+    doc: RunSummary = {
         "source": source.info.name,
         "clock": rt.clock,
         "profile": rt.profile.name,
@@ -250,7 +350,7 @@ def summarize(rt: Runtime, source: Source, scorer: Scorer | None = None) -> dict
     return doc
 
 
-def format_summary(doc: dict[str, Any]) -> str:
+def format_summary(doc: RunSummary) -> str:
     lines = [
         f"{doc['outputs']} outputs for {doc['frames']} frames of {doc['source']} "
         f"({doc['clock']} clock, profile {doc['profile']}, {doc['extrapolation']} extrapolation)",
@@ -315,7 +415,7 @@ def check_outputs(
     RunFolder(out_dir, mot=mot, coco=coco, video=video, overwrite=overwrite)
 
 
-def can_feed(detector: Any, info: Any) -> bool:
+def can_feed(detector: Detector, info: SourceInfo) -> bool:
     """Whether a source (its :class:`~edge_buffet.stream.sources.SourceInfo`) gives
     ``detector`` its input: a recorded detector replays data set frames, any other needs
     its modality."""
@@ -324,7 +424,7 @@ def can_feed(detector: Any, info: Any) -> bool:
     return detector.modality in info.modalities
 
 
-def _takes(detector: Any) -> str:
+def _takes(detector: Detector) -> str:
     return (
         "a data set's frames (a recorded detector)"
         if getattr(detector, "replays", False)
@@ -334,7 +434,7 @@ def _takes(detector: Any) -> str:
 
 def check_fit(
     source: Source,
-    detectors: Sequence[Any],
+    detectors: Sequence[Detector],
     choice: PolicyChoice,
     allow_fallback: bool = False,
 ) -> list[str]:
@@ -389,19 +489,13 @@ def check_fit(
 
 def run(
     source: Source,
-    detectors: Sequence[Any],
+    detectors: Sequence[Detector],
     choice: PolicyChoice,
-    profile: Any,
+    profile: LatencyProfile,
     out_dir: Path,
+    settings: RuntimeSettings = DEFAULT_SETTINGS,
     *,
-    clock: str = "device",
-    latency_mode: str = "quantile",
-    seed: int = 0,
-    extrapolation: str = "hold",
     fps: float | None = None,
-    realtime: bool = False,
-    timeout_ms: float | None = None,
-    cooldown: int = 50,
     mot: Path | None = None,
     coco: Path | None = None,
     video: Path | None = None,
@@ -411,62 +505,44 @@ def run(
     limit: int | None = None,
     overwrite: bool = False,
     finish: bool = True,
-    sinks: Sequence[Any] = (),
+    sinks: Sequence[Sink] = (),
     allow_fallback: bool = False,
     log: bool = True,
-) -> dict[str, Any]:
-    """Run the buffet over ``source``; writes ``out_dir``/frames.jsonl and summary.json
-    (plus the optional outputs) and returns the summary.
+) -> RunSummary:
+    """Run the buffet over ``source`` as ``settings`` say; writes ``out_dir``/frames.jsonl
+    and summary.json (plus the optional outputs) and returns the summary.
 
     The run owns ``out_dir`` (see :class:`~edge_buffet.stream.sinks.RunFolder`): every
     output is checked before the first frame (an earlier run's outputs are refused unless
-    ``overwrite``, which removes exactly them), a ``RUNNING`` marker stays in the folder
-    while the run goes, and the summary is written at the end, ``"complete": false`` when
-    the run was stopped (a signal, :meth:`Runtime.stop`), failed, lost its live source
+    ``overwrite``, which removes exactly them), a ``RUNNING`` marker stays while the run
+    goes, and the summary is written at the end, ``"complete": false`` when the run was
+    stopped (a signal, :meth:`Runtime.stop`), failed, lost its live source
     (``"source_lost"``) or ran out of a ``--modality-source`` (``"ended_early"``), then the
     marker is removed. With ``finish=False`` the run's end (stopped or not) leaves both to
-    the caller (:func:`~edge_buffet.stream.sinks.finish_run`, e.g. after a comparison);
-    a run that raises still finishes itself. Extra ``sinks`` get every frame too (after the
-    files, before the scorer).
+    the caller (:func:`~edge_buffet.stream.sinks.finish_run`); a run that raises still
+    finishes itself. Extra ``sinks`` get every frame too (after the files, before the
+    scorer). :func:`check_fit` first refuses a buffet or policy that cannot act on the
+    source (``allow_fallback``: runs the fallback, noted in ``"fallback"``).
 
-    Before the folder is touched, :func:`check_fit` refuses a buffet or policy that cannot
-    act on the source (``allow_fallback``: runs the fallback, noted in ``"fallback"``).
-
-    Stopping: SIGINT/SIGTERM (in the main thread) stop the run after the current frame;
-    every wait (live reader, pacing, detector) wakes on it within
-    :data:`~edge_buffet.stream.sources.STOP_POLL_S`, and the summary says
-    ``"stopped_by"``. A second signal raises :class:`KeyboardInterrupt` where the run is
-    stuck; the summary is still written (``"interrupted": "second signal"``). ``log``:
-    say the fallbacks, the first discontinuity and a lost source on stderr."""
+    SIGINT/SIGTERM stop the run after the current frame (``"stopped_by"``), a second one
+    where it is stuck (``"interrupted"``; see :class:`_RunLifecycle`). ``log``: say the
+    fallbacks, the first discontinuity and a lost source on stderr."""
     from edge_buffet.stream.sinks import ConsoleSink, RunFolder
 
     folder = RunFolder(out_dir, mot=mot, coco=coco, video=video, overwrite=overwrite)
     notes = _check_source(source, detectors, choice, video, allow_fallback)
     rate = fps or source.info.fps
     names = class_names or (source.info.classes.names if source.info.classes else None)
-    rt = _runtime(
-        source,
-        detectors,
-        choice,
-        profile,
-        rate,
-        log=log,
-        clock=clock,
-        latency_mode=latency_mode,
-        seed=seed,
-        extrapolation=extrapolation,
-        classes=classes or (len(names) if names else 1),
-        timeout_ms=timeout_ms,
-        cooldown=cooldown,
-        realtime=realtime,
-    )
+    n_classes = classes or (len(names) if names else 1)
+    rt = _runtime(source, detectors, choice, profile, rate, settings, n_classes, log)
     if log:
         _say_fallbacks(source, notes)
     folder.claim()  # from here on the folder is this run's
     files = _open_files(folder, names, rate, mot=mot, coco=coco, video=video)
-    scorer = Scorer(extrapolation)
-    rt.sinks = [*files, *([ConsoleSink()] if console else []), *sinks, scorer]
-    stream = _frames(source, rt, rate, limit, pace=clock == "wall" and not source.info.live)
+    scorer = Scorer(settings.extrapolation)
+    shown = [ConsoleSink(rt.stats, rt.names, rt.counter)] if console else []
+    rt.sinks = [*files, *shown, *sinks, scorer]
+    stream = _frames(source, rt, rate, limit, settings.clock == "wall" and not source.info.live)
     with _RunLifecycle(rt, source, scorer, files, notes) as life:
         # the handlers stay until the summary is written: a signal then cannot lose it
         life.drive(stream, folder)
@@ -475,7 +551,7 @@ def run(
 
 def _check_source(
     source: Source,
-    detectors: Sequence[Any],
+    detectors: Sequence[Detector],
     choice: PolicyChoice,
     video: Path | None,
     allow_fallback: bool,
@@ -502,20 +578,13 @@ def _check_source(
 
 def _runtime(
     source: Source,
-    detectors: Sequence[Any],
+    detectors: Sequence[Detector],
     choice: PolicyChoice,
-    profile: Any,
+    profile: LatencyProfile,
     rate: float,
-    *,
-    log: bool,
-    clock: str,
-    latency_mode: str,
-    seed: int,
-    extrapolation: str,
+    settings: RuntimeSettings,
     classes: int,
-    timeout_ms: float | None,
-    cooldown: int,
-    realtime: bool,
+    log: bool,
 ) -> Runtime:
     """The run's :class:`Runtime` for the policy ``choice``, counting with the source's
     counter (``log``: it says the first discontinuity); a live source's wait wakes on its
@@ -525,15 +594,9 @@ def _runtime(
         choice.policy,
         profile,
         rate,
-        clock=clock,
-        latency_mode=latency_mode,
-        seed=seed,
-        extrapolation=extrapolation,
+        settings,
         observation=choice.observation,
         classes=classes,
-        timeout_ms=timeout_ms,
-        cooldown=cooldown,
-        realtime=realtime,
         rank=choice.rank,
         age_scale=choice.age_scale,
     )
@@ -560,19 +623,19 @@ def _say_fallbacks(source: Source, notes: Sequence[str]) -> None:
 
 
 def _open_files(
-    folder: Any,
+    folder: RunFolder,
     names: tuple[str, ...] | None,
     rate: float,
     *,
     mot: Path | None,
     coco: Path | None,
     video: Path | None,
-) -> list[Any]:
+) -> list[Sink]:
     """The run's file sinks (frames.jsonl, then the optional MOT, COCO and video outputs);
     if one cannot be opened, those opened are discarded and the folder abandoned."""
     from edge_buffet.stream.sinks import CocoSink, JsonlSink, MotSink, VideoSink
 
-    files: list[Any] = []
+    files: list[Sink] = []
     try:
         files.append(JsonlSink(folder.frames, names))
         if mot:
@@ -591,7 +654,7 @@ def _open_files(
 
 def _frames(
     source: Source, rt: Runtime, rate: float, limit: int | None, pace: bool
-) -> Generator[Any, None, None]:
+) -> Generator[Capture, None, None]:
     """The source's frames, at most ``limit``, paced to ``rate`` when ``pace`` (a recorded
     source on the wall clock); the source's reader is closed when the stream ends."""
     base = iter(source)
@@ -624,7 +687,7 @@ class _RunLifecycle:
         rt: Runtime,
         source: Source,
         scorer: Scorer,
-        files: Sequence[Any],
+        files: Sequence[Sink],
         notes: Sequence[str],
     ) -> None:
         """The run's pieces the summary reads (``notes``: :func:`check_fit`'s fallbacks)."""
@@ -635,7 +698,7 @@ class _RunLifecycle:
         self.finishing = False
         #: a second signal ended the run where it was stuck
         self.interrupted = False
-        self.previous: dict[signal.Signals, Any] = {}
+        self.previous: dict[signal.Signals, _Handler] = {}
         self.start = self.start_mono = 0.0
 
     def __enter__(self) -> _RunLifecycle:
@@ -654,7 +717,7 @@ class _RunLifecycle:
         for sig, handler in self.previous.items():
             signal.signal(sig, handler)
 
-    def _on_signal(self, signum: int, _frame: Any) -> None:
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         """The handler: the first signal stops the run, a second one ends it at once."""
         self.signals.append(signal.Signals(signum).name)
         if self.finishing:  # the summary is being written: the run ends at once anyway
@@ -664,7 +727,7 @@ class _RunLifecycle:
             raise KeyboardInterrupt(f"second signal ({self.signals[-1]})")
         self.rt.stop()
 
-    def drive(self, stream: Generator[Any, None, None], folder: Any) -> None:
+    def drive(self, stream: Generator[Capture, None, None], folder: RunFolder) -> None:
         """Run the runtime over ``stream``, then close the stream and the source; a run
         that raises writes the summary it got to (with its error) before raising on."""
         try:
@@ -681,7 +744,7 @@ class _RunLifecycle:
             stream.close()
             self.source.close()
 
-    def summary(self, error: BaseException | None = None) -> dict[str, Any]:
+    def summary(self, error: BaseException | None = None) -> RunSummary:
         """:func:`summarize` plus how the run went: its wall time, how it stopped, a lost
         source, an ended ``--modality-source``, the fallbacks, whether it is complete, its
         error, and the optional outputs."""
@@ -705,10 +768,10 @@ class _RunLifecycle:
         doc["complete"] = error is None and not rt._stop.is_set() and lost is None and not ended
         if error is not None and not self.interrupted:
             doc["error"] = f"{type(error).__name__}: {error}".rstrip(": ").splitlines()[0]
-        doc.update(_output_entries(self.files))
+        _add_outputs(doc, self.files)
         return doc
 
-    def conclude(self, folder: Any, *, finish: bool, log: bool) -> dict[str, Any]:
+    def conclude(self, folder: RunFolder, *, finish: bool, log: bool) -> RunSummary:
         """The summary of a run that ended (``log``: its lost source or ended modality said
         on stderr), written when ``finish``; a run that read no frame is written anyway
         and refused (:class:`InputError`)."""
@@ -723,10 +786,10 @@ class _RunLifecycle:
         return doc
 
 
-def _lost_entry(lost: Any, start_mono: float) -> dict[str, Any]:
+def _lost_entry(lost: SourceLoss, start_mono: float) -> LostEntry:
     """The summary's ``"source_lost"``: when (seconds into the run), after how many
     frames, and the reader's error if any."""
-    entry: dict[str, Any] = {
+    entry: LostEntry = {
         "time": round(max(0.0, lost.at - start_mono), 3),
         "frames": lost.frames,
     }
@@ -759,21 +822,21 @@ def _fallbacks(source: Source, notes: Sequence[str]) -> list[str]:
     return fallback
 
 
-def _output_entries(files: Sequence[Any]) -> dict[str, Any]:
+def _add_outputs(doc: RunSummary, files: Sequence[Sink]) -> None:
     """The summary's entries for the optional outputs: the video's summary, the MOT and
     COCO files' paths (in the order of the sinks)."""
     from edge_buffet.stream.sinks import CocoSink, MotSink, VideoSink
 
-    entries: dict[str, Any] = {}
     for sink in files:
         if isinstance(sink, VideoSink):
-            entries["video"] = sink.summary()
-        elif isinstance(sink, MotSink | CocoSink):
-            entries["mot" if isinstance(sink, MotSink) else "coco"] = str(sink.path)
-    return entries
+            doc["video"] = sink.summary()
+        elif isinstance(sink, MotSink):
+            doc["mot"] = str(sink.path)
+        elif isinstance(sink, CocoSink):
+            doc["coco"] = str(sink.path)
 
 
-def _say_end(doc: dict[str, Any], source: Source) -> None:
+def _say_end(doc: RunSummary, source: Source) -> None:
     """Say on stderr a ``--modality-source`` that ended the run early and a live source
     that was lost."""
     if doc.get("ended_early"):
@@ -788,7 +851,7 @@ def _say_end(doc: dict[str, Any], source: Source) -> None:
         )
 
 
-def _mark_empty(doc: dict[str, Any], rt: Runtime, source: Source) -> bool:
+def _mark_empty(doc: RunSummary, rt: Runtime, source: Source) -> bool:
     """Whether the run read no frame (not stopped, source not lost): a file that opens but
     holds no frame it can read is no run, so ``doc`` is marked incomplete with the error."""
     empty = doc["frames"] == 0 and not rt._stop.is_set() and source.lost is None
@@ -801,21 +864,21 @@ def _mark_empty(doc: dict[str, Any], rt: Runtime, source: Source) -> bool:
 
 def compare_singles(
     reopen: Callable[[], Source],
-    detectors: Sequence[Any],
-    profile: Any,
-    **kw: Any,
-) -> dict[str, dict[str, dict[str, float]]]:
+    detectors: Sequence[Detector],
+    profile: LatencyProfile,
+    settings: RuntimeSettings = DEFAULT_SETTINGS,
+    **stream: Unpack[StreamOptions],
+) -> dict[str, FrameAp]:
     """Each detector alone on the same stream, through the same runtime, clock, profile
-    and seed (``reopen()`` gives the stream again from its start; ``kw`` as for
-    :func:`run`, without console or extra outputs): per detector, the mean per-frame AP
-    of each accounting and IoU setting, as in a run's summary. A detector the stream
-    cannot feed (:func:`can_feed`) is left out; a stop (a signal) ends the comparison
-    with the detectors done so far."""
+    and seed (``reopen()`` gives the stream again from its start; ``settings`` and
+    ``stream`` as for :func:`run`, without console or extra outputs): per detector, the
+    mean per-frame AP of each accounting and IoU setting, as in a run's summary. A
+    detector the stream cannot feed (:func:`can_feed`) is left out; a stop (a signal)
+    ends the comparison with the detectors done so far."""
     import tempfile
 
     names = [d.name for d in detectors]
-    kw = {k: v for k, v in kw.items() if k not in ("mot", "coco", "video", "console", "log")}
-    out: dict[str, dict[str, dict[str, float]]] = {}
+    out: dict[str, FrameAp] = {}
     with tempfile.TemporaryDirectory(prefix="edge-buffet-compare-") as tmp:
         for det, name in zip(detectors, names, strict=True):
             source = reopen()
@@ -828,9 +891,10 @@ def compare_singles(
                 make_policy(f"single:{name}", names),
                 profile,
                 Path(tmp) / name,
+                settings,
                 console=False,
                 log=False,
-                **kw,
+                **stream,
             )
             if doc["stopped_early"]:
                 break
@@ -839,7 +903,7 @@ def compare_singles(
 
 
 def format_comparison(
-    doc: dict[str, Any], singles: dict[str, dict[str, dict[str, float]]], accounting: str = "paper"
+    doc: RunSummary, singles: dict[str, FrameAp], accounting: str = "paper"
 ) -> str:
     """The run's mean per-frame AP beside each single detector's on the same stream."""
     from edge_buffet.core.report import format_rows

@@ -9,19 +9,21 @@ batches as frames come, so a run of any length keeps only a few hundred frames.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
-from edge_buffet.core.detections import Detections
+from edge_buffet.core.detections import Detections, GroundTruth
 from edge_buffet.core.metrics import PAPER_SETTINGS, frame_ap_settings, iou_thresholds
 from edge_buffet.core.timeline import ACCOUNTINGS, credit_at
-from edge_buffet.stream.dispatch import carry
+from edge_buffet.stream.dispatch import Decision, FrameOutput, Prediction, Sink, carry
+
+#: a frame's credit: (frame, the prediction it is answered with, the one before it)
+Credit = tuple[int, "Prediction | None", "Prediction | None"]
 
 BATCH = 256
+Size = tuple[float, float]
 
 
-class Scorer:
+class Scorer(Sink):
     """A runtime sink; ``record`` keeps every frame's (frame, latest, before) credits."""
 
     def __init__(self, extrapolation: str, record: bool = False) -> None:
@@ -29,17 +31,30 @@ class Scorer:
         self.thresholds = [iou_thresholds(v) for v in PAPER_SETTINGS.values()]
         self.sums = {a: np.zeros(len(self.thresholds)) for a in ACCOUNTINGS}
         self.count = dict.fromkeys(ACCOUNTINGS, 0)
-        self.buf: dict[str, list[tuple[Any, Detections]]] = {a: [] for a in ACCOUNTINGS}
+        self.buf: dict[str, list[tuple[GroundTruth, Detections]]] = {a: [] for a in ACCOUNTINGS}
         self.record = record
-        self.records: dict[str, list[tuple[int, Any, Any]]] = {a: [] for a in ACCOUNTINGS}
+        self.records: dict[str, list[Credit]] = {a: [] for a in ACCOUNTINGS}
         self.scored = True  # False once a frame without ground truth arrives
-        self._history: list[Any] = []  # the last two predictions that became available
-        self._prior: list[Any] = []  # results of the last two decisions before the current
-        self._current: Any = None  # the current decision (its result: the next prior)
-        self._waiting: tuple[Any, ...] | None = None  # (frame, gt, size, decision)
-        self._undo: tuple[Any, list[Any]] = (None, [])  # state before the waiting decision
+        #: the last two predictions that became available
+        self._history: list[Prediction] = []
+        #: results of the last two decisions before the current
+        self._prior: list[Prediction] = []
+        #: the current decision (its result: the next prior)
+        self._current: Decision | None = None
+        #: (frame, gt, size, decision): the decision frame waiting for its result
+        self._waiting: tuple[int, GroundTruth | None, Size, Decision] | None = None
+        #: the state before the waiting decision
+        self._undo: tuple[Decision | None, list[Prediction]] = (None, [])
 
-    def _credit(self, acc: str, frame: int, gt: Any, size: Any, latest: Any, before: Any) -> None:
+    def _credit(
+        self,
+        acc: str,
+        frame: int,
+        gt: GroundTruth | None,
+        size: Size,
+        latest: Prediction | None,
+        before: Prediction | None,
+    ) -> None:
         if self.record:
             self.records[acc].append((frame, latest, before))
         if gt is None:
@@ -73,32 +88,33 @@ class Scorer:
             return
         self._waiting = None
 
-    def _latest(self) -> tuple[Any, Any]:
+    def _latest(self) -> tuple[Prediction | None, Prediction | None]:
         """The newest successful result and the one before it (a failed decision's frame
         keeps what was there)."""
         if self._current is not None and self._current.result is not None:
             return self._current.result, self._p(1)
         return self._p(1), self._p(2)
 
-    def _p(self, back: int) -> Any:
+    def _p(self, back: int) -> Prediction | None:
         return self._prior[-back] if len(self._prior) >= back else None
 
-    def _p12(self) -> tuple[Any, Any]:
+    def _p12(self) -> tuple[Prediction | None, Prediction | None]:
         """The results of the two decisions before the current one (latest, before)."""
         return self._p(1), self._p(2)
 
     # ------------------------------------------------------------------ sink API
 
-    def frame(self, rt: Any, out: Any, cap: Any) -> None:
-        gt, size = cap.gt, cap.size
+    def write(self, out: FrameOutput) -> None:
+        assert out.capture is not None, "the scorer needs each frame's capture"
+        gt, size = out.capture.gt, out.capture.size
         h = self._history
         if out.source is not None and (not h or h[-1] is not out.source):
             h.append(out.source)
             del h[:-2]
         self._credit("streaming", out.frame, gt, size, out.source, h[-2] if len(h) > 1 else None)
         self._resolve()
-        if out.decision is not None and rt.decisions and rt.decisions[-1].frame == out.frame:
-            d = rt.decisions[-1]
+        d = out.dispatched
+        if d is not None:
             self._resolve(final=True)  # a decision before this one must not go unscored
             if d.error is not None:  # failed at once: the frame keeps the latest result
                 self._credit("paper", out.frame, gt, size, *self._latest())
@@ -111,22 +127,22 @@ class Scorer:
             self._waiting = (out.frame, gt, size, d)
             self._resolve()
             return
-        d = self._current
-        if d is not None and d.result is not None and out.frame > d.frame:  # a frame it blocks
+        c = self._current
+        if c is not None and c.result is not None and out.frame > c.frame:  # a frame it blocks
             _, pred, old, _ = credit_at(
                 "paper",
-                d.frame,
-                out.frame - d.frame,
+                c.frame,
+                out.frame - c.frame,
                 out.frame + 1,
                 out.frame,
-                d.result,
+                c.result,
                 *self._p12(),
             )
         else:  # before the first decision, or after one that failed: the latest earlier
             pred, old = self._p12()
         self._credit("paper", out.frame, gt, size, pred, old)
 
-    def close(self, rt: Any) -> None:
+    def close(self) -> None:
         self._resolve(final=True)
         for acc in ACCOUNTINGS:
             self._flush(acc)

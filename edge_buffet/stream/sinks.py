@@ -30,14 +30,24 @@ import socket
 import sys
 import time
 from collections import deque
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from edge_buffet.core.detections import Detections
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.fileio import atomic_write, check_writable, create_temp_beside, temps_of
+from edge_buffet.stream.dispatch import Decision, FaultEvent, FrameOutput, Sink, Stats
+from edge_buffet.stream.sources import Counter
+
+if TYPE_CHECKING:
+    #: an image as OpenCV takes and returns it
+    from cv2.typing import MatLike as Pixels
+
+#: a JSON document (a summary, a marker, a line of frames.jsonl)
+JsonDoc = dict[str, object]
 
 MARKER = "RUNNING"
 FRAMES = "frames.jsonl"
@@ -88,7 +98,7 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def read_marker(folder: str | Path) -> dict[str, Any] | None:
+def read_marker(folder: str | Path) -> JsonDoc | None:
     """The ``RUNNING`` marker of a run folder (``{}`` if unreadable), or None if none."""
     path = Path(folder) / MARKER
     try:
@@ -125,7 +135,17 @@ def check_video_path(path: Path, option: str = "--video") -> tuple[str, str, boo
     return fourcc, api, in_place
 
 
-def _writer(path: Path, fourcc: str, api: str, fps: float, size: tuple[int, int]) -> Any:
+class _VideoWriter(Protocol):
+    """What this module uses of OpenCV's ``cv2.VideoWriter``."""
+
+    def isOpened(self) -> bool: ...
+
+    def write(self, image: Pixels) -> None: ...
+
+    def release(self) -> None: ...
+
+
+def _writer(path: Path, fourcc: str, api: str, fps: float, size: tuple[int, int]) -> _VideoWriter:
     import cv2
 
     backend = cv2.CAP_OPENCV_MJPEG if api == "mjpeg" else cv2.CAP_FFMPEG
@@ -149,7 +169,7 @@ def _can_write_video(suffix: str) -> bool:
         return ok and probe.is_file() and probe.stat().st_size > 0
 
 
-def finish_run(folder: str | Path, doc: dict[str, Any]) -> None:
+def finish_run(folder: str | Path, doc: Mapping[str, object]) -> None:
     """A run's end: ``summary.json`` written atomically, then the ``RUNNING`` marker removed."""
     folder = Path(folder)
     with atomic_write(folder / SUMMARY) as fh:
@@ -346,7 +366,7 @@ class RunFolder:
             json.dump(doc, fh)
             fh.write("\n")
 
-    def finish(self, doc: dict[str, Any]) -> None:
+    def finish(self, doc: Mapping[str, object]) -> None:
         """Write ``summary.json`` (atomically), then remove the marker."""
         finish_run(self.path, doc)
 
@@ -356,7 +376,7 @@ class RunFolder:
             self.marker.unlink(missing_ok=True)
 
 
-def _boxes(dets: Detections, names: tuple[str, ...] | None) -> dict[str, Any]:
+def _boxes(dets: Detections, names: tuple[str, ...] | None) -> JsonDoc:
     labels = dets.labels.tolist()
     return {
         "boxes": np.round(dets.xyxy.astype(np.float64), 2).tolist(),
@@ -365,55 +385,63 @@ def _boxes(dets: Detections, names: tuple[str, ...] | None) -> dict[str, Any]:
     }
 
 
-class JsonlSink:
+class JsonlSink(Sink):
+    """``frames.jsonl``: a frame line per output, a late line when a decision's result
+    came after its frame's deadline, a fault line per detector fault."""
+
     def __init__(self, path: Path, class_names: tuple[str, ...] | None) -> None:
         self.path = check_writable(path)
         self.names = class_names
         self.fh: IO[str] = self.path.open("w", encoding="utf-8", buffering=1)
+        #: the latest decision dispatched, and its detector's name
+        self._last: tuple[Decision, str] | None = None
 
-    def _write(self, doc: dict[str, Any]) -> None:
+    def _write(self, doc: JsonDoc) -> None:
         self.fh.write(json.dumps(doc, separators=(",", ":")) + "\n")
 
-    def frame(self, rt: Any, out: Any, cap: Any) -> None:
+    def write(self, out: FrameOutput) -> None:
         src = out.source
-        doc = {
+        doc: JsonDoc = {
             "type": "frame",
             "frame": out.frame,
             "capture_time": round(out.capture_time, 6),
             "emit_time": round(out.emit_time, 6),
-            "detector": None if src is None else rt.names[src.action],
+            "detector": out.detector,
             "pred_frame": None if src is None else src.frame,
             "age": out.age,
             "extrapolated": bool(out.age),
-            "decision": None if out.decision is None else rt.names[out.decision],
+            "decision": out.decision_name,
             "blocked": out.blocked,
             "late": out.late,
             **_boxes(out.dets, self.names),
         }
         self._write(doc)
-        d = rt.decisions[-1] if rt.decisions else None
-        if d is not None and d.used_from == out.frame and d.blocked > 0:
-            self._late(rt, d)
+        if out.dispatched is not None and out.decision_name is not None:
+            self._last = (out.dispatched, out.decision_name)
+        d = out.ready
+        if d is not None and d.blocked > 0 and out.detector is not None:
+            self._late(d, out.detector)  # its result is the prediction carried now
 
-    def _late(self, rt: Any, d: Any) -> None:
+    def _late(self, d: Decision, detector: str) -> None:
         assert d.result is not None
         self._write(
             {
                 "type": "late",
                 "frame": d.frame,
-                "detector": rt.names[d.action],
+                "detector": detector,
                 "ready_frame": d.used_from,
                 **_boxes(d.result.dets, self.names),
             }
         )
 
-    def event(self, event: dict[str, Any]) -> None:
+    def event(self, event: FaultEvent) -> None:
         self._write({"type": "fault", **event})
 
-    def close(self, rt: Any) -> None:
-        d = rt.decisions[-1] if rt.decisions else None
-        if d is not None and d.result is not None and d.used_from is None:
-            self._late(rt, d)  # finished after the last frame: only the paper credits it
+    def close(self) -> None:
+        if self._last is not None:
+            d, detector = self._last
+            if d.result is not None and d.used_from is None:
+                self._late(d, detector)  # finished after the last frame: only the paper credits it
         self.fh.close()
 
     def discard(self) -> None:
@@ -442,7 +470,7 @@ class _Staged:
         self.tmp.unlink(missing_ok=True)
 
 
-class MotSink:
+class MotSink(Sink):
     """MOT-challenge txt: frame (1-based), id (-1: detections), x, y, w, h, score, -1, -1, -1;
     staged in a temporary file beside the target and renamed into place at the end."""
 
@@ -450,20 +478,20 @@ class MotSink:
         self.out = _Staged(path)
         self.path = self.out.path
 
-    def frame(self, rt: Any, out: Any, cap: Any) -> None:
+    def write(self, out: FrameOutput) -> None:
         for (x1, y1, x2, y2), s in zip(out.dets.xyxy, out.dets.scores, strict=True):
             self.out.fh.write(
                 f"{out.frame + 1},-1,{x1:.2f},{y1:.2f},{x2 - x1:.2f},{y2 - y1:.2f},{s:.4f},-1,-1,-1\n"
             )
 
-    def close(self, rt: Any) -> None:
+    def close(self) -> None:
         self.out.commit()
 
     def discard(self) -> None:
         self.out.discard()
 
 
-class CocoSink:
+class CocoSink(Sink):
     """COCO results JSON (image_id = frame index, category_id = class index + 1), streamed
     to a temporary file beside the target and renamed into place at the end."""
 
@@ -473,7 +501,7 @@ class CocoSink:
         self.out.fh.write("[")
         self.first = True
 
-    def frame(self, rt: Any, out: Any, cap: Any) -> None:
+    def write(self, out: FrameOutput) -> None:
         for (x1, y1, x2, y2), s, lab in zip(
             out.dets.xyxy, out.dets.scores, out.dets.labels, strict=True
         ):
@@ -486,7 +514,7 @@ class CocoSink:
             self.out.fh.write(("" if self.first else ",") + json.dumps(row, separators=(",", ":")))
             self.first = False
 
-    def close(self, rt: Any) -> None:
+    def close(self) -> None:
         self.out.fh.write("]\n")
         self.out.commit()
 
@@ -494,7 +522,7 @@ class CocoSink:
         self.out.discard()
 
 
-def letterbox(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def letterbox(img: Pixels, size: tuple[int, int]) -> Pixels:
     """``img`` scaled to fit ``size`` (width, height), aspect kept, centred on black."""
     import cv2
 
@@ -509,7 +537,7 @@ def letterbox(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return out
 
 
-class VideoSink:
+class VideoSink(Sink):
     """An annotated video: boxes, the detector whose prediction it is, its age, fps. The
     first frame sets the video's size; a frame of another size is letterboxed into it
     (scaled to fit, padded) and counted. See :data:`VIDEO_FORMATS` for the containers."""
@@ -520,7 +548,7 @@ class VideoSink:
         self.path = check_writable(path)
         self.fourcc, self.api, in_place = check_video_path(self.path)
         self.fps = fps
-        self.writer: Any = None
+        self.writer: _VideoWriter | None = None
         self.size: tuple[int, int] | None = None
         self.written = self.resized = self.no_image = 0
         self.stamps: deque[float] = deque(maxlen=30)  # output times: the fps of the run
@@ -530,12 +558,13 @@ class VideoSink:
             os.close(fd)
         self.target = self.tmp or self.path
 
-    def frame(self, rt: Any, out: Any, cap: Any) -> None:
+    def write(self, out: FrameOutput) -> None:
         import cv2
 
-        img = cap.images.get("rgb")
+        images = {} if out.capture is None else out.capture.images
+        img = images.get("rgb")
         if img is None:
-            img = next(iter(cap.images.values()), None)
+            img = next(iter(images.values()), None)
         if img is None:
             self.no_image += 1
             return
@@ -553,7 +582,7 @@ class VideoSink:
         now = time.perf_counter()
         self.stamps.append(now)
         fps = (len(self.stamps) - 1) / max(1e-9, now - self.stamps[0])
-        label = "no prediction yet" if src is None else f"{rt.names[src.action]}  age {out.age}"
+        label = "no prediction yet" if src is None else f"{out.detector}  age {out.age}"
         label += f"  {fps:.1f} fps" if len(self.stamps) > 1 else ""
         cv2.putText(canvas, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
         h, w = canvas.shape[:2]
@@ -571,7 +600,7 @@ class VideoSink:
         self.writer.write(canvas)
         self.written += 1
 
-    def close(self, rt: Any) -> None:
+    def close(self) -> None:
         if self.writer is not None:
             self.writer.release()
         if self.tmp is not None:
@@ -587,9 +616,9 @@ class VideoSink:
         if self.tmp is not None or self.writer is not None:
             self.target.unlink(missing_ok=True)
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> JsonDoc:
         """For the run's summary: the path, frames written, and how many were letterboxed."""
-        doc: dict[str, Any] = {"path": str(self.path), "frames": self.written}
+        doc: JsonDoc = {"path": str(self.path), "frames": self.written}
         doc["resized"] = self.resized
         if self.size is not None:
             doc["size"] = list(self.size)
@@ -598,37 +627,46 @@ class VideoSink:
         return doc
 
 
-class ConsoleSink:
-    """One status line every ``every`` seconds: fps, dropped, usage, latency p50/p99."""
+class ConsoleSink(Sink):
+    """One status line every ``every`` seconds: fps, dropped, usage, latency p50/p99 (of
+    the run's ``stats``, for the detectors ``names``; dropped: the source's ``counter``)."""
 
-    def __init__(self, every: float = 2.0, stream: IO[str] = sys.stderr) -> None:
+    def __init__(
+        self,
+        stats: Stats,
+        names: Sequence[str],
+        counter: Counter | None = None,
+        every: float = 2.0,
+        stream: IO[str] = sys.stderr,
+    ) -> None:
+        self.stats, self.names, self.counter = stats, list(names), counter
         self.every, self.stream = every, stream
         self.tty = bool(getattr(stream, "isatty", lambda: False)())
         self.t0 = self.last = time.perf_counter()
         self.n = 0
 
-    def frame(self, rt: Any, out: Any, cap: Any) -> None:
+    def write(self, out: FrameOutput) -> None:
         self.n += 1
         now = time.perf_counter()
         if now - self.last < self.every:
             return
         self.last = now
-        usage = np.array([rt.stats.usage.get(i, 0) for i in range(len(rt.names))])
+        usage = np.array([self.stats.usage.get(i, 0) for i in range(len(self.names))])
         share = " ".join(
             f"{n} {100 * u / max(1, usage.sum()):.0f}%"
-            for n, u in zip(rt.names, usage, strict=True)
+            for n, u in zip(self.names, usage, strict=True)
         )
         lat = [
-            v for vs in rt.stats.latency_ms.values() for v in itertools.islice(reversed(vs), 200)
+            v for vs in self.stats.latency_ms.values() for v in itertools.islice(reversed(vs), 200)
         ]
         p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
         head, tail = ("\r", "") if self.tty else ("", "\n")  # a log file gets whole lines
         self.stream.write(
-            f"{head}{self.n} frames  {self.n / (now - self.t0):.1f} fps  dropped {rt.counter.dropped if rt.counter else 0}  "
+            f"{head}{self.n} frames  {self.n / (now - self.t0):.1f} fps  dropped {self.counter.dropped if self.counter else 0}  "
             f"latency p50 {p50:.0f} ms p99 {p99:.0f} ms  {share}   {tail}"
         )
         self.stream.flush()
 
-    def close(self, rt: Any) -> None:
+    def close(self) -> None:
         if self.n and self.tty:
             self.stream.write("\n")

@@ -35,14 +35,22 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, TypedDict, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from edge_buffet.core.classes import ClassList
 from edge_buffet.core.detections import GroundTruth
 from edge_buffet.core.errors import InputError
-from edge_buffet.data.types import FALLBACK_IMAGE_SIZE, Frame
+from edge_buffet.data.types import FALLBACK_IMAGE_SIZE, Dataset, Frame
+
+#: a frame's image of one modality (H x W x 3, or H x W, uint8)
+Image = npt.NDArray[np.uint8]
+
+if TYPE_CHECKING:
+    from edge_buffet.data.synth import SynthConfig
+    from edge_buffet.data.table import PredictionTable
 
 #: how often a wait of a run looks at its stop event (seconds): a stop (a signal,
 #: :meth:`~edge_buffet.stream.dispatch.Runtime.stop`) ends any wait within this
@@ -76,7 +84,7 @@ class Capture:
 
     index: int
     capture_time: float
-    images: dict[str, np.ndarray] = field(default_factory=dict)
+    images: dict[str, Image] = field(default_factory=dict)
     gt: GroundTruth | None = None
     #: the data set frame, for recorded detectors that replay a table
     frame: Frame | None = None
@@ -85,7 +93,7 @@ class Capture:
     height: float = 0.0
     mean_pixel: float = float("nan")
     #: the frame's 84x84 RGB observation when the source has it ready (tables)
-    rgb84: np.ndarray | None = None
+    rgb84: Image | None = None
 
     @property
     def size(self) -> tuple[float, float]:
@@ -148,7 +156,7 @@ class Counter:
         print(f"edge-buffet: skipped frame: {message}", file=sys.stderr)
 
 
-def _brightness(modality: str, img: np.ndarray) -> float:
+def _brightness(modality: str, img: Image) -> float:
     """The mean pixel value the lighting heuristic reads: of RGB frames only."""
     return float(img.mean()) if modality == "rgb" else float("nan")
 
@@ -359,10 +367,10 @@ class LiveSource(Source):
         super().__init__()
         self._reader: LiveReader | None = None
 
-    def read_frame(self) -> np.ndarray | None:
+    def read_frame(self) -> Image | None:
         raise NotImplementedError
 
-    def make_capture(self, i: int, img: np.ndarray, t: float) -> Capture:
+    def make_capture(self, i: int, img: Image, t: float) -> Capture:
         return Capture(
             i,
             t,
@@ -394,7 +402,9 @@ class DatasetSource(Source):
     """One sequence of a data set (synthetic COCO-style or KITTI layout): every modality
     it has, and ground truth."""
 
-    def __init__(self, dataset: Any, sequence: str | None = None, load_images: bool = True) -> None:
+    def __init__(
+        self, dataset: Dataset, sequence: str | None = None, load_images: bool = True
+    ) -> None:
         super().__init__()
         seq = dataset.sequence(sequence) if sequence else dataset.sequences[0]
         self.seq, self.load_images = seq, load_images
@@ -413,7 +423,7 @@ class DatasetSource(Source):
     def __iter__(self) -> Iterator[Capture]:
         t0 = self.seq.frames[0].timestamp if self.seq.frames else 0.0
         for i, f in enumerate(self.seq.frames):
-            images: dict[str, np.ndarray] = {}
+            images: dict[str, Image] = {}
             if self.load_images:
                 try:
                     images = {m: f.image(m) for m in f.image_paths if f.has_image(m)}
@@ -437,7 +447,7 @@ class DatasetSource(Source):
 class TableSource(Source):
     """A sequence of a prediction table, without images (pure replay of recorded outputs)."""
 
-    def __init__(self, table: Any, sequence: str | None = None) -> None:
+    def __init__(self, table: PredictionTable, sequence: str | None = None) -> None:
         super().__init__()
         seq = table.sequence(sequence) if sequence else table.sequences[0]
         self.table, self.seq = table, seq
@@ -477,7 +487,7 @@ class TableSource(Source):
 class SynthStreamSource(Source):
     """Synthetic frames rendered on the fly (both modalities and ground truth)."""
 
-    def __init__(self, config: Any) -> None:
+    def __init__(self, config: SynthConfig) -> None:
         super().__init__()
         from edge_buffet.data.synth import FPS, SYNTH_CLASSES
 
@@ -563,7 +573,7 @@ class VideoSource(LiveSource):
         self.uri, self.modality = uri, modality
         index = _camera_index(uri)
         live = index is not None or uri.startswith("/dev/video") or "://" in uri
-        target: Any = uri if index is None else index
+        target: str | int = uri if index is None else index
         if not live and not Path(uri).is_file():
             raise InputError(f"video file not found: {uri}")
         quiet_video_logs(uri)
@@ -595,7 +605,7 @@ class VideoSource(LiveSource):
             (w, h) if w > 0 and h > 0 else None,
         )
 
-    def read_frame(self) -> np.ndarray | None:
+    def read_frame(self) -> Image | None:
         ok, bgr = self.cap.read()
         if not ok or bgr is None:
             return None
@@ -612,6 +622,13 @@ class VideoSource(LiveSource):
 
     def release(self) -> None:
         self.cap.release()
+
+
+class Ended(TypedDict):
+    """A ``--modality-source`` that ran out before the main source, after ``frames``."""
+
+    modality: str
+    frames: int
 
 
 class MergedSource(Source):
@@ -631,7 +648,7 @@ class MergedSource(Source):
         self.resize = resize
         self.resized: dict[str, int] = {}
         #: {"modality", "frames"}: the modality source that ran out before the primary
-        self.ended: dict[str, Any] | None = None
+        self.ended: Ended | None = None
         info = primary.info
         self.info = SourceInfo(
             info.name + "".join(f" + {m}:{s.info.name}" for m, s in extra.items()),
@@ -667,7 +684,7 @@ class MergedSource(Source):
             if main is not None and s.info.size is not None and s.info.size != main
         ]
 
-    def _fit(self, modality: str, img: np.ndarray, cap: Capture) -> np.ndarray:
+    def _fit(self, modality: str, img: Image, cap: Capture) -> Image:
         w, h = (round(v) for v in cap.size)
         if (img.shape[1], img.shape[0]) == (w, h):
             return img
@@ -681,7 +698,7 @@ class MergedSource(Source):
         import cv2
 
         self.resized[modality] = self.resized.get(modality, 0) + 1
-        return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST)
+        return cast(Image, cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST))
 
     def __iter__(self) -> Iterator[Capture]:
         """Pairs by frame number: a frame one side skipped (unreadable) is not paired with
@@ -732,15 +749,15 @@ class LiveReader:
 
     def __init__(
         self,
-        read: Callable[[], np.ndarray | None],
-        make: Callable[[int, np.ndarray, float], Capture],
+        read: Callable[[], Image | None],
+        make: Callable[[int, Image, float], Capture],
         counter: Counter,
         stop: threading.Event,
     ) -> None:
         self.read, self.make, self.counter, self.stop = read, make, counter, stop
         self.lost: SourceLoss | None = None
         self.received = 0
-        self._slot: tuple[int, np.ndarray, float] | None = None
+        self._slot: tuple[int, Image, float] | None = None
         self._cond = threading.Condition()
         self._done = threading.Event()  # the consumer wants no more frames
         self._ended = False  # the reader is done (under the condition)
@@ -848,7 +865,7 @@ def open_source(
     spec: str | None,
     fps: float | None = None,
     sequence: str | None = None,
-    table: Any = None,
+    table: PredictionTable | None = None,
     modality: str = "rgb",
 ) -> Source:
     """A source from a command-line value: a video file, a camera, a URL, an image folder,
