@@ -30,7 +30,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
 WORKDIR /opt/edge-buffet
 COPY pyproject.toml README.md ./
 COPY edge_buffet ./edge_buffet
-RUN pip install --no-cache-dir . \
+RUN pip install --no-cache-dir ".[cpu]" \
     && useradd --create-home --uid 10001 buffet \
     && mkdir -p /profiles /out && chown buffet /profiles /out \
     && ln -s "$(python -c 'import edge_buffet, os; print(os.path.dirname(edge_buffet.__file__))')/assets/demo" /opt/edge-buffet/demo
@@ -51,10 +51,11 @@ RUN apt-get update \
 WORKDIR /opt/edge-buffet
 COPY pyproject.toml README.md ./
 COPY edge_buffet ./edge_buffet
-# the GPU build of ONNX Runtime first (CUDA / TensorRT providers), then the package,
-# whose onnxruntime requirement that build satisfies
+# the GPU build of ONNX Runtime first (CUDA / TensorRT providers), then the package with
+# its [gpu] extra, which that build satisfies: PyPI's CPU onnxruntime is never pulled in
+# over it (tests/test_packaging.py checks the resolution)
 RUN python3 -m pip install --no-cache-dir --extra-index-url "${JETSON_ORT_INDEX}" "${JETSON_ORT}" \
-    && python3 -m pip install --no-cache-dir . \
+    && python3 -m pip install --no-cache-dir ".[gpu]" \
     && python3 -c "import onnxruntime as o; p = o.get_available_providers(); print(p); assert 'CUDAExecutionProvider' in p" \
     && useradd --create-home --uid 10001 buffet \
     && usermod -aG video buffet \

@@ -17,11 +17,11 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 $(VENV)/.runtime-installed: pyproject.toml | $(PY)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e .
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[cpu]'
 	touch $@
 
 $(VENV)/.dev-installed: pyproject.toml | $(PY)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev,train]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[cpu,dev,train]'
 	touch $@ $(VENV)/.runtime-installed
 
 install: $(VENV)/.runtime-installed

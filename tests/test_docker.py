@@ -61,7 +61,9 @@ def test_runtime_dependencies_only_non_root_and_the_entrypoint(stage):
     ops = stages[stage]["ops"]
     runs = " ".join(rest for op, rest in ops if op == "RUN")
     installs = re.findall(r"pip install [^&]*", runs)
-    assert any(re.search(r"\s\.(\s|$)", i) for i in installs)  # the package, no extras
+    # the package with the ONNX Runtime of the target, nothing of training
+    extra = {"cpu": "cpu", "jetson": "gpu"}[stage]
+    assert any(f'".[{extra}]"' in i for i in installs), installs
     assert not re.search(r"torch|\[train\]|\[dev\]", runs)
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
     assert not any(d.startswith("torch") for d in deps)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -81,11 +82,24 @@ class Session:
         return list(self.session.run(None, dict(feed)))
 
 
+def import_ort() -> ModuleType:
+    """The ``onnxruntime`` module, whichever build provides it; a one-line
+    :class:`InputError` saying how to install one where none is."""
+    try:
+        import onnxruntime
+    except ImportError as exc:
+        raise InputError(
+            f"ONNX Runtime is not installed ({exc}): pip install 'edge-buffet[cpu]', or on "
+            "a GPU machine a GPU build of onnxruntime and 'edge-buffet[gpu]'"
+        ) from None
+    return onnxruntime
+
+
 def create_session(
     path: str | Path, providers: Sequence[str] = ("cpu",), threads: int = 2, spinning: bool = False
 ) -> Session:
     """Load an ONNX model; a missing or unreadable file is a one-line :class:`InputError`."""
-    import onnxruntime as ort
+    ort = import_ort()
 
     path = Path(path)
     if not path.is_file():

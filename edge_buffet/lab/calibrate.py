@@ -61,8 +61,11 @@ class CalibrationResult:
 def device_fingerprint() -> dict[str, Any]:
     """What machine this is: CPU, cores, RAM, OS, Python, onnxruntime; Jetson board and
     power mode when readable."""
-    import onnxruntime as ort
     import psutil
+
+    from edge_buffet.detectors.onnxrt import import_ort
+
+    ort = import_ort()
 
     fp: dict[str, Any] = {
         "cpu": _cpu_model(),
