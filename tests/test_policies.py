@@ -120,3 +120,39 @@ def test_evaluate_table_and_cli(toy, tmp_path, capsys):  # noqa: F811
         data = (tmp_path / "res" / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000
     assert not (tmp_path / "res" / "usage.png").exists()  # no learned policy, no usage plot
+
+
+def test_policy_metadata_is_read_into_typed_fields():
+    """An exported policy's metadata: checked, then typed (what `run`, `--policy best:` and
+    the lost-on-validation warning read)."""
+    import json
+
+    import pytest
+
+    from edge_buffet.core.errors import InputError
+    from edge_buffet.stream.policies import PolicyMeta, _policy_meta, lost_on_validation
+
+    doc = {
+        "actions": ["fast", "slow"],
+        "observation": "rgb84",
+        "channels": 3,
+        "age_scale": 3,
+        "val_ap": 0.25,
+        "val_singles": {"fast": 0.2, "slow": 0.3},
+        "val_sequences": ["s6"],
+        "learner": "guided",
+        "setting": "AP@0.5",
+    }
+    meta = _policy_meta(json.dumps(doc), "p.onnx")
+    assert meta == PolicyMeta(
+        ("fast", "slow"), "rgb84", 3, 3.0, 0.25, {"fast": 0.2, "slow": 0.3}, ("s6",), doc
+    )
+    assert meta.text("setting", "") == "AP@0.5" and meta.text("accounting", "paper") == "paper"
+    assert lost_on_validation(meta) == "slow" == lost_on_validation(doc)
+    assert lost_on_validation(_policy_meta(json.dumps({**doc, "val_ap": 0.4}), "p")) is None
+    with pytest.raises(
+        InputError,
+        match=r"p.onnx: malformed edge_buffet_policy metadata: "
+        r"val_singles.slow: must be a number, got \"x\"",
+    ):
+        _policy_meta(json.dumps({**doc, "val_singles": {"slow": "x"}}), "p.onnx")

@@ -229,7 +229,7 @@ def _pick_best(buffet: _Buffet, spec: str, out: dict[str, Any]) -> str | None:
         return chosen
     table = buffet.table
     first = OnnxPolicy(paths.split(",")[0], buffet.names)
-    s = table.settings[table.setting(first.meta["setting"])]
+    s = table.settings[table.setting(first.meta.text("setting", ""))]
     single = chosen.split(":", 1)[1]
     out["rows"].setdefault(f"best by validation: {single} ({s})", {})[s] = out["rows"][single][s]
     return None
@@ -254,9 +254,12 @@ def _learned_row(
         out.setdefault("notes", []).append(
             f"warning: {path} lost to {loser} alone on its own validation sequences"
         )
-    s = table.settings[table.setting(pol.meta["setting"])]
+    trained_at = pol.meta.text("setting", "")
+    if not trained_at:
+        raise InputError(f"{path}: its metadata names no IoU setting (export it again)")
+    s = table.settings[table.setting(trained_at)]
     for what, used in (("accounting", buffet.accounting), ("extrapolation", buffet.extrapolation)):
-        trained = pol.meta.get(what, "hold")
+        trained = pol.meta.text(what, "hold")
         if trained != used:
             out.setdefault("notes", []).append(f"{path}: trained with {trained} {what}")
     env = buffet.env(s, pol.observation)

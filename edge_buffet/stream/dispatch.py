@@ -73,7 +73,7 @@ from edge_buffet.stream.observe import (
     observation,
     parse_observation,
 )
-from edge_buffet.stream.policies import Policy
+from edge_buffet.stream.policies import OnnxPolicy, Policy
 from edge_buffet.stream.sources import (
     STOP_POLL_S,
     Capture,
@@ -619,10 +619,11 @@ class Runtime:
 
     def _check_channels(self) -> None:
         """Refuse a policy that observes another number of channels than this buffet's."""
-        want = getattr(self.policy, "meta", {}).get("channels") if self._spec is not None else None
+        meta = self.policy.meta if isinstance(self.policy, OnnxPolicy) else None
+        want = meta.channels if meta is not None and self._spec is not None else None
         if self._spec is not None and want is not None:
             have = self._spec.channels(self.classes, len(self.detectors))
-            if int(want) != have:
+            if want != have:
                 raise InputError(
                     f"{getattr(self.policy, 'path', 'the policy')}: observes {want} channels "
                     f"of {self.observation}, which for {self.classes} classes and "

@@ -13,20 +13,30 @@ hindsight oracle lives in the lab (:mod:`edge_buffet.lab.oracle`).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
 from edge_buffet.core.errors import InputError, shown
 from edge_buffet.core.schema import Reader, json_object
+
+_T = TypeVar("_T")
+
+#: what a policy observes: the uint8 planes of its observation kind (None: a baseline
+#: that needs no image, run where there is none)
+Observation = npt.NDArray[np.uint8]
+#: what a baseline may look at besides the observation (``mean_pixel``, ``row``)
+Info = Mapping[str, object]
 
 
 class Policy(Protocol):
     name: str
 
-    def act(self, observation: Any, info: dict[str, Any] | None = None) -> int: ...
+    def act(self, observation: Observation | None, info: Info | None = None) -> int: ...
 
     def reset(self) -> None: ...
 
@@ -35,7 +45,7 @@ class SinglePolicy:
     def __init__(self, action: int, name: str) -> None:
         self.action, self.name = int(action), name
 
-    def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
+    def act(self, observation: Observation | None, info: Info | None = None) -> int:
         return self.action
 
     def reset(self) -> None:
@@ -49,7 +59,7 @@ class RandomPolicy:
         self.actions, self.seed, self.name = list(actions), seed, name
         self.rng = np.random.default_rng(seed)
 
-    def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
+    def act(self, observation: Observation | None, info: Info | None = None) -> int:
         return int(self.actions[int(self.rng.integers(len(self.actions)))])
 
     def reset(self) -> None:
@@ -62,7 +72,7 @@ class AlternatingPolicy:
             raise InputError("an alternating policy needs at least one action")
         self.actions, self.name, self._i = list(actions), name, 0
 
-    def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
+    def act(self, observation: Observation | None, info: Info | None = None) -> int:
         a = self.actions[self._i % len(self.actions)]
         self._i += 1
         return int(a)
@@ -82,9 +92,10 @@ class LightingPolicy:
             name,
         )
 
-    def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
-        value = (info or {}).get("mean_pixel")
-        if value is None or not np.isfinite(value):
+    def act(self, observation: Observation | None, info: Info | None = None) -> int:
+        raw = (info or {}).get("mean_pixel")
+        value = float(raw) if isinstance(raw, (int, float, np.number)) else float("nan")
+        if not np.isfinite(value):
             value = float(np.mean(observation[:3])) if observation is not None else float("nan")
         if not np.isfinite(value):
             raise InputError(
@@ -96,7 +107,29 @@ class LightingPolicy:
         pass
 
 
-def _policy_meta(text: str, path: str | Path) -> dict[str, Any]:
+@dataclass(frozen=True)
+class PolicyMeta:
+    """The ``edge_buffet_policy`` metadata of a policy file, checked and typed; ``doc`` is
+    the whole JSON object (for the settings it was trained with)."""
+
+    actions: tuple[str, ...]
+    observation: str
+    #: the observation's planes (None: not recorded)
+    channels: int | None = None
+    age_scale: float | None = None
+    #: the validation record (``export policy``): the policy's AP, each single's, where
+    val_ap: float | None = None
+    val_singles: Mapping[str, float] = field(default_factory=dict)
+    val_sequences: tuple[str, ...] = ()
+    doc: Mapping[str, object] = field(default_factory=dict)
+
+    def text(self, key: str, default: str) -> str:
+        """A text setting of ``doc`` (``setting``, ``accounting``, ``learner``, ...)."""
+        value = self.doc.get(key, default)
+        return value if isinstance(value, str) else default
+
+
+def _policy_meta(text: str, path: str | Path) -> PolicyMeta:
     """The ``edge_buffet_policy`` metadata of a policy file, checked: ``actions`` (unique
     names), ``observation`` (a valid kind), ``channels`` (if given, a count) and the
     validation record ``val_ap`` / ``val_singles`` / ``val_sequences`` (if given, numbers
@@ -106,7 +139,7 @@ def _policy_meta(text: str, path: str | Path) -> dict[str, Any]:
 
     r = Reader(path, "malformed edge_buffet_policy metadata", json=True)
     meta = json_object(text, lambda what: r.fail("", what))
-    r.names(meta.get("actions"), "actions", "unique detector names")
+    actions = r.names(meta.get("actions"), "actions", "unique detector names")
     kind = meta.get("observation")
     if not isinstance(kind, str):
         raise r.fail("observation", f"must be a kind such as rgb84, got {shown(kind)}")
@@ -114,30 +147,30 @@ def _policy_meta(text: str, path: str | Path) -> dict[str, Any]:
         parse_observation(kind)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
-    if meta.get("channels") is not None:
-        r.integer(meta["channels"], "channels", lo=1, hi=4096)
-    if meta.get("age_scale") is not None:
-        r.number(meta["age_scale"], "age_scale", hi=1e6, positive=True)
-    if meta.get("val_ap") is not None:
-        r.number(meta["val_ap"], "val_ap")
-    singles = meta.get("val_singles")
-    if singles is not None:
-        for name, value in r.mapping(singles, "val_singles").items():
-            r.number(value, f"val_singles.{name}")
-    if meta.get("val_sequences") is not None:
-        for i, seq in enumerate(r.array(meta["val_sequences"], "val_sequences")):
-            r.text(seq, f"val_sequences[{i}]", empty_ok=True)
-    return meta
+
+    def optional(key: str, read: Callable[[object, str], _T]) -> _T | None:
+        return None if meta.get(key) is None else read(meta[key], key)
+
+    singles = optional("val_singles", r.mapping) or {}
+    seqs = optional("val_sequences", r.array) or []
+    return PolicyMeta(
+        actions,
+        kind,
+        optional("channels", lambda v, w: r.integer(v, w, lo=1, hi=4096)),
+        optional("age_scale", lambda v, w: r.number(v, w, hi=1e6, positive=True)),
+        optional("val_ap", r.number),
+        {str(k): r.number(v, f"val_singles.{k}") for k, v in singles.items()},
+        tuple(r.text(q, f"val_sequences[{i}]", empty_ok=True) for i, q in enumerate(seqs)),
+        meta,
+    )
 
 
 class OnnxPolicy:
     """A learned policy exported by ``edge-buffet export policy`` (runs without torch)."""
 
     def __init__(
-        self, path: str | Any, detectors: Sequence[str] | None = None, name: str = "learned"
+        self, path: str | Path, detectors: Sequence[str] | None = None, name: str = "learned"
     ) -> None:
-        from pathlib import Path
-
         from edge_buffet.detectors.onnxrt import create_session
 
         self.path = Path(path)
@@ -148,8 +181,8 @@ class OnnxPolicy:
                 f"{self.path}: not an edge-buffet policy (no edge_buffet_policy metadata)"
             )
         self.meta = _policy_meta(meta_map["edge_buffet_policy"], self.path)
-        self.actions = list(self.meta["actions"])
-        self.observation = str(self.meta["observation"])
+        self.actions = list(self.meta.actions)
+        self.observation = self.meta.observation
         self._check_io()
         if detectors is not None and list(detectors) != self.actions:
             raise InputError(
@@ -168,7 +201,7 @@ class OnnxPolicy:
                 f"model takes {[i.name for i in inputs]} and returns {[o.name for o in outputs]}"
             )
         inp, shape = inputs[0], list(inputs[0].shape)
-        channels = self.meta.get("channels")
+        channels = self.meta.channels
         fixed = [v if isinstance(v, int) and v > 0 else None for v in shape]
         if (
             inp.type != "tensor(uint8)"
@@ -190,7 +223,10 @@ class OnnxPolicy:
                 f"{len(self.actions)} actions"
             )
 
-    def q_values(self, observation: np.ndarray) -> np.ndarray:
+    def q_values(self, observation: Observation | None) -> npt.NDArray[np.float64]:
+        """The policy's value of each action (float64) for one observation."""
+        if observation is None:
+            raise InputError(f"{self.path}: the policy needs its {self.observation} observation")
         try:
             out = self.session.run({"observation": np.ascontiguousarray(observation[None])})[0]
         except Exception as exc:  # onnxruntime raises its own exception types
@@ -202,50 +238,56 @@ class OnnxPolicy:
                 f"{self.path}: the policy returned {q.size} values ({q.dtype}) for its "
                 f"{len(self.actions)} actions"
             )
-        return q
+        return q.astype(np.float64, copy=False)
 
-    def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
+    def act(self, observation: Observation | None, info: Info | None = None) -> int:
         return int(np.argmax(self.q_values(observation)))
 
     def reset(self) -> None:
         pass
 
 
-def lost_on_validation(meta: dict[str, Any]) -> str | None:
+def lost_on_validation(meta: PolicyMeta | Mapping[str, object]) -> str | None:
     """The single detector that beat a policy on the policy's own validation sequences
-    (as recorded in its metadata by ``export policy``), or None."""
-    singles = meta.get("val_singles") or {}
-    val = meta.get("val_ap")
-    if not singles or val is None or meta.get("learner") == "single":
+    (as recorded in its metadata by ``export policy``: a policy's :class:`PolicyMeta`, or
+    the metadata document being written), or None."""
+    if isinstance(meta, PolicyMeta):
+        val, singles, learner = meta.val_ap, dict(meta.val_singles), meta.text("learner", "")
+    else:
+        raw_val, raw_singles = meta.get("val_ap"), meta.get("val_singles")
+        val = float(raw_val) if isinstance(raw_val, (int, float)) else None
+        singles = {
+            str(k): float(v)
+            for k, v in (raw_singles.items() if isinstance(raw_singles, Mapping) else ())
+            if isinstance(v, (int, float))
+        }
+        learner = str(meta.get("learner", ""))
+    if not singles or val is None or learner == "single":
         return None
     best = max(singles, key=lambda n: singles[n])
-    return str(best) if float(singles[best]) > float(val) else None
+    return best if singles[best] > val else None
 
 
-def pick_best(paths: Sequence[str | Any], detectors: Sequence[str]) -> tuple[str, float, str]:
+def pick_best(paths: Sequence[str | Path], detectors: Sequence[str]) -> tuple[str, float, str]:
     """``--policy best:A,B,...``: among the policies and the single detectors, the best by
     the validation AP recorded in the policies' metadata. Returns (a policy path or
     ``single:NAME``, its validation AP, a line saying what was picked and why)."""
-    from pathlib import Path
-
     if not paths:
         raise InputError("--policy best: name at least one policy file (best:A.onnx,B.onnx)")
     candidates: list[tuple[float, str, str]] = []
     where: set[tuple[str, ...]] = set()
     for p in paths:
         pol = OnnxPolicy(p, detectors)
-        val = pol.meta.get("val_ap")
-        if val is None or not pol.meta.get("val_singles"):
+        val = pol.meta.val_ap
+        if val is None or not pol.meta.val_singles:
             raise InputError(
                 f"{p}: no validation record in its metadata (export it again with this "
                 "version's export policy)"
             )
-        where.add(tuple(pol.meta.get("val_sequences") or ()))
-        candidates.append(
-            (float(val), str(p), f"{Path(p).name} ({pol.meta.get('learner', 'rainbow')})")
-        )
-        for name, ap in pol.meta["val_singles"].items():
-            candidates.append((float(ap), f"single:{name}", f"{name} alone"))
+        where.add(pol.meta.val_sequences)
+        candidates.append((val, str(p), f"{Path(p).name} ({pol.meta.text('learner', 'rainbow')})"))
+        for name, ap in pol.meta.val_singles.items():
+            candidates.append((ap, f"single:{name}", f"{name} alone"))
     if len(where) > 1:
         raise InputError(
             "--policy best: the policies were validated on different sequences; their records "

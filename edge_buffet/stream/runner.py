@@ -227,7 +227,7 @@ def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
     from edge_buffet.stream.policies import OnnxPolicy, lost_on_validation
 
     pol = OnnxPolicy(spec, names)
-    channels = int(pol.meta.get("channels", 3))
+    channels = pol.meta.channels or 3
     pol.q_values(np.zeros((channels, 84, 84), np.uint8))  # warm up before the first frame
 
     def rank(obs: U8 | None, info: dict[str, float], allowed: npt.NDArray[np.bool_]) -> list[int]:
@@ -235,18 +235,16 @@ def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
         q = pol.q_values(obs)
         return [int(a) for a in np.argsort(-q, kind="stable")]
 
-    scale = pol.meta.get("age_scale")
+    scale = pol.meta.age_scale
     loser = lost_on_validation(pol.meta)
     note = (
         f"warning: {spec} lost to {loser} alone on its own validation sequences "
-        f"({float(pol.meta['val_ap']):.4f} < {float(pol.meta['val_singles'][loser]):.4f}); "
+        f"({pol.meta.val_ap or 0.0:.4f} < {pol.meta.val_singles[loser]:.4f}); "
         f"--policy single:{loser} or best:{spec} would do better there"
         if loser
         else None
     )
-    return PolicyChoice(
-        pol, pol.observation, rank, None if scale is None else float(scale), note, spec=spec
-    )
+    return PolicyChoice(pol, pol.observation, rank, scale, note, spec=spec)
 
 
 def _single_policy(spec: str, arg: str, names: list[str]) -> PolicyChoice:

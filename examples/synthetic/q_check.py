@@ -33,9 +33,9 @@ def check(
         load_profile(profile),
         sequences=seqs,
         detectors=policy.actions,
-        setting=policy.meta["setting"],
-        accounting=policy.meta["accounting"],
-        extrapolation=policy.meta["extrapolation"],
+        setting=policy.meta.text("setting", ""),
+        accounting=policy.meta.text("accounting", "paper"),
+        extrapolation=policy.meta.text("extrapolation", "hold"),
         observation=policy.observation,
     )
     qs: list[float] = []
