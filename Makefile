@@ -59,7 +59,12 @@ lint: $(VENV)/.dev-installed
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
 
+# FFmpeg is the real peer of the live-stream tests (tests/test_live_peers.py): installed
+# here from Debian's packages when it is missing and apt-get can (as root), else skipped
 test: lint
+	@command -v ffmpeg >/dev/null || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] \
+	    && apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg \
+	    >/dev/null; } || echo "ffmpeg not installed: the live peer tests are skipped"
 	$(VENV)/bin/pytest
 
 # every benchmark, side by side in one run, into bench/REPORT.md

@@ -519,8 +519,9 @@ def run(p: Args) -> None:
     :func:`_run_outputs`, the comparison and what is printed."""
     p.add_argument(
         "--source",
-        help="video file, camera (0, /dev/video0), RTSP/HTTP URL, image folder, or a data set "
-        "(folder with annotations.json, COCO-style JSON, KITTI tracking root)",
+        help="video file, camera (0, /dev/video0), stream URL (rtsp://, tcp:// or udp:// "
+        "MPEG-TS, http(s):// MJPEG), GStreamer pipeline ('... ! appsink'), image folder, or a "
+        "data set (folder with annotations.json, COCO-style JSON, KITTI tracking root)",
     )
     p.add_argument(
         "--modality-source",
@@ -541,6 +542,7 @@ def run(p: Args) -> None:
         "(real inference times on this machine)",
     )
     _run_timing(p)
+    _run_live(p)
     _run_outputs(p)
     add_seed(p, default=0)
     p.add_argument(
@@ -592,6 +594,29 @@ def _run_timing(p: Args) -> None:
         help="frames a faulty detector stays masked (50)",
     )
     add_providers(p, "ONNX Runtime providers")
+
+
+def _run_live(p: Args) -> None:
+    """``run``'s live sources: reconnects, stall timeout, RTSP transport."""
+    p.add_argument(
+        "--reconnect",
+        type=bounded(int, 0, 1000, "--reconnect"),
+        default=3,
+        help="a live source that ends, fails or stalls is opened again up to N times, waiting "
+        "0.5 s doubling (at most 5 s) before each (default 3; 0: the run ends, source lost)",
+    )
+    p.add_argument(
+        "--stall-timeout",
+        type=bounded(float, 0.1, 3600.0, "--stall-timeout"),
+        default=5.0,
+        help="seconds without a frame from a stream URL that count as a stall (then "
+        "--reconnect; default 5)",
+    )
+    p.add_argument(
+        "--rtsp-transport",
+        choices=["tcp", "udp"],
+        help="transport of an rtsp:// source (default: FFmpeg's, UDP then TCP)",
+    )
 
 
 def _run_outputs(p: Args) -> None:

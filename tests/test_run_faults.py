@@ -491,8 +491,8 @@ def _written(out):
     ["rtsp-password", "http-token-hls"],
 )
 def test_a_url_source_that_fails_shows_no_secret_anywhere(tmp_path, playlist_server, form):
-    """OPENCV_LOG_LEVEL=INFO (a user's setting, or an OpenCV version that says more) makes
-    OpenCV name the URL (``CAP_IMAGES: File does not exist: <url>``, on stdout); the HLS
+    """OPENCV_LOG_LEVEL=INFO (a user's setting, or an OpenCV version that says more) can
+    make OpenCV name the URL (``CAP_IMAGES: File does not exist: <url>``, on stdout); the HLS
     playlist makes FFmpeg name a segment URL with its token (on stderr). Neither shows:
     the run ends at once with one redacted line."""
     url = (
@@ -521,7 +521,9 @@ def test_the_debug_switch_shows_opencv_and_ffmpeg_logs_with_the_secrets_replaced
     assert SECRET not in stdout + stderr + _written(out)
     # FFmpeg's own line, with the segment URL's token replaced
     assert "Error when loading first segment" in stderr and "token=***" in stderr, stderr
-    assert "CAP_IMAGES" in stdout and "user:***@" in stdout, stdout  # OpenCV's (INFO: stdout)
+    # OpenCV's own log is shown too (INFO: on stdout); a URL opens through FFmpeg alone, so
+    # no OpenCV line names it any more (with other backends one did: CAP_IMAGES)
+    assert "VIDEOIO" in stdout, stdout
     assert (
         stderr.strip()
         .splitlines()[-1]

@@ -3,6 +3,7 @@ managers, and the runtime settings :func:`run` shares with :class:`Runtime`."""
 
 import dataclasses
 import inspect
+import itertools
 import json
 
 import numpy as np
@@ -239,3 +240,75 @@ def test_run_shares_the_runtime_settings_instead_of_repeating_them():
     assert RunConfig(clock="device:jetson-nano").settings().clock == "device"
     with pytest.raises(dataclasses.FrozenInstanceError):
         RuntimeSettings().clock = "wall"  # type: ignore[misc]
+
+
+def _reader_images(values):
+    return [np.full((4, 4, 3), v, np.uint8) for v in values]
+
+
+def test_the_live_reader_flushes_what_was_buffered_before_frame_0():
+    """Reads that return at once (a backlog) are skipped and counted as flushed; frame 0 is
+    the first read that waits, at capture time 0."""
+    import threading
+    import time
+
+    from edge_buffet.stream.sources import Capture, Counter, LiveReader
+
+    frames = iter(_reader_images(range(1, 12)))
+    calls = {"n": 0}
+
+    def read():
+        calls["n"] += 1
+        if calls["n"] > 5:
+            time.sleep(0.06)  # live: a frame period of 60 ms
+        return next(frames, None)
+
+    def make(i, img, t):
+        return Capture(i, t, {"rgb": img})
+
+    counter = Counter()
+    reader = LiveReader(read, make, counter, threading.Event(), fps=10.0, flush=True)
+    caps = list(reader)
+    assert counter.flushed == 5 and counter.dropped == 0
+    assert [int(c.images["rgb"][0, 0, 0]) for c in caps] == list(range(6, 12))
+    assert caps[0].capture_time == 0.0 and [c.index for c in caps] == list(range(6))
+    assert all(0.04 < b.capture_time - a.capture_time < 0.2 for a, b in itertools.pairwise(caps))
+    assert reader.lost is not None and reader.lost.frames == 6  # then the stream ended
+
+
+def test_the_live_reader_reconnects_and_counts_what_was_missed():
+    """A stream that ends is opened again (``reopen``); the frames after it go on from the
+    next index; a reconnect that fails every try ends the stream as lost."""
+    import threading
+    import time
+
+    from edge_buffet.stream.sources import Capture, Counter, LiveReader
+
+    stream = {"left": 3, "opens": 0}
+
+    def read():
+        time.sleep(0.03)
+        if stream["left"] == 0:
+            return None
+        stream["left"] -= 1
+        return _reader_images([stream["opens"]])[0]
+
+    def reopen():
+        stream["opens"] += 1
+        if stream["opens"] > 1:
+            return False  # the second loss: the peer never comes back
+        stream["left"] = 3
+        return True
+
+    counter = Counter()
+    reader = LiveReader(
+        read, lambda i, img, t: Capture(i, t, {"rgb": img}), counter, threading.Event(),
+        fps=10.0, reopen=reopen, tries=2,
+    )  # fmt: skip
+    caps = list(reader)
+    assert [c.index for c in caps] == list(range(6))
+    assert [int(c.images["rgb"][0, 0, 0]) for c in caps] == [0, 0, 0, 1, 1, 1]
+    (r,) = counter.reconnects
+    assert r.frame == 3 and r.tries == 1 and r.error is None
+    assert 0.5 <= r.lost_s < 2.0 and r.missed == round(r.lost_s * 10) - 1
+    assert reader.lost is not None and reader.lost.frames == 6 and stream["opens"] == 3

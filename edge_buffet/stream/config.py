@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from edge_buffet.data.table import PredictionTable
     from edge_buffet.detectors.base import Detector
     from edge_buffet.stream.runner import RunSummary, StreamOptions
-    from edge_buffet.stream.sources import Source
+    from edge_buffet.stream.sources import LiveOptions, Source
 
 #: the bundled demo's portfolio and policy
 DEMO_DIR = Path(__file__).parent.parent / "assets" / "demo"
@@ -78,6 +78,12 @@ class RunConfig:
     allow_fallback: bool = False
     console: bool = True
     """the live console line"""
+    reconnect: int = 3
+    """a live source's reconnect tries (0: none)"""
+    stall_timeout: float = 5.0
+    """seconds without a frame from a stream URL that count as a stall (then reconnect)"""
+    rtsp_transport: str | None = None
+    """``tcp`` or ``udp`` for an ``rtsp://`` source (None: FFmpeg's default)"""
 
     @property
     def demo(self) -> bool:
@@ -87,6 +93,12 @@ class RunConfig:
     def outputs(self) -> Outputs:
         """The optional outputs, as :func:`~edge_buffet.stream.runner.run` takes them."""
         return Outputs(mot=self.mot, coco=self.coco, video=self.video, overwrite=self.overwrite)
+
+    def live(self) -> LiveOptions:
+        """How a live source is read: reconnects, stall timeout, RTSP transport."""
+        from edge_buffet.stream.sources import LiveOptions
+
+        return LiveOptions(self.reconnect, self.stall_timeout, rtsp_transport=self.rtsp_transport)
 
     def settings(self) -> RuntimeSettings:
         """The runtime's settings: the clock (its profile aside), the latency mode, the
@@ -122,7 +134,7 @@ def open_stream(cfg: RunConfig, table: PredictionTable | None = None) -> Source:
             synth.preset("stream", cfg.seed), frames=cfg.frames or DEMO_FRAMES
         )
         return SynthStreamSource(config)
-    source = open_source(cfg.source, cfg.fps, cfg.sequence, table)
+    source = open_source(cfg.source, cfg.fps, cfg.sequence, table, live=cfg.live())
     if cfg.modality_source:
         from edge_buffet.stream.sources import MergedSource
 
@@ -131,7 +143,7 @@ def open_stream(cfg: RunConfig, table: PredictionTable | None = None) -> Source:
             modality, sep, spec = item.partition("=")
             if not sep or not modality or not spec:
                 raise InputError(f"--modality-source {item!r}: use MODALITY=SOURCE, e.g. lidar=DIR")
-            extra[modality] = open_source(spec, cfg.fps, modality=modality)
+            extra[modality] = open_source(spec, cfg.fps, modality=modality, live=cfg.live())
         source = MergedSource(source, extra)
     return source
 

@@ -51,6 +51,7 @@ from edge_buffet.stream.score import Scorer
 from edge_buffet.stream.sources import (
     Capture,
     MergedSource,
+    Reconnect,
     Source,
     SourceInfo,
     SourceLoss,
@@ -113,6 +114,17 @@ class LostEntry(TypedDict, total=False):
     error: str
 
 
+class ReconnectEntry(TypedDict, total=False):
+    """One of the summary's ``reconnects``: after ``frame`` frames, ``lost_s`` seconds
+    without frames, about ``missed`` frames the source sent meanwhile, on try ``tries``."""
+
+    frame: int
+    lost_s: float
+    missed: int
+    tries: int
+    error: str
+
+
 class RunSummary(TypedDict, total=False):
     """A run's summary (``summary.json``): :func:`summarize`'s counts, then how the run
     went (:func:`run`), then what :func:`~edge_buffet.stream.config.run_config` adds."""
@@ -136,6 +148,9 @@ class RunSummary(TypedDict, total=False):
     detector_ms: dict[str, Percentiles]
     faults: dict[str, int]
     discontinuities: int
+    flushed: int
+    reconnects: list[ReconnectEntry]
+    missed: int
     frame_ap: FrameAp
     wall_s: float
     stopped_early: bool
@@ -342,10 +357,21 @@ def summarize(rt: Runtime, source: Source, scorer: Scorer | None = None) -> RunS
         "faults": dict(rt.stats.faults),
         "discontinuities": rt.stats.discontinuities,
     }
+    if source.info.live:  # what the live reader skipped: a stale start, reconnects
+        doc["flushed"] = source.counter.flushed
+        doc["reconnects"] = [_reconnect_entry(r) for r in source.counter.reconnects]
+        doc["missed"] = sum(r.missed for r in source.counter.reconnects)
     ap = scorer.result() if scorer is not None else None
     if ap is not None:
         doc["frame_ap"] = ap
     return doc
+
+
+def _reconnect_entry(r: Reconnect) -> ReconnectEntry:
+    entry = ReconnectEntry(frame=r.frame, lost_s=r.lost_s, missed=r.missed, tries=r.tries)
+    if r.error:
+        entry["error"] = r.error
+    return entry
 
 
 def format_summary(doc: RunSummary) -> str:
@@ -363,6 +389,16 @@ def format_summary(doc: RunSummary) -> str:
     if doc.get("discontinuities"):
         lines.append(
             f"{doc['discontinuities']} discontinuities in the capture times (not slept through)"
+        )
+    if doc.get("flushed"):
+        lines.append(
+            f"{doc['flushed']} frames the live source had buffered before frame 0 were skipped"
+        )
+    if doc.get("reconnects"):
+        gone = sum(r["lost_s"] for r in doc["reconnects"])
+        lines.append(
+            f"reconnected {len(doc['reconnects'])} times: {gone:.1f} s without frames, "
+            f"about {doc.get('missed', 0)} frames missed"
         )
     if doc.get("fallback"):
         lines.append(f"fallback (--allow-fallback): {doc['fallback']}")

@@ -35,14 +35,14 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, TypedDict, cast
+from typing import TYPE_CHECKING, Protocol, TypedDict, cast
 
 import numpy as np
 import numpy.typing as npt
 
 from edge_buffet.core.classes import ClassList
 from edge_buffet.core.detections import GroundTruth
-from edge_buffet.core.errors import InputError
+from edge_buffet.core.errors import InputError, brief
 from edge_buffet.data.types import FALLBACK_IMAGE_SIZE, Dataset, Frame
 
 #: a frame's image of one modality (H x W x 3, or H x W, uint8)
@@ -64,6 +64,16 @@ MAX_GAP_FRAMES = 10
 #: how long the end of a live stream waits for its reader thread (seconds); a reader stuck
 #: in a read is left to finish it (a daemon thread; it releases the capture itself)
 READER_JOIN_S = 0.2
+#: a live stream's start (and each reconnect) is flushed: frames read faster than half a
+#: frame period (of the source's rate, taken as at least FLUSH_MIN_FPS: a camera may say
+#: less than it sends) were buffered while the source opened or the models loaded, and are
+#: not live; the flush stops at the first read that waits, or after FLUSH_MAX_S seconds
+FLUSH_MIN_FPS = 20.0
+FLUSH_MAX_S = 3.0
+#: the first wait before a reconnect (doubled at each try, at most RECONNECT_MAX_WAIT_S)
+RECONNECT_WAIT_S = 0.5
+RECONNECT_MAX_WAIT_S = 5.0
+RTSP_TRANSPORTS = ("tcp", "udp")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -142,12 +152,49 @@ class SourceLoss:
     error: str | None = None  #: the reader's exception, first line (None: the stream ended)
 
 
+@dataclass(frozen=True)
+class LiveOptions:
+    """How a live source (camera, stream URL, GStreamer pipeline) is read: ``reconnect``
+    tries after the stream ends, fails or stalls (0: none, the run ends with the source
+    lost), ``stall_timeout`` seconds without a frame that count as a stall (network URLs,
+    read through FFmpeg), ``open_timeout`` seconds to open one, and the RTSP transport
+    (None: FFmpeg's default)."""
+
+    reconnect: int = 3
+    stall_timeout: float = 5.0
+    open_timeout: float = 10.0
+    rtsp_transport: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.rtsp_transport not in (None, *RTSP_TRANSPORTS):
+            raise InputError(
+                f"RTSP transport {self.rtsp_transport!r}: use {' or '.join(RTSP_TRANSPORTS)}"
+            )
+
+
+@dataclass(frozen=True)
+class Reconnect:
+    """A live source lost and opened again: after ``frame`` frames, ``lost_s`` seconds
+    without a frame (last frame before to the first after), about ``missed`` frames the
+    source sent meanwhile (by its frame rate), on try ``tries``; ``error`` is why."""
+
+    frame: int
+    lost_s: float
+    missed: int
+    tries: int
+    error: str | None = None
+
+
 class Counter:
-    """Frames a source skipped: unreadable ones and, for live sources, dropped ones."""
+    """Frames a source skipped: unreadable ones and, for live sources, dropped ones (a
+    newer frame came before the runtime took it), flushed ones (buffered before the stream
+    was read live) and reconnects."""
 
     def __init__(self) -> None:
         self.dropped = 0
         self.unreadable = 0
+        self.flushed = 0
+        self.reconnects: list[Reconnect] = []
         self.errors: deque[str] = deque(maxlen=100)  # the latest messages
 
     def bad(self, message: str) -> None:
@@ -295,6 +342,17 @@ def _write_all(fd: int, data: bytes) -> None:
             data = data[os.write(fd, data) :]
         except OSError:  # the real output is gone: nothing to show it on
             return
+
+
+#: FFmpeg's options for every capture OpenCV opens in this process ("key;value|key;value")
+FFMPEG_OPTIONS_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
+
+
+def _ffmpeg_option(key: str, value: str) -> None:
+    """Set one FFmpeg capture option (kept with those the user set in the environment)."""
+    items = [i for i in os.environ.get(FFMPEG_OPTIONS_ENV, "").split("|") if i]
+    items = [i for i in items if i.split(";", 1)[0] != key] + [f"{key};{value}"]
+    os.environ[FFMPEG_OPTIONS_ENV] = "|".join(items)
 
 
 def quiet_video_logs(uri: str) -> None:
@@ -561,23 +619,56 @@ class ImageFolderSource(Source):
             )
 
 
-class VideoSource(LiveSource):
-    """Anything OpenCV opens: a video file, a camera (``0``, ``/dev/video0``) or a URL
-    (the last two are live: read by a :class:`LiveReader`)."""
+class _Capture(Protocol):
+    """What a source uses of ``cv2.VideoCapture``."""
 
-    def __init__(self, uri: str, fps: float | None = None, modality: str = "rgb") -> None:
+    def read(self) -> tuple[bool, Image | None]: ...
+
+    def release(self) -> None: ...
+
+    def get(self, prop: int) -> float: ...
+
+    def isOpened(self) -> bool: ...
+
+
+def is_pipeline(spec: str) -> bool:
+    """A GStreamer pipeline (``nvarguscamerasrc ! ... ! appsink``), not a path or URL."""
+    return " ! " in spec or (spec.rstrip().endswith("appsink") and "!" in spec)
+
+
+class VideoSource(LiveSource):
+    """Anything OpenCV opens: a video file, a camera (``0``, ``/dev/video0``), a URL
+    (``rtsp://``, ``tcp://`` / ``udp://`` MPEG-TS, ``http(s)://`` MJPEG, read through
+    FFmpeg with open and read timeouts) or a GStreamer pipeline string (a Jetson's CSI
+    camera through ``nvarguscamerasrc``, where OpenCV has GStreamer). The last four are
+    live: read by a :class:`LiveReader`, which flushes what they buffered before frame 0
+    and reconnects as ``live`` says."""
+
+    def __init__(
+        self,
+        uri: str,
+        fps: float | None = None,
+        modality: str = "rgb",
+        live_options: LiveOptions | None = None,
+    ) -> None:
         super().__init__()
         import cv2
 
         self.cv2 = cv2
         self.uri, self.modality = uri, modality
+        self.options = live_options or LiveOptions()
         index = _camera_index(uri)
-        live = index is not None or uri.startswith("/dev/video") or "://" in uri
-        target: str | int = uri if index is None else index
+        self.pipeline = is_pipeline(uri)
+        live = index is not None or uri.startswith("/dev/video") or "://" in uri or self.pipeline
         if not live and not Path(uri).is_file():
             raise InputError(f"video file not found: {uri}")
+        if self.pipeline and "GStreamer:                   YES" not in cv2.getBuildInformation():
+            raise InputError(
+                f"{brief(uri)}: a GStreamer pipeline, and this OpenCV was built without "
+                "GStreamer (use the system OpenCV on a Jetson: JetPack's has it)"
+            )
         quiet_video_logs(uri)
-        self.cap = cv2.VideoCapture(target)
+        self.cap = self._open()
         if not self.cap.isOpened():
             self.cap.release()
             shown = os.environ.get(CV_LOG_ENV, "").strip() not in ("", "0")
@@ -605,11 +696,31 @@ class VideoSource(LiveSource):
             (w, h) if w > 0 and h > 0 else None,
         )
 
-    def read_frame(self) -> Image | None:
-        ok, bgr = self.cap.read()
-        if not ok or bgr is None:
-            return None
-        return np.ascontiguousarray(self.cv2.cvtColor(bgr, self.cv2.COLOR_BGR2RGB))
+    def _open(self) -> _Capture:
+        """The capture: a URL through FFmpeg with the open and read timeouts (a stalled
+        stream's read returns after ``stall_timeout``), a pipeline through GStreamer, a
+        camera or file as OpenCV chooses."""
+        cv2, opts = self.cv2, self.options
+        index = _camera_index(self.uri)
+        if self.pipeline:
+            return cv2.VideoCapture(self.uri, cv2.CAP_GSTREAMER)
+        if "://" in self.uri:
+            if opts.rtsp_transport and self.uri.lower().startswith("rtsp"):
+                _ffmpeg_option("rtsp_transport", opts.rtsp_transport)
+            params = [
+                cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
+                int(opts.open_timeout * 1000),
+                cv2.CAP_PROP_READ_TIMEOUT_MSEC,
+                int(opts.stall_timeout * 1000),
+            ]
+            return cv2.VideoCapture(self.uri, cv2.CAP_FFMPEG, params)
+        return cv2.VideoCapture(self.uri if index is None else index)
+
+    def reopen(self) -> bool:
+        """Release the capture and open the source again (the reader's reconnect)."""
+        self.cap.release()
+        self.cap = self._open()
+        return bool(self.cap.isOpened())
 
     def __iter__(self) -> Iterator[Capture]:
         if not self.info.live:
@@ -618,7 +729,24 @@ class VideoSource(LiveSource):
                 yield self.make_capture(i, img, i / self.info.fps)
                 i += 1
             return
-        yield from super().__iter__()
+        self._reader = LiveReader(
+            self.read_frame,
+            self.make_capture,
+            self.counter,
+            self.stop_event,
+            fps=self.info.fps,
+            reopen=self.reopen if self.options.reconnect > 0 else None,
+            tries=self.options.reconnect,
+            stall_s=self.options.stall_timeout if "://" in self.uri else None,
+            flush=True,
+        )
+        yield from self._reader
+
+    def read_frame(self) -> Image | None:
+        ok, bgr = self.cap.read()
+        if not ok or bgr is None:
+            return None
+        return np.ascontiguousarray(self.cv2.cvtColor(bgr, self.cv2.COLOR_BGR2RGB))
 
     def release(self) -> None:
         self.cap.release()
@@ -739,13 +867,21 @@ class LiveReader:
     """A live stream read by a thread into a one-frame slot: the newest frame (one it
     overwrites counts as dropped), so nothing queues up when the consumer falls behind.
 
+    With ``flush`` the stream's start is flushed (:meth:`_flush`): what the source buffered while it
+    opened and the models loaded is read and counted as ``flushed``, not dropped, and
+    frame 0 is the first frame that arrives live; capture times are arrival times from it.
+    A read that ends the stream (None), fails or stalls (the source's read timeout) is a
+    loss; with ``reopen`` the reader opens the source again up to ``tries`` times, waiting
+    :data:`RECONNECT_WAIT_S` doubling before each, flushes again and goes on, the
+    reconnect counted (:class:`Reconnect`).
+
     Iterating waits for the next frame, looking at ``stop`` at least every
     :data:`STOP_POLL_S`; the stream ends when ``stop`` is set, when the consumer stops
-    iterating, or when the reader ends (``read`` returned None or raised). A reader that
-    ended while frames were still wanted is :attr:`lost`. The reader owns the capture while
-    it runs; at the stream's end the consumer waits :data:`READER_JOIN_S` at most for it (a
-    read that hangs is left to its own timeout, in a daemon thread), and :meth:`after`
-    runs the capture's release once the reader is done."""
+    iterating, or when the reader ends. A reader that ended while frames were still
+    wanted is :attr:`lost`. The reader owns the capture while it runs; at the stream's end
+    the consumer waits :data:`READER_JOIN_S` at most for it (a read that hangs is left to
+    its own timeout, in a daemon thread), and :meth:`after` runs the capture's release
+    once the reader is done."""
 
     def __init__(
         self,
@@ -753,8 +889,16 @@ class LiveReader:
         make: Callable[[int, Image, float], Capture],
         counter: Counter,
         stop: threading.Event,
+        *,
+        fps: float = 10.0,
+        reopen: Callable[[], bool] | None = None,
+        tries: int = 0,
+        stall_s: float | None = None,
+        flush: bool = False,
     ) -> None:
         self.read, self.make, self.counter, self.stop = read, make, counter, stop
+        self.fps, self.reopen, self.tries, self.stall_s = fps, reopen, tries, stall_s
+        self.flush = flush
         self.lost: SourceLoss | None = None
         self.received = 0
         self._slot: tuple[int, Image, float] | None = None
@@ -762,27 +906,116 @@ class LiveReader:
         self._done = threading.Event()  # the consumer wants no more frames
         self._ended = False  # the reader is done (under the condition)
         self._on_end: list[Callable[[], None]] = []
+        self._t0 = 0.0  # arrival of frame 0
+        self._last = 0.0  # arrival of the latest frame
+        self._stalled = False  # a read waited out the stall timeout
         self._thread = threading.Thread(target=self._run, daemon=True, name="edge-buffet-reader")
 
+    def _wanted(self) -> bool:
+        return not self._done.is_set() and not self.stop.is_set()
+
+    def _read(self) -> tuple[Image | None, str | None]:
+        """One read: the frame, or None and why (None: the stream ended)."""
+        start = time.monotonic()
+        try:
+            img = self.read()
+        except Exception as exc:  # a decoder error is a loss: it does not hang the run
+            return None, _first_line(exc)
+        # a read that hit the stall timeout can still hand over a frame or two FFmpeg had
+        # decoded; the read after those fails at once: still the stall
+        if self.stall_s and time.monotonic() - start >= 0.9 * self.stall_s:
+            self._stalled = True
+        if img is None and self._stalled:
+            self._stalled = False
+            return None, f"stalled: no frame for {self.stall_s:g} s"
+        return img, None
+
+    def _flush(self) -> tuple[Image | None, str | None]:
+        """Read and discard what the source had buffered (reads faster than half a frame
+        period), for at most :data:`FLUSH_MAX_S`: the first frame that arrives live (or, if
+        the stream ends first, the newest buffered one), or None and why the stream ended."""
+        if not self.flush:
+            return self._read()
+        fast, start = 0.5 / max(self.fps, FLUSH_MIN_FPS), time.monotonic()
+        newest: Image | None = None
+        while self._wanted():
+            before = time.monotonic()
+            img, error = self._read()
+            now = time.monotonic()
+            if img is None:
+                if newest is not None:  # it ended in its backlog: its newest frame
+                    self.counter.flushed -= 1
+                return newest if newest is not None else None, error
+            if now - before >= fast or now - start >= FLUSH_MAX_S:
+                return img, None
+            newest = img
+            self.counter.flushed += 1
+        return None, None
+
+    def _put(self, img: Image) -> None:
+        now = time.monotonic()
+        with self._cond:
+            if self.received == 0:
+                self._t0 = now
+            if self._slot is not None:
+                self.counter.dropped += 1
+            self._slot = (self.received, img, now - self._t0)
+            self.received += 1
+            self._last = now
+            self._cond.notify()
+
+    def _reconnect(self, error: str | None) -> Image | None:
+        """Open the source again after a loss (``error``: why; None: the stream ended):
+        the first live frame, or None once the tries are spent or the run stops."""
+        if self.reopen is None:
+            return None
+        why = error or "the stream ended"
+        for k in range(1, self.tries + 1):
+            wait = min(RECONNECT_MAX_WAIT_S, RECONNECT_WAIT_S * 2 ** (k - 1))
+            print(
+                f"edge-buffet: live source lost after {self.received} frames ({why}); "
+                f"reconnecting in {wait:g} s (try {k} of {self.tries})",
+                file=sys.stderr,
+            )
+            if not wait_for(self.stop, wait) or not self._wanted():
+                return None
+            try:
+                opened = self.reopen()
+            except Exception as exc:  # an open that fails is one failed try
+                print(f"edge-buffet: reconnecting failed: {_first_line(exc)}", file=sys.stderr)
+                continue
+            img, err = self._flush() if opened else (None, "it did not open")
+            if img is None:
+                why = err or why
+                continue
+            gap = time.monotonic() - (self._last or self._t0)
+            missed = max(0, round(gap * self.fps) - 1)
+            self.counter.reconnects.append(
+                Reconnect(self.received, round(gap, 3), missed, k, error)
+            )
+            print(
+                f"edge-buffet: reconnected after {gap:.1f} s without frames "
+                f"(about {missed} frames missed)",
+                file=sys.stderr,
+            )
+            return img
+        return None
+
     def _run(self) -> None:
-        t0 = time.monotonic()
         error: str | None = None
         try:
-            while not self._done.is_set() and not self.stop.is_set():
-                img = self.read()
+            img, error = self._flush()
+            while self._wanted():
                 if img is None:
-                    break
-                with self._cond:
-                    if self._slot is not None:
-                        self.counter.dropped += 1
-                    self._slot = (self.received, img, time.monotonic() - t0)
-                    self.received += 1
-                    self._cond.notify()
-        except Exception as exc:  # a decoder error ends the stream, it does not hang it
-            error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                    img = self._reconnect(error)
+                    if img is None:
+                        break
+                    error = None
+                self._put(img)
+                img, error = self._read()
         finally:
             with self._cond:
-                if not self._done.is_set() and not self.stop.is_set():
+                if self._wanted():
                     self.lost = SourceLoss(time.monotonic(), self.received, error)
                 self._ended = True
                 self._cond.notify()
@@ -818,6 +1051,10 @@ class LiveReader:
                 self._on_end.append(fn)
                 return
         fn()
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 def paced(
@@ -867,19 +1104,21 @@ def open_source(
     sequence: str | None = None,
     table: PredictionTable | None = None,
     modality: str = "rgb",
+    live: LiveOptions | None = None,
 ) -> Source:
-    """A source from a command-line value: a video file, a camera, a URL, an image folder,
-    a data set (folder with annotations.json, a COCO-style JSON, or a KITTI tracking
-    root), or, with ``table`` and no ``spec``, the table's sequence."""
+    """A source from a command-line value: a video file, a camera, a URL, a GStreamer
+    pipeline, an image folder, a data set (folder with annotations.json, a COCO-style JSON,
+    or a KITTI tracking root), or, with ``table`` and no ``spec``, the table's sequence.
+    ``live`` says how a live one is read (:class:`LiveOptions`)."""
     if spec is None:
         if table is None:
             raise InputError("no source: give --source (or --table for a pure replay)")
         return TableSource(table, sequence)
     index = _camera_index(spec)
-    if index is not None or spec.startswith("/dev/video") or "://" in spec:
+    if index is not None or spec.startswith("/dev/video") or "://" in spec or is_pipeline(spec):
         if index is not None and index > MAX_CAMERA_INDEX:
             raise InputError(f"camera index {spec} out of range (0 .. {MAX_CAMERA_INDEX})")
-        return VideoSource(spec, fps, modality)
+        return VideoSource(spec, fps, modality, live)
     path = Path(spec)
     if not path.exists():
         raise InputError(f"source not found: {spec}")
@@ -899,5 +1138,5 @@ def open_source(
     if path.is_dir():
         return ImageFolderSource(path, fps, modality)
     if path.suffix.lower() in VIDEO_SUFFIXES or path.is_file():
-        return VideoSource(spec, fps, modality)
+        return VideoSource(spec, fps, modality, live)
     raise InputError(f"cannot tell what kind of source {spec} is")
