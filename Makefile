@@ -59,12 +59,14 @@ lint: $(VENV)/.dev-installed
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
 
-# FFmpeg is the real peer of the live-stream tests (tests/test_live_peers.py): installed
-# here from Debian's packages when it is missing and apt-get can (as root), else skipped
+# FFmpeg is the real peer of the live-stream tests (tests/test_live_peers.py) and Chromium
+# opens the live view (tests/test_live_view.py): installed here from Debian's packages when
+# they are missing and apt-get can (as root), else those tests are skipped
 test: lint
-	@command -v ffmpeg >/dev/null || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] \
-	    && apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg \
-	    >/dev/null; } || echo "ffmpeg not installed: the live peer tests are skipped"
+	@command -v ffmpeg >/dev/null && command -v chromium >/dev/null || { command -v apt-get \
+	    >/dev/null && [ "$$(id -u)" = 0 ] && apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	    apt-get install -y -qq ffmpeg chromium >/dev/null; } \
+	    || echo "ffmpeg or chromium not installed: the live peer and browser tests are skipped"
 	$(VENV)/bin/pytest
 
 # every benchmark, side by side in one run, into bench/REPORT.md

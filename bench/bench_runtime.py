@@ -9,6 +9,10 @@
    random policy, every output written to frames.jsonl): frames per second and the
    multiple of real time at 10 fps (target >= 100x).
 3. RSS over that run, sampled every 1,000 frames: flat within +-5 % after warm-up.
+4. The live view's cost (``run --serve``): the scheduler's time per frame on the KITTI
+   replay with a 288x480 image per frame, without the view and with it and a browser-like
+   client (the event stream read, the annotated frame fetched as fast as it comes), side
+   by side in one run.
 """
 
 from __future__ import annotations
@@ -61,6 +65,120 @@ def overheads(kitti: Path) -> None:
             f"  scheduler p50 {sch[0]:.3f} p99 {sch[1]:.3f} ms  (target p99 <= 2 ms: "
             f"{'met' if sch[1] <= 2 and pol[1] <= 2 else 'NOT met'})"
         )
+
+
+class _WithImages(TableSource):
+    """A table's sequence with one fixed RGB image per frame (the live view draws it)."""
+
+    def __init__(
+        self, table: PredictionTable, sequence: str, img: np.ndarray, limit: int | None = None
+    ) -> None:
+        super().__init__(table, sequence)
+        self.img, self.limit = img, limit
+
+    def __iter__(self):
+        for i, cap in enumerate(super().__iter__()):
+            if self.limit is not None and i >= self.limit:
+                return
+            cap.images = {**cap.images, "rgb": self.img}
+            yield cap
+
+
+#: a browser-like client, in its own process as a browser is: it reads the event stream
+#: and fetches the annotated frame after each event it reads (one request at a time, as the
+#: page does); prints what it got when the stream ends
+_CLIENT = """
+import sys, threading, urllib.request
+address, got = sys.argv[1], {"events": 0, "frames": 0}
+new = threading.Event()
+def frames():
+    while True:
+        new.wait(); new.clear()
+        try:
+            with urllib.request.urlopen(address + "frame.jpg") as r:
+                got["frames"] += r.status == 200 and bool(r.read())
+        except OSError:
+            return
+threading.Thread(target=frames, daemon=True).start()
+try:
+    with urllib.request.urlopen(address + "events") as r:
+        for line in r:
+            if line.startswith(b"data:"):
+                got["events"] += 1
+                new.set()
+except OSError:
+    pass
+print(got["events"], got["frames"])
+"""
+
+
+def _served_run(rt: Runtime, source: TableSource, got: dict[str, int]) -> None:
+    """One run with a live view (a sink of ``rt`` for this run) and a client reading it."""
+    import subprocess
+    import sys
+
+    from edge_buffet.stream.view import LiveView
+
+    view = LiveView("127.0.0.1", 0, rt.names)
+    rt.sinks = [view]
+    view.start(rt)
+    client = subprocess.Popen(
+        [sys.executable, "-c", _CLIENT, view.address], stdout=subprocess.PIPE, text=True
+    )
+    time.sleep(0.3)  # connected before the first frame
+    try:
+        rt.run(source)
+    finally:
+        out, _ = client.communicate(timeout=30)
+        events, frames = (int(v) for v in out.split())
+        got["events"] += events
+        got["frames"] += frames
+        rt.sinks = []
+
+
+def live_view(kitti: Path) -> None:
+    """The scheduler's time with and without ``--serve`` (and a client), interleaved: as
+    fast as the replay goes (a request per frame, the worst case), then paced at a
+    camera's 30 fps for 20 s."""
+    from edge_buffet.stream.dispatch import RuntimeSettings
+
+    table = build_from_kitti(kitti, max_age=4)
+    profile = load_profile("kitti-buffet")
+    img = np.random.default_rng(0).integers(0, 255, (288, 480, 3), dtype=np.uint8)
+    spec = str(ROOT / "examples" / "kitti" / "policy-coco.onnx")
+    longest = max(table.sequences, key=lambda s: s.length)
+    cases = (
+        ("as fast as it goes", 10.0, RuntimeSettings(), table.sequences, None),
+        ("paced at 30 fps", 30.0, RuntimeSettings(realtime=True), [longest], 600),
+    )
+    for label, fps, settings, seqs, limit in cases:
+        result: dict[bool, list[np.ndarray]] = {False: [], True: []}
+        got = {"events": 0, "frames": 0}
+        for served in (False, True, False, True):  # interleaved: the machine's drift cancels
+            choice = make_policy(spec, table.detector_names)
+            rt = Runtime(
+                [RecordedDetector(table, n) for n in table.detector_names],
+                choice.policy,
+                profile,
+                fps,
+                settings,
+                observation=choice.observation,
+                classes=len(table.classes),
+                rank=choice.rank,
+            )
+            for seq in seqs:
+                source = _WithImages(table, seq.name, img, limit)
+                _served_run(rt, source, got) if served else rt.run(source)
+            result[served].append(np.percentile(np.asarray(rt.stats.overhead_ms), [50, 99]))
+        for served, runs in result.items():
+            p50, p99 = np.mean(runs, axis=0)
+            what = (
+                f"with --serve and a client ({got['events']} events read, {got['frames']} "
+                "annotated frames fetched)"
+                if served
+                else "without the live view"
+            )
+            print(f"live view, {label}: scheduler p50 {p50:.3f} p99 {p99:.3f} ms  {what}")
 
 
 def synthetic_table(frames: int) -> PredictionTable:
@@ -149,6 +267,7 @@ def main() -> None:
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}")
     overheads(args.kitti)
     replay(args.frames)
+    live_view(args.kitti)
 
 
 if __name__ == "__main__":

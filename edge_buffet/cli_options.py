@@ -617,6 +617,13 @@ def _run_live(p: Args) -> None:
         choices=["tcp", "udp"],
         help="transport of an rtsp:// source (default: FFmpeg's, UDP then TCP)",
     )
+    p.add_argument(
+        "--serve",
+        metavar="[HOST:]PORT",
+        help="serve a live view of the run at http://HOST:PORT/ (the annotated frames, the "
+        "detector per frame, age and latency plots, counts, faults; HOST defaults to "
+        "127.0.0.1, this machine only)",
+    )
 
 
 def _run_outputs(p: Args) -> None:

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from edge_buffet.core.latency import LatencyProfile
     from edge_buffet.data.table import PredictionTable
     from edge_buffet.detectors.base import Detector
+    from edge_buffet.stream.dispatch import Sink
     from edge_buffet.stream.runner import RunSummary, StreamOptions
     from edge_buffet.stream.sources import LiveOptions, Source
 
@@ -84,6 +85,8 @@ class RunConfig:
     """seconds without a frame from a stream URL that count as a stall (then reconnect)"""
     rtsp_transport: str | None = None
     """``tcp`` or ``udp`` for an ``rtsp://`` source (None: FFmpeg's default)"""
+    serve: str | None = None
+    """``[HOST:]PORT``: serve the live view there (:mod:`edge_buffet.stream.view`)"""
 
     @property
     def demo(self) -> bool:
@@ -223,6 +226,7 @@ def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> R
     }
     # finish=False: the RUNNING marker stays until the summary (with the comparison) is in
     outputs = cfg.outputs()
+    views = _live_view(cfg, [d.name for d in detectors], report)
     doc = run(
         source,
         detectors,
@@ -232,6 +236,7 @@ def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> R
         settings,
         console=cfg.console,
         finish=False,
+        sinks=views,
         **outputs,
         **stream,
     )
@@ -244,3 +249,17 @@ def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> R
     finally:
         finish_run(cfg.out, doc)
     return doc
+
+
+def _live_view(
+    cfg: RunConfig, names: Sequence[str], report: Callable[[str], None] | None
+) -> list[Sink]:
+    """The ``--serve`` live view (none without it), its address said through ``report``."""
+    if cfg.serve is None:
+        return []
+    from edge_buffet.stream.view import LiveView, parse_serve
+
+    view = LiveView(*parse_serve(cfg.serve), names)
+    if report is not None:
+        report(f"edge-buffet: live view on {view.address}")
+    return [view]

@@ -537,12 +537,43 @@ def letterbox(img: Pixels, size: tuple[int, int]) -> Pixels:
     return out
 
 
-class VideoSink(Sink):
-    """An annotated video: boxes, the detector whose prediction it is, its age, fps. The
-    first frame sets the video's size; a frame of another size is letterboxed into it
-    (scaled to fit, padded) and counted. See :data:`VIDEO_FORMATS` for the containers."""
+#: the colour (RGB) of each detector's boxes, by its index in the buffet
+COLOURS = ((255, 80, 80), (80, 200, 255), (120, 255, 120), (255, 200, 60), (200, 120, 255))
 
-    COLOURS = ((255, 80, 80), (80, 200, 255), (120, 255, 120), (255, 200, 60), (200, 120, 255))
+
+def annotate(out: FrameOutput, suffix: str = "") -> Pixels | None:
+    """The frame as BGR (its RGB image, else its first modality's) with the output's boxes
+    in the colour of the detector whose prediction they are, and a label: that detector,
+    the prediction's age, then ``suffix``. None: the capture has no image."""
+    import cv2
+
+    images = {} if out.capture is None else out.capture.images
+    img = images.get("rgb")
+    if img is None:
+        img = next(iter(images.values()), None)
+    if img is None:
+        return None
+    img = np.asarray(img)
+    if img.ndim == 2:
+        canvas = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] == 4:
+        canvas = cv2.cvtColor(img, cv2.COLOR_RGBA2BGR)
+    else:
+        canvas = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    src = out.source
+    colour = COLOURS[(src.action if src else 0) % len(COLOURS)][::-1]
+    for x1, y1, x2, y2 in out.dets.xyxy.astype(int):
+        cv2.rectangle(canvas, (x1, y1), (x2, y2), colour, 1)
+    label = "no prediction yet" if src is None else f"{out.detector}  age {out.age}"
+    cv2.putText(canvas, label + suffix, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
+    return canvas
+
+
+class VideoSink(Sink):
+    """An annotated video (:func:`annotate`: boxes, the detector whose prediction it is, its
+    age) with the run's fps. The first frame sets the video's size; a frame of another size
+    is letterboxed into it (scaled to fit, padded) and counted. See :data:`VIDEO_FORMATS`
+    for the containers."""
 
     def __init__(self, path: Path, fps: float) -> None:
         self.path = check_writable(path)
@@ -559,32 +590,13 @@ class VideoSink(Sink):
         self.target = self.tmp or self.path
 
     def write(self, out: FrameOutput) -> None:
-        import cv2
-
-        images = {} if out.capture is None else out.capture.images
-        img = images.get("rgb")
-        if img is None:
-            img = next(iter(images.values()), None)
-        if img is None:
-            self.no_image += 1
-            return
-        img = np.asarray(img)
-        if img.ndim == 2:
-            canvas = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        elif img.shape[2] == 4:
-            canvas = cv2.cvtColor(img, cv2.COLOR_RGBA2BGR)
-        else:
-            canvas = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-        src = out.source
-        colour = self.COLOURS[(src.action if src else 0) % len(self.COLOURS)][::-1]
-        for x1, y1, x2, y2 in out.dets.xyxy.astype(int):
-            cv2.rectangle(canvas, (x1, y1), (x2, y2), colour, 1)
         now = time.perf_counter()
         self.stamps.append(now)
         fps = (len(self.stamps) - 1) / max(1e-9, now - self.stamps[0])
-        label = "no prediction yet" if src is None else f"{out.detector}  age {out.age}"
-        label += f"  {fps:.1f} fps" if len(self.stamps) > 1 else ""
-        cv2.putText(canvas, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
+        canvas = annotate(out, f"  {fps:.1f} fps" if len(self.stamps) > 1 else "")
+        if canvas is None:
+            self.no_image += 1
+            return
         h, w = canvas.shape[:2]
         if self.writer is None:
             self.size = (w, h)
