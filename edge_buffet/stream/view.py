@@ -174,86 +174,92 @@ class LiveView(Sink):
         return self._ended
 
 
-def _handler(view: LiveView) -> type[BaseHTTPRequestHandler]:
-    class Handler(BaseHTTPRequestHandler):
-        def log_message(self, format: str, *args: object) -> None:
-            pass  # no access log on the run's stderr
+class _Handler(BaseHTTPRequestHandler):
+    """The live view's requests (``view`` is set on the subclass :func:`_handler` makes)."""
 
-        def do_GET(self) -> None:
-            path = self.path.split("?", 1)[0]
-            try:
-                if path == "/":
-                    self._send(200, "text/html; charset=utf-8", PAGE.encode())
-                elif path == "/frame.jpg":
-                    self._frame()
-                elif path == "/events":
-                    self._events()
-                elif path == "/stream.mjpg":
-                    self._mjpeg()
-                else:
-                    self._send(404, "text/plain", b"not found\n")
-            except (BrokenPipeError, ConnectionResetError):
-                pass  # the browser went away
+    view: LiveView
 
-        def _send(self, code: int, kind: str, body: bytes, frame: int | None = None) -> None:
-            self.send_response(code)
-            self.send_header("Content-Type", kind)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            if frame is not None:
-                self.send_header("X-Frame-Index", str(frame))
-            self.end_headers()
-            self.wfile.write(body)
+    def log_message(self, format: str, *args: object) -> None:
+        pass  # no access log on the run's stderr
 
-        def _frame(self) -> None:
-            got = view.jpeg()
-            if got is None:
-                self._send(204, "image/jpeg", b"")
+    def do_GET(self) -> None:
+        path = self.path.split("?", 1)[0]
+        try:
+            if path == "/":
+                self._send(200, "text/html; charset=utf-8", PAGE.encode())
+            elif path == "/frame.jpg":
+                self._frame()
+            elif path == "/events":
+                self._events()
+            elif path == "/stream.mjpg":
+                self._mjpeg()
             else:
-                self._send(200, "image/jpeg", got[1], frame=got[0])
+                self._send(404, "text/plain", b"not found\n")
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the browser went away
 
-        def _events(self) -> None:
-            self.send_response(200)
-            self.send_header("Content-Type", "text/event-stream")
-            self.send_header("Cache-Control", "no-store")
-            self.end_headers()
-            q = view.subscribe()
-            try:
-                self._event(view.hello())
-                while (items := view.next_records(q)) is not None:
-                    for item in items:
-                        self._event(item)
-                    if not items:
-                        self.wfile.write(b": keep-alive\n\n")
-                    self.wfile.flush()
-                self._event({"type": "end"})
-            finally:
-                view.unsubscribe(q)
+    def _send(self, code: int, kind: str, body: bytes, frame: int | None = None) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", kind)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        if frame is not None:
+            self.send_header("X-Frame-Index", str(frame))
+        self.end_headers()
+        self.wfile.write(body)
 
-        def _event(self, record: Record) -> None:
-            self.wfile.write(b"data: " + json.dumps(record).encode() + b"\n\n")
+    def _frame(self) -> None:
+        got = self.view.jpeg()
+        if got is None:
+            self._send(204, "image/jpeg", b"")
+        else:
+            self._send(200, "image/jpeg", got[1], frame=got[0])
 
-        def _mjpeg(self) -> None:
-            self.send_response(200)
-            self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
-            self.end_headers()
-            last = -1
-            while not view.ended:
-                got = view.jpeg()
-                if got is None or got[0] == last:
-                    time.sleep(0.02)
-                    continue
-                last = got[0]
-                self.wfile.write(
-                    b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
-                    + str(len(got[1])).encode()
-                    + b"\r\n\r\n"
-                    + got[1]
-                    + b"\r\n"
-                )
+    def _events(self) -> None:
+        self.send_response(200)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        q = self.view.subscribe()
+        try:
+            self._event(self.view.hello())
+            while (items := self.view.next_records(q)) is not None:
+                for item in items:
+                    self._event(item)
+                if not items:
+                    self.wfile.write(b": keep-alive\n\n")
                 self.wfile.flush()
+            self._event({"type": "end"})
+        finally:
+            self.view.unsubscribe(q)
 
-    return Handler
+    def _event(self, record: Record) -> None:
+        self.wfile.write(b"data: " + json.dumps(record).encode() + b"\n\n")
+
+    def _mjpeg(self) -> None:
+        self.send_response(200)
+        self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+        self.end_headers()
+        last = -1
+        while not self.view.ended:
+            got = self.view.jpeg()
+            if got is None or got[0] == last:
+                time.sleep(0.02)
+                continue
+            last = got[0]
+            self.wfile.write(
+                b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+                + str(len(got[1])).encode()
+                + b"\r\n\r\n"
+                + got[1]
+                + b"\r\n"
+            )
+            self.wfile.flush()
+
+
+def _handler(view: LiveView) -> type[BaseHTTPRequestHandler]:
+    """A handler class bound to ``view`` (http.server makes one handler per request)."""
+    return type("Handler", (_Handler,), {"view": view})
 
 
 PAGE = """<!doctype html>
