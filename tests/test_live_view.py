@@ -126,3 +126,14 @@ def test_the_live_view_in_a_browser(tmp_path):
     assert len(set(decisions.values())) >= 2  # the alternating policy's detectors
     assert shot.is_file() and shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert shot.stat().st_size > 20_000  # a real picture, not a blank page
+
+
+def test_a_port_in_use_is_a_one_line_error():
+    from edge_buffet.stream.view import LiveView
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        with pytest.raises(InputError, match=rf"^--serve 127.0.0.1:{port}: cannot listen there"):
+            LiveView("127.0.0.1", port, ["a"])

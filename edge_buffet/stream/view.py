@@ -1,34 +1,40 @@
 """``edge-buffet run --serve [HOST:]PORT``: a live view of the run in the browser.
 
-One page (``/``) shows the annotated frame (polled from ``/frame.jpg``), the detector
-chosen per frame as a scrolling timeline, the prediction's age and the frame's latency
-(capture to answer) as plots, the counts and the faults, updated by server-sent events
-(``/events``: one JSON object per frame, ``{"type": "frame", ...}``, and per fault).
-``/stream.mjpg`` is the annotated stream as MJPEG, for players and ``<img>`` tags;
-``/?until=K`` stops the page after K frames (a still view, for screenshots and tests).
+One page (``/``) shows the annotated frame (fetched from ``/frame.jpg`` after each frame
+event), the detector chosen per frame as a scrolling timeline, the prediction's age and
+the frame's latency (capture to answer) as plots, the counts and the faults, updated by
+server-sent events (``/events``: one JSON object per frame, ``{"type": "frame", ...}``,
+and per fault). ``/stream.mjpg`` is the annotated stream as MJPEG, for players and
+``<img>`` tags; ``/?until=K`` stops the page after K frames (a still view, for screenshots
+and tests).
 
-Standard library only (``http.server`` in a daemon thread). The scheduler's thread only
-keeps a reference to the newest output and appends one small record per frame to each
-client's bounded queue; drawing and JPEG encoding happen in the server's threads, when a
-client asks (``bench/bench_runtime.py`` measures the scheduler with a client attached).
+Standard library only. The server runs in a process of its own (:class:`LiveView` starts
+it): the scheduler's thread only queues each frame's small record, and the frame's image
+at most :data:`MAX_VIEW_FPS` times a second, without waiting; drawing, JPEG encoding and
+every request are handled in the view's process (``bench/bench_runtime.py`` measures the
+scheduler with a client attached).
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
+import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import TYPE_CHECKING
+from multiprocessing.queues import Queue
+from typing import TypeAlias
+
+import numpy as np
+import numpy.typing as npt
 
 from edge_buffet.core.errors import InputError
 from edge_buffet.stream.dispatch import FaultEvent, FrameOutput, Sink
 from edge_buffet.stream.sinks import COLOURS, annotate
-
-if TYPE_CHECKING:
-    from edge_buffet.stream.dispatch import Runtime
 
 #: records kept per client that reads slower than the run (the oldest go first)
 CLIENT_QUEUE = 2_000
@@ -40,6 +46,8 @@ MAX_VIEW_FPS = 15.0
 DEFAULT_HOST = "127.0.0.1"
 
 Record = dict[str, object]
+#: what the run's sink sends the view's process: a record and what to draw, or None (end)
+Message: TypeAlias = "tuple[Record, _Frame | None] | None"
 
 
 def parse_serve(value: str) -> tuple[str, int]:
@@ -55,9 +63,9 @@ def parse_serve(value: str) -> tuple[str, int]:
     return host or DEFAULT_HOST, number
 
 
-class LiveView(Sink):
-    """The live view's sink and server (started by :meth:`start`, stopped by :meth:`close`).
-    ``port`` 0 takes a free port (:attr:`address` says which)."""
+class _ViewServer:
+    """The live view's server and what it shows (in the view's own process): the newest
+    output, each client's queue of records; ``port`` 0 takes a free port."""
 
     def __init__(self, host: str, port: int, names: Sequence[str]) -> None:
         self.names = list(names)
@@ -80,32 +88,16 @@ class LiveView(Sink):
             target=self.server.serve_forever, daemon=True, name="edge-buffet-view"
         )
 
-    def start(self, runtime: Runtime) -> None:
-        """Serve (once: a view serves one run)."""
-        if not self._thread.is_alive() and not self._ended:
-            self._thread.start()
+    def start(self) -> None:
+        self._thread.start()
 
-    def write(self, out: FrameOutput) -> None:
-        record: Record = {
-            "type": "frame",
-            "frame": out.frame,
-            "detector": out.detector,
-            "decision": out.decision_name,
-            "age": out.age,
-            "late": out.late,
-            "boxes": len(out.dets),
-            "latency_ms": round((out.emit_time - out.capture_time) * 1e3, 2),
-        }
+    def record(self, record: Record, out: FrameOutput | None) -> None:
+        """A frame's record for every client, and its output (with its image) when given."""
         with self._cond:
-            self._latest = out
+            if out is not None:
+                self._latest = out
             for q in self._clients:
                 q.append(record)
-            self._cond.notify_all()
-
-    def event(self, event: FaultEvent) -> None:
-        with self._cond:
-            for q in self._clients:
-                q.append({"type": "fault", **event})
             self._cond.notify_all()
 
     def close(self) -> None:
@@ -177,7 +169,7 @@ class LiveView(Sink):
 class _Handler(BaseHTTPRequestHandler):
     """The live view's requests (``view`` is set on the subclass :func:`_handler` makes)."""
 
-    view: LiveView
+    view: _ViewServer
 
     def log_message(self, format: str, *args: object) -> None:
         pass  # no access log on the run's stderr
@@ -257,7 +249,133 @@ class _Handler(BaseHTTPRequestHandler):
             self.wfile.flush()
 
 
-def _handler(view: LiveView) -> type[BaseHTTPRequestHandler]:
+def _serve(
+    host: str, port: int, names: list[str], inbox: Queue[Message], ready: Queue[str]
+) -> None:
+    """The view's process: serve until the run's sink sends None (or goes away)."""
+    try:
+        server = _ViewServer(host, port, names)
+    except InputError as exc:
+        ready.put(f"error {exc}")
+        return
+    server.start()
+    ready.put(f"ok {server.address}")
+    while True:
+        try:
+            msg = inbox.get(timeout=KEEPALIVE_S)
+        except queue.Empty:
+            if not mp.parent_process() or not mp.parent_process().is_alive():  # type: ignore[union-attr]
+                break
+            continue
+        if msg is None:
+            break
+        record, frame = msg
+        server.record(record, None if frame is None else frame.output())
+    server.close()
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """What the view draws of one output, sent to its process (the image and the boxes)."""
+
+    index: int
+    image: npt.NDArray[np.uint8]
+    xyxy: npt.NDArray[np.float32]
+    action: int | None
+    detector: str | None
+    age: int | None
+
+    def output(self) -> FrameOutput:
+        from edge_buffet.core.detections import Detections
+        from edge_buffet.stream.dispatch import Prediction
+        from edge_buffet.stream.sources import Capture
+
+        dets = Detections(
+            self.xyxy, np.ones(len(self.xyxy), np.float32), np.zeros(len(self.xyxy), np.int64)
+        )
+        src = None
+        if self.action is not None:
+            src = Prediction(self.action, self.index - (self.age or 0), dets)
+        cap = Capture(self.index, 0.0, {"rgb": self.image})
+        return FrameOutput(
+            self.index, 0.0, 0.0, dets, src, None, None, False, capture=cap, detector=self.detector
+        )
+
+
+class LiveView(Sink):
+    """The ``--serve`` sink: its server runs in a process of its own (started here, so
+    :attr:`address` is known before the run), so that serving pages and encoding frames
+    never competes with the scheduler's thread for the interpreter. The scheduler's thread
+    hands each frame's record over (and its image, at most :data:`MAX_VIEW_FPS` times a
+    second); ``port`` 0 takes a free port."""
+
+    def __init__(self, host: str, port: int, names: Sequence[str]) -> None:
+        ctx = mp.get_context("spawn")
+        self.inbox: Queue[Message] = ctx.Queue(maxsize=CLIENT_QUEUE)
+        ready: Queue[str] = ctx.Queue()
+        self.proc = ctx.Process(
+            target=_serve, args=(host, port, list(names), self.inbox, ready), daemon=True
+        )
+        self.proc.start()
+        try:
+            state, _, value = ready.get(timeout=60).partition(" ")
+        except queue.Empty:
+            self.proc.kill()
+            raise InputError(f"--serve {host}:{port}: the live view did not start") from None
+        if state != "ok":
+            self.proc.join(5)
+            raise InputError(value)
+        self.address = value
+        self._sent_at = 0.0
+        self._closed = False
+
+    def _put(self, msg: Message) -> None:
+        try:
+            self.inbox.put_nowait(msg)
+        except queue.Full:
+            pass  # the view fell behind: it misses this one, the run does not wait
+
+    def write(self, out: FrameOutput) -> None:
+        record: Record = {
+            "type": "frame",
+            "frame": out.frame,
+            "detector": out.detector,
+            "decision": out.decision_name,
+            "age": out.age,
+            "late": out.late,
+            "boxes": len(out.dets),
+            "latency_ms": round((out.emit_time - out.capture_time) * 1e3, 2),
+        }
+        frame = None
+        now = time.monotonic()
+        images = {} if out.capture is None else out.capture.images
+        img = images.get("rgb", next(iter(images.values()), None))
+        if img is not None and now - self._sent_at >= 1 / MAX_VIEW_FPS:
+            self._sent_at = now
+            src = out.source
+            frame = _Frame(
+                out.frame, img, out.dets.xyxy, None if src is None else src.action,
+                out.detector, out.age,
+            )  # fmt: skip
+        self._put((record, frame))
+
+    def event(self, event: FaultEvent) -> None:
+        self._put(({"type": "fault", **event}, None))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.inbox.put(None, timeout=5)
+        except queue.Full:
+            pass
+        self.proc.join(10)
+        if self.proc.is_alive():
+            self.proc.kill()
+
+
+def _handler(view: _ViewServer) -> type[BaseHTTPRequestHandler]:
     """A handler class bound to ``view`` (http.server makes one handler per request)."""
     return type("Handler", (_Handler,), {"view": view})
 
