@@ -12,6 +12,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 import urllib.request
 from pathlib import Path
 
@@ -137,3 +138,30 @@ def test_a_port_in_use_is_a_one_line_error():
         port = s.getsockname()[1]
         with pytest.raises(InputError, match=rf"^--serve 127.0.0.1:{port}: cannot listen there"):
             LiveView("127.0.0.1", port, ["a"])
+
+
+def test_ctrl_c_to_the_process_group_stops_the_run_and_its_view_cleanly(tmp_path):
+    """Ctrl-C in a terminal reaches the view's process too: it leaves the stop to the run
+    (no traceback from it), and the run ends as any stopped run does."""
+    import signal
+
+    port = _port()
+    cmd = [
+        sys.executable, "-m", "edge_buffet", "run", "--frames", "300", "--realtime",
+        "--serve", f"127.0.0.1:{port}", "--out", str(tmp_path / "o"), "--no-compare", "--quiet",
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    assert proc.stderr is not None
+    assert proc.stderr.readline().startswith("edge-buffet: live view on")
+    frames = tmp_path / "o" / "frames.jsonl"
+    deadline = time.monotonic() + 60
+    while not (frames.is_file() and frames.read_text().count("\n") >= 5):
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    err = proc.stderr.read()
+    assert proc.wait(30) == 0 and "Traceback" not in err, err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["stopped_by"] == "SIGINT" and summary["complete"] is False

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import queue
+import signal
 import threading
 import time
 from collections import deque
@@ -252,7 +253,10 @@ class _Handler(BaseHTTPRequestHandler):
 def _serve(
     host: str, port: int, names: list[str], inbox: Queue[Message], ready: Queue[str]
 ) -> None:
-    """The view's process: serve until the run's sink sends None (or goes away)."""
+    """The view's process: serve until the run's sink sends None (or goes away). Ctrl-C and
+    SIGTERM reach the whole process group: the run handles them and ends the view."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         server = _ViewServer(host, port, names)
     except InputError as exc:
