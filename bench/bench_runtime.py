@@ -4,7 +4,8 @@
 
 1. Scheduler and policy time per frame (p50 / p99; target p99 <= 2 ms) on the KITTI
    buffet (RRC + PointRCNN replayed from their recorded outputs) with the committed KITTI
-   policy (ONNX, raster84 observation) and with a baseline.
+   policy (ONNX, raster84 observation) and with a baseline; then the bare ONNX forward of
+   the same network, and a decision's time as a multiple of it (target <= 1.2x).
 2. Device-clock replay speed of a ``--frames``-frame synthetic table (3 detectors, a
    random policy, every output written to frames.jsonl): frames per second and the
    multiple of real time at 10 fps (target >= 100x).
@@ -65,6 +66,8 @@ def overheads(kitti: Path) -> None:
             f"  scheduler p50 {sch[0]:.3f} p99 {sch[1]:.3f} ms  (target p99 <= 2 ms: "
             f"{'met' if sch[1] <= 2 and pol[1] <= 2 else 'NOT met'})"
         )
+        if spec.endswith(".onnx"):
+            _bare_forward(choice.policy, pol)
 
 
 class _WithImages(TableSource):
@@ -179,6 +182,30 @@ def live_view(kitti: Path) -> None:
                 else "without the live view"
             )
             print(f"live view, {label}: scheduler p50 {p50:.3f} p99 {p99:.3f} ms  {what}")
+
+
+def _bare_forward(policy: object, decision: np.ndarray) -> None:
+    """The same Q-network's bare ONNX forward on one observation, timed right after the
+    decisions above: what a decision costs beyond the network (issue 19's ratio; target
+    <= 1.2x)."""
+    from edge_buffet.stream.policies import OnnxPolicy
+
+    assert isinstance(policy, OnnxPolicy)
+    channels = policy.meta.channels or 3
+    feed = {"observation": np.zeros((1, channels, 84, 84), np.uint8)}
+    run = policy.session.session.run
+    times = []
+    for _ in range(2000):
+        t0 = time.perf_counter()
+        run(None, feed)
+        times.append((time.perf_counter() - t0) * 1e3)
+    bare = np.percentile(np.asarray(times), [50, 99])
+    print(
+        f"  the bare forward of the same network: p50 {bare[0]:.3f} p99 {bare[1]:.3f} ms; "
+        f"a decision / the bare forward: p50 {decision[0] / bare[0]:.2f}x "
+        f"p99 {decision[1] / bare[1]:.2f}x (target <= 1.2x: "
+        f"{'met' if decision[0] / bare[0] <= 1.2 else 'NOT met'})"
+    )
 
 
 def synthetic_table(frames: int) -> PredictionTable:
