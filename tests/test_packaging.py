@@ -1,34 +1,34 @@
 """What a non-editable install gets: the wheel carries the demo buffet and the profiles."""
 
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_wheel_ships_the_demo_buffet_and_the_profiles(tmp_path):
+@pytest.fixture(scope="module")
+def package_wheel(tmp_path_factory) -> Path:
+    """The package's wheel, built once for this module (as a non-editable install gets it)."""
+    folder = tmp_path_factory.mktemp("wheel")
     res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            str(ROOT),
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(tmp_path),
-        ],
+        [sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation",
+         "-q", "-w", str(folder)],
         capture_output=True,
         text=True,
         timeout=300,
-    )
+    )  # fmt: skip
     assert res.returncode == 0, res.stderr
-    (wheel,) = tmp_path.glob("edge_buffet-*.whl")
-    names = set(zipfile.ZipFile(wheel).namelist())
+    (wheel,) = folder.glob("edge_buffet-*.whl")
+    return wheel
+
+
+def test_wheel_ships_the_demo_buffet_and_the_profiles(package_wheel):
+    names = set(zipfile.ZipFile(package_wheel).namelist())
     for p in (ROOT / "edge_buffet" / "assets").rglob("*"):
         if p.is_file() and p.suffix in (".onnx", ".yaml", ".md"):
             assert str(p.relative_to(ROOT)) in names
@@ -73,7 +73,7 @@ def _pip(python: Path, *args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_onnx_runtime_comes_from_an_extra_so_a_gpu_build_is_kept(tmp_path):
+def test_onnx_runtime_comes_from_an_extra_so_a_gpu_build_is_kept(tmp_path, package_wheel):
     """The Jetson image installs NVIDIA's ``onnxruntime-gpu`` and then the package with its
     [gpu] extra; pip must then not select PyPI's CPU ``onnxruntime`` (the same module, a
     different distribution), which would take the CUDA and TensorRT providers away. Checked
@@ -83,25 +83,7 @@ def test_onnx_runtime_comes_from_an_extra_so_a_gpu_build_is_kept(tmp_path):
 
     wheels = tmp_path / "wheels"
     wheels.mkdir()
-    build = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            str(ROOT),
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(wheels),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert build.returncode == 0, build.stderr
-    (package,) = wheels.glob("edge_buffet-*.whl")
+    package = Path(shutil.copy(package_wheel, wheels))
     for name, version in (
         ("numpy", "2.0.0"),
         ("onnx", "1.17.0"),
@@ -143,8 +125,6 @@ def test_onnx_runtime_comes_from_an_extra_so_a_gpu_build_is_kept(tmp_path):
 
 
 def test_without_onnx_runtime_the_error_says_how_to_install_it(monkeypatch):
-    import pytest
-
     from edge_buffet.core.errors import InputError
     from edge_buffet.detectors.onnxrt import create_session
 
