@@ -657,7 +657,7 @@ class VideoSource(LiveSource):
         self.cv2 = cv2
         self.uri, self.modality = uri, modality
         self.options = live_options or LiveOptions()
-        index = _camera_index(uri)
+        self.index = index = _camera_index(uri)
         self.pipeline = is_pipeline(uri)
         live = index is not None or uri.startswith("/dev/video") or "://" in uri or self.pipeline
         if not live and not Path(uri).is_file():
@@ -701,7 +701,6 @@ class VideoSource(LiveSource):
         stream's read returns after ``stall_timeout``), a pipeline through GStreamer, a
         camera or file as OpenCV chooses."""
         cv2, opts = self.cv2, self.options
-        index = _camera_index(self.uri)
         if self.pipeline:
             return cv2.VideoCapture(self.uri, cv2.CAP_GSTREAMER)
         if "://" in self.uri:
@@ -714,7 +713,7 @@ class VideoSource(LiveSource):
                 int(opts.stall_timeout * 1000),
             ]
             return cv2.VideoCapture(self.uri, cv2.CAP_FFMPEG, params)
-        return cv2.VideoCapture(self.uri if index is None else index)
+        return cv2.VideoCapture(self.uri if self.index is None else self.index)
 
     def reopen(self) -> bool:
         """Release the capture and open the source again (the reader's reconnect)."""

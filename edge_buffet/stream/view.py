@@ -264,11 +264,12 @@ def _serve(
         return
     server.start()
     ready.put(f"ok {server.address}")
+    parent = mp.parent_process()
     while True:
         try:
             msg = inbox.get(timeout=KEEPALIVE_S)
         except queue.Empty:
-            if not mp.parent_process() or not mp.parent_process().is_alive():  # type: ignore[union-attr]
+            if parent is None or not parent.is_alive():  # the run went away without a word
                 break
             continue
         if msg is None:
