@@ -209,7 +209,12 @@ def _calibrate(args: argparse.Namespace) -> int:
     from edge_buffet.core.fileio import check_writable
     from edge_buffet.core.latency import profile_rows, save_profile
     from edge_buffet.core.report import format_profile
-    from edge_buffet.lab.calibrate import calibrate, models_to_time, plot_latencies
+    from edge_buffet.lab.calibrate import (
+        calibrate,
+        format_policies,
+        models_to_time,
+        plot_latencies,
+    )
 
     models = models_to_time(args.model, args.portfolio, report=_stderr)
     check_writable(args.out)
@@ -239,6 +244,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     if args.plot is not None:
         plot_latencies(result.profile, args.plot)
     print(format_profile(result.profile, profile_rows(result.profile, args.fps), "quantile", 0.99))
+    if result.policies:
+        print("\n" + format_policies(result.policies))
     print(f"wrote {args.out}" + (" (INCOMPLETE: interrupted)" if result.incomplete else ""))
     if result.incomplete:
         return 130
@@ -373,10 +380,24 @@ def _export_policy(args: argparse.Namespace) -> int:
     _need_torch()
     from edge_buffet.core.fileio import check_writable
     from edge_buffet.rl.export import export_policy
+    from edge_buffet.rl.quantize import Reduction
 
+    red = Reduction(
+        args.quantize,
+        args.precision,
+        args.calibration_size,
+        args.seed,
+        args.min_agreement,
+        args.max_ap_change,
+        args.table,
+        args.profile,
+    )  # --quantize with --precision fp16 is refused here, before any work
     check_writable(args.out)
     ckpt = args.run / f"{args.which}.pt" if args.run.is_dir() else args.run
-    res = export_policy(ckpt, args.out, safe=args.safe)
+    res = export_policy(ckpt, args.out, safe=args.safe, reduction=red)
+    if red.active and res["learner"] != "single":
+        print(_reduced_line(args.out, res))
+        return 0
     if res["learner"] == "single":
         print(
             f"wrote {args.out}: the policy lost to {res['single']} on its validation sequences "
@@ -395,6 +416,23 @@ def _export_policy(args: argparse.Namespace) -> int:
             "export with --safe to ship that detector instead"
         )
     return 0
+
+
+def _reduced_line(out: object, res: dict[str, Any]) -> str:
+    """What ``export policy --quantize/--precision`` prints of the policy it wrote."""
+    red = res["reduction"]
+    cal = red["calibration"]
+    how = (
+        f"int8, calibrated on {cal['observations']} observations of {', '.join(cal['sequences'])}"
+        if res["quantization"] == "int8"
+        else "fp16, for a GPU provider"
+    )
+    return (
+        f"wrote {out}: {how}; argmax agrees with float on {red['argmax_agreement']:.2%} of "
+        f"{red['validation_observations']} validation observations, validation AP "
+        f"{red['val_ap']:.4f} (float {red['val_ap_float']:.4f}); {res['setting']}, "
+        f"observation {res['observation']}"
+    )
 
 
 @_handles("run")

@@ -218,7 +218,14 @@ def calibrate(p: Args) -> None:
         help="a model to time (repeat per model)",
     )
     p.add_argument("--portfolio", type=Path, help="time every ONNX detector of a portfolio YAML")
-    p.add_argument("--policy", type=Path, help="the policy network (ONNX) to time as well")
+    p.add_argument(
+        "--policy",
+        type=Path,
+        action="append",
+        default=[],
+        help="a policy network (ONNX) to time as well; repeat (e.g. float and int8) to time "
+        "them side by side on the same observations, interleaved",
+    )
     add_out(p, "profile to write (e.g. profiles/my-device.yaml)")
     p.add_argument(
         "--device-name", help="device name in the profile (default: the --out file name)"
@@ -497,6 +504,47 @@ def export_policy(p: Args) -> None:
         "detector as the policy instead (metadata says so)",
     )
     add_out(p)
+    _export_reduction(p)
+
+
+def _export_reduction(p: Args) -> None:
+    """``--quantize`` / ``--precision`` and the gate's settings."""
+    p.add_argument(
+        "--quantize",
+        choices=["int8"],
+        help="int8: ONNX Runtime static quantization calibrated on observations of the run's "
+        "training sequences (--run may then be an exported float policy .onnx)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=["fp32", "fp16"],
+        default="fp32",
+        help="fp16: half precision, for GPU providers (checked on CPU; default fp32)",
+    )
+    p.add_argument(
+        "--calibration-size",
+        type=bounded(int, 1, 100_000, "--calibration-size"),
+        default=1024,
+        help="training observations int8 is calibrated on (default 1024, at most 100000)",
+    )
+    add_seed(p, default=0, help="seed of the calibration draw (default 0)")
+    p.add_argument(
+        "--min-agreement",
+        type=bounded(float, 0.0, 1.0, "--min-agreement"),
+        default=0.99,
+        help="gate: share of validation observations where argmax equals the float "
+        "model's (default 0.99)",
+    )
+    p.add_argument(
+        "--max-ap-change",
+        type=bounded(float, 0.0, 1.0, "--max-ap-change"),
+        default=0.002,
+        help="gate: largest |validation AP change| from the float model (default 0.002)",
+    )
+    add_table(p, help="table the gate plays on (default: the one the run was trained on)")
+    p.add_argument(
+        "--profile", help="latency profile of the gate (default: the one the run was trained with)"
+    )
 
 
 @command(

@@ -50,12 +50,25 @@ from edge_buffet.detectors.onnxrt import (
 Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
 
 
+@dataclass(frozen=True)
+class PolicyTiming:
+    """One policy's decision forward time beside the others (:func:`compare_policies`)."""
+
+    path: str
+    summary: LatencySummary
+    provider: str | None
+    #: its p50 over the first policy's
+    ratio: float
+
+
 @dataclass
 class CalibrationResult:
     profile: LatencyProfile | None
     failures: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     incomplete: bool = False
+    #: the policies timed side by side (two or more --policy)
+    policies: list[PolicyTiming] = field(default_factory=list)
 
 
 def device_fingerprint() -> dict[str, Any]:
@@ -257,14 +270,17 @@ def calibrate(
     warmup: int = 5,
     inputs: str | Path | None = None,
     providers: Sequence[str] = ("cpu",),
-    policy: str | Path | None = None,
+    policy: str | Path | Sequence[str | Path] | None = None,
     image_size: tuple[int, int] | None = None,
     description: str = "",
     progress: Progress | None = None,
     report: Callable[[str], None] | None = None,
 ) -> CalibrationResult:
-    """Measure every model and return a ``measured`` profile (None if nothing was measured)."""
+    """Measure every model and return a ``measured`` profile (None if nothing was measured).
+    ``policy``: one policy file or several; the first is the profile's policy, and two or
+    more are also timed side by side (:func:`compare_policies`)."""
     _check_settings(models, runs, warmup)
+    policies = [policy] if isinstance(policy, (str, Path)) else list(policy or [])
     providers = [provider_name(p) for p in providers]  # a typo fails before any timing
     say = report or (lambda msg: None)
     frames = _calibration_frames(inputs)
@@ -274,14 +290,90 @@ def calibrate(
 
     result = CalibrationResult(None)
     jobs: list[tuple[str, Path]] = [(n, Path(p)) for n, p in models.items()]
-    if policy is not None:
-        jobs.append(("policy", Path(policy)))
+    if policies:
+        jobs.append(("policy", Path(policies[0])))
     timings, policy_timing = _time_jobs(jobs, time_one, result, say)
+    if len(policies) > 1 and not result.incomplete:
+        try:
+            result.policies = compare_policies(policies, runs, warmup, providers, progress)
+        except InputError as exc:
+            result.failures["policies"] = str(exc)
+            say(f"policies side by side: FAILED: {exc}")
+        except KeyboardInterrupt:
+            result.incomplete = True
     if timings:
         result.profile = _measured_profile(
             device_name, description, timings, policy_timing, result.incomplete
         )
     return result
+
+
+def compare_policies(
+    paths: Sequence[str | Path],
+    runs: int,
+    warmup: int,
+    providers: Sequence[str] = ("cpu",),
+    progress: Progress | None = None,
+    observations: int = 16,
+) -> list[PolicyTiming]:
+    """Time one decision's forward (``session.run`` on one observation, one thread, as the
+    runtime's policy runs it) of each policy, interleaved: each of ``runs`` rounds feeds
+    the same observation (one of ``observations`` random uint8 ones) to every policy, in an
+    order that rotates, so that a busy machine slows them alike. The policies must take
+    the same input."""
+    sessions = [create_session(p, providers, threads=1) for p in paths]
+    first = sessions[0].inputs[0] if sessions[0].inputs else None
+    for p, sess in zip(paths, sessions, strict=True):
+        inp = sess.inputs[0] if len(sess.inputs) == 1 else None
+        if first is None or inp is None or (inp.type, inp.shape) != (first.type, first.shape):
+            raise InputError(
+                f"--policy {p}: the policies timed side by side must take the same one input "
+                f"(the first takes {first.type if first else '?'} {first.shape if first else '?'})"
+            )
+    feeds = [synthetic_feed(sessions[0], seed=i) for i in range(observations)]
+    for sess in sessions:
+        for i in range(warmup):
+            sess.run(feeds[i % len(feeds)])
+    samples: list[list[float]] = [[] for _ in sessions]
+    loop: Iterable[Any] = range(runs)
+    if progress is not None:
+        loop = progress(loop, runs, "policies")
+    for i in loop:
+        feed = feeds[i % len(feeds)]
+        for k in range(len(sessions)):
+            j = (i + k) % len(sessions)
+            t0 = time.perf_counter_ns()
+            sessions[j].run(feed)
+            samples[j].append((time.perf_counter_ns() - t0) / 1e6)
+    base = LatencySummary.of(samples[0]).p50
+    out = []
+    for p, sess, got in zip(paths, sessions, samples, strict=True):
+        summary = LatencySummary.of(got)
+        out.append(PolicyTiming(str(p), summary, sess.provider, summary.p50 / base))
+    return out
+
+
+def format_policies(timings: Sequence[PolicyTiming]) -> str:
+    """The side-by-side policy timings as ``calibrate`` prints them."""
+    from edge_buffet.core.report import format_rows
+
+    rows = [
+        [
+            Path(t.path).name,
+            t.summary.p50,
+            t.summary.p99,
+            t.summary.mean,
+            t.summary.n,
+            t.ratio,
+            t.provider or "-",
+        ]
+        for t in timings
+    ]
+    header = ["policy", "p50", "p99", "mean", "n", "p50 / first", "provider"]
+    return (
+        "Policy decision forward [ms], side by side (same observations, interleaved, 1 thread)\n"
+        + format_rows(header, rows, digits=3)
+    )
 
 
 def _check_settings(models: Mapping[str, str | Path], runs: int, warmup: int) -> None:

@@ -8,7 +8,9 @@ the accounting, so that the runtime refuses a portfolio that does not match.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +20,8 @@ import torch
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.fileio import replacing
 from edge_buffet.rl.agent import QValues, agent_from_state, read_checkpoint
-from edge_buffet.stream.policies import lost_on_validation
+from edge_buffet.rl.quantize import Reduction, reduce_policy
+from edge_buffet.stream.policies import _policy_meta, lost_on_validation
 
 KEY = "edge_buffet_policy"
 FORMAT = "edge-buffet-policy/1"
@@ -110,14 +113,24 @@ def export_single(out: str | Path, doc: dict[str, Any], action: str) -> dict[str
 
 
 def export_policy(
-    checkpoint: str | Path, out: str | Path, samples: int = 16, seed: int = 0, safe: bool = False
+    checkpoint: str | Path,
+    out: str | Path,
+    samples: int = 16,
+    seed: int = 0,
+    safe: bool = False,
+    reduction: Reduction | None = None,
 ) -> dict[str, Any]:
     """Write the ONNX policy and check it against torch on random observations; with
     ``safe``, a policy that lost to a single detector on its validation sequences is
     written as that single (:func:`export_single`) instead. ``out`` is written only once
-    the model has passed the check: a failed export leaves it as it was."""
-    import onnx
+    the model has passed the check: a failed export leaves it as it was.
 
+    ``reduction`` (``--quantize int8``, ``--precision fp16``): the checked float model is
+    reduced and gated on the validation sequences (:mod:`edge_buffet.rl.quantize`);
+    ``checkpoint`` may then be an exported float ONNX policy instead."""
+    red = reduction if reduction is not None and reduction.active else None
+    if Path(checkpoint).suffix.lower() == ".onnx":
+        return _reduce_onnx(Path(checkpoint), Path(out), red)
     model, meta = _load_exportable(checkpoint)
     c = int(meta["channels"])
     out = Path(out)
@@ -125,30 +138,77 @@ def export_policy(
     loser = lost_on_validation(doc)
     if safe and loser is not None:
         return {**export_single(out, doc, loser), "lost_to": loser}
-    with replacing(out, ".onnx") as tmp:  # renamed onto out once it matches torch
-        with torch.no_grad():
-            torch.onnx.export(
-                model,
-                (torch.zeros(1, c, 84, 84, dtype=torch.uint8),),
-                str(tmp),
-                dynamo=False,
-                opset_version=17,
-                input_names=["observation"],
-                output_names=["q"],
-            )
-        proto = onnx.load(str(tmp))
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = KEY, json.dumps(doc)
-        onnx.checker.check_model(proto)
-        onnx.save(proto, str(tmp))
-        check = _match_torch(model, tmp, c, samples, seed)
-        if check["relative_diff"] > Q_TOL or not check["argmax_equal"]:
-            raise InputError(
-                f"exported policy {out} does not match torch: max |dQ| "
-                f"{check['max_q_diff']:.2e} (Q up to {check['max_q']:.1f}), argmax equal "
-                f"{check['argmax_equal']}; {out} was not written"
-            )
-    return {"path": str(out), **check, "lost_to": loser, **doc}
+    if red is None:
+        with replacing(out, ".onnx") as tmp:  # renamed onto out once it matches torch
+            check = _write_checked(model, doc, c, tmp, out, samples, seed)
+        return {"path": str(out), **check, "lost_to": loser, **doc}
+    red = dataclasses.replace(  # where the run was trained, unless told otherwise
+        red,
+        table=red.table or meta.get("table"),
+        profile=red.profile or meta.get("profile_file") or meta.get("profile"),
+    )
+    with tempfile.TemporaryDirectory(prefix="edge-buffet-export.") as work:
+        flt = Path(work) / "float.onnx"
+        check = _write_checked(model, doc, c, flt, out, samples, seed)
+        small = reduce_policy(flt, out, doc, red, str(checkpoint))
+    return {"path": str(out), **check, "lost_to": loser, **small}
+
+
+def _reduce_onnx(src: Path, out: Path, red: Reduction | None) -> dict[str, Any]:
+    """``--run POLICY.onnx``: reduce an exported float policy (its metadata says what it
+    was trained on; the table and profile are given)."""
+    from edge_buffet.detectors.onnxrt import create_session
+
+    if red is None:
+        raise InputError(
+            f"--run {src} is an exported policy already: give --quantize int8 or "
+            "--precision fp16 to reduce it, or the run folder to export it again"
+        )
+    meta = create_session(src, threads=1).session.get_modelmeta().custom_metadata_map
+    if KEY not in meta:
+        raise InputError(f"{src}: not an edge-buffet policy (no {KEY} metadata)")
+    doc = dict(_policy_meta(meta[KEY], src).doc)  # checked: a damaged entry is one line
+    if doc.get("quantization", "none") != "none" or doc.get("precision", "fp32") != "fp32":
+        raise InputError(
+            f"{src} is a {doc.get('quantization')}/{doc.get('precision')} policy already: "
+            "reduce the float one"
+        )
+    if doc.get("learner") == "single":
+        raise InputError(f"{src} always chooses {doc.get('single')}: nothing to reduce")
+    _check_meta(doc, src)
+    return {"path": str(out), **reduce_policy(src, out, doc, red, str(src))}
+
+
+def _write_checked(
+    model: Any, doc: dict[str, Any], c: int, path: Path, out: Path, samples: int, seed: int
+) -> dict[str, Any]:
+    """Export ``model`` with metadata ``doc`` to ``path`` and check it against torch (a
+    one-line InputError saying ``out`` was not written when it does not match)."""
+    import onnx
+
+    with torch.no_grad():
+        torch.onnx.export(
+            model,
+            (torch.zeros(1, c, 84, 84, dtype=torch.uint8),),
+            str(path),
+            dynamo=False,
+            opset_version=17,
+            input_names=["observation"],
+            output_names=["q"],
+        )
+    proto = onnx.load(str(path))
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = KEY, json.dumps(doc)
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+    check = _match_torch(model, path, c, samples, seed)
+    if check["relative_diff"] > Q_TOL or not check["argmax_equal"]:
+        raise InputError(
+            f"exported policy {out} does not match torch: max |dQ| "
+            f"{check['max_q_diff']:.2e} (Q up to {check['max_q']:.1f}), argmax equal "
+            f"{check['argmax_equal']}; {out} was not written"
+        )
+    return check
 
 
 def _policy_doc(meta: dict[str, Any], c: int) -> dict[str, Any]:
@@ -160,6 +220,8 @@ def _policy_doc(meta: dict[str, Any], c: int) -> dict[str, Any]:
         "observation": meta["observation"],
         "channels": c,
         "normalisation": "uint8 in, divided by 255 inside the graph",
+        "quantization": "none",
+        "precision": "fp32",
         "setting": meta["setting"],
         "accounting": meta["accounting"],
         "extrapolation": meta.get("extrapolation", "hold"),

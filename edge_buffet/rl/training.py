@@ -112,6 +112,7 @@ def make_envs(
     meta = {
         "table": str(t.table),
         "profile": profile.name,
+        "profile_file": str(profile.path) if profile.path is not None else None,
         "train_sequences": train_seqs,
         "val_sequences": val_seqs,
         "val_split": how,
