@@ -119,6 +119,12 @@ def test_value_support_from_reward_scale(toy):  # noqa: F811
         RainbowConfig(discount="time")
 
 
+def _input_dims(path):
+    import onnx
+
+    return onnx.load(str(path)).graph.input[0].type.tensor_type.shape.dim
+
+
 def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     table, _, _ = toy
     env = BuffetEnv(table, _profile(), observation="raster84", shuffle=True)
@@ -170,6 +176,11 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
     policy = OnnxPolicy(tmp_path / "policy.onnx", ["fast", "slow"])
     obs, _ = val.reset()
     assert policy.act(obs) in (0, 1) and policy.q_values(obs).shape == (2,)
+    # the batch dimension is free: one forward for a batch, the one-row forwards' decisions
+    assert [d.dim_param for d in _input_dims(tmp_path / "policy.onnx")] == ["batch", "", "", ""]
+    batch = [obs, np.zeros_like(obs), np.full_like(obs, 200)]
+    assert policy.act_batch(batch) == [policy.act(o) for o in batch]
+    assert policy._batch is policy.session
     from edge_buffet.lab.evaluate import evaluate
 
     res = evaluate(table, _profile(), policies=[tmp_path / "policy.onnx"])

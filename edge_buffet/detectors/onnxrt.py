@@ -112,11 +112,7 @@ def create_session(
         if p not in available
     ]
     usable = [p for p in requested if p in available] or ["CPUExecutionProvider"]
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    opts = _options(ort, threads, spinning)
     try:
         sess = ort.InferenceSession(str(path), sess_options=opts, providers=usable)
         # what the wrappers read, read once here: onnxruntime hands names and metadata
@@ -134,6 +130,44 @@ def create_session(
     if active and active[0] != requested[0]:
         warnings.append(f"asked for {requested[0]} first, but {active[0]} runs the model")
     return Session(path, sess, requested, active, warnings)
+
+
+def _options(ort: ModuleType, threads: int, spinning: bool) -> Any:
+    """Session options: ``threads`` intra-op threads, one inter-op, quiet, spinning off
+    unless asked for."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    return opts
+
+
+def batch_session(session: Session, threads: int = 1) -> Session | None:
+    """A session of ``session``'s model that takes a batch of any size: ``session`` itself
+    where its inputs' and outputs' first dimension is already free, else the model reloaded
+    with that dimension renamed ``batch`` (the intermediate shapes inferred again) on the
+    same providers. None where the model cannot be made so; it may still not treat the
+    rows apart (callers check what it returns)."""
+    import onnx
+
+    inner = session.session
+    values = [*inner.get_inputs(), *inner.get_outputs()]
+    if all(v.shape and not isinstance(v.shape[0], int) for v in values):
+        return session
+    try:
+        model = onnx.load(str(session.path))
+        weights = {t.name for t in model.graph.initializer}
+        for v in (*model.graph.input, *model.graph.output):
+            if v.name not in weights and v.type.tensor_type.shape.dim:
+                v.type.tensor_type.shape.dim[0].dim_param = "batch"
+        del model.graph.value_info[:]  # intermediate shapes recorded for batch 1
+        ort = import_ort()
+        opts = _options(ort, threads, False)
+        inner = ort.InferenceSession(model.SerializeToString(), opts, providers=session.active)
+    except Exception:  # onnx and onnxruntime raise their own exception types
+        return None
+    return Session(session.path, inner, session.requested, list(inner.get_providers()))
 
 
 def _dim(value: Any, default: int) -> int:

@@ -96,6 +96,19 @@ class FrameCredit:
     before: tuple[int, int] = (-1, -1)
 
 
+@dataclass
+class _Episode:
+    """What :meth:`BuffetEnv.step` reads and moves on in one episode: the sequence, the
+    decision frame, the sequence's end row, the last two predictions and the credits."""
+
+    seq: int
+    t: int
+    end: int
+    prev: tuple[int, int]
+    prev2: tuple[int, int]
+    credits: list[FrameCredit]
+
+
 def _check_choices(accounting: str, extrapolation: str) -> None:
     """Refuse an unknown accounting or extrapolation, suggesting the nearest name."""
     for value, allowed, what in (
@@ -436,6 +449,23 @@ class BuffetEnv(_Base):
         done = nxt >= end
         return reward, ((nxt, det, row, seq) if not done else key), done, len(frames)
 
+    def episode(self) -> _Episode:
+        """The state of the episode in progress (see :meth:`resume`)."""
+        return _Episode(self._seq, self._t, self._end, self._prev, self._prev2, self.credits)
+
+    def resume(self, episode: _Episode) -> None:
+        """Go on with an episode saved by :meth:`episode` (:func:`play_batched` keeps one
+        per sequence and steps them in turn)."""
+        e = episode
+        self._seq, self._t, self._end, self._prev, self._prev2, self.credits = (
+            e.seq,
+            e.t,
+            e.end,
+            e.prev,
+            e.prev2,
+            e.credits,
+        )
+
     # -------------------------------------------------------------------- API
 
     def reset(
@@ -517,7 +547,7 @@ def play(
             on_episode()
         done, actions = False, []
         while not done:
-            a = int(act(obs, {"row": env._t, "mean_pixel": float(env.table.mean_pixel[env._t])}))
+            a = int(act(obs, _info(env, env._t)))
             counts[a] += 1
             actions.append(a)
             obs, r, done, _, info = env.step(a)
@@ -529,3 +559,81 @@ def play(
                 frame_ap[c.row] = c.ap
     env.record = record
     return total / max(frames, 1), counts, schedules
+
+
+def play_batched(
+    env: BuffetEnv,
+    act_batch: Any,
+    frame_ap: npt.NDArray[np.float64] | None = None,
+) -> tuple[float, np.ndarray, list[list[int]]]:
+    """:func:`play` with every sequence of ``env`` in lock-step: at each step the
+    sequences still running are observed and ``act_batch(observations, infos) -> actions``
+    is asked once for all of them (one batched forward of a Q-network, say). For a
+    stateless policy the result is :func:`play`'s, bit for bit: rewards are summed
+    sequence by sequence in :func:`play`'s order. Needs fixed latencies (sampled ones draw
+    from the env's generator, whose order lock-step would change: there use :func:`play`).
+    """
+    if env.fixed_k is None:
+        raise InputError("lock-step play needs fixed latencies (latency mode quantile or mean)")
+    record = env.record
+    env.record = record or frame_ap is not None
+    obs: list[npt.NDArray[np.uint8]] = []
+    episodes: list[_Episode] = []
+    for seq in env.seqs:
+        o, _ = env.reset(options={"sequence": seq.name})
+        obs.append(o)
+        episodes.append(env.episode())
+    n = len(episodes)
+    rewards: list[list[float]] = [[] for _ in range(n)]
+    schedules: list[list[int]] = [[] for _ in range(n)]
+    frames = [0] * n
+    live = list(range(n))
+    while live:
+        infos = [_info(env, episodes[i].t) for i in live]
+        actions = [int(a) for a in act_batch([obs[i] for i in live], infos)]
+        if len(actions) != len(live):
+            raise ValueError(
+                f"act_batch returned {len(actions)} actions for {len(live)} observations"
+            )
+        running = []
+        for i, a in zip(live, actions, strict=True):
+            env.resume(episodes[i])
+            obs[i], r, done, _, info = env.step(a)
+            episodes[i] = env.episode()
+            rewards[i].append(r)
+            schedules[i].append(a)
+            frames[i] += info["frames"]
+            if not done:
+                running.append(i)
+        live = running
+    env.resume(episodes[-1])  # where play() leaves the env: at the last sequence's end
+    env.record = record
+    return _totals(env, rewards, frames, schedules, episodes, frame_ap)
+
+
+def _info(env: BuffetEnv, row: int) -> dict[str, Any]:
+    """What a policy is told besides the observation at decision frame ``row``."""
+    return {"row": row, "mean_pixel": float(env.table.mean_pixel[row])}
+
+
+def _totals(
+    env: BuffetEnv,
+    rewards: list[list[float]],
+    frames: list[int],
+    schedules: list[list[int]],
+    episodes: list[_Episode],
+    frame_ap: npt.NDArray[np.float64] | None,
+) -> tuple[float, np.ndarray, list[list[int]]]:
+    """:func:`play_batched`'s result from each sequence's rewards, frames and actions, summed
+    in :func:`play`'s order (so the mean is the same float)."""
+    total = 0.0
+    counts = np.zeros(len(env.names), np.int64)
+    for rs, actions, ep in zip(rewards, schedules, episodes, strict=True):
+        for r in rs:
+            total += r
+        for a in actions:
+            counts[a] += 1
+        if frame_ap is not None:
+            for c in ep.credits:
+                frame_ap[c.row] = c.ap
+    return total / max(sum(frames), 1), counts, schedules

@@ -25,9 +25,15 @@ def run_policy(
 ) -> tuple[float, np.ndarray, list[list[int]]]:
     """Mean per-frame AP of ``policy`` over every sequence of ``env`` (a BuffetEnv), the
     action counts, and the actions per sequence; ``frame_ap`` (one entry per table row)
-    receives each frame's credited AP (see :func:`edge_buffet.lab.env.play`)."""
-    from edge_buffet.lab.env import play
+    receives each frame's credited AP (see :func:`edge_buffet.lab.env.play`). A policy with
+    an ``act_batch`` method (a stateless one, such as an ONNX policy) plays every sequence
+    in lock-step, one call a step for all of them (:func:`edge_buffet.lab.env.play_batched`,
+    the same result), where the env's latencies are fixed; else one decision at a time."""
+    from edge_buffet.lab.env import play, play_batched
 
+    act_batch = getattr(policy, "act_batch", None)
+    if act_batch is not None and env.fixed_k is not None:
+        return play_batched(env, act_batch, frame_ap)
     return play(env, policy.act, policy.reset, frame_ap)
 
 

@@ -1,7 +1,10 @@
 """``edge-buffet export policy``: the Q-network as ONNX, with what the runtime must check.
 
-The graph takes one ``(1, C, 84, 84)`` uint8 observation and returns the expected return
-of each action ``(1, A)``. The ``edge_buffet_policy`` metadata entry names the actions (the
+The graph takes a batch of ``(N, C, 84, 84)`` uint8 observations (N free; the runtime
+feeds one, ``evaluate`` all its sequences at once) and returns the expected return of each
+action ``(N, A)`` (policies exported before had N fixed at 1; they still run, see
+:func:`edge_buffet.detectors.onnxrt.batch_session`). The ``edge_buffet_policy`` metadata
+entry names the actions (the
 detector names, in order), the observation kind and its normalisation, the IoU setting and
 the accounting, so that the runtime refuses a portfolio that does not match.
 """
@@ -195,6 +198,7 @@ def _write_checked(
             opset_version=17,
             input_names=["observation"],
             output_names=["q"],
+            dynamic_axes={"observation": {0: "batch"}, "q": {0: "batch"}},
         )
     proto = onnx.load(str(path))
     entry = proto.metadata_props.add()
@@ -255,6 +259,12 @@ def _match_torch(model: Any, path: Path, c: int, samples: int, seed: int) -> dic
         worst = max(worst, float(np.abs(q_t - q_o).max()))
         scale = max(scale, float(np.abs(q_t).max()))
         same &= bool(q_t.argmax() == q_o.argmax())
+    batch = rng.integers(0, 256, (max(2, samples), c, 84, 84), dtype=np.uint8)
+    with torch.no_grad():  # and all at once: the graph takes a batch
+        q_t = model(torch.from_numpy(batch)).numpy()
+    q_o = sess.run({"observation": batch})[0]
+    worst = max(worst, float(np.abs(q_t - q_o).max()) if q_o.shape == q_t.shape else np.inf)
+    same &= bool(q_o.shape == q_t.shape and (q_t.argmax(1) == q_o.argmax(1)).all())
     return {
         "max_q_diff": worst,
         "max_q": scale,

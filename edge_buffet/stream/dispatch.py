@@ -68,10 +68,10 @@ from edge_buffet.stream.extrapolate import check_extrapolation, extrapolate
 from edge_buffet.stream.observe import (
     U8,
     DecisionState,
-    build_observation,
     default_age_scale,
     observation,
     parse_observation,
+    write_observation,
 )
 from edge_buffet.stream.policies import OnnxPolicy, Policy
 from edge_buffet.stream.sources import (
@@ -589,6 +589,7 @@ class Runtime:
         self.observation, self.classes = observation, classes
         self._spec = parse_observation(observation) if observation != "none" else None
         self._check_channels()
+        self._obs_buf = self._observation_buffer()
         #: the age feature's scale: the policy's recorded one, else the buffet's largest
         #: blocked frames + 1 at the profile's quantile (as BuffetEnv computes it)
         self.age_scale = (
@@ -630,6 +631,15 @@ class Runtime:
                     f"{len(self.detectors)} detectors has {have} (a policy of another buffet "
                     "or class list)"
                 )
+
+    def _observation_buffer(self) -> U8 | None:
+        """The (1, C, 84, 84) observation a decision draws into, reused: an ONNX policy
+        keeps no observation, so its decisions allocate none (others get a new array)."""
+        if self._spec is None or not isinstance(self.policy, OnnxPolicy):
+            return None
+        return np.empty(
+            (1, self._spec.channels(self.classes, len(self.detectors)), 84, 84), np.uint8
+        )
 
     def _init_scheduler(self) -> None:
         """The scheduler's state: the predictions carried, the detection in flight, the
@@ -751,7 +761,8 @@ class Runtime:
             order = self.rank(obs, info, allowed)
         else:
             order = [int(self.policy.act(obs, info))]
-        order += [a for a in range(len(self.detectors)) if a not in order]
+        if len(order) < len(self.detectors):
+            order += [a for a in range(len(self.detectors)) if a not in order]
         action = next(a for a in order if allowed[a])
         return action, (time.perf_counter() - t0) * 1e3
 
@@ -780,16 +791,14 @@ class Runtime:
                 rgb84=rgb84,
                 prev_rgb84=None if latest is None else self._rgb84_at.get(latest.frame),
             )
-        return build_observation(
-            self.observation,
-            rgb,
-            None if latest is None else latest.dets,
-            cap.size,
-            self.classes,
-            age,
-            rgb84,
-            state,
+        spec = self._spec
+        out = (
+            self._obs_buf[0]
+            if self._obs_buf is not None
+            else np.empty((spec.channels(self.classes, len(self.detectors)), 84, 84), np.uint8)
         )
+        dets = None if latest is None else latest.dets
+        return write_observation(out, spec, rgb, dets, cap.size, self.classes, age, rgb84, state)
 
     def _fault(self, action: int, frame: int, kind: str, detail: str) -> None:
         self.health.fail(action, frame)

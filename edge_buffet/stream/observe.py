@@ -128,38 +128,46 @@ def state_values(spec: ObservationSpec, st: DecisionState) -> U8:
 
 def state_planes(spec: ObservationSpec, st: DecisionState) -> U8:
     """The decision-state planes of ``spec`` (F, 84, 84), uint8."""
+    planes = sum(st.actions if f == "prev" else 1 for f in spec.features)
+    return write_state_planes(np.empty((planes, OBS_SIZE, OBS_SIZE), np.uint8), spec, st)
+
+
+def write_state_planes(out: U8, spec: ObservationSpec, st: DecisionState) -> U8:
+    """:func:`state_planes` drawn into ``out`` ((F, 84, 84) uint8, every plane written),
+    which is returned: the runtime's decision path reuses one buffer."""
     from edge_buffet.core.errors import InputError
 
-    planes: list[U8] = []
     none = st.prev_action < 0
+    i = 0
     for f in spec.features:
         if f == "prev":
-            onehot = np.zeros((st.actions, OBS_SIZE, OBS_SIZE), np.uint8)
+            onehot = out[i : i + st.actions]
+            onehot.fill(0)
             if not none:
                 onehot[st.prev_action] = 255
-            planes.append(onehot)
-        elif f == "age":
+            i += st.actions
+            continue
+        if f == "age":
             v = 255 if none else round(255 * min(1.0, max(0, st.age) / max(st.age_scale, 1e-9)))
-            planes.append(np.full((1, OBS_SIZE, OBS_SIZE), v, np.uint8))
         elif f == "boxes":
             v = 0 if none else min(255, BOX_SCALE * max(0, st.boxes))
-            planes.append(np.full((1, OBS_SIZE, OBS_SIZE), v, np.uint8))
         elif f == "bright":
             if not np.isfinite(st.mean_pixel):
                 raise InputError("decision-state feature 'bright' needs the frame's image")
             v = int(np.clip(round(st.mean_pixel), 0, 255))
-            planes.append(np.full((1, OBS_SIZE, OBS_SIZE), v, np.uint8))
-        elif f == "motion":
+        else:  # motion
             if st.rgb84 is None:
                 raise InputError("decision-state feature 'motion' needs the frame's image")
             if none or st.prev_rgb84 is None:
-                planes.append(np.zeros((1, OBS_SIZE, OBS_SIZE), np.uint8))
+                out[i].fill(0)
             else:
                 diff = np.abs(st.rgb84.astype(np.int16) - st.prev_rgb84.astype(np.int16))
-                planes.append(np.round(diff.mean(axis=0))[None].astype(np.uint8))
-    if not planes:
-        return np.zeros((0, OBS_SIZE, OBS_SIZE), np.uint8)
-    return np.concatenate(planes)
+                out[i] = np.round(diff.mean(axis=0))
+            i += 1
+            continue
+        out[i].fill(v)
+        i += 1
+    return out
 
 
 def raster_cells(
@@ -178,17 +186,28 @@ def raster84(
     dets: Detections | None, image_size: tuple[float, float], classes: int, age: int
 ) -> U8:
     """The ``raster84`` observation of one prediction (None: no prediction yet)."""
-    out = np.zeros((classes + 1, OBS_SIZE, OBS_SIZE), np.uint8)
+    return write_raster84(
+        np.empty((classes + 1, OBS_SIZE, OBS_SIZE), np.uint8), dets, image_size, classes, age
+    )
+
+
+def write_raster84(
+    out: U8, dets: Detections | None, image_size: tuple[float, float], classes: int, age: int
+) -> U8:
+    """:func:`raster84` drawn into ``out`` ((classes + 1, 84, 84) uint8), which is returned."""
+    out.fill(0)
     if dets is None:
         out[-1] = 255
         return out
-    w, h = image_size
-    wh = np.tile(np.array([w, h], np.float32), (len(dets), 2))
-    x1, y1, x2, y2, vals = raster_cells(dets.xyxy, wh, dets.scores)
-    for k in np.argsort(dets.scores, kind="stable"):
-        c = int(dets.labels[k])
-        if 0 <= c < classes:
-            out[c, y1[k] : y2[k], x1[k] : x2[k]] = vals[k]
+    if len(dets):
+        w, h = image_size
+        wh = np.array([w, h, w, h], np.float32)  # broadcast over the boxes: same arithmetic
+        x1, y1, x2, y2, vals = (v.tolist() for v in raster_cells(dets.xyxy, wh, dets.scores))
+        labels = np.asarray(dets.labels).tolist()
+        for k in np.argsort(dets.scores, kind="stable").tolist():
+            c = labels[k]
+            if 0 <= c < classes:
+                out[c, y1[k] : y2[k], x1[k] : x2[k]] = vals[k]
     out[-1] = min(255, age)
     return out
 
@@ -205,21 +224,42 @@ def build_observation(
 ) -> U8:
     """The observation of ``kind`` for a live frame (``rgb``: H x W x 3, or None;
     ``rgb84``: its 84x84 observation when already made, e.g. by a prediction table;
-    ``state``: what the decision-state features are made of, needed when ``kind`` has any)."""
+    ``state``: what the decision-state features are made of, needed when ``kind`` has any);
+    a new array (see :func:`write_observation`)."""
     spec = parse_observation(kind)
-    parts = []
-    if spec.base in ("rgb84", "both") and rgb84 is not None:
-        parts.append(rgb84)
-    elif spec.base in ("rgb84", "both"):
-        if rgb is None:
-            from edge_buffet.core.errors import InputError
+    actions = state.actions if state is not None else 0
+    out = np.empty((spec.channels(classes, actions), OBS_SIZE, OBS_SIZE), np.uint8)
+    return write_observation(out, spec, rgb, latest, image_size, classes, age, rgb84, state)
 
-            raise InputError(f"observation {kind} needs the frame's RGB image")
-        parts.append(observation(rgb))
+
+def write_observation(
+    out: U8,
+    spec: ObservationSpec,
+    rgb: U8 | None,
+    latest: Detections | None,
+    image_size: tuple[float, float],
+    classes: int,
+    age: int,
+    rgb84: U8 | None = None,
+    state: DecisionState | None = None,
+) -> U8:
+    """:func:`build_observation` of a parsed ``spec`` drawn into ``out`` ((C, 84, 84)
+    uint8, every plane written), which is returned: the runtime reuses one buffer."""
+    i = 0
+    if spec.base in ("rgb84", "both"):
+        if rgb84 is None:
+            if rgb is None:
+                from edge_buffet.core.errors import InputError
+
+                raise InputError(f"observation {spec.name} needs the frame's RGB image")
+            rgb84 = observation(rgb)
+        out[:3] = rgb84
+        i = 3
     if spec.base in ("raster84", "both"):
-        parts.append(raster84(latest, image_size, classes, age))
+        write_raster84(out[i : i + classes + 1], latest, image_size, classes, age)
+        i += classes + 1
     if spec.features:
         if state is None:
-            raise ValueError(f"observation {kind} needs the decision state")
-        parts.append(state_planes(spec, state))
-    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+            raise ValueError(f"observation {spec.name} needs the decision state")
+        write_state_planes(out[i:], spec, state)
+    return out

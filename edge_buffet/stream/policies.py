@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, TypeVar
+from typing import TYPE_CHECKING, Literal, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -24,7 +24,14 @@ import numpy.typing as npt
 from edge_buffet.core.errors import InputError, shown
 from edge_buffet.core.schema import Reader, json_object
 
+if TYPE_CHECKING:
+    from edge_buffet.detectors.onnxrt import Session
+
 _T = TypeVar("_T")
+#: Q-values of a batch's rows and of one-row forwards differ in the last float32 bits at
+#: most; two actions closer than this, relative to the row's largest |Q| (at least 1), are
+#: a near tie, decided by the one-row forward (:meth:`OnnxPolicy.act_batch`)
+TIE_TOL = 1e-4
 
 #: what a policy observes: the uint8 planes of its observation kind (None: a baseline
 #: that needs no image, run where there is none)
@@ -184,6 +191,12 @@ class OnnxPolicy:
         self.actions = list(self.meta.actions)
         self.observation = self.meta.observation
         self._check_io()
+        self._outputs = [self.session.session.get_outputs()[0].name]
+        #: the batch session (None: not made yet; False: the model takes no batch), the
+        #: buffer batches are stacked in, and whether the first batch was checked
+        self._batch: Session | Literal[False] | None = None
+        self._stack: Observation | None = None
+        self._batch_checked = False
         if detectors is not None and list(detectors) != self.actions:
             raise InputError(
                 f"{self.path}: the policy chooses among {self.actions}, the buffet has {list(detectors)} "
@@ -227,11 +240,8 @@ class OnnxPolicy:
         """The policy's value of each action (float64) for one observation."""
         if observation is None:
             raise InputError(f"{self.path}: the policy needs its {self.observation} observation")
-        try:
-            out = self.session.run({"observation": np.ascontiguousarray(observation[None])})[0]
-        except Exception as exc:  # onnxruntime raises its own exception types
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise InputError(f"{self.path}: running the policy failed: {first}") from None
+        # observation[None] is a view (no copy) of a C-contiguous observation
+        out = self._run(self.session, np.ascontiguousarray(observation[None]))
         q = np.asarray(out).reshape(-1)
         if q.size != len(self.actions) or q.dtype.kind not in "biuf":
             raise InputError(
@@ -240,11 +250,84 @@ class OnnxPolicy:
             )
         return q.astype(np.float64, copy=False)
 
+    def _run(self, session: Session, batch: Observation) -> object:
+        """The first output of ``session`` on ``batch``; a failure is a one-line InputError."""
+        try:
+            return session.session.run(self._outputs, {"observation": batch})[0]
+        except Exception as exc:  # onnxruntime raises its own exception types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(f"{self.path}: running the policy failed: {first}") from None
+
     def act(self, observation: Observation | None, info: Info | None = None) -> int:
         return int(np.argmax(self.q_values(observation)))
 
     def reset(self) -> None:
         pass
+
+    def act_batch(
+        self, observations: Sequence[Observation], infos: Sequence[Info] | None = None
+    ) -> list[int]:
+        """:meth:`act` on each observation, in one forward of the whole batch where the
+        model takes one (:meth:`q_batch`). A batch's float32 kernels may sum in another
+        order than the one-row forward's, so rows whose two best values are within
+        :data:`TIE_TOL` of each other are decided by :meth:`act` itself: the actions are
+        always :meth:`act`'s."""
+        if not observations:
+            return []
+        q = self.q_batch(observations)
+        actions = np.argmax(q, axis=1)
+        if q.shape[1] > 1:
+            top = np.partition(q, -2, axis=1)[:, -2:]
+            scale = np.maximum(1.0, np.abs(q).max(axis=1))
+            close = ~(top[:, 1] - top[:, 0] > TIE_TOL * scale)  # NaN: close
+            for i in np.flatnonzero(close).tolist():
+                actions[i] = self.act(observations[i])
+        return [int(a) for a in actions]
+
+    def q_batch(self, observations: Sequence[Observation]) -> npt.NDArray[np.float64]:
+        """The policy's values (N, A), float64, of N observations: one forward of the batch
+        where the model takes a batch whose rows it treats apart (checked on the first
+        batch of two or more rows against one forward per row), else one forward each."""
+        n = len(observations)
+        session = self._batch_session() if n > 1 else None
+        if session is None:
+            rows = [self.q_values(o) for o in observations]
+            return np.stack(rows) if rows else np.zeros((0, len(self.actions)))
+        shape = (n, *observations[0].shape)
+        if self._stack is None or len(self._stack) < n or self._stack.shape[1:] != shape[1:]:
+            self._stack = np.empty(shape, np.uint8)  # kept: the next batches reuse it
+        batch = np.stack(observations, out=self._stack[:n])
+        if not self._batch_checked:
+            return self._check_batch(session, batch, observations)
+        return np.asarray(self._run(session, batch)).astype(np.float64, copy=False)
+
+    def _batch_session(self) -> Session | None:
+        """The session that runs batches (made on first use; None: the model takes none)."""
+        if self._batch is None:
+            from edge_buffet.detectors.onnxrt import batch_session
+
+            self._batch = batch_session(self.session) or False
+        return self._batch or None
+
+    def _check_batch(
+        self, session: Session, batch: Observation, observations: Sequence[Observation]
+    ) -> npt.NDArray[np.float64]:
+        """The first batch's values where the batch runs, gives one row per observation and
+        each row is the one-row forward's (to :data:`TIE_TOL` of the values' scale); else
+        batching is turned off and the one-row forwards' values are returned."""
+        one = np.stack([self.q_values(o) for o in observations])
+        self._batch_checked = True
+        try:
+            q = np.asarray(self._run(session, batch))
+        except InputError:  # a graph that fixes the batch inside (a Reshape to 1, say)
+            q = np.zeros(0)
+        if q.shape == one.shape and q.dtype.kind in "biuf":
+            values = q.astype(np.float64)
+            scale = max(1.0, float(np.abs(one).max()))
+            if float(np.abs(values - one).max()) <= TIE_TOL * scale:
+                return values
+        self._batch = False
+        return one
 
 
 def lost_on_validation(meta: PolicyMeta | Mapping[str, object]) -> str | None:
