@@ -10,11 +10,18 @@
 3. The projected wall time of the paper's configuration for each of those: 300k steps,
    70k updates (one per 4 steps after 20k), i.e. steps / act-and-step rate + updates /
    update rate.
+4. The agent's update against the same C51 update written as a plain PyTorch loop
+   (:func:`plain_update`: CleanRL style, torch.optim.Adam's for-loop, separate passes, no
+   autocast), on the same batch from the same weights, timed interleaved in one run; the
+   agent runs with the threads and precision the training's start-up probe picks
+   (:mod:`edge_buffet.rl.probe`, reported first), the plain loop in float32 with the same
+   threads. Target: the agent >= 2x the plain loop. ``--compare-only`` runs only this.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import tempfile
@@ -33,6 +40,7 @@ from edge_buffet.lab.build import build_from_kitti
 from edge_buffet.lab.env import BuffetEnv
 from edge_buffet.rl.agent import QNetwork, RainbowConfig, make_optimizer, update
 from edge_buffet.rl.math import support
+from edge_buffet.rl.probe import settle
 
 
 def steps_per_s(env: BuffetEnv, seconds: float) -> float:
@@ -51,11 +59,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kitti", type=Path, default=Path("tests/data/kitti-tracking"))
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--compare-only", action="store_true", help="only part 4")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} (1 thread)"
     )
+    if args.compare_only:
+        compare_with_plain(args.seconds)
+        return
     kitti = build_from_kitti(args.kitti, max_age=15)
     env_k = BuffetEnv(kitti, load_profile("kitti-buffet"), observation="raster84")
     with tempfile.TemporaryDirectory() as tmp:
@@ -92,6 +104,12 @@ def main() -> None:
             n += 1
     acts = n / (time.perf_counter() - t0)
     print(f"agent: greedy actions/s (1 thread): {acts:.0f}")
+    _projected(rates, sps_s, acts)
+    compare_with_plain(args.seconds)
+
+
+def _projected(rates: dict, sps_s: float, acts: float) -> None:
+    """Part 3: the paper run's projected wall time at each update rate."""
     steps, updates = 300_000, (300_000 - 20_000) // 4
     act_steps = steps * 0.5  # epsilon decays linearly from 1 to 0.01: about half are greedy
     print(
@@ -125,6 +143,131 @@ def updates_per_s(threads: int, precision: str, seconds: float) -> float:
         update(net, target, opt, z, *batch, bf16=bf16)
         n += 1
     return n / (time.perf_counter() - t0)
+
+
+def plain_update(
+    net: QNetwork,
+    target: QNetwork,
+    opt: torch.optim.Optimizer,
+    z: torch.Tensor,
+    batch: tuple[torch.Tensor, ...],
+) -> float:
+    """One double-Q C51 update written as a plain PyTorch loop would: three separate
+    network passes, the categorical projection spelt out, backward, the same gradient-norm
+    clip (10) as the agent, then ``opt`` (a default torch.optim.Adam)."""
+    obs, actions, returns, discounts, next_obs = batch
+    n_atoms = z.shape[0]
+    lo, hi = z[0].item(), z[-1].item()
+    width = (hi - lo) / (n_atoms - 1)
+    rows = torch.arange(obs.shape[0])
+    with torch.no_grad():
+        chosen = (net(next_obs).exp() * z).sum(dim=2).argmax(dim=1)  # online net picks
+        p_next = target(next_obs).exp()[rows, chosen]  # target net evaluates
+        shifted = torch.clamp(returns[:, None] + discounts[:, None] * z[None, :], lo, hi)
+        pos = (shifted - lo) / width  # fractional atom index of each shifted atom
+        below, above = pos.floor(), pos.ceil()
+        # an exact hit (below == above) would get weight 0 from both sides: give it to below
+        w_below = (above - pos) + (below == above).float()
+        w_above = pos - below
+        m = torch.zeros_like(p_next)
+        m.scatter_add_(1, below.long(), p_next * w_below)
+        m.scatter_add_(1, above.long(), p_next * w_above)
+    logp = net(obs)[rows, actions]
+    loss = -(m * logp).sum(dim=1).mean()
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0, foreach=False)
+    opt.step()
+    return loss.item()
+
+
+def _pair(shape: tuple[int, int, int], cfg: RainbowConfig) -> tuple[object, ...]:
+    """The agent's and the plain loop's networks and optimizers, from the same weights."""
+    channels, actions, atoms = shape
+    torch.manual_seed(0)
+    net, target = QNetwork(channels, actions, atoms), QNetwork(channels, actions, atoms)
+    target.load_state_dict(net.state_dict())
+    p_net, p_target = QNetwork(channels, actions, atoms), QNetwork(channels, actions, atoms)
+    p_net.load_state_dict(net.state_dict())
+    p_target.load_state_dict(net.state_dict())
+    # on the CPU torch.optim.Adam's default is its for-loop (foreach needs CUDA or XPU)
+    p_opt = torch.optim.Adam(p_net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, foreach=False)
+    return net, target, make_optimizer(net, cfg), p_net, p_target, p_opt
+
+
+def _same_computation(nets: tuple[object, ...], z: torch.Tensor, batch: tuple) -> str:
+    """The first step of both from equal weights: the losses, and the weights after it."""
+    net, target, opt, p_net, p_target, p_opt = nets
+    a = update(net, target, opt, z, *batch)  # type: ignore[arg-type]
+    b = plain_update(p_net, p_target, p_opt, z, batch)  # type: ignore[arg-type]
+    if not math.isclose(a, b, rel_tol=1e-5):
+        raise SystemExit(f"not the same computation: loss {a!r} (agent) vs {b!r} (plain loop)")
+    diff = max(
+        float((x.detach() - y.detach()).abs().max())
+        for x, y in zip(net.parameters(), p_net.parameters(), strict=True)  # type: ignore[attr-defined]
+    )
+    if diff > 1e-6:
+        raise SystemExit(f"not the same computation: weights differ by {diff:.2e} after a step")
+    return f"first-step loss {a:.7f} (agent) vs {b:.7f} (plain), weights after it within {diff:.1e}"
+
+
+def compare_with_plain(seconds: float, shape: tuple[int, int, int] = (3, 4, 51)) -> None:
+    """Part 4: the agent's update vs :func:`plain_update`, interleaved, on one batch."""
+    cfg = RainbowConfig()
+    got = settle("auto", "auto", (*shape, cfg.hidden, cfg.batch_size))
+    print(f"\nstart-up probe (what `train` would use here): {got.describe()}")
+    torch.set_num_threads(got.threads)
+    z = support(0, 400, shape[2])
+    gen = torch.Generator().manual_seed(1)
+    obs = torch.randint(
+        0, 256, (2 * cfg.batch_size, shape[0], 84, 84), dtype=torch.uint8, generator=gen
+    )
+    batch = (
+        obs[: cfg.batch_size],
+        torch.randint(0, shape[1], (cfg.batch_size,), generator=gen),
+        torch.rand(cfg.batch_size, generator=gen) * 4,
+        torch.full((cfg.batch_size,), 0.99**3),
+        obs[cfg.batch_size :],
+    )
+    nets = _pair(shape, cfg)
+    print(_same_computation(nets, z, batch))
+    net, target, opt, p_net, p_target, p_opt = nets
+    bf16 = got.precision == "bf16"
+    jobs = {
+        "plain loop, float32": lambda: plain_update(p_net, p_target, p_opt, z, batch),
+        "agent, float32": lambda: update(net, target, opt, z, *batch),
+        f"agent, {got.precision} (as probed)": lambda: update(
+            net, target, opt, z, *batch, bf16=bf16
+        ),
+    }
+    if not bf16:
+        del jobs["agent, float32"]  # the probe's pick is float32: one row
+    rates = _interleaved_rates(jobs, seconds)
+    plain = rates["plain loop, float32"]
+    print(
+        f"updates/s, {got.threads} thread(s), batch {cfg.batch_size}, interleaved rounds (median):"
+    )
+    for name, r in rates.items():
+        print(f"  {name:<28} {r:>7.1f}  {r / plain:.2f}x the plain loop")
+    ratio = list(rates.values())[-1] / plain  # the agent as the probe set it up
+    verdict = "met" if ratio >= 2 else f"NOT met (missed by {(1 - ratio / 2) * 100:.0f} %)"
+    print(f"target: the agent as probed >= 2x the plain loop: {ratio:.2f}x, {verdict}")
+
+
+def _interleaved_rates(jobs: dict, seconds: float) -> dict[str, float]:
+    """Updates/s of each job: rounds of 3 updates each in turn, for about ``seconds`` a
+    job; the median round (a load that comes and goes hits every job alike)."""
+    for job in jobs.values():
+        job()  # warm up
+    times: dict[str, list[float]] = {name: [] for name in jobs}
+    t_end = time.perf_counter() + seconds * len(jobs)
+    while time.perf_counter() < t_end or len(times[next(iter(jobs))]) < 5:
+        for name, job in jobs.items():
+            t0 = time.perf_counter()
+            for _ in range(3):
+                job()
+            times[name].append((time.perf_counter() - t0) / 3)
+    return {name: 1 / float(np.median(ts)) for name, ts in times.items()}
 
 
 def _as_dets(gt):  # a perfect detector: ground truth as detections

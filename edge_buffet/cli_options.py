@@ -30,6 +30,7 @@ from edge_buffet.cli_types import (
     fps_list,
     output_file,
     range_arg,
+    threads_or_auto,
 )
 
 Args = argparse.ArgumentParser
@@ -401,7 +402,12 @@ def train(p: Args) -> None:
         help="environment steps (default 300000, the paper's; at most 10^8)",
     )
     add_seed(p)
-    add_threads(p)
+    p.add_argument(
+        "--threads",
+        type=threads_or_auto,
+        help="torch threads of the updates, at most 1024, or auto (rainbow's default: a short "
+        "probe at the start times 1, 2 and all usable CPUs; guided: default 1)",
+    )
     _train_updates(p)
     _train_learner(p)
     _train_buffet(p)
@@ -414,8 +420,10 @@ def _train_updates(p: Args) -> None:
     """How the updates run and what the values mean: precision, discount, value support."""
     p.add_argument(
         "--precision",
-        choices=["float32", "bf16"],
-        help="network passes of the updates (default float32; bf16 is faster with AMX)",
+        choices=["auto", "float32", "bf16"],
+        help="network passes of the updates: auto (default: bf16 where the start's probe "
+        "finds it >= 1.3x faster, as with AMX, else float32), float32 (bit-reproducible with "
+        "the same --threads) or bf16",
     )
     p.add_argument(
         "--discount",

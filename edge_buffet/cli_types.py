@@ -74,6 +74,19 @@ SEED = bounded(int, 0, 2**63 - 1, "--seed")
 #: torch threads: at least one (torch refuses 0), at most 1024 (the agent's own bound)
 THREADS = bounded(int, 1, 1024, "--threads")
 
+
+def threads_or_auto(value: str) -> int | str:
+    """An argparse type: ``auto`` or a :data:`THREADS` count."""
+    if value == "auto":
+        return value
+    try:
+        return int(THREADS(value))
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(
+            f"--threads must be auto or a whole number in [1, 1024], got {value!r}"
+        ) from None
+
+
 #: the frame rates a command takes (``run --fps``, ``profile show --fps``, ...)
 FPS_RANGE = (0.01, 1000.0)
 

@@ -1,6 +1,8 @@
 """Rainbow math (hand-computed), the update, training with resume, and policy export."""
 
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,12 +19,14 @@ from edge_buffet.rl.agent import (  # noqa: E402
     RainbowConfig,
     Replay,
     make_optimizer,
+    read_checkpoint,
     train,
     update,
     value_support,
 )
 from edge_buffet.rl.export import export_policy  # noqa: E402
 from edge_buffet.rl.math import nstep, project, support  # noqa: E402
+from edge_buffet.rl.probe import Settings, candidates, choose, settle  # noqa: E402
 from edge_buffet.stream.policies import OnnxPolicy  # noqa: E402
 
 
@@ -140,12 +144,17 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
         batch_size=8,
         hidden=32,
     )
-    rec = train(env, val, cfg, tmp_path / "run")
+    told: list[str] = []
+    rec = train(env, val, cfg, tmp_path / "run", report=told.append)
     assert rec["step"] == 300
     log = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert log[0].startswith("step,episode,epsilon,loss,eval_ap") and len(log) == 4
+    used = _recorded_settings(tmp_path / "run", told)
+    assert cfg.threads == "auto" and used["how"] == "probed"
     cfg.steps = 400
     rec2 = train(env, val, cfg, tmp_path / "run", resume=True)
+    # a resume goes on with what the run began with (no new probe)
+    assert _recorded_settings(tmp_path / "run") == {**used, "how": "resumed", "ms": {}}
     assert rec2["step"] == 400 and len((tmp_path / "run" / "log.csv").read_text().splitlines()) == 5
     assert rec2["new_steps"] == 100
     # resuming a finished run trains nothing and reports its last evaluation (not an empty record)
@@ -214,6 +223,22 @@ def test_train_resume_and_export(toy, tmp_path):  # noqa: F811
         )
 
 
+def _recorded_settings(run: Path, told: list[str] | None = None) -> dict:
+    """The threads and precision a run's last checkpoint says its updates used (threads
+    and precision auto: what the probe chose, also said at the start)."""
+    st = read_checkpoint(run / "last.pt")
+    used = json.loads(st["meta"])["updates"]
+    assert used["precision"] in ("float32", "bf16") and used["threads"] in candidate_threads()
+    assert (st["config"]["threads"], st["config"]["precision"]) == (
+        used["threads"],
+        used["precision"],
+    )
+    if used["how"] == "probed":
+        assert f"{used['threads']}/{used['precision']}" in used["ms"]
+        assert told and told[0].startswith(f"updates: {used['threads']} torch thread")
+    return used
+
+
 def test_config_file_and_overrides(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("steps: 1000\nlr: 0.001\n")
@@ -225,8 +250,48 @@ def test_config_file_and_overrides(tmp_path):
     ):
         RainbowConfig.from_file(path)
     path.write_text("precision: fp16\n")
-    with pytest.raises(InputError, match="precision must be float32 or bf16, got 'fp16'"):
+    with pytest.raises(InputError, match="precision must be auto, float32 or bf16, got 'fp16'"):
         RainbowConfig.from_file(path)
+    path.write_text("threads: auto\nprecision: auto\n")
+    assert (RainbowConfig.from_file(path).threads, RainbowConfig.from_file(path).precision) == (
+        "auto",
+        "auto",
+    )
+    assert RainbowConfig.from_file(path, threads=3).threads == 3
+    for bad in ("many", 0, 2.5, True):
+        path.write_text(f"threads: {json.dumps(bad)}\n")
+        with pytest.raises(
+            InputError, match=r"c.yaml: threads must be auto or a whole number in \[1, 1024\], got "
+        ):
+            RainbowConfig.from_file(path)
+
+
+def test_the_probe_picks_a_valid_setting_and_keeps_given_ones():
+    """``auto`` threads and precision: a probe of the run's shape settles them (which one
+    depends on the machine: no timings are asserted); given values are not probed."""
+    shape = (1, 2, 5, 8, 2)  # channels, actions, atoms, hidden, batch
+    before = torch.get_num_threads()
+    state = torch.random.get_rng_state()
+    got = settle("auto", "auto", shape, rounds=1)
+    assert got.how == "probed" and got.precision in ("float32", "bf16")
+    assert got.threads in candidate_threads()
+    assert set(got.ms) == {f"{t}/{p}" for t, p in candidates("auto", "auto")}
+    assert torch.get_num_threads() == before and torch.equal(torch.random.get_rng_state(), state)
+    assert settle("auto", "float32", shape, all_actions=True, rounds=1).precision == "float32"
+    assert settle(1, "bf16", shape) == Settings(1, "bf16", "given")
+    assert candidates(3, "auto") == [(3, "float32"), (3, "bf16")]
+    # bf16 only when >= 1.3x faster than float32; more threads only when >= 1.1x faster
+    assert choose({(1, "float32"): 1.0, (1, "bf16"): 0.8}) == (1, "float32")
+    assert choose({(1, "float32"): 1.0, (1, "bf16"): 0.7}) == (1, "bf16")
+    assert choose({(1, "float32"): 1.0, (2, "float32"): 0.95}) == (1, "float32")
+    assert choose({(1, "float32"): 1.0, (2, "float32"): 0.8, (4, "float32"): 0.75}) == (
+        2,
+        "float32",
+    )
+
+
+def candidate_threads() -> set[int]:
+    return {t for t, _ in candidates("auto", "float32")}
 
 
 def test_rgb84_training_bootstraps_terminal_states_safely(toy, tmp_path):  # noqa: F811
@@ -377,6 +442,8 @@ def test_all_action_targets_learn_without_exploration(toy, tmp_path):  # noqa: F
             targets="all",
             lr=1e-3,
             seed=seed,
+            threads=2,  # what this was tuned with: not the probe's pick, which may be bf16
+            precision="float32",
         )
         rec = train(env, val, cfg, tmp_path / f"run{seed}")
         assert rec["eval_ap"] == pytest.approx(singles[1], abs=1e-9)

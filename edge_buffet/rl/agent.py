@@ -32,6 +32,7 @@ from edge_buffet.core.errors import InputError, shown, suggest
 from edge_buffet.core.fileio import load_torch_state
 from edge_buffet.core.schema import Reader
 from edge_buffet.rl.math import nstep, project, support
+from edge_buffet.rl.probe import Settings, settle
 
 
 @dataclass
@@ -59,9 +60,11 @@ class RainbowConfig:
     eval_every: int = 25_000
     """steps between evaluations on the validation sequences"""
     seed: int = 0
-    threads: int = 2
-    """torch threads for the updates: 2 is 1.5x faster than 1 on the 2-core development VM
-    (bench/bench_rl.py); use 1 when two runs share the two cores"""
+    threads: int | str = "auto"
+    """torch threads for the updates, or ``auto`` (default): a short probe at the start
+    times a few updates with 1, 2 and all usable CPUs and takes the fewest threads not beaten
+    by 1.1x (:mod:`edge_buffet.rl.probe`); 2 were 1.5x faster than 1 on the idle 2-core
+    development VM, slower on a busy one"""
     discount: str = "frame"
     """``frame`` (default): gamma to the power of the frames a decision spans (1 + its
     blocked frames), the semi-MDP discount: every frame is discounted once, so as gamma -> 1
@@ -80,14 +83,19 @@ class RainbowConfig:
     action's one-step target, read from the lookup table (its reward, blocked frames and
     successor), so no exploration is needed to learn what an untried action would give
     (hold extrapolation)"""
-    precision: str = "float32"
-    """network passes of the updates: float32 (bit-reproducible on one machine) or bf16
-    (CPU bfloat16 autocast, faster where oneDNN has AMX; distributions, loss and Adam
-    stay float32)"""
+    precision: str = "auto"
+    """network passes of the updates: float32 (bit-reproducible on one machine, with the
+    same threads), bf16 (CPU bfloat16 autocast, faster where oneDNN has AMX, 10x slower
+    without; distributions, loss and Adam stay float32; not bit-reproducible) or ``auto``
+    (default): the start's probe takes bf16 only where it is at least 1.3x faster than
+    float32. A run records what it used (its checkpoints' ``config`` and ``meta``); give
+    ``threads`` and ``precision: float32`` for runs that must repeat bit for bit"""
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            if f.name in _RANGES:
+            if f.name == "threads":
+                self.threads = _threads(self.threads)
+            elif f.name in _RANGES:
                 lo, hi = _RANGES[f.name]
                 setattr(self, f.name, _setting(f.name, getattr(self, f.name), f.type, lo, hi))
             elif not isinstance(getattr(self, f.name), str):
@@ -96,8 +104,8 @@ class RainbowConfig:
             raise InputError(
                 f"eps_end ({self.eps_end:g}) must not be above eps_start ({self.eps_start:g})"
             )
-        if self.precision not in ("float32", "bf16"):
-            raise InputError(f"precision must be float32 or bf16, got {self.precision!r}")
+        if self.precision not in ("auto", "float32", "bf16"):
+            raise InputError(f"precision must be auto, float32 or bf16, got {self.precision!r}")
         if self.discount not in ("decision", "frame"):
             raise InputError(f"discount must be decision or frame, got {self.discount!r}")
         if self.targets not in ("taken", "all"):
@@ -166,6 +174,19 @@ _RANGES: dict[str, tuple[float, float]] = {
     "seed": (0, 2**63 - 1),
     "threads": (1, 1_024),
 }
+
+
+def _threads(value: Any) -> int | str:
+    """The ``threads`` setting checked: ``auto`` or a whole number in its range."""
+    if isinstance(value, str) and value == "auto":
+        return value
+    lo, hi = _RANGES["threads"]
+    try:
+        return int(_setting("threads", value, int, lo, hi))
+    except InputError:
+        raise InputError(
+            f"threads must be auto or a whole number in [{lo:g}, {hi:g}], got {shown(value)}"
+        ) from None
 
 
 def _setting(name: str, value: Any, kind: Any, lo: float, hi: float) -> Any:
@@ -595,7 +616,6 @@ class _Run:
     ) -> None:
         self.env, self.val_env, self.cfg, self.out = env, val_env, cfg, out
         torch.manual_seed(cfg.seed)
-        torch.set_num_threads(cfg.threads)
         self.rng = np.random.default_rng(cfg.seed)
         self.z = value_support(env, cfg)
         channels = env.obs_shape[0]
@@ -609,12 +629,15 @@ class _Run:
         #: each state's outcome under every action (``targets: all``), read from the table once
         self.outcomes: dict[tuple[int, ...], list[Outcome]] = {}
         self.meta = _run_meta(env, cfg, self.z, channels, meta)
+        #: the config a resumed checkpoint was trained with (None: a fresh run)
+        self.resumed: dict[str, Any] | None = None
 
     def resume(self, last: Path) -> None:
         """Continue from the checkpoint ``last``; the random draws go on from its step."""
         if not last.is_file():
             raise InputError(f"--resume: no checkpoint at {last}")
         st = read_checkpoint(last)
+        self.resumed = dict(st.get("config") or {})
         try:
             self.step, self.best, self.episode = _restore(
                 st, self.cfg, self.z, self.net, self.target, self.opt, self.replay, last
@@ -675,6 +698,29 @@ class _Run:
             _batch_obs(self.env, boot),
             bf16=cfg.precision == "bf16",
         )
+
+    def settle(self, resumed: dict[str, Any] | None = None) -> Settings:
+        """Threads and precision settled before the first update: the config's, or where it
+        says ``auto``, the ``resumed`` checkpoint config's (a run goes on as it began), else
+        a probe's (:func:`~edge_buffet.rl.probe.settle`); set, kept in the config the
+        checkpoints save and in the run's metadata."""
+        cfg = self.cfg
+        if resumed and "auto" in (cfg.threads, cfg.precision):
+            threads = resumed.get("threads") if cfg.threads == "auto" else cfg.threads
+            precision = resumed.get("precision") if cfg.precision == "auto" else cfg.precision
+            if isinstance(threads, int) and precision in ("float32", "bf16"):
+                settings = Settings(threads, str(precision), "resumed")
+                return self._use(settings)
+        shape = (self.env.obs_shape[0], len(self.env.names), cfg.atoms, cfg.hidden, cfg.batch_size)
+        return self._use(settle(cfg.threads, cfg.precision, shape, cfg.targets == "all"))
+
+    def _use(self, settings: Settings) -> Settings:
+        torch.set_num_threads(settings.threads)
+        self.cfg = dataclasses.replace(
+            self.cfg, threads=settings.threads, precision=settings.precision
+        )
+        self.meta["updates"] = settings.record()
+        return settings
 
     def evaluate(self, eps: float, log: _Log, t0: float, s0: int) -> dict[str, Any]:
         """The greedy policy on the validation sequences: best.pt when it is the best yet, a
@@ -756,13 +802,19 @@ def train(
     resume: bool = False,
     progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
     meta: dict[str, Any] | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Train on ``env``'s sequences, evaluate on ``val_env``'s; write ``out``/last.pt, best.pt, log.csv."""
+    """Train on ``env``'s sequences, evaluate on ``val_env``'s; write ``out``/last.pt, best.pt,
+    log.csv (``report``: told the threads and precision the updates use, and why)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = _Run(env, val_env, cfg, out, meta)  # seeds torch and numpy, builds the networks
     if resume:
         run.resume(out / "last.pt")
+    settings = run.settle(run.resumed)
+    if report is not None:
+        report(settings.describe())
+    cfg = run.cfg
     log = _Log(out / "log.csv", env.names, resume)
     obs, _ = env.reset(seed=cfg.seed + run.episode)
     key = env.key()

@@ -42,7 +42,9 @@ class PolicyTraining:
     val_sequences: Sequence[str] | None = None
     resume: bool = False
     seed: int | None = None
-    threads: int | None = None
+    threads: int | str | None = None
+    """torch threads or ``auto`` (rainbow's default: probed at the start); guided: a count
+    (default 1; ``auto`` is its default)"""
     config: Path | None = None
     """rainbow: YAML of agent settings (:class:`~edge_buffet.rl.agent.RainbowConfig`)"""
     steps: int | None = None
@@ -78,7 +80,10 @@ def guided_config(t: PolicyTraining) -> Any:
     from edge_buffet.rl.guided import GuidedConfig
 
     guided = ("target", "rounds", "epochs", "members", "seed", "threads")
-    return GuidedConfig(**_given(t, guided))
+    given = _given(t, guided)
+    if given.get("threads") == "auto":  # no probe for the guided learner: its default
+        del given["threads"]
+    return GuidedConfig(**given)
 
 
 def make_envs(
@@ -149,5 +154,6 @@ def train_policy(
             resume=t.resume,
             progress=progress,
             meta=meta,
+            report=report,
         )
     return record, meta["val_singles"]

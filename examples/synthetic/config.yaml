@@ -18,3 +18,4 @@ hidden: 512
 eval_every: 5000
 seed: 0
 threads: 1
+precision: float32
