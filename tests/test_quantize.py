@@ -161,6 +161,12 @@ def test_fp16_export_records_its_provider(trained):
     policy = OnnxPolicy(d / "h.onnx", ["fast", "slow"])
     obs, _ = _val_env(d).reset()
     assert policy.q_values(obs).shape == (2,)
+    # run by `edge-buffet run` on the CPU, it says it was made for a GPU; an fp32 one does not
+    from edge_buffet.stream.runner import make_policy
+
+    note = make_policy(str(d / "h.onnx"), ["fast", "slow"], providers=("cpu",)).note
+    assert note is not None and "for GPU providers and runs on the CPU" in note
+    assert "GPU" not in (make_policy(str(d / "float.onnx"), ["fast", "slow"]).note or "")
 
 
 def test_quantize_and_fp16_together_are_refused(trained, capsys):

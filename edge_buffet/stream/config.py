@@ -215,7 +215,7 @@ def run_config(cfg: RunConfig, report: Callable[[str], None] | None = None) -> R
         )
     detectors, classes = build_buffet(cfg, profile, source, table)
     policy = cfg.policy if cfg.policy is not None else default_policy(cfg, detectors, source, table)
-    choice = make_policy(policy, [d.name for d in detectors], cfg.seed)
+    choice = make_policy(policy, [d.name for d in detectors], cfg.seed, cfg.providers)
     if choice.note and report is not None:
         report(choice.note)
     stream: StreamOptions = {

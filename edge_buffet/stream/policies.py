@@ -176,12 +176,16 @@ class OnnxPolicy:
     """A learned policy exported by ``edge-buffet export policy`` (runs without torch)."""
 
     def __init__(
-        self, path: str | Path, detectors: Sequence[str] | None = None, name: str = "learned"
+        self,
+        path: str | Path,
+        detectors: Sequence[str] | None = None,
+        name: str = "learned",
+        providers: Sequence[str] = ("cpu",),
     ) -> None:
         from edge_buffet.detectors.onnxrt import create_session
 
         self.path = Path(path)
-        self.session = create_session(self.path, threads=1)
+        self.session = create_session(self.path, providers, threads=1)
         meta_map = self.session.session.get_modelmeta().custom_metadata_map
         if "edge_buffet_policy" not in meta_map:
             raise InputError(

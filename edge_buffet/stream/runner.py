@@ -194,14 +194,17 @@ class PolicyChoice:
     spec: str = ""
 
 
-def make_policy(spec: str, names: Sequence[str], seed: int = 0) -> PolicyChoice:
-    """A policy from ``--policy``: an exported ONNX policy or a baseline by name."""
+def make_policy(
+    spec: str, names: Sequence[str], seed: int = 0, providers: Sequence[str] = ("cpu",)
+) -> PolicyChoice:
+    """A policy from ``--policy``: an exported ONNX policy (run on ``providers``, the
+    detectors' by default in ``run``) or a baseline by name."""
     names = list(names)
     kind, _, arg = spec.partition(":")
     if kind == "best":
-        return _best_policy(spec, arg, names, seed)
+        return _best_policy(spec, arg, names, seed, providers)
     if spec.endswith(".onnx") or Path(spec).is_file():
-        return _onnx_policy(spec, names)
+        return _onnx_policy(spec, names, providers)
     if kind == "single" and arg:
         return _single_policy(spec, arg, names)
     if kind == "random":
@@ -224,24 +227,27 @@ def _detector_index(spec: str, name: str, names: list[str]) -> int:
     return names.index(name)
 
 
-def _best_policy(spec: str, arg: str, names: list[str], seed: int) -> PolicyChoice:
+def _best_policy(
+    spec: str, arg: str, names: list[str], seed: int, providers: Sequence[str]
+) -> PolicyChoice:
     """``best:A.onnx[,B.onnx...]``: the best of those policies and the single detectors by
     their recorded validation AP, with the pick as its note."""
     from edge_buffet.stream.policies import pick_best
 
     chosen, _, line = pick_best([a for a in arg.split(",") if a], names)
-    choice = make_policy(chosen, names, seed)
+    choice = make_policy(chosen, names, seed, providers)
     choice.note = line
     choice.spec = f"{spec} (picked {chosen})"
     return choice
 
 
-def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
+def _onnx_policy(spec: str, names: list[str], providers: Sequence[str]) -> PolicyChoice:
     """An exported ONNX policy (warmed up before the first frame) that ranks the actions by
-    its Q-values; its note warns when it lost to a single detector on validation."""
+    its Q-values; its note warns when it lost to a single detector on validation, or when
+    a half-precision policy made for a GPU runs on the CPU."""
     from edge_buffet.stream.policies import OnnxPolicy, lost_on_validation
 
-    pol = OnnxPolicy(spec, names)
+    pol = OnnxPolicy(spec, names, providers=providers)
     channels = pol.meta.channels or 3
     pol.q_values(np.zeros((channels, 84, 84), np.uint8))  # warm up before the first frame
 
@@ -259,6 +265,14 @@ def _onnx_policy(spec: str, names: list[str]) -> PolicyChoice:
         if loser
         else None
     )
+    runs_on = pol.session.active[0] if pol.session.active else "CPUExecutionProvider"
+    if pol.meta.text("provider", "") == "gpu" and runs_on == "CPUExecutionProvider":
+        gpu = (
+            f"warning: {spec} is a {pol.meta.text('precision', 'fp16')} policy for GPU "
+            "providers and runs on the CPU here (slowly): give --providers cuda,cpu or "
+            "export it in fp32"
+        )
+        note = f"{note}; {gpu}" if note else gpu
     return PolicyChoice(pol, pol.observation, rank, scale, note, spec=spec)
 
 
