@@ -38,7 +38,7 @@ from edge_buffet.data.synth import preset, with_overrides, write_dataset
 from edge_buffet.data.table import PredictionTable
 from edge_buffet.lab.build import build_from_kitti
 from edge_buffet.lab.env import BuffetEnv
-from edge_buffet.rl.agent import QNetwork, RainbowConfig, make_optimizer, update
+from edge_buffet.rl.agent import QNetwork, RainbowConfig, make_optimizer, probe_job, update
 from edge_buffet.rl.math import support
 from edge_buffet.rl.probe import settle
 
@@ -214,7 +214,7 @@ def _same_computation(nets: tuple[object, ...], z: torch.Tensor, batch: tuple) -
 def compare_with_plain(seconds: float, shape: tuple[int, int, int] = (3, 4, 51)) -> None:
     """Part 4: the agent's update vs :func:`plain_update`, interleaved, on one batch."""
     cfg = RainbowConfig()
-    got = settle("auto", "auto", (*shape, cfg.hidden, cfg.batch_size))
+    got = settle("auto", "auto", lambda: probe_job((*shape, cfg.hidden, cfg.batch_size)))
     print(f"\nstart-up probe (what `train` would use here): {got.describe()}")
     torch.set_num_threads(got.threads)
     z = support(0, 400, shape[2])

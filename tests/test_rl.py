@@ -19,6 +19,7 @@ from edge_buffet.rl.agent import (  # noqa: E402
     RainbowConfig,
     Replay,
     make_optimizer,
+    probe_job,
     read_checkpoint,
     train,
     update,
@@ -272,13 +273,15 @@ def test_the_probe_picks_a_valid_setting_and_keeps_given_ones():
     shape = (1, 2, 5, 8, 2)  # channels, actions, atoms, hidden, batch
     before = torch.get_num_threads()
     state = torch.random.get_rng_state()
-    got = settle("auto", "auto", shape, rounds=1)
+    got = settle("auto", "auto", lambda: probe_job(shape), rounds=1)
     assert got.how == "probed" and got.precision in ("float32", "bf16")
     assert got.threads in candidate_threads()
     assert set(got.ms) == {f"{t}/{p}" for t, p in candidates("auto", "auto")}
     assert torch.get_num_threads() == before and torch.equal(torch.random.get_rng_state(), state)
-    assert settle("auto", "float32", shape, all_actions=True, rounds=1).precision == "float32"
-    assert settle(1, "bf16", shape) == Settings(1, "bf16", "given")
+    assert (
+        settle("auto", "float32", lambda: probe_job(shape, True), rounds=1).precision == "float32"
+    )
+    assert settle(1, "bf16", lambda: probe_job(shape)) == Settings(1, "bf16", "given")
     assert candidates(3, "auto") == [(3, "float32"), (3, "bf16")]
     # bf16 only when >= 1.3x faster than float32; more threads only when >= 1.1x faster
     assert choose({(1, "float32"): 1.0, (1, "bf16"): 0.8}) == (1, "float32")

@@ -832,7 +832,7 @@ def test_decision_state_observations_equal_the_env_at_every_decision(
         rt.run(TableSource(tab, seq.name))
         actions.append([d.action for d in rt.decisions])
     assert actions == schedules
-    assert len(pol_rt.seen) == len(pol_env.seen) > 10
+    assert len(pol_rt.seen) == len(pol_env.seen) >= 4 * len(tab.sequences)  # several a sequence
     for a, b in zip(pol_env.seen, pol_rt.seen, strict=True):
         assert a.shape == b.shape == env.obs_shape and a.dtype == b.dtype == np.uint8
         assert np.array_equal(a, b)
@@ -953,15 +953,18 @@ def test_onnx_and_lighting_policies_run_the_same_in_the_env_and_the_runtime(
             return make_policy(spec, list(tab.detector_names)).policy
     else:
         channels = 3 if kind == "rgb84" else len(tab.classes) + 1
-        # rgb84: dark frames pick the first detector, bright ones the last; raster84: how
-        # much of the frame the latest prediction's first-class boxes cover decides
+        # rgb84: frames darker than halfway between the drive's darkest and brightest pick
+        # the first detector, brighter ones the last (so it switches whatever the scene);
+        # raster84: how much of the frame the latest prediction's first-class boxes cover
+        obs = [tab.observation(r) for r in range(tab.num_frames)] if kind == "rgb84" else []
+        means = [float(o[0].mean()) for o in obs if o is not None] or [0.0]
         spec = str(
             fake_policy(
                 tmp_path / "p.onnx",
                 list(NAMES),
                 kind,
                 channels,
-                threshold=(100.0 if kind == "rgb84" else 10.0),
+                threshold=((min(means) + max(means)) / 2 if kind == "rgb84" else 10.0),
             )
         )
         observation = kind

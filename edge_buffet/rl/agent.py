@@ -607,6 +607,29 @@ class _Progress:
             self.bar.set_postfix(eps=f"{eps:.2f}", ap=f"{ap:.3f}")
 
 
+def probe_job(shape: tuple[int, int, int, int, int], all_actions: bool = False) -> Any:
+    """One update of a network of ``shape`` (channels, actions, atoms, hidden, batch) on a
+    random batch, as ``job(bf16)``: what :func:`edge_buffet.rl.probe.settle` times."""
+
+    channels, actions, atoms, hidden, batch = shape
+    net, target = (
+        QNetwork(channels, actions, atoms, hidden),
+        QNetwork(channels, actions, atoms, hidden),
+    )
+    opt = make_optimizer(net, RainbowConfig(threads=1, precision="float32"))
+    z = support(0.0, 100.0, atoms)
+    obs = torch.randint(0, 256, (batch, channels, 84, 84), dtype=torch.uint8)
+    gamma = torch.full((batch,), 0.97)
+    if all_actions:
+        nxt = torch.randint(0, 256, (batch * actions, channels, 84, 84), dtype=torch.uint8)
+        rewards = torch.rand(batch, actions)
+        return lambda bf16: update_all_actions(
+            net, target, opt, z, obs, rewards, gamma[:, None].expand(-1, actions), nxt, bf16
+        )
+    acts = torch.randint(0, actions, (batch,))
+    return lambda bf16: update(net, target, opt, z, obs, acts, torch.rand(batch), gamma, obs, bf16)
+
+
 class _Run:
     """One training run's state: the networks, optimizer, replay, random generator and
     counters, which the checkpoints save and a resume restores."""
@@ -712,7 +735,9 @@ class _Run:
                 settings = Settings(threads, str(precision), "resumed")
                 return self._use(settings)
         shape = (self.env.obs_shape[0], len(self.env.names), cfg.atoms, cfg.hidden, cfg.batch_size)
-        return self._use(settle(cfg.threads, cfg.precision, shape, cfg.targets == "all"))
+        return self._use(
+            settle(cfg.threads, cfg.precision, lambda: probe_job(shape, cfg.targets == "all"))
+        )
 
     def _use(self, settings: Settings) -> Settings:
         torch.set_num_threads(settings.threads)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,15 +97,15 @@ def choose(ms: dict[tuple[int, str], float]) -> tuple[int, str]:
 def settle(
     threads: int | str,
     precision: str,
-    shape: tuple[int, int, int, int, int],
-    all_actions: bool = False,
+    make_job: Callable[[], Callable[[bool], object]],
     rounds: int = 3,
 ) -> Settings:
-    """``threads`` and ``precision`` with any ``auto`` settled by timing updates of a
-    network of ``shape`` (channels, actions, atoms, hidden, batch): every candidate once
-    to warm up, then ``rounds`` rounds of one update each, interleaved (a load that comes
-    and goes hits all alike); a candidate over 2x the best so far is dropped early. The
-    torch random state and thread count are as they were afterwards."""
+    """``threads`` and ``precision`` with any ``auto`` settled by timing ``job(bf16)``,
+    one update of the run's network (``make_job()`` builds it, only when there is
+    something to probe; :func:`edge_buffet.rl.agent.probe_job`): every candidate once to
+    warm up, then ``rounds`` rounds of one update each, interleaved (a load that comes and
+    goes hits all alike); a candidate over 2x the best so far is dropped early. The torch
+    random state and thread count are as they were afterwards."""
     pairs = candidates(threads, precision)
     if len(pairs) == 1:
         return Settings(pairs[0][0], pairs[0][1], "given")
@@ -112,41 +113,11 @@ def settle(
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(0)
-            ms = _interleaved(_job(shape, all_actions), pairs, rounds)
+            ms = _interleaved(make_job(), pairs, rounds)
     finally:
         torch.set_num_threads(before)
     t, p = choose(ms)
     return Settings(t, p, "probed", {f"{k[0]}/{k[1]}": round(v * 1e3, 2) for k, v in ms.items()})
-
-
-def _job(shape: tuple[int, int, int, int, int], all_actions: bool) -> Any:
-    """One update of the run's shape on a random batch, as ``job(bf16)``."""
-    from edge_buffet.rl.agent import (
-        QNetwork,
-        RainbowConfig,
-        make_optimizer,
-        update,
-        update_all_actions,
-    )
-    from edge_buffet.rl.math import support
-
-    channels, actions, atoms, hidden, batch = shape
-    net, target = (
-        QNetwork(channels, actions, atoms, hidden),
-        QNetwork(channels, actions, atoms, hidden),
-    )
-    opt = make_optimizer(net, RainbowConfig(threads=1, precision="float32"))
-    z = support(0.0, 100.0, atoms)
-    obs = torch.randint(0, 256, (batch, channels, 84, 84), dtype=torch.uint8)
-    gamma = torch.full((batch,), 0.97)
-    if all_actions:
-        nxt = torch.randint(0, 256, (batch * actions, channels, 84, 84), dtype=torch.uint8)
-        rewards = torch.rand(batch, actions)
-        return lambda bf16: update_all_actions(
-            net, target, opt, z, obs, rewards, gamma[:, None].expand(-1, actions), nxt, bf16
-        )
-    acts = torch.randint(0, actions, (batch,))
-    return lambda bf16: update(net, target, opt, z, obs, acts, torch.rand(batch), gamma, obs, bf16)
 
 
 def _interleaved(
