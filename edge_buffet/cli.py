@@ -61,6 +61,9 @@ def _table_build(args: argparse.Namespace) -> int:
         image_root=args.image_root,
         max_age=args.max_age,
         progress=progress(not args.quiet),
+        engine=args.engine,
+        address=args.address,
+        workers=args.workers,
     )
     tab.save(args.out)
     if not args.quiet:

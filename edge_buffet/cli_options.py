@@ -125,8 +125,30 @@ def table_build(p: Args) -> None:
         default=15,
         help="cache the AP of predictions up to this many frames old (default 15, at most 1000)",
     )
+    _table_build_engine(p)
     add_out(p, _TABLE_OUT)
     add_quiet(p, "no progress bar or summary line")
+
+
+def _table_build_engine(p: Args) -> None:
+    p.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="where the detectors run and the AP cache is computed: here (default) or on a Ray "
+        "cluster, the same table (needs pip install 'edge-buffet[scale]')",
+    )
+    p.add_argument(
+        "--address",
+        help="with --engine ray: the Ray cluster to connect to, e.g. ray://HEAD:10001 or auto "
+        "(default: start a local one on this machine's CPUs)",
+    )
+    p.add_argument(
+        "--workers",
+        type=bounded(int, 1, 1024, "--workers"),
+        help="with --engine ray: detector actors (default one per CPU Ray reports, at most 32); "
+        "each runs with CPUs // workers ONNX Runtime threads",
+    )
 
 
 @command(

@@ -34,6 +34,12 @@ def test_wheel_ships_the_demo_buffet_and_the_profiles(package_wheel):
             assert str(p.relative_to(ROOT)) in names
     assert "edge_buffet/assets/profiles/jetson-agx-xavier.yaml" in names
     assert "edge_buffet/assets/demo/portfolio.yaml" in names
+    metadata = next(n for n in names if n.endswith(".dist-info/METADATA"))
+    text = zipfile.ZipFile(package_wheel).read(metadata).decode()
+    # Ray comes only with the [scale] extra (the runtime set never pulls it in)
+    assert "Provides-Extra: scale" in text
+    ray_lines = [ln for ln in text.splitlines() if ln.startswith("Requires-Dist: ray")]
+    assert ray_lines and all('extra == "scale"' in ln for ln in ray_lines)
     assert (ROOT / "profiles").resolve() == (ROOT / "edge_buffet" / "assets" / "profiles")
 
 
@@ -131,3 +137,16 @@ def test_without_onnx_runtime_the_error_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import fails as if absent
     with pytest.raises(InputError, match=r"not installed.*pip install 'edge-buffet\[cpu\]'"):
         create_session(ROOT / "edge_buffet" / "assets" / "demo" / "policy.onnx")
+
+
+def test_without_ray_the_ray_engine_says_how_to_install_it(monkeypatch, tmp_path, capsys):
+    from edge_buffet.cli import main
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import fails as if absent
+    kitti = ROOT / "tests" / "data" / "kitti-tracking"
+    out = tmp_path / "t.npz"
+    args = ["table", "build", "--from", "kitti", "--root", str(kitti), "--out", str(out)]
+    assert main([*args, "--engine", "ray", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "pip install 'edge-buffet[scale]'" in err
+    assert not out.exists()

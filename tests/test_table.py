@@ -230,3 +230,29 @@ def test_merge_errors(kitti_table):
         merge([kitti_table, kitti_table], ["a"])
     with pytest.raises(InputError, match="at least one"):
         merge([])
+
+
+def test_differences_compares_every_array_and_the_metadata(kitti_table, tmp_path):
+    """The helper `table build --engine ray` is checked with: the table against its own
+    file is no difference (NaN past a sequence's end included), a changed value, dtype or
+    name is one; the build time is not."""
+    import dataclasses
+
+    from edge_buffet.data.table import differences
+
+    kitti_table.save(tmp_path / "t.npz")
+    again = PredictionTable.load(tmp_path / "t.npz")
+    assert np.isnan(kitti_table.ap_cache).any() and differences(again, kitti_table) == []
+    again.meta = {**again.meta, "built": "another time"}
+    assert differences(again, kitti_table) == []
+    ap = again.ap_cache.copy()
+    ap[0, 0, 0, 0] += 1e-12
+    assert differences(dataclasses.replace(again, ap_cache=ap), kitti_table) == [
+        "array ap: values differ"
+    ]
+    wide = dataclasses.replace(again, timestamp=again.timestamp.astype(np.float32))
+    assert differences(wide, kitti_table)[0].startswith("array timestamp: float32")
+    renamed = dataclasses.replace(
+        again, sequences=(dataclasses.replace(again.sequences[0], name="x"), *again.sequences[1:])
+    )
+    assert [d.split(":")[0] for d in differences(renamed, kitti_table)] == ["metadata sequences"]

@@ -320,6 +320,10 @@ class PredictionTable:
 
     def save(self, path: str | Path) -> None:
         """Write the table to one ``.npz`` file, atomically (:func:`edge_buffet.data.tablefile.write`)."""
+        tablefile.write(path, *self.contents())
+
+    def contents(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """What :meth:`save` writes: the metadata and every array, by file name."""
         meta = {
             "classes": self.classes.to_json(),
             "sequences": [vars(s) for s in self.sequences],
@@ -345,7 +349,7 @@ class PredictionTable:
         for i, rows in enumerate(self.pred_rows):
             arrays[f"pred{i}_offsets"] = rows.offsets
             arrays.update({f"pred{i}_{k}": v for k, v in rows.fields.items()})
-        tablefile.write(path, meta, arrays)
+        return meta, arrays
 
     @classmethod
     def load(cls, path: str | Path) -> PredictionTable:
@@ -395,6 +399,26 @@ def _image_stats(
             obs_list.append(observation(img))
     obs = np.stack(obs_list) if obs_list else np.zeros((0, 3, OBS_SIZE, OBS_SIZE), np.uint8)
     return mean_pixel, obs_index, obs
+
+
+def differences(a: PredictionTable, b: PredictionTable, ignore: Seq[str] = ("built",)) -> list[str]:
+    """Where two tables differ, as they would be saved: every array (name, dtype, shape,
+    bytes: NaN is equal to NaN only bit for bit) and every metadata entry but ``ignore``
+    (the build time). Empty: the same table."""
+    import json
+
+    (meta_a, arr_a), (meta_b, arr_b) = a.contents(), b.contents()
+    out = [f"array {k} only in one table" for k in sorted(set(arr_a) ^ set(arr_b))]
+    for k in sorted(set(arr_a) & set(arr_b)):
+        x, y = np.asarray(arr_a[k]), np.asarray(arr_b[k])
+        if x.dtype != y.dtype or x.shape != y.shape:
+            out.append(f"array {k}: {x.dtype}{list(x.shape)} vs {y.dtype}{list(y.shape)}")
+        elif x.tobytes() != y.tobytes():
+            out.append(f"array {k}: values differ")
+    for k in sorted((set(meta_a) | set(meta_b)) - set(ignore)):
+        if json.dumps(meta_a.get(k), sort_keys=True) != json.dumps(meta_b.get(k), sort_keys=True):
+            out.append(f"metadata {k}: {meta_a.get(k)!r} vs {meta_b.get(k)!r}")
+    return out
 
 
 def image_size(table: PredictionTable, seq: SequenceInfo) -> tuple[float, float]:

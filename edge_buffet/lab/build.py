@@ -30,8 +30,11 @@ def build_from_kitti(
     detectors: Iterable[str] | None = None,
     max_age: int = DEFAULT_MAX_AGE,
     progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+    engine: Any = None,
 ) -> PredictionTable:
-    """A table from a KITTI tracking root and its recorded detections (all by default)."""
+    """A table from a KITTI tracking root and its recorded detections (all by default).
+    ``engine``: a :class:`~edge_buffet.lab.scale.RayEngine` computes the table in shards
+    (None: here)."""
     from edge_buffet.data.kitti import kitti_detectors, read_kitti_detections, read_kitti_tracking
 
     dataset = read_kitti_tracking(root, sequences)
@@ -39,7 +42,23 @@ def build_from_kitti(
     if not names:
         raise InputError(f"no recorded detections under {Path(root) / 'detections'}")
     predictions = [read_kitti_detections(root, name, dataset) for name in names]
-    return PredictionTable.build(dataset, predictions, max_age=max_age, progress=progress)
+    return _table(engine, dataset, predictions, max_age, progress)
+
+
+def _table(
+    engine: Any,
+    dataset: Any,
+    predictions: Seq[PredictionSet],
+    max_age: int,
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None,
+    source: str = "",
+) -> PredictionTable:
+    """:meth:`PredictionTable.build` here (``engine`` None) or by the engine, in shards."""
+    if engine is None:
+        return PredictionTable.build(
+            dataset, predictions, max_age=max_age, progress=progress, source=source
+        )
+    return engine.table(dataset, predictions, max_age=max_age, progress=progress, source=source)
 
 
 def parse_prediction_spec(spec: str) -> tuple[str, Path, str]:
@@ -62,10 +81,12 @@ def build_from_coco(
     image_root: str | Path | None = None,
     max_age: int = DEFAULT_MAX_AGE,
     progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+    engine: Any = None,
 ) -> PredictionTable:
     """A table from a COCO-style video JSON and one COCO results file per detector.
 
-    ``predictions`` are ``NAME=FILE[:MODALITY]`` specifications.
+    ``predictions`` are ``NAME=FILE[:MODALITY]`` specifications; ``engine`` as for
+    :func:`build_from_kitti`.
     """
     from edge_buffet.data.coco import read_coco_dataset, read_coco_results
 
@@ -74,7 +95,7 @@ def build_from_coco(
     for spec in predictions:
         name, path, modality = parse_prediction_spec(spec)
         sets.append(read_coco_results(path, dataset, name, modality))
-    return PredictionTable.build(dataset, sets, max_age=max_age, progress=progress)
+    return _table(engine, dataset, sets, max_age, progress)
 
 
 def build_from_portfolio(
@@ -85,16 +106,52 @@ def build_from_portfolio(
     max_age: int = DEFAULT_MAX_AGE,
     providers: Seq[str] = ("cpu",),
     progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+    engine: Any = None,
 ) -> PredictionTable:
     """A table by running every detector of a portfolio on every frame of a data set.
 
     ``splits`` keeps only sequences whose frames carry one of these ``split`` tags.
     Finished sequences are kept in ``work_dir`` (one ``.npz`` per sequence), so an
-    interrupted build resumes where it stopped.
+    interrupted build resumes where it stopped. ``engine``: a
+    :class:`~edge_buffet.lab.scale.RayEngine` runs the detectors and computes the table on
+    a Ray cluster, the same table (None: here, one frame at a time).
     """
-    from edge_buffet.data.coco import read_coco_dataset
     from edge_buffet.data.types import Dataset as _Dataset
     from edge_buffet.detectors import build_portfolio
+
+    spec, dataset, seqs = portfolio_sequences(portfolio, data, splits)
+    detectors = build_portfolio(spec, providers=providers)  # checked here, before any run
+    names, modalities = [d.name for d in detectors], [d.modality for d in detectors]
+    buffet = _buffet_digest(spec)
+    work = Path(work_dir) if work_dir is not None else None
+    if work is not None:
+        work.mkdir(parents=True, exist_ok=True)
+    digests = [_sequence_digest(seq, buffet) for seq in seqs]
+    done = [
+        _load_partial(work, s.name, names, len(s), h) for s, h in zip(seqs, digests, strict=True)
+    ]
+    todo = [i for i, c in enumerate(done) if c is None]
+    if engine is not None:
+        del detectors  # the engine makes its own, on the cluster
+        runs = engine.predict(spec, providers, [seqs[i] for i in todo], progress)
+    else:
+        runs = (_run_sequence(detectors, seqs[i], progress) for i in todo)
+    for i, preds in zip(todo, runs, strict=True):
+        _save_partial(work, seqs[i].name, names, preds, digests[i])
+        done[i] = preds
+    sets = [
+        PredictionSet(name, modality, {s.name: c[k] for s, c in zip(seqs, done, strict=True) if c})
+        for k, (name, modality) in enumerate(zip(names, modalities, strict=True))
+    ]
+    subset = _Dataset(dataset.classes, tuple(seqs), dataset.source)
+    return _table(engine, subset, sets, max_age, progress, source=f"portfolio:{portfolio}")
+
+
+def portfolio_sequences(
+    portfolio: str | Path, data: str | Path, splits: Iterable[str] | None
+) -> tuple[Any, Any, list[Any]]:
+    """The portfolio spec, the data set and its sequences of ``splits`` (all: None)."""
+    from edge_buffet.data.coco import read_coco_dataset
     from edge_buffet.detectors.portfolio import load_portfolio
 
     spec = load_portfolio(portfolio)
@@ -106,31 +163,21 @@ def build_from_portfolio(
         seqs = [s for s in seqs if s.frames and s.frames[0].tags.get("split") in wanted]
         if not seqs:
             raise InputError(f"{path}: no sequence has split {', '.join(sorted(wanted))}")
-    detectors = build_portfolio(spec, providers=providers)
-    names = [d.name for d in detectors]
-    buffet = _buffet_digest(spec)
-    work = Path(work_dir) if work_dir is not None else None
-    if work is not None:
-        work.mkdir(parents=True, exist_ok=True)
-    per_det: list[dict[str, tuple[Detections, ...]]] = [{} for _ in detectors]
+    return spec, dataset, seqs
+
+
+def _run_sequence(
+    detectors: Seq[Any],
+    seq: Any,
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None,
+) -> list[tuple[Detections, ...]]:
+    """Every detector on every frame of ``seq``, here: one tuple per detector."""
     wrap = progress or (lambda it, total, desc: it)
-    for seq in seqs:
-        digest = _sequence_digest(seq, buffet)
-        cached = _load_partial(work, seq.name, names, len(seq), digest)
-        if cached is None:
-            rows: list[list[Detections]] = [[] for _ in detectors]
-            for frame in wrap(seq.frames, len(seq), f"{seq.name}"):
-                for k, det in enumerate(detectors):
-                    rows[k].append(det.detect(frame))
-            cached = [tuple(r) for r in rows]
-            _save_partial(work, seq.name, names, cached, digest)
-        for k in range(len(detectors)):
-            per_det[k][seq.name] = cached[k]
-    subset = _Dataset(dataset.classes, tuple(seqs), dataset.source)
-    sets = [PredictionSet(d.name, d.modality, per_det[k]) for k, d in enumerate(detectors)]
-    return PredictionTable.build(
-        subset, sets, max_age=max_age, progress=progress, source=f"portfolio:{portfolio}"
-    )
+    rows: list[list[Detections]] = [[] for _ in detectors]
+    for frame in wrap(seq.frames, len(seq), f"{seq.name}"):
+        for k, det in enumerate(detectors):
+            rows[k].append(det.detect(frame))
+    return [tuple(r) for r in rows]
 
 
 def _buffet_digest(spec: Any) -> str:
@@ -222,28 +269,78 @@ def build_table(
     image_root: str | Path | None = None,
     max_age: int = DEFAULT_MAX_AGE,
     progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+    engine: str = "local",
+    address: str | None = None,
+    workers: int | None = None,
 ) -> PredictionTable:
     """``table build``: from recorded outputs (``source`` ``kitti``: a KITTI tracking
     ``root``; ``coco``: ground truth ``gt`` and ``pred`` NAME=FILE results) or by running
     a ``portfolio`` on ``data`` (its finished sequences kept in ``OUT.parts/``, so an
-    interrupted build goes on); exactly one of ``source`` and ``portfolio``. Returns the
-    table (the caller saves it to ``out``)."""
+    interrupted build goes on); exactly one of ``source`` and ``portfolio``. ``engine``
+    ``ray`` builds the same table on a Ray cluster (``address``: an existing one, else a
+    local one; ``workers``: detector actors, default one per CPU). Returns the table (the
+    caller saves it to ``out``)."""
+    pred = list(pred or ())
+    _check_sources(source, portfolio, data, root, gt, pred)  # before a cluster starts
+    if engine != "ray" and (address is not None or workers is not None):
+        raise InputError("table build: --address and --workers need --engine ray")
+    args = (out, source, portfolio, data, splits, root, sequences, detectors, gt, pred)
+    if engine == "ray":
+        from edge_buffet.lab.scale import RayEngine
+
+        with RayEngine(address, workers) as ray_engine:
+            return _build(*args, image_root, max_age, progress, ray_engine)
+    return _build(*args, image_root, max_age, progress, None)
+
+
+def _build(
+    out: Path,
+    source: str | None,
+    portfolio: str | Path | None,
+    data: str | Path | None,
+    splits: Iterable[str] | None,
+    root: str | Path | None,
+    sequences: Iterable[str] | None,
+    detectors: Iterable[str] | None,
+    gt: str | Path | None,
+    pred: Iterable[str],
+    image_root: str | Path | None,
+    max_age: int,
+    progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None,
+    engine: Any,
+) -> PredictionTable:
+    """:func:`build_table` with its engine made (None: local), its sources checked."""
+    if portfolio is not None:
+        assert data is not None
+        work = out.with_name(out.name + ".parts")
+        return build_from_portfolio(
+            portfolio, data, splits, work, max_age, progress=progress, engine=engine
+        )
+    if source == "kitti":
+        assert root is not None
+        return build_from_kitti(root, sequences, detectors, max_age, progress, engine)
+    assert gt is not None
+    return build_from_coco(gt, list(pred), image_root, max_age, progress, engine)
+
+
+def _check_sources(
+    source: str | None,
+    portfolio: str | Path | None,
+    data: str | Path | None,
+    root: str | Path | None,
+    gt: str | Path | None,
+    pred: list[str],
+) -> None:
+    """Exactly one of ``source`` and ``portfolio``, with the inputs it needs."""
     if (source is None) == (portfolio is None):
         raise InputError("table build needs either --from kitti|coco or --portfolio FILE")
-    if portfolio is not None:
-        if data is None:
-            raise InputError(
-                "table build --portfolio needs --data DIR (a data folder or COCO-style JSON)"
-            )
-        work = out.with_name(out.name + ".parts")
-        return build_from_portfolio(portfolio, data, splits, work, max_age, progress=progress)
-    if source == "kitti":
-        if root is None:
-            raise InputError("table build --from kitti needs --root DIR (a KITTI tracking folder)")
-        return build_from_kitti(root, sequences, detectors, max_age, progress=progress)
-    pred = list(pred or ())
-    if gt is None or not pred:
+    if portfolio is not None and data is None:
+        raise InputError(
+            "table build --portfolio needs --data DIR (a data folder or COCO-style JSON)"
+        )
+    if source == "kitti" and root is None:
+        raise InputError("table build --from kitti needs --root DIR (a KITTI tracking folder)")
+    if source == "coco" and (gt is None or not pred):
         raise InputError(
             "table build --from coco needs --gt FILE.json and at least one --pred NAME=FILE.json"
         )
-    return build_from_coco(gt, pred, image_root, max_age, progress=progress)
