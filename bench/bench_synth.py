@@ -9,10 +9,11 @@
    objects, only the light differs): the lidar connected-components baseline's AP@0.5
    and the fraction of objects each sensor can see (edge_buffet.data.difficulty).
 3. The drive: the share of frames the ego is stopped and its mean speed over 1,000 drawn
-   12 s sequences, and what blocking costs a perfect detector: the per-frame AP of the
-   ground truth of k frames ago (k = 1..3, as a big model's result is held for 3 frames
-   at 10 Hz on the Xavier profile) while moving and while stopped, over the demo preset's
-   first 12 sequences.
+   12 s sequences; over the demo preset's 32 policy-train and test sequences, the
+   pedestrian labels per car and what blocking costs a perfect detector: the per-frame
+   AP of the ground truth of k frames ago (k = 1..3), and of a big model's credit under
+   eq. 1 at 10 Hz on the Xavier profile (it blocks 3 frames: a decision frame gets its
+   own boxes, the next 3 the previous decision's), while moving and while stopped.
 """
 
 from __future__ import annotations
@@ -30,11 +31,12 @@ import time
 import cv2
 import numpy as np
 
-from edge_buffet.core.detections import Detections
-from edge_buffet.core.metrics import frame_ap_batch
+from edge_buffet.core.detections import Detections, GroundTruth
+from edge_buffet.core.metrics import frame_ap_settings
 from edge_buffet.core.report import format_rows
 from edge_buffet.data.difficulty import baseline_report
 from edge_buffet.data.synth import (
+    SYNTH_CLASSES,
     Conditions,
     SynthConfig,
     ego_motion,
@@ -107,6 +109,11 @@ def main() -> None:
     drive()
 
 
+def _held(gt: GroundTruth) -> Detections:
+    keep = ~gt.ignore
+    return Detections(gt.xyxy[keep], np.ones(int(keep.sum()), np.float32), gt.labels[keep])
+
+
 def drive() -> None:
     motions = [ego_motion(np.random.default_rng(seed), 120) for seed in range(1000)]
     stopped = np.mean([(m.v < 0.5).mean() for m in motions])
@@ -115,33 +122,43 @@ def drive() -> None:
         f"\nthe drive (default Driving, 1,000 sequences of 12 s): {100 * stopped:.1f} % of frames "
         f"stopped, mean speed {speed:.2f} m/s ({3.6 * speed:.1f} km/h)"
     )
-    frames = list(generate(with_overrides(preset("demo"), sequences=12)))
+    # the demo preset's 32 planned sequences (policy-train and test splits)
     by: dict[str, list] = {}
-    for f in frames:
-        by.setdefault(f.sequence, []).append(f)
-    rows = []
-    for k in (1, 2, 3):
-        gts, preds, st = [], [], []
-        for seq in by.values():
-            for i in range(k, len(seq)):
-                old = seq[i - k].gt
-                keep = ~old.ignore
-                boxes = Detections(
-                    old.xyxy[keep], np.ones(int(keep.sum()), np.float32), old.labels[keep]
-                )
-                preds.append(boxes)
-                gts.append(seq[i].gt)
-                st.append(seq[i].tags["ego_speed"] < 0.5)
-        stop = np.array(st)
-        for iou in ("coco", 0.5, 0.7):
-            ap = frame_ap_batch(gts, preds, iou)
-            name = {"coco": "AP@0.5:0.95", 0.5: "AP@0.5", 0.7: "AP@0.7"}[iou]
-            rows.append([k, name, ap[~stop].mean(), ap[stop].mean(), int(stop.sum())])
+    for f in generate(with_overrides(preset("demo"), sequences=48)):
+        if f.tags["split"] != "detector-train":
+            by.setdefault(f.sequence, []).append((f.gt, f.tags["ego_speed"] < 0.5))
+    gts = [g for seq in by.values() for g, _ in seq]
+    stop = np.array([st for seq in by.values() for _, st in seq])
+    people = sum(int((g.labels == SYNTH_CLASSES.label("pedestrian")).sum()) for g in gts)
+    cars = sum(int((g.labels == SYNTH_CLASSES.label("car")).sum()) for g in gts)
     print(
-        "\na perfect detector's boxes held k frames (the demo preset's 12 detector-training "
-        f"sequences, {len(frames)} frames)"
+        f"\nthe demo preset's policy-train and test sequences ({len(gts)} frames, "
+        f"{100 * stop.mean():.1f} % stopped): {people / cars:.2f} pedestrian labels per car"
     )
-    print(format_rows(["k", "setting", "moving", "stopped", "stopped frames"], rows))
+    rows = []
+    # a perfect detector's boxes of k frames ago; and the eq. 1 credit of a big model on
+    # the Xavier profile at 10 Hz (blocks 3 frames): a decision frame gets its own boxes,
+    # the 3 frames after it the previous decision's (5-7 frames old)
+    patterns = {f"held {k}": (lambda i, k=k: i - k) for k in (1, 2, 3)}
+    patterns["eq. 1, period 4"] = lambda i: i if i % 4 == 0 else i - i % 4 - 4
+    fresh = frame_ap_settings(gts, [_held(g) for g in gts], ("coco", 0.5, 0.7))
+    for name, back in patterns.items():
+        pairs = [
+            (seq[i][0], _held(seq[back(i)][0]), seq[i][1])
+            for seq in by.values()
+            for i in range(len(seq))
+            if back(i) >= 0
+        ]
+        st = np.array([p[2] for p in pairs])
+        aps = frame_ap_settings([p[0] for p in pairs], [p[1] for p in pairs], ("coco", 0.5, 0.7))
+        for ap, iou in zip(aps, ("AP@0.5:0.95", "AP@0.5", "AP@0.7"), strict=True):
+            rows.append([name, iou, ap[~st].mean(), ap[st].mean(), ap.mean()])
+    print(
+        "a perfect detector's boxes held (fresh: "
+        + ", ".join(f"{v.mean():.3f}" for v in fresh)
+        + " at AP@0.5:0.95 / 0.5 / 0.7)"
+    )
+    print(format_rows(["credit", "setting", "moving", "stopped", "all"], rows))
 
 
 if __name__ == "__main__":

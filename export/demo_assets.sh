@@ -4,12 +4,16 @@
 # it takes about an hour (62.7 min for the committed buffet): four trainings. The big
 # models are ResNet-18 at 3/8 width (resnet18-fpn-narrow), the small ones at 1/4 width
 # (resnet18-fpn-slim; the FBNet-C x0.5 of the zoo learned about three times slower here)
-# on frames they halve in size first
-# (--input-scale 0.5: at full size the slim model was as accurate as the big one, and
-# small, far objects are what a fast model misses). Every model trains with a
+# on frames they shrink to 0.4 of their size first
+# (--input-scale 0.4: at full size the slim model was as accurate as the big one, and
+# small, far objects are what a fast model misses; at 0.5 the small models kept 0.58
+# (RGB) and 0.71 (lidar) of the big ones' AP, where the paper's FBNets keep 0.52 (RGB)
+# and 0.66 (lidar) of ResNet-50-FPN's, Table I). Every model trains with a
 # cosine-decayed rate from 2e-3 and 128 sampled proposals per image (on this CPU
 # RoIAlign's backward pass was half of an iteration at torchvision's 512); the RGB models,
-# which learn slowest from random initialisation, get 3000 iterations, the lidar models 1500.
+# which learn slowest from random initialisation, get 3000 iterations (the small one
+# 4500: at 0.5 and 3000 it stayed behind the small lidar model, where the paper's
+# FBNet RGB is ahead), the lidar models 1500.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -18,6 +22,8 @@ RUNS=${RUNS:-build/demo-runs}
 ASSETS=${ASSETS:-edge_buffet/assets/demo}
 ITERS=${ITERS:-1500}          # lidar models
 RGB_ITERS=${RGB_ITERS:-3000}  # RGB models: they learn slowest from scratch
+SMALL_RGB_ITERS=${SMALL_RGB_ITERS:-4500}
+SMALL_SCALE=${SMALL_SCALE:-0.4}  # the small models' input scale
 mkdir -p "$RUNS" "$ASSETS"
 [ -f "$DATA/annotations.json" ] || $PY -m edge_buffet dataset synth --preset demo --seed 0 --out "$DATA" --quiet
 # run/ONNX name (the portfolio's file, named for the paper's model it stands in for):arch
@@ -25,7 +31,8 @@ for spec in resnet-rgb:resnet18-fpn-narrow resnet-lidar:resnet18-fpn-narrow \
             fbnet-rgb:resnet18-fpn-slim fbnet-lidar:resnet18-fpn-slim; do
   name=${spec%%:*}; arch=${spec##*:}; modality=${name##*-}
   iters=$([ "$modality" = rgb ] && echo "$RGB_ITERS" || echo "$ITERS")
-  scale=$([ "$arch" = resnet18-fpn-slim ] && echo 0.5 || echo 1)
+  [ "$name" = fbnet-rgb ] && iters=$SMALL_RGB_ITERS
+  scale=$([ "$arch" = resnet18-fpn-slim ] && echo "$SMALL_SCALE" || echo 1)
   recipe=(--max-iters "$iters" --lr 2e-3 --schedule cosine --roi-samples 128 --input-scale "$scale")
   [ -f "$RUNS/$name/done" ] && continue
   start=$(date +%s)

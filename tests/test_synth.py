@@ -418,5 +418,5 @@ def test_people_on_the_sidewalks_stand_or_walk_and_few_cross_at_a_stop():
     # about half of them stand (SIDEWALK_STANDING), the others walk at 0.7-1.7 m/s
     assert 0.4 < standing / (standing + walking) < 0.6
     assert 0.7 - 1e-9 <= min(speeds) and max(speeds) <= 1.7 + 1e-9
-    # 0-2 walkers (CROSSING), one on average, cross at each stop
-    assert stops > 30 and 0.6 < crossers / stops < 1.4
+    # 0-1 walkers (CROSSING), a half on average, cross at each stop
+    assert stops > 30 and 0.3 < crossers / stops < 0.7

@@ -70,16 +70,19 @@ LIDAR_REFERENCE_REFLECTIVITY = 0.5
 LIDAR_WEATHER_RANGE = {"fog": 25.0, "rain": 45.0}
 LIDAR_WEATHER_DROPOUT = {"fog": 0.3, "rain": 0.2}
 #: people on the sidewalks per metre of road (assumed). With the crossers below, the demo's
-#: labels hold 0.85 pedestrians per car; at the earlier one per 18 m and 1-4 crossers
-#: at every stop they held 1.6, more people than cars, where recorded driving data is
-#: vehicle-heavy (the KITTI tracking sequences in ../shared: 505 pedestrians to 16,443 cars,
-#: vans and trucks; city centres have more people than KITTI's suburbs)
-SIDEWALK_DENSITY = 1 / 40
+#: policy-train and test labels hold 0.62 pedestrians per car (``bench/bench_synth.py``):
+#: recorded driving data is vehicle-heavy (the KITTI tracking sequences in ../shared have
+#: 505 pedestrians to 16,443 cars, vans and trucks; city centres have more people than
+#: KITTI's suburbs). At one per 40 m and 0-2 crossers at each stop they held 0.85, and
+#: people walking at stops were most of what a held box lost there: a perfect detector's
+#: boxes, credited as eq. 1 credits a big model's on the Xavier profile, kept 0.84 of
+#: their AP@0.5:0.95 at stops, 0.87 now (0.40 and 0.42 in motion)
+SIDEWALK_DENSITY = 1 / 80
 #: share of them that stand (waiting at a crossing or a stop, talking; assumed)
 SIDEWALK_STANDING = 0.5
-#: people crossing in front of the ego at each stop: 0, 1 or 2 (uniform, the upper bound
+#: people crossing in front of the ego at each stop: 0 or 1 (uniform, the upper bound
 #: excluded; assumed: not every green phase of a crosswalk has walkers)
-CROSSING = (0, 3)
+CROSSING = (0, 2)
 LANE = 3.5
 MIN_VISIBLE = 0.30
 MAX_TRUNCATION = 0.50

@@ -15,7 +15,11 @@
 #   LEARNERS=rainbow TRAIN_ONLY=1 bash examples/synthetic/run.sh &   # train in two processes,
 #   LEARNERS=guided-oracle TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
 #   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
-# GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3).
+# The lighting heuristic's pair (big lidar when dark, big RGB when bright) was chosen on the
+# 16 policy-train sequences: 0.187 AP@0.5:0.95 there, against 0.157 for the small pair
+# and 0.176 for the best single (`evaluate --sequences 'policy-train-*' --lighting ...`).
+# GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3);
+# MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
@@ -25,6 +29,7 @@ SETTINGS=${SETTINGS:-coco 0.5 0.7}
 ABLATION=${ABLATION:-1}
 LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout}
 TRAIN_ONLY=${TRAIN_ONLY:-0}
+MAIN=${MAIN:-1}
 VAL=policy-train-025,policy-train-027,policy-train-029,policy-train-031
 TRAIN=policy-train-016,policy-train-017,policy-train-018,policy-train-019,policy-train-020,policy-train-021,policy-train-022,policy-train-023,policy-train-024,policy-train-026,policy-train-028,policy-train-030
 OUT=examples/synthetic
@@ -77,11 +82,11 @@ learners=(
   "guided-rollout|--observation rgb84+state --learner guided --target rollout --threads 1 --rounds ${GUIDED_ROUNDS:-3}"
 )
 evals=()
-train_set 4models "" "${learners[@]}"
-[ "$TRAIN_ONLY" = 1 ] || $PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
-    --probe-train "$TRAIN,$VAL" --lighting fbnet-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar \
+[ "$MAIN" = 0 ] || train_set 4models "" "${learners[@]}"
+[ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || $PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
+    --probe-train "$TRAIN,$VAL" --lighting resnet50-fpn-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar \
     "${evals[@]}" --out "$OUT/results-4models"
-[ "$TRAIN_ONLY" = 1 ] || [ ! -f "$OUT/policy-coco.onnx" ] || cp "$OUT/policy-coco.onnx" edge_buffet/assets/demo/policy.onnx
+[ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || [ ! -f "$OUT/policy-coco.onnx" ] || cp "$OUT/policy-coco.onnx" edge_buffet/assets/demo/policy.onnx
 if [ "$ABLATION" = 1 ]; then
   evals=()
   train_set 2models resnet50-fpn-rgb,fbnet-lidar "${learners[1]}"
