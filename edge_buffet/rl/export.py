@@ -23,10 +23,10 @@ import torch
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.fileio import replacing
 from edge_buffet.rl.agent import QValues, agent_from_state, read_checkpoint
-from edge_buffet.rl.quantize import Reduction, reduce_policy
-from edge_buffet.stream.policies import _policy_meta, lost_on_validation
+from edge_buffet.rl.quantize import Reduction, reduce_policy, write_meta
+from edge_buffet.stream.policies import POLICY_KEY as KEY
+from edge_buffet.stream.policies import OnnxPolicy, lost_on_validation
 
-KEY = "edge_buffet_policy"
 FORMAT = "edge-buffet-policy/1"
 #: tolerance on |Q_torch - Q_onnx| relative to the Q scale: float32 kernels summing in a
 #: different order differ by ~1e-7 of the value, and returns here reach hundreds
@@ -160,17 +160,12 @@ def export_policy(
 def _reduce_onnx(src: Path, out: Path, red: Reduction | None) -> dict[str, Any]:
     """``--run POLICY.onnx``: reduce an exported float policy (its metadata says what it
     was trained on; the table and profile are given)."""
-    from edge_buffet.detectors.onnxrt import create_session
-
     if red is None:
         raise InputError(
             f"--run {src} is an exported policy already: give --quantize int8 or "
             "--precision fp16 to reduce it, or the run folder to export it again"
         )
-    meta = create_session(src, threads=1).session.get_modelmeta().custom_metadata_map
-    if KEY not in meta:
-        raise InputError(f"{src}: not an edge-buffet policy (no {KEY} metadata)")
-    doc = dict(_policy_meta(meta[KEY], src).doc)  # checked: a damaged entry is one line
+    doc = dict(OnnxPolicy(src).meta.doc)  # checked: a damaged file or entry is one line
     if doc.get("quantization", "none") != "none" or doc.get("precision", "fp32") != "fp32":
         raise InputError(
             f"{src} is a {doc.get('quantization')}/{doc.get('precision')} policy already: "
@@ -187,7 +182,6 @@ def _write_checked(
 ) -> dict[str, Any]:
     """Export ``model`` with metadata ``doc`` to ``path`` and check it against torch (a
     one-line InputError saying ``out`` was not written when it does not match)."""
-    import onnx
 
     with torch.no_grad():
         torch.onnx.export(
@@ -200,11 +194,7 @@ def _write_checked(
             output_names=["q"],
             dynamic_axes={"observation": {0: "batch"}, "q": {0: "batch"}},
         )
-    proto = onnx.load(str(path))
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = KEY, json.dumps(doc)
-    onnx.checker.check_model(proto)
-    onnx.save(proto, str(path))
+    write_meta(path, doc)
     check = _match_torch(model, path, c, samples, seed)
     if check["relative_diff"] > Q_TOL or not check["argmax_equal"]:
         raise InputError(

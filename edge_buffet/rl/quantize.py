@@ -35,8 +35,8 @@ import numpy.typing as npt
 
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.fileio import replacing
+from edge_buffet.stream.policies import POLICY_KEY as KEY
 
-KEY = "edge_buffet_policy"
 QUANTIZE = ("int8",)
 PRECISIONS = ("fp32", "fp16")
 #: the operations int8 quantization replaces (the head's softmax and sums stay float)
@@ -300,7 +300,7 @@ def reduce_policy(
             calibration = None
         check = gate(float_path, tmp, val_env, red, out)
         small = {**doc, **_reduced_fields(red, calibration, check, time.perf_counter() - t0)}
-        _write_meta(tmp, small)
+        write_meta(tmp, small)
     return small
 
 
@@ -346,7 +346,7 @@ def _reduced_fields(
     return fields
 
 
-def _write_meta(path: Path, doc: dict[str, Any]) -> None:
+def write_meta(path: Path, doc: dict[str, Any]) -> None:
     """Replace the ``edge_buffet_policy`` metadata of the model at ``path`` with ``doc``."""
     import onnx
 

@@ -637,9 +637,13 @@ class Runtime:
         keeps no observation, so its decisions allocate none (others get a new array)."""
         if self._spec is None or not isinstance(self.policy, OnnxPolicy):
             return None
-        return np.empty(
-            (1, self._spec.channels(self.classes, len(self.detectors)), 84, 84), np.uint8
-        )
+        return self._new_observation()[None]
+
+    def _new_observation(self) -> U8:
+        """An unfilled (C, 84, 84) observation of the policy's kind."""
+        assert self._spec is not None
+        channels = self._spec.channels(self.classes, len(self.detectors))
+        return np.empty((channels, 84, 84), np.uint8)
 
     def _init_scheduler(self) -> None:
         """The scheduler's state: the predictions carried, the detection in flight, the
@@ -792,11 +796,7 @@ class Runtime:
                 prev_rgb84=None if latest is None else self._rgb84_at.get(latest.frame),
             )
         spec = self._spec
-        out = (
-            self._obs_buf[0]
-            if self._obs_buf is not None
-            else np.empty((spec.channels(self.classes, len(self.detectors)), 84, 84), np.uint8)
-        )
+        out = self._obs_buf[0] if self._obs_buf is not None else self._new_observation()
         dets = None if latest is None else latest.dets
         return write_observation(out, spec, rgb, dets, cap.size, self.classes, age, rgb84, state)
 

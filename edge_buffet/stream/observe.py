@@ -67,7 +67,11 @@ class ObservationSpec:
 
     def channels(self, classes: int, actions: int) -> int:
         base = {"rgb84": 3, "raster84": classes + 1, "both": 3 + classes + 1, "none": 0}[self.base]
-        return base + sum(actions if f == "prev" else 1 for f in self.features)
+        return base + self.feature_channels(actions)
+
+    def feature_channels(self, actions: int) -> int:
+        """The decision-state planes' count (``prev`` is one plane per action)."""
+        return sum(actions if f == "prev" else 1 for f in self.features)
 
 
 def parse_observation(kind: str) -> ObservationSpec:
@@ -128,7 +132,7 @@ def state_values(spec: ObservationSpec, st: DecisionState) -> U8:
 
 def state_planes(spec: ObservationSpec, st: DecisionState) -> U8:
     """The decision-state planes of ``spec`` (F, 84, 84), uint8."""
-    planes = sum(st.actions if f == "prev" else 1 for f in spec.features)
+    planes = spec.feature_channels(st.actions)
     return write_state_planes(np.empty((planes, OBS_SIZE, OBS_SIZE), np.uint8), spec, st)
 
 

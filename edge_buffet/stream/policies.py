@@ -172,6 +172,10 @@ def _policy_meta(text: str, path: str | Path) -> PolicyMeta:
     )
 
 
+#: the ONNX metadata entry an exported policy's document is stored under
+POLICY_KEY = "edge_buffet_policy"
+
+
 class OnnxPolicy:
     """A learned policy exported by ``edge-buffet export policy`` (runs without torch)."""
 
@@ -187,11 +191,11 @@ class OnnxPolicy:
         self.path = Path(path)
         self.session = create_session(self.path, providers, threads=1)
         meta_map = self.session.session.get_modelmeta().custom_metadata_map
-        if "edge_buffet_policy" not in meta_map:
+        if POLICY_KEY not in meta_map:
             raise InputError(
                 f"{self.path}: not an edge-buffet policy (no edge_buffet_policy metadata)"
             )
-        self.meta = _policy_meta(meta_map["edge_buffet_policy"], self.path)
+        self.meta = _policy_meta(meta_map[POLICY_KEY], self.path)
         self.actions = list(self.meta.actions)
         self.observation = self.meta.observation
         self._check_io()
