@@ -313,27 +313,31 @@ def _detector_export(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from edge_buffet.core.latency import load_profile
     from edge_buffet.data.table import PredictionTable
-    from edge_buffet.lab.evaluate import evaluate, format_results, lighting_pair, write_results
+    from edge_buffet.lab import evaluate as ev
     from edge_buffet.lab.learn import expand_sequences
 
     table = PredictionTable.load(args.table)
     profile = load_profile(args.profile)
-    lighting = lighting_pair(args.lighting, args.detectors or table.detector_names)
+    lighting = ev.lighting_pair(args.lighting, args.detectors or table.detector_names)
     probe = None if args.no_probe else "rest"
-    res = evaluate(
+    manifest = ev.read_sweep(args.sweep) if args.sweep is not None else None
+    policies = [*args.policy, *(ev.sweep_policies(args.sweep, manifest) if manifest else [])]
+    res = ev.evaluate(
         table,
         profile,
         args.detectors,
         args.accounting,
         args.without,
         lighting,
-        policies=args.policy,
+        policies=policies,
         sequences=expand_sequences(table, args.sequences) if args.sequences else None,
         extrapolation=args.extrapolate,
         probe_train=expand_sequences(table, args.probe_train) if args.probe_train else probe,
     )
+    if manifest is not None:
+        res["sweep"] = ev.sweep_rows(manifest, res)
     if args.out is not None:
-        write_results(res, args.out)
+        ev.write_results(res, args.out)
         if not args.no_plots:
             from edge_buffet.lab.plots import write_plots
 
@@ -341,41 +345,16 @@ def _evaluate(args: argparse.Namespace) -> int:
                 write_plots(res, table, args.out)
             except InputError as exc:  # matplotlib missing: the tables are still written
                 _stderr(f"note: no plots ({exc})")
-    print(json.dumps(res, indent=2) if args.json else format_results(res))
+    print(json.dumps(res, indent=2) if args.json else ev.format_results(res))
     return 0
 
 
 @_handles("train")
 def _train_agent(args: argparse.Namespace) -> int:
     _need_torch()
-    from edge_buffet.rl.training import PolicyTraining, train_policy
+    from edge_buffet.cli_train import train_command
 
-    record, singles = train_policy(
-        from_args(PolicyTraining, args),
-        progress=progress(not args.quiet),
-        report=None if args.quiet else _stderr,
-    )
-    if args.learner != "guided":
-        if record.get("new_steps") == 0:
-            print(
-                f"{args.out}: already trained to step {record['step']} (--steps {args.steps}); nothing to do"
-            )
-        print(
-            f"step {record.get('step')}: validation mean per-frame AP {record.get('eval_ap', float('nan')):.4f} "
-            f"(best {record.get('best', float('nan')):.4f}), usage {record.get('usage')}; run in {args.out}"
-        )
-    best_single = max(singles, key=lambda n: singles[n])
-    ap = record.get("best", float("nan"))
-    print(
-        f"validation mean per-frame AP {ap:.4f} of the best checkpoint, usage {record.get('usage')}; "
-        f"the best single detector there, {best_single}, scores {singles[best_single]:.4f}; run in {args.out}"
-    )
-    if ap < singles[best_single]:
-        _stderr(
-            f"warning: the policy loses to {best_single} alone on its validation sequences; "
-            f"deploy --policy single:{best_single} (or --policy best:...) instead"
-        )
-    return 0
+    return train_command(args)
 
 
 @_handles("export", "policy")

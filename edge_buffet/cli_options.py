@@ -130,19 +130,23 @@ def table_build(p: Args) -> None:
     add_quiet(p, "no progress bar or summary line")
 
 
-def _table_build_engine(p: Args) -> None:
+def _engine(p: Args, what: str) -> None:
+    """``--engine local|ray`` and ``--address``."""
     p.add_argument(
         "--engine",
         choices=["local", "ray"],
         default="local",
-        help="where the detectors run and the AP cache is computed: here (default) or on a Ray "
-        "cluster, the same table (needs pip install 'edge-buffet[scale]')",
+        help=f"{what}: here (default) or on a Ray cluster (needs pip install 'edge-buffet[scale]')",
     )
     p.add_argument(
         "--address",
         help="with --engine ray: the Ray cluster to connect to, e.g. ray://HEAD:10001 or auto "
         "(default: start a local one on this machine's CPUs)",
     )
+
+
+def _table_build_engine(p: Args) -> None:
+    _engine(p, "where the detectors run and the AP cache is computed, the same table either way")
     p.add_argument(
         "--workers",
         type=bounded(int, 1, 1024, "--workers"),
@@ -413,8 +417,8 @@ def detector_export(p: Args) -> None:
     "always on sequences that training does not use.",
 )
 def train(p: Args) -> None:
-    add_table(p, required=True)
-    add_profile(p)
+    add_table(p, help="prediction table (required unless --sweep)")
+    p.add_argument("--profile", help="profile name or YAML file (required unless --sweep)")
     p.add_argument("--iou", default="coco", help="reward IoU setting: 0.5, 0.7 or coco (default)")
     add_out(p, "run folder (last.pt, best.pt, log.csv)", file=False)
     p.add_argument("--config", type=Path, help="YAML of agent settings (see RainbowConfig)")
@@ -436,6 +440,19 @@ def train(p: Args) -> None:
     _train_sequences(p)
     add_flag(p, "--resume")
     add_quiet(p)
+    p.add_argument(
+        "--sweep",
+        type=Path,
+        metavar="SWEEP.yaml",
+        help="train every trial of a sweep file (shared train options, a grid and/or a list "
+        "of trials; see README 'Scaling out') into run folders under --out, skipping finished "
+        "trials and resuming the others; the best of each IoU setting by validation is "
+        "exported to OUT/best/policy-SETTING.onnx (the other training options come from the file)",
+    )
+    _engine(p, "with --sweep: where the trials run, one after another here or as Ray Tune trials")
+    add_flag(
+        p, "--dry-run", "with --sweep: check every trial and list them with their state; train none"
+    )
 
 
 def _train_updates(p: Args) -> None:
@@ -754,6 +771,13 @@ def evaluate(p: Args) -> None:
         default=[],
         help="a learned policy (ONNX), or best:A.onnx,B.onnx (the best of them and the singles by "
         "recorded validation); repeat",
+    )
+    p.add_argument(
+        "--sweep",
+        type=Path,
+        metavar="DIR",
+        help="a train --sweep folder: every finished trial's policy is evaluated, and one "
+        "table lists the trials with their validation AP and the one picked per setting",
     )
     add_csv(
         p,

@@ -254,6 +254,16 @@ def _learned_row(
         out.setdefault("notes", []).append(
             f"warning: {path} lost to {loser} alone on its own validation sequences"
         )
+    evaluated = set(buffet.sequences or [q.name for q in table.sequences])
+    for role in ("train", "val"):
+        listed = pol.meta.doc.get(f"{role}_sequences")
+        seen = sorted(evaluated & {str(x) for x in listed}) if isinstance(listed, list) else []
+        if seen:
+            what = "trained" if role == "train" else "validated (its checkpoint was picked)"
+            out.setdefault("notes", []).append(
+                f"warning: {path} was {what} on {len(seen)} of the evaluated sequences "
+                f"({', '.join(seen[:3])}{', ...' if len(seen) > 3 else ''}): evaluate it on others"
+            )
     trained_at = pol.meta.text("setting", "")
     if not trained_at:
         raise InputError(f"{path}: its metadata names no IoU setting (export it again)")
@@ -351,6 +361,88 @@ def _probe_row(
     return label, float(ap), info, scores
 
 
+#: a sweep folder's list of its trials (written by ``train --sweep``)
+SWEEP_MANIFEST = "sweep.json"
+
+
+def read_sweep(folder: str | Path) -> dict[str, Any]:
+    """A sweep folder's ``sweep.json`` (a one-line error if it is not one)."""
+    import json
+
+    path = Path(folder) / SWEEP_MANIFEST
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        doc = None
+    if not isinstance(doc, dict) or not isinstance(doc.get("trials"), list):
+        raise InputError(
+            f"{folder}: not a sweep folder (no readable {SWEEP_MANIFEST}; run train --sweep)"
+        )
+    return doc
+
+
+def sweep_policies(folder: str | Path, manifest: dict[str, Any]) -> list[Path]:
+    """The exported policy of every finished trial of a sweep."""
+    return [Path(folder) / t["policy"] for t in manifest["trials"] if t.get("done")]
+
+
+def sweep_rows(manifest: dict[str, Any], res: dict[str, Any]) -> list[dict[str, Any]]:
+    """``evaluate --sweep``: per trial of a sweep's manifest (``train --sweep``'s
+    ``sweep.json``), its setting, what varied, its validation AP, the AP evaluated here
+    (``res`` holds its policy's row) and whether it is the one picked by validation."""
+    best = {b["trial"] for b in manifest.get("best", {}).values()}
+    rows = []
+    for trial in manifest["trials"]:
+        if not trial.get("done"):
+            rows.append({"trial": trial["name"], "done": False})
+            continue
+        s = trial["setting"]
+        label = f"learned {Path(trial['policy']).stem} ({s})"
+        ap = res.get("learned", {}).get(label, {}).get("ap")
+        rows.append(
+            {
+                "trial": trial["name"],
+                "done": True,
+                "setting": s,
+                "varied": trial.get("varied", {}),
+                "val_ap": trial["val_ap"],
+                "ap": ap,
+                "vs_best_single": None if ap is None else ap - res["best_single"][s],
+                "picked": trial["name"] in best,
+            }
+        )
+    return rows
+
+
+def format_sweep(rows: list[dict[str, Any]]) -> str:
+    """The sweep's trials as one table (``*``: the trial picked by validation)."""
+    table = []
+    for r in rows:
+        if not r["done"]:
+            table.append([r["trial"], "-", "not finished", "-", "-", "-"])
+            continue
+        varied = ", ".join(f"{k} {v}" for k, v in r["varied"].items())
+        table.append(
+            [
+                ("* " if r["picked"] else "  ") + r["trial"],
+                r["setting"],
+                varied or "-",
+                f"{r['val_ap']:.4f}",
+                "-" if r["ap"] is None else f"{r['ap']:.4f}",
+                "-" if r["ap"] is None else f"{r['vs_best_single']:+.4f}",
+            ]
+        )
+    head = [
+        "trial (* picked by validation)",
+        "setting",
+        "varied",
+        "validation AP",
+        "AP here",
+        "vs best single",
+    ]
+    return "Sweep trials\n" + format_rows(head, table)
+
+
 def format_results(res: dict[str, Any]) -> str:
     settings = res["settings"]
     rows = [[name, *(vals.get(s, "-") for s in settings)] for name, vals in res["rows"].items()]
@@ -368,6 +460,8 @@ def format_results(res: dict[str, Any]) -> str:
 
     for s, rows in res.get("regime", {}).items():
         text += "\n\n" + format_regime(rows, f"By condition, {s} (blocking counted)")
+    if "sweep" in res:
+        text += "\n\n" + format_sweep(res["sweep"])
     return text
 
 

@@ -75,6 +75,26 @@ def first_line(exc: BaseException) -> str:
     return lines[0] if lines else type(exc).__name__
 
 
+def connect(ray: Any, address: str | None) -> bool:
+    """Connect ``ray`` to the cluster at ``address`` (None: the one ``RAY_ADDRESS`` names,
+    else a local one on this machine's CPUs), quietly; True where this call started it
+    (the caller shuts it down), False where Ray was running in this process already. A
+    failure is a one-line InputError."""
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    quiet = {"include_dashboard": False, "log_to_driver": False, "logging_level": "WARNING"}
+    try:
+        if address is not None:
+            ray.init(address=address, **quiet)
+        else:
+            ray.init(num_cpus=len(os.sched_getaffinity(0)), **quiet)
+    except Exception as exc:  # ConnectionError, ValueError, RuntimeError, ...
+        where = f"at {address}" if address else "on this machine"
+        raise InputError(f"cannot start Ray {where}: {first_line(exc)}") from None
+    return True
+
+
 class RayEngine:
     """A Ray connection for one table build: ``with RayEngine(address, workers) as e``.
 
@@ -95,22 +115,7 @@ class RayEngine:
 
     def __enter__(self) -> RayEngine:
         ray = self.ray
-        if not ray.is_initialized():
-            address = self.address or os.environ.get("RAY_ADDRESS") or None
-            try:
-                quiet = {
-                    "include_dashboard": False,
-                    "log_to_driver": False,
-                    "logging_level": "WARNING",
-                }
-                if address is not None:
-                    ray.init(address=address, **quiet)
-                else:
-                    ray.init(num_cpus=len(os.sched_getaffinity(0)), **quiet)
-            except Exception as exc:  # ConnectionError, ValueError, RuntimeError, ...
-                where = f"at {address}" if address else "on this machine"
-                raise InputError(f"cannot start Ray {where}: {first_line(exc)}") from None
-            self._owned = True
+        self._owned = connect(ray, self.address)
         logging.getLogger("ray.data").setLevel(logging.ERROR)  # its notes: not the user's
         ctx = self.ray.data.DataContext.get_current()
         ctx.enable_progress_bars = False  # the build's own progress bars say it

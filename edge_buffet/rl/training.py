@@ -126,6 +126,35 @@ def make_envs(
     return env, val_env, meta
 
 
+def check_training(t: PolicyTraining, tables: dict[str, Any] | None = None) -> None:
+    """Everything about ``t`` that can be wrong before training starts (the table, the
+    profile, the IoU setting, the sequences, the buffet and observation, the learner's
+    settings), as one-line InputErrors; ``tables``: loaded tables by path, to share."""
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.data.table import PredictionTable
+    from edge_buffet.lab.env import BuffetEnv
+    from edge_buffet.lab.learn import split_sequences
+
+    cache = tables if tables is not None else {}
+    key = str(t.table)
+    if key not in cache:
+        cache[key] = PredictionTable.load(t.table)
+    table = cache[key]
+    profile = load_profile(t.profile)
+    _, val_seqs, _ = split_sequences(table, t.train_sequences, t.val_sequences)
+    BuffetEnv(
+        table,
+        profile,
+        detectors=t.detectors,
+        setting=t.iou,
+        accounting=t.accounting,
+        observation=t.observation,
+        extrapolation=t.extrapolate,
+        sequences=val_seqs,
+    )
+    guided_config(t) if t.learner == "guided" else rainbow_config(t)
+
+
 def train_policy(
     t: PolicyTraining,
     progress: Progress | None = None,
