@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from coco_ref import build_coco, coco_frame_ap
+from speedrow import row, verdict
 
 from edge_buffet import Detections, GroundTruth
 from edge_buffet.core.metrics import COCO_IOU_THRESHOLDS, frame_ap, frame_ap_batch
@@ -113,6 +114,19 @@ def main() -> None:
         results.append(run(f"KITTI {args.kitti}", *kitti(args.kitti), args.repeat))
     ok = all(r["ratio_batch"] >= 4 and r["max_diff"] <= 1e-9 for r in results)
     print(f"\ntarget (batched >= 4x pycocotools, difference <= 1e-9): {'met' if ok else 'NOT met'}")
+    names = ["synthetic", "KITTI"][: len(results)]
+    worst = min(r["ratio_batch"] for r in results)
+    row(
+        "per-frame AP, `frame_ap_batch` vs pycocotools' `COCOeval` per image (AP@[.5:.95])",
+        ", ".join(f"{r['ratio_batch']:.1f}x ({n})" for r, n in zip(results, names, strict=True))
+        + f"; equal within {max(r['max_diff'] for r in results):.0e}",
+        ">= 4x, difference <= 1e-9",
+        verdict(ok, f"{worst:.1f}x"),
+    )
+    row(
+        "`frame_ap` one frame at a time vs pycocotools",
+        ", ".join(f"{r['ratio_single']:.1f}x ({n})" for r, n in zip(results, names, strict=True)),
+    )
 
 
 if __name__ == "__main__":

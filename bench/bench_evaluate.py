@@ -23,6 +23,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from speedrow import row, verdict
+
 from edge_buffet.core.latency import load_profile
 from edge_buffet.data.table import PredictionTable
 from edge_buffet.lab.env import BuffetEnv, play, play_batched
@@ -40,7 +42,7 @@ def _timed(run: Callable[[], tuple[float, object, list[list[int]]]]) -> tuple[fl
 
 def compare(
     table: PredictionTable, policy_path: Path, sequences: Sequence[str] | None, repeats: int
-) -> None:
+) -> tuple[float, float, bool]:
     """Sequential and lock-step play of one policy on ``sequences``, side by side."""
     pol = OnnxPolicy(policy_path, table.detector_names, name=policy_path.stem)
     env = BuffetEnv(
@@ -78,6 +80,7 @@ def compare(
         f"  lock-step speed-up {best['sequential'] / best['lock-step']:.2f}x; same mean AP "
         f"({bat_ap:.12f}), action counts and schedules: {'yes' if same else 'NO'}"
     )
+    return frames / best["lock-step"] / 10, best["sequential"] / best["lock-step"], bool(same)
 
 
 def main() -> None:
@@ -85,14 +88,37 @@ def main() -> None:
     ap.add_argument("--table", type=Path, default=ROOT / "build" / "kitti-table.npz")
     ap.add_argument("--sequences", default="0007,0008,0009,0010")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--kitti", type=Path, help="KITTI root to build the table from if --table is missing"
+    )
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}")
-    table = PredictionTable.load(args.table)
+    if args.table.is_file() or args.kitti is None:
+        table = PredictionTable.load(args.table)
+    else:
+        from edge_buffet.lab.build import build_from_kitti
+
+        table = build_from_kitti(args.kitti)
+        print(f"(no {args.table}: the table built from {args.kitti})")
     policies = sorted((ROOT / "examples" / "kitti").glob("policy-*.onnx"))
-    for seqs in (args.sequences.split(","), None):
+    names = {s.name for s in table.sequences}
+    results = {}
+    for seqs in ([s for s in args.sequences.split(",") if s in names] or None, None):
         print(f"\n--- {'the test sequences' if seqs else 'every sequence of the table'}")
-        for path in policies:
-            compare(table, path, seqs, args.repeats)
+        results[seqs is None] = [compare(table, path, seqs, args.repeats) for path in policies]
+    test = results[False]
+    low = min(r[0] for r in test)
+    row(
+        "`evaluate`'s policy play, all sequences in lock-step (one forward for all) vs one "
+        "decision at a time, the KITTI policies on the test sequences",
+        f"{low:,.0f}-{max(r[0] for r in test):,.0f}x real time at 10 fps; "
+        f"{min(r[1] for r in test):.2f}-{max(r[1] for r in test):.2f}x the sequential play; "
+        f"same AP, actions and schedules: {'yes' if all(r[2] for r in test) else 'NO'}",
+        f">= {TARGET:,.0f}x real time, same numbers",
+        verdict(
+            low >= TARGET and all(r[2] for r in test), f"{low:,.0f}x: {TARGET / low:.1f}x short"
+        ),
+    )
 
 
 if __name__ == "__main__":

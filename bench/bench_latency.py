@@ -21,6 +21,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from speedrow import row
+
 from edge_buffet.core.latency import LatencyProfile, Timing, load_profile
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -81,6 +83,17 @@ def table(title: str, measured: LatencyProfile, reference: LatencyProfile) -> No
             f"{e2e}{block:>14}{ref_mean}{ref_block:>15}"
         )
     print("  (ms; e2e: pre-processing of a frame + model + decoding)")
+    size = next((t.input_size for _, t, *_ in rows if t.input_size), None)
+    row(
+        f"{title}"
+        + (f" at {size[0]}x{size[1]}" if size and "at " not in title else "")
+        + " (ONNX Runtime, CPU provider), mean ms",
+        ", ".join(
+            f"{name} {t.summary.mean:.1f}"
+            + (f" ({block} blocked at 10 Hz)" if block != "-" else "")
+            for name, t, _, block, _ in rows
+        ),
+    )
 
 
 def main() -> None:

@@ -24,6 +24,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from speedrow import row
+
 from edge_buffet.core.latency import load_profile
 from edge_buffet.lab.build import build_from_kitti
 from edge_buffet.lab.env import BuffetEnv
@@ -81,6 +83,12 @@ def main() -> None:
     print(f"\n{'learner':<36} {'seconds':>8}  note")
     for label, secs, note in rows:
         print(f"{label:<36} {secs:>8.1f}  {note}")
+    rates = [r[2].split(" steps/s")[0] for r in rows[2:]]
+    row(
+        f"learners on the KITTI split ({frames:,} training frames)",
+        f"probe {rows[0][1]:.1f} s; guided (5 members, 3 rounds x 12 epochs) {rows[1][1]:.0f} s; "
+        f"Rainbow {rates[0]} and the all-action Rainbow {rates[1]} steps/s with one thread",
+    )
 
 
 if __name__ == "__main__":

@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from speedrow import row, verdict
+
 from edge_buffet.data import synth
 from edge_buffet.data.table import differences
 from edge_buffet.lab.build import build_from_portfolio
@@ -70,6 +72,14 @@ def main() -> None:
         print(
             f"{engine_name:<7} {w:>7} {t:>7} {s:8.1f} {base / s:8.2f}x  {'yes' if same else 'NO'}"
         )
+    row(
+        f"`table build --engine ray` vs local, {n} synthetic 480x288 frames, the demo buffet",
+        f"local {base:.1f} s; "
+        + ", ".join(f"{w} worker(s) {s:.1f} s ({base / s:.2f}x)" for _, w, _, s, _ in rows[1:])
+        + f"; identical tables: {'yes' if all(r[4] for r in rows[1:]) else 'NO'}",
+        "identical to local",
+        verdict(all(r[4] for r in rows[1:])),
+    )
 
 
 if __name__ == "__main__":

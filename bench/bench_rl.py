@@ -32,6 +32,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 import torch
+from speedrow import row
+from speedrow import verdict as mark
 
 from edge_buffet.core.latency import load_profile, parse_profile
 from edge_buffet.data.synth import preset, with_overrides, write_dataset
@@ -90,6 +92,12 @@ def main() -> None:
     print(
         f"\nenv steps/s, random policy: raster84 on KITTI {sps_k:,.0f}; rgb84 on synthetic {sps_s:,.0f} (target 50,000)"
     )
+    row(
+        "env steps/s, random policy",
+        f"{sps_k / 1e3:.1f}k (raster84, KITTI), {sps_s / 1e3:.0f}k (rgb84, synthetic)",
+        ">= 50k",
+        mark(min(sps_k, sps_s) >= 50_000, f"{min(sps_k, sps_s) / 1e3:.1f}k"),
+    )
 
     rates = {}
     for threads, precision in ((1, "float32"), (1, "bf16"), (2, "float32"), (2, "bf16")):
@@ -120,6 +128,19 @@ def _projected(rates: dict, sps_s: float, acts: float) -> None:
         total = steps / sps_s + act_steps / acts + updates / ups
         verdict = "met" if total <= 45 * 60 else "NOT met"
         print(f"{threads:>7}  {precision:<9}  {ups:>9.1f}  {total / 60:>13.1f}  {verdict}")
+    for precision in ("float32", "bf16"):
+        one, two = rates[1, precision], rates[2, precision]
+        mins = [
+            (steps / sps_s + act_steps / acts + updates / rates[t, precision]) / 60 for t in (1, 2)
+        ]
+        row(
+            f"Rainbow updates/s (batch 32, fused Adam), {precision}"
+            + (" autocast" if precision == "bf16" else ""),
+            f"{one:.1f} with 1 torch thread, {two:.1f} with 2: the paper's 300k steps "
+            f"({updates // 1000}k updates) in {mins[0]:.0f} / {mins[1]:.0f} min",
+            "<= 45 min",
+            mark(min(mins) <= 45, f"best {min(mins):.0f} min"),
+        )
     print(
         f"(acting {act_steps / acts / 60:.1f} min and env {steps / sps_s / 60:.1f} min of each total; "
         f"bf16 runs the network passes under CPU bfloat16 autocast)"
@@ -252,6 +273,13 @@ def compare_with_plain(seconds: float, shape: tuple[int, int, int] = (3, 4, 51))
     ratio = list(rates.values())[-1] / plain  # the agent as the probe set it up
     verdict = "met" if ratio >= 2 else f"NOT met (missed by {(1 - ratio / 2) * 100:.0f} %)"
     print(f"target: the agent as probed >= 2x the plain loop: {ratio:.2f}x, {verdict}")
+    row(
+        "one C51 update: the agent (as `train`'s start-up probe sets it up) vs a plain PyTorch "
+        "loop (CleanRL style) on the same batch, interleaved",
+        f"{ratio:.2f}x the plain loop ({got.threads} thread(s), {got.precision}, as probed)",
+        ">= 2x",
+        verdict,
+    )
 
 
 def _interleaved_rates(jobs: dict, seconds: float) -> dict[str, float]:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import psutil
+from speedrow import row, verdict
 
 from edge_buffet.core.classes import ClassList
 from edge_buffet.core.detections import Detections, GroundTruth
@@ -66,6 +67,14 @@ def overheads(kitti: Path) -> None:
             f"  scheduler p50 {sch[0]:.3f} p99 {sch[1]:.3f} ms  (target p99 <= 2 ms: "
             f"{'met' if sch[1] <= 2 and pol[1] <= 2 else 'NOT met'})"
         )
+        if spec.endswith(".onnx"):
+            row(
+                f"runtime with the KITTI policy (ONNX, raster84), {rt.stats.frames:,} frames",
+                f"policy p50 {pol[0]:.2f} / p99 {pol[1]:.2f} ms a decision, scheduler p50 "
+                f"{sch[0]:.2f} / p99 {sch[1]:.2f} ms a frame",
+                "p99 <= 2 ms",
+                verdict(sch[1] <= 2 and pol[1] <= 2, f"p99 {max(sch[1], pol[1]):.2f} ms"),
+            )
         if spec.endswith(".onnx"):
             _bare_forward(choice.policy, pol)
 
@@ -182,6 +191,12 @@ def live_view(kitti: Path) -> None:
                 else "without the live view"
             )
             print(f"live view, {label}: scheduler p50 {p50:.3f} p99 {p99:.3f} ms  {what}")
+        (off50, off99), (on50, on99) = (np.mean(result[k], axis=0) for k in (False, True))
+        row(
+            f"the live view (`--serve`, a client in another process), {label}: scheduler "
+            "time a frame with vs without it",
+            f"p50 {on50:.3f} vs {off50:.3f} ms, p99 {on99:.2f} vs {off99:.2f} ms",
+        )
 
 
 def _bare_forward(policy: object, decision: np.ndarray) -> None:
@@ -206,6 +221,56 @@ def _bare_forward(policy: object, decision: np.ndarray) -> None:
         f"p99 {decision[1] / bare[1]:.2f}x (target <= 1.2x: "
         f"{'met' if decision[0] / bare[0] <= 1.2 else 'NOT met'})"
     )
+    ratio = decision[0] / bare[0]
+    row(
+        "a decision (observation, forward, masking) / the bare ONNX forward of the same network",
+        f"p50 {ratio:.2f}x ({decision[0]:.3f} vs {bare[0]:.3f} ms), p99 {decision[1] / bare[1]:.2f}x",
+        "<= 1.2x",
+        verdict(ratio <= 1.2, f"{ratio:.2f}x"),
+    )
+
+
+def quantized(kitti: Path) -> None:
+    """The KITTI policy in float and int8 (``export policy --quantize int8`` on the table of
+    ``kitti``, with its gate on the policy's validation sequences), each decision forward
+    timed side by side (``calibrate --policy``'s interleaved timing; issue 19's target:
+    int8 >= 2x faster at equal argmax)."""
+    import tempfile
+
+    from edge_buffet.lab.calibrate import compare_policies
+    from edge_buffet.rl.export import export_policy
+    from edge_buffet.rl.quantize import Reduction
+
+    src = ROOT / "examples" / "kitti" / "policy-coco.onnx"
+    table = build_from_kitti(kitti)
+    with tempfile.TemporaryDirectory() as tmp:
+        table.save(Path(tmp) / "k.npz")
+        red = Reduction("int8", "fp32", 1024, 0, 0.99, 0.002, Path(tmp) / "k.npz", "kitti-buffet")
+        dst = Path(tmp) / "int8.onnx"
+        try:
+            doc = export_policy(src, dst, reduction=red)
+        except Exception as exc:  # the bundled subset lacks the validation sequences
+            print(f"int8 vs float: not measured ({str(exc).splitlines()[0]})")
+            return
+        flt, q8 = compare_policies([src, dst], runs=3000, warmup=200)
+        check = doc["reduction"]
+        speed = flt.summary.p50 / q8.summary.p50
+        verdict = "met" if speed >= 2 else f"NOT met (missed by {(1 - speed / 2) * 100:.0f} %)"
+        print(
+            f"KITTI policy, decision forward (1 thread, interleaved): float p50 "
+            f"{flt.summary.p50:.3f} ms, int8 p50 {q8.summary.p50:.3f} ms = {speed:.2f}x faster "
+            f"(target >= 2x: {verdict}); argmax agreement {100 * check['argmax_agreement']:.1f} % "
+            f"of {check['validation_observations']} validation observations, validation AP "
+            f"{check['val_ap_float']:.4f} float vs {check['val_ap']:.4f} int8"
+        )
+        row(
+            "KITTI policy int8 (`export policy --quantize int8`) vs float, decision forward",
+            f"{speed:.2f}x faster (p50 {q8.summary.p50:.3f} vs {flt.summary.p50:.3f} ms); argmax "
+            f"{100 * check['argmax_agreement']:.1f} % equal, validation AP "
+            f"{check['val_ap'] - check['val_ap_float']:+.4f}",
+            ">= 2x at equal argmax",
+            verdict(speed >= 2, f"{speed:.2f}x"),
+        )
 
 
 def synthetic_table(frames: int) -> PredictionTable:
@@ -274,6 +339,8 @@ def replay(frames: int) -> None:
         f"{fps:,.0f} frames/s = {fps / 10:,.0f}x real time at 10 fps (target >= 100x: "
         f"{'met' if fps / 10 >= 100 else 'NOT met'}); {lines:,} lines in frames.jsonl"
     )
+    figure = f"{fps:,.0f} frames/s, {fps / 10:,.0f}x real time at 10 fps"
+    target, ok = ">= 100x", fps / 10 >= 100
     rss = np.array(probe.samples)
     if len(rss) > 2:
         ref = rss[1]
@@ -284,6 +351,10 @@ def replay(frames: int) -> None:
             + f"; spread after the first sample {drift:.1f} % (target within +-5 %: "
             f"{'met' if drift <= 10 and abs(rss[-1] - ref) / ref <= 0.05 else 'NOT met'})"
         )
+        figure += f"; RSS {rss.min():.0f}-{rss.max():.0f} MiB throughout ({drift:.1f} % spread)"
+        target += ", RSS +-5 %"
+        ok = ok and drift <= 10 and abs(rss[-1] - ref) / ref <= 0.05
+    row(f"device-clock replay, {rt.stats.frames:,} frames", figure, target, verdict(ok))
 
 
 def main() -> None:
@@ -293,6 +364,7 @@ def main() -> None:
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}")
     overheads(args.kitti)
+    quantized(args.kitti)
     replay(args.frames)
     live_view(args.kitti)
 

@@ -30,6 +30,7 @@ import time
 
 import cv2
 import numpy as np
+from speedrow import row, verdict
 
 from edge_buffet.core.detections import Detections, GroundTruth
 from edge_buffet.core.metrics import frame_ap_settings
@@ -79,6 +80,13 @@ def main() -> None:
     worst = min(r[2] for r in rows)
     print(
         f"slowest condition renders at {worst:.1f} frames/s: target {'met' if worst >= 50 else 'NOT met'}"
+    )
+    row(
+        f"synthetic world at {args.width}x{args.height}, one core",
+        f"render {worst:.0f}-{max(r[2] for r in rows):.0f} frames/s by condition; render and "
+        f"write {min(r[3] for r in rows):.0f}-{max(r[3] for r in rows):.0f}",
+        "render >= 50",
+        verdict(worst >= 50, f"{worst:.1f}"),
     )
 
     rows = []

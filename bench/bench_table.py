@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from speedrow import row, verdict
 
 from edge_buffet import ClassList, Detections, GroundTruth
 from edge_buffet.data.ragged import pack_dets, pack_gt
@@ -80,6 +81,13 @@ def main() -> None:
         f"  file size {size:.1f} MiB, save {t_save:.2f} s, load best {min(times) * 1e3:.0f} ms "
         f"(median {sorted(times)[2] * 1e3:.0f} ms); target well under 1 s: "
         f"{'met' if min(times) < 0.5 else 'NOT met'}"
+    )
+    row(
+        f"prediction table of {args.frames:,} frames, {args.detectors} detectors, an "
+        f"observation on every frame ({size:.0f} MiB)",
+        f"save {t_save:.2f} s, load {min(times) * 1e3:.0f} ms (best of 5)",
+        "load well under 1 s (< 0.5 s)",
+        verdict(min(times) < 0.5, f"{min(times):.2f} s"),
     )
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import os
 import platform
 import subprocess
@@ -16,6 +17,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+from speedrow import MARK  # noqa: E402
+
 BENCHES = [
     "bench_ap.py",
     "bench_table.py",
@@ -24,7 +28,23 @@ BENCHES = [
     "bench_learners.py",
     "bench_runtime.py",
     "bench_latency.py",
+    "bench_evaluate.py",
+    "bench_ray.py",
+    "bench_sweep.py",
 ]
+#: extra arguments per benchmark (besides --kitti where it takes one)
+ARGS = {"bench_ray.py": ["--frames", "50"], "bench_sweep.py": ["--trials", "2"]}
+KITTI = (
+    "bench_ap.py",
+    "bench_rl.py",
+    "bench_runtime.py",
+    "bench_learners.py",
+    "bench_evaluate.py",
+    "bench_sweep.py",
+)
+README = ROOT / "README.md"
+BEGIN = "<!-- speed table: written by make bench (bench/report.py); edit there, not here -->"
+END = "<!-- end of speed table -->"
 
 
 def fingerprint() -> list[str]:
@@ -62,28 +82,69 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kitti", type=Path, default=ROOT / "tests" / "data" / "kitti-tracking")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "REPORT.md")
+    ap.add_argument(
+        "--only", nargs="*", help="run only these benchmarks (the README is left as it is)"
+    )
+    ap.add_argument(
+        "--no-readme", action="store_true", help="leave the README's speed table as it is"
+    )
     args = ap.parse_args()
     parts = ["# Benchmark report\n", "Written by `make bench` (`python bench/report.py`).\n"]
-    parts += ["\n## Machine\n\n", "\n".join(fingerprint()) + "\n"]
-    for name in BENCHES:
-        cmd = [sys.executable, str(ROOT / "bench" / name)]
-        if name in ("bench_ap.py", "bench_rl.py", "bench_runtime.py", "bench_learners.py"):
+    machine = fingerprint()
+    rows: list[dict[str, str]] = []
+    body: list[str] = []
+    for name in args.only or BENCHES:
+        cmd = [sys.executable, str(ROOT / "bench" / name), *ARGS.get(name, [])]
+        if name in KITTI:
             cmd += ["--kitti", str(args.kitti)]
         print(f"running {name} ...", flush=True)
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
         took = time.perf_counter() - t0
-        out = res.stdout.strip() or "(no output)"
+        lines = res.stdout.strip().splitlines()
+        mine = [json.loads(ln[len(MARK) :]) for ln in lines if ln.startswith(MARK)]
+        rows += [{**r, "bench": name} for r in mine]
+        out = "\n".join(ln for ln in lines if not ln.startswith(MARK)) or "(no output)"
         status = "" if res.returncode == 0 else f" (FAILED, exit {res.returncode})"
-        parts.append(
+        if res.returncode:
+            rows.append(
+                {"what": name, "figure": "FAILED", "target": "", "verdict": "", "bench": name}
+            )
+        body.append(
             f"\n## {name}{status}\n\n`{' '.join(['python', 'bench/' + name, *cmd[2:]])}`, "
             f"{took:.0f} s\n\n```text\n{out}\n```\n"
         )
         if res.returncode:
-            parts.append(f"\n```text\n{res.stderr.strip()[-2000:]}\n```\n")
+            body.append(f"\n```text\n{res.stderr.strip()[-2000:]}\n```\n")
         print(out)
+    parts += ["\n## Machine\n\n", "\n".join(machine) + "\n"]
+    parts += ["\n## Summary\n\n", speed_table(rows), *body]
     args.out.write_text("".join(parts))
     print(f"wrote {args.out}")
+    if not args.only and not args.no_readme:
+        write_readme(machine, rows)
+        print(f"wrote the speed table of {README}")
+
+
+def speed_table(rows: list[dict[str, str]]) -> str:
+    """The rows the benchmarks printed as one markdown table: what, figure, target, met."""
+    out = "| what | figure | target | met | bench |\n|---|---|---|---|---|\n"
+    for r in rows:
+        cells = [r["what"], r["figure"], r["target"] or "", r["verdict"] or "", f"`{r['bench']}`"]
+        out += "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |\n"
+    return out
+
+
+def write_readme(machine: list[str], rows: list[dict[str, str]], readme: Path = README) -> None:
+    """The README's speed table (between its markers) from this run, with the machine."""
+    text = readme.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{readme}: no speed-table markers ({BEGIN!r} ... {END!r})")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    facts = "; ".join(m.removeprefix("- ") for m in machine)
+    table = f"\nOne `make bench` run ({facts}):\n\n" + speed_table(rows)
+    readme.write_text(head + BEGIN + "\n" + table + END + tail)
 
 
 if __name__ == "__main__":
