@@ -255,11 +255,11 @@ def quantized(kitti: Path) -> None:
         flt, q8 = compare_policies([src, dst], runs=3000, warmup=200)
         check = doc["reduction"]
         speed = flt.summary.p50 / q8.summary.p50
-        verdict = "met" if speed >= 2 else f"NOT met (missed by {(1 - speed / 2) * 100:.0f} %)"
+        met = "met" if speed >= 2 else f"NOT met (missed by {(1 - speed / 2) * 100:.0f} %)"
         print(
             f"KITTI policy, decision forward (1 thread, interleaved): float p50 "
             f"{flt.summary.p50:.3f} ms, int8 p50 {q8.summary.p50:.3f} ms = {speed:.2f}x faster "
-            f"(target >= 2x: {verdict}); argmax agreement {100 * check['argmax_agreement']:.1f} % "
+            f"(target >= 2x: {met}); argmax agreement {100 * check['argmax_agreement']:.1f} % "
             f"of {check['validation_observations']} validation observations, validation AP "
             f"{check['val_ap_float']:.4f} float vs {check['val_ap']:.4f} int8"
         )
