@@ -11,6 +11,7 @@ import datetime as dt
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -45,6 +46,9 @@ KITTI = (
 README = ROOT / "README.md"
 BEGIN = "<!-- speed table: written by make bench (bench/report.py); edit there, not here -->"
 END = "<!-- end of speed table -->"
+SCALE_BEGIN = "<!-- scale-out figures: written by make bench (bench/report.py) -->"
+SCALE_END = "<!-- end of scale-out figures -->"
+SCALE_BENCHES = ("bench_ray.py", "bench_sweep.py")
 
 
 def fingerprint() -> list[str]:
@@ -53,13 +57,20 @@ def fingerprint() -> list[str]:
     import psutil
 
     cpu = platform.processor() or platform.machine()
+    flags: list[str] = []
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith("model name") and cpu == (
+                platform.processor() or platform.machine()
+            ):
                 cpu = line.split(":", 1)[1].strip()
-                break
+            elif line.startswith("flags") and not flags:
+                have = set(line.split(":", 1)[1].split())
+                flags = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in have]
     except OSError:
         pass
+    if flags:  # what decides bf16's speed (AMX) and the kernels oneDNN picks
+        cpu += f" ({', '.join(flags)})"
     lines = [
         f"- date: {dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')}",
         f"- CPU: {cpu}, {os.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB",
@@ -88,7 +99,18 @@ def main() -> None:
     ap.add_argument(
         "--no-readme", action="store_true", help="leave the README's speed table as it is"
     )
+    ap.add_argument(
+        "--readme-from",
+        type=Path,
+        metavar="REPORT.md",
+        help="run nothing: write the README's tables from a report this script wrote",
+    )
+    ap.add_argument("--readme", type=Path, default=README, help="the README to write")
     args = ap.parse_args()
+    if args.readme_from is not None:
+        write_readme(*rows_of(args.readme_from), args.readme)
+        print(f"wrote the speed tables of {args.readme} from {args.readme_from}")
+        return
     parts = ["# Benchmark report\n", "Written by `make bench` (`python bench/report.py`).\n"]
     machine = fingerprint()
     rows: list[dict[str, str]] = []
@@ -122,8 +144,8 @@ def main() -> None:
     args.out.write_text("".join(parts))
     print(f"wrote {args.out}")
     if not args.only and not args.no_readme:
-        write_readme(machine, rows)
-        print(f"wrote the speed table of {README}")
+        write_readme(machine, rows, args.readme)
+        print(f"wrote the speed tables of {args.readme}")
 
 
 def speed_table(rows: list[dict[str, str]]) -> str:
@@ -135,16 +157,48 @@ def speed_table(rows: list[dict[str, str]]) -> str:
     return out
 
 
+def _between(text: str, begin: str, end: str, content: str, where: Path) -> str:
+    if begin not in text or end not in text:
+        raise SystemExit(f"{where}: no markers {begin!r} ... {end!r}")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return head + begin + "\n" + content + end + tail
+
+
 def write_readme(machine: list[str], rows: list[dict[str, str]], readme: Path = README) -> None:
-    """The README's speed table (between its markers) from this run, with the machine."""
+    """The README's speed table (between its markers) from this run, with the machine, and
+    the rows of the scale-out benchmarks again in *Scaling out* (between its markers)."""
     text = readme.read_text()
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"{readme}: no speed-table markers ({BEGIN!r} ... {END!r})")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
     facts = "; ".join(m.removeprefix("- ") for m in machine)
     table = f"\nOne `make bench` run ({facts}):\n\n" + speed_table(rows)
-    readme.write_text(head + BEGIN + "\n" + table + END + tail)
+    text = _between(text, BEGIN, END, table, readme)
+    if SCALE_BEGIN in text:
+        scale = [r for r in rows if r["bench"] in SCALE_BENCHES]
+        lines = "".join(f"- {r['what']}: {r['figure']}.\n" for r in scale)
+        note = f"Measured by the same `make bench` run as *Speed* ({facts}):\n\n{lines}"
+        text = _between(text, SCALE_BEGIN, SCALE_END, note, readme)
+    readme.write_text(text)
+
+
+def rows_of(report: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """The machine lines and the summary rows of a REPORT.md this script wrote."""
+    text = report.read_text()
+    machine = text.split("## Machine\n\n", 1)[1].split("\n\n", 1)[0].splitlines()
+    table = text.split("## Summary\n\n", 1)[1].split("\n\n", 1)[0].splitlines()[2:]
+    rows = []
+    for line in table:
+        cells = [c.replace("\\|", "|").strip() for c in re.split(r"(?<!\\)\|", line)[1:-1]]
+        what, figure, target, verdict, bench = cells
+        rows.append(
+            {
+                "what": what,
+                "figure": figure,
+                "target": target,
+                "verdict": verdict,
+                "bench": bench.strip("`"),
+            }
+        )
+    return machine, rows
 
 
 if __name__ == "__main__":

@@ -61,3 +61,44 @@ def test_a_benchmark_prints_its_speed_rows_and_the_report_writes_them(tmp_path):
     report.write_readme(["- CPU: other"], rows[:1], readme)  # a second run replaces the first
     again = readme.read_text()
     assert again.count(report.BEGIN) == 1 and "(CPU: other)" in again and "a \\| b" not in again
+    # rows read back from a report's summary write the same tables (make bench's README
+    # part alone), and the scale-out rows also go between the Scaling out markers
+    scale = {
+        "what": "ray | sweep",
+        "figure": "local 9 s, Ray 5 s (1.80x)",
+        "target": "same",
+        "verdict": "met",
+        "bench": "bench_sweep.py",
+    }
+    report_md = tmp_path / "REPORT.md"
+    report_md.write_text(
+        "# Benchmark report\n\n## Machine\n\n- CPU: test CPU\n- date: today\n\n## Summary\n\n"
+        + report.speed_table([*rows, scale])
+        + "\n## bench_table.py\n\ntext\n"
+    )
+    machine, back = report.rows_of(report_md)
+    assert machine == ["- CPU: test CPU", "- date: today"] and back == [*rows, scale]
+    readme.write_text(
+        f"a\n{report.BEGIN}\n{report.END}\nb\n{report.SCALE_BEGIN}\nold\n{report.SCALE_END}\nc\n"
+    )
+    done = subprocess.run(  # the command line's way: make bench's README part alone
+        [
+            sys.executable,
+            str(ROOT / "bench" / "report.py"),
+            "--readme-from",
+            str(report_md),
+            "--readme",
+            str(readme),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert f"wrote the speed tables of {readme}" in done.stdout
+    text = readme.read_text()
+    part = text.split(report.SCALE_BEGIN, 1)[1].split(report.SCALE_END, 1)[0]
+    assert part == (
+        "\nMeasured by the same `make bench` run as *Speed* (CPU: test CPU; date: today):\n\n"
+        "- ray | sweep: local 9 s, Ray 5 s (1.80x).\n"
+    )
+    assert text.endswith(f"{report.SCALE_END}\nc\n") and "old" not in text
