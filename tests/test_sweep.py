@@ -184,6 +184,11 @@ def test_a_sweep_runs_here_and_on_ray_alike_and_picks_by_validation(world, capsy
     )
     assert stamps == {n: (out / n / "result.json").stat().st_mtime_ns for n in names}
     assert (out / "sweep.json").read_text() == before and not (out / "rainbow").exists()
+    # threads say how a trial runs, not what it learns: another count is no other trial
+    faster = d / "s4.yaml"
+    faster.write_text(path.read_text().replace("threads: 1\n", "threads: 2\n"))
+    assert cli(f"train --sweep {faster} --out {out}") == 0
+    assert "4 finished already, 0 to run" in capsys.readouterr().err
 
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)

@@ -60,6 +60,9 @@ SWEEP_KEYS = ("grid", "trials", "cpus_per_trial")
 RESERVED = ("out", "resume", "quiet", "sweep", "engine", "address")
 #: options whose value is a path, resolved against the sweep file's folder
 PATH_OPTIONS = ("table", "config")
+#: settings that say how a trial runs, not what it learns: a trial started with one may
+#: go on with another (e.g. begun here with threads auto, resumed on Ray with 1)
+EXECUTION = ("threads",)
 #: what a Ray trial that dies is given: this many more tries
 RAY_RETRIES = 1
 
@@ -246,9 +249,8 @@ def trial_state(t: PolicyTraining) -> str:
             )
         return "new"
     want = _settings(t)
-    diff = sorted(
-        k for k in set(want) | set(have["settings"]) if want.get(k) != have["settings"].get(k)
-    )
+    keys = (set(want) | set(have["settings"])) - set(EXECUTION)
+    diff = sorted(k for k in keys if want.get(k) != have["settings"].get(k))
     if diff:
         k = diff[0]
         raise InputError(
