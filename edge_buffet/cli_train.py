@@ -50,8 +50,8 @@ def train_command(args: argparse.Namespace) -> int:
     for name in ("table", "profile"):
         if getattr(args, name) is None:
             raise InputError(f"train: --{name} is required (or --sweep SWEEP.yaml)")
-    if args.engine != "local" or args.address is not None:
-        raise InputError("train: --engine and --address are for --sweep")
+    if args.engine != "local" or args.address is not None or args.dry_run:
+        raise InputError("train: --engine, --address and --dry-run are for --sweep")
     from edge_buffet.rl.training import PolicyTraining, train_policy
 
     record, singles = train_policy(
@@ -84,6 +84,26 @@ def train_command(args: argparse.Namespace) -> int:
 
 def _stderr(message: str) -> None:
     print(message, file=sys.stderr)
+
+
+def _comparable(source: Any, trainings: list[Any]) -> None:
+    """The trials of one IoU setting compete for its best policy by validation AP: they
+    must be validated alike (table, sequences, buffet, accounting, extrapolation)."""
+    seen: dict[str, tuple[Any, ...]] = {}
+    for t in trainings:
+        how = (
+            str(t.table),
+            tuple(t.val_sequences or ()),
+            tuple(t.detectors or ()),
+            t.accounting,
+            t.extrapolate,
+        )
+        if seen.setdefault(str(t.iou), how) != how:
+            raise InputError(
+                f"{source}: the trials at IoU {t.iou} are validated differently (table, "
+                "validation sequences, detectors, accounting or extrapolation differ), so their "
+                "validation APs do not compare: give each variant its own sweep"
+            )
 
 
 def train_sweep(args: argparse.Namespace) -> int:
@@ -123,6 +143,7 @@ def train_sweep(args: argparse.Namespace) -> int:
         except InputError as exc:
             raise InputError(f"{args.sweep}: trial {trial.name}: {exc}") from None
         trainings.append(t)
+    _comparable(args.sweep, trainings)
     if args.dry_run:
         from edge_buffet.rl.sweep import trial_state
 

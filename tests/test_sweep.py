@@ -19,7 +19,7 @@ from cli_helpers import run as cli
 from test_learn import PROFILE, _world
 
 from edge_buffet.core.errors import InputError
-from edge_buffet.rl.sweep import expand
+from edge_buffet.rl.sweep import _cause, expand
 from edge_buffet.stream.policies import OnnxPolicy
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -110,6 +110,14 @@ def test_a_sweep_file_is_a_grid_crossed_with_a_list_of_trials(tmp_path):
         assert str(err.value).startswith(str(tmp_path / "bad.yaml")) and "\n" not in str(err.value)
 
 
+def test_a_ray_trial_error_is_told_by_its_cause():
+    err = RuntimeError(
+        "\x1b[36mray::ImplicitFunc.train()\x1b[39m (pid=7, ip=10.0.0.1)\nTraceback (most recent "
+        'call last):\n  File "x.py", line 1, in f\n\x1b[31mValueError: boom\x1b[0m\n'
+    )
+    assert _cause(err) == "ValueError: boom"
+
+
 def test_bad_trials_are_refused_before_any_training(world, capsys):
     d = world
     cases = [
@@ -129,6 +137,25 @@ def test_bad_trials_are_refused_before_any_training(world, capsys):
     assert "--steps goes in" in capsys.readouterr().err
     assert cli(f"train --out {d}/x --profile toy") == 2
     assert "--table is required (or --sweep" in capsys.readouterr().err
+    # --dry-run alone would train for real into a run folder: refused
+    assert cli(f"train --table {d}/w.npz --profile {d}/toy.yaml --out {d}/x --dry-run") == 2
+    assert "--dry-run are for --sweep" in capsys.readouterr().err and not (d / "x").exists()
+    # trials of one setting validated on different sequences do not compare: refused
+    folds = _sweep(d, "folds.yaml", "grid:\n  val_sequences: [[s6], [s7]]\n")
+    assert cli(f"train --sweep {folds} --out {d}/folds --dry-run") == 2
+    assert "the trials at IoU coco are validated differently" in capsys.readouterr().err
+    # a run folder that is not this sweep's, or a damaged trial record: refused, untouched
+    path = _sweep(d, "one.yaml", "steps: 10\n")
+    for name, text in (("log.csv", "step\n"), ("trial.json", '{"pid": 1}')):
+        run = d / f"foreign-{name}" / "trial"
+        run.mkdir(parents=True)
+        (run / name).write_text(text)
+        assert cli(f"train --sweep {path} --out {run.parent}") == 2
+        err = capsys.readouterr().err
+        assert ("not this sweep's" in err or "not a sweep trial's record" in err) and "\n" == err[
+            -1
+        ]
+        assert [p.name for p in run.iterdir()] == [name] and (run / name).read_text() == text
 
 
 def test_a_sweep_runs_here_and_on_ray_alike_and_picks_by_validation(world, capsys):
@@ -194,6 +221,10 @@ def test_a_sweep_runs_here_and_on_ray_alike_and_picks_by_validation(world, capsy
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         assert cli(f"train --sweep {path} --out {d}/ray --engine ray --quiet") == 0
+        big = _sweep(d, "big.yaml", "cpus_per_trial: 64\nsteps: 10\n")
+        capsys.readouterr()
+        assert cli(f"train --sweep {big} --out {d}/big --engine ray") == 2
+        assert "cpus_per_trial is 64 but the largest Ray node has 2 CPUs" in capsys.readouterr().err
     finally:
         ray.shutdown()
     for n in names:  # float32 with one thread: the same numbers on either engine

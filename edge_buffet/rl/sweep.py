@@ -242,8 +242,10 @@ def trial_state(t: PolicyTraining) -> str:
     settings."""
     out = Path(t.out)
     have = _read_json(out / "trial.json")
+    if have is not None and not isinstance(have.get("settings"), dict):
+        raise InputError(f"{out / 'trial.json'}: not a sweep trial's record (no settings)")
     if have is None:
-        if (out / "log.csv").exists() or (out / "best.pt").exists():
+        if any((out / f).exists() for f in ("log.csv", "best.pt", "last.pt", "trial.json")):
             raise InputError(
                 f"{out}: a run folder with no trial.json (not this sweep's): give another --out"
             )
@@ -318,26 +320,44 @@ def run_local(
     for i, (name, t, policy) in enumerate(todo, 1):
         try:
             res = run_trial(t, policy, progress)
-        except InputError as exc:
-            errors[name] = str(exc)
-            report(f"trial {i}/{len(todo)} {name} failed: {exc}")
+        except Exception as exc:  # InputError, or torch's / ONNX's: the other trials still run
+            errors[name] = (
+                str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            )
+            report(f"trial {i}/{len(todo)} {name} failed: {errors[name]}")
             continue
         report(_line(name, res, i, len(todo)))
     return errors
 
 
-def _ray_trial(config: dict[str, Any], trials: Sequence[tuple[PolicyTraining, str]]) -> None:
-    """A Ray Tune trainable: trial ``config["trial"]`` of ``trials`` (its InputError is
-    reported, not raised: a bad trial is not tried again)."""
+def _ray_trial(
+    config: dict[str, Any], trials: Sequence[tuple[PolicyTraining, str]], cwd: str
+) -> None:
+    """A Ray Tune trainable: trial ``config["trial"]`` of ``trials``, run in the driver's
+    working folder ``cwd`` (Tune starts it in one of its own; a profile named on the
+    driver's search path is found the same way). Its InputError is reported, not raised:
+    a bad trial is not tried again."""
     from ray import tune
 
     t, policy = trials[config["trial"]]
     try:
+        os.chdir(cwd)
         res = run_trial(t, Path(policy))
     except InputError as exc:
         tune.report({"error": str(exc)})
         return
     tune.report({"val_ap": res["val_ap"], "error": ""})
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _cause(exc: BaseException) -> str:
+    """What a Ray trial's error says at its end (a RayTaskError's first line only names the
+    task; the cause is the traceback's last line), without terminal colours."""
+    lines = [_ANSI.sub("", ln).strip() for ln in str(exc).splitlines()]
+    lines = [ln for ln in lines if ln]
+    return lines[-1][:300] if lines else type(exc).__name__
 
 
 def run_ray(
@@ -349,7 +369,7 @@ def run_ray(
 ) -> dict[str, str]:
     """The trials as Ray Tune trials of ``cpus`` CPUs each (Tune's own files under
     ``out/.tune``). Returns the errors by trial."""
-    from edge_buffet.lab.scale import connect, first_line, import_ray
+    from edge_buffet.lab.scale import connect, import_ray
 
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's console tables: off
     ray = import_ray()
@@ -358,6 +378,15 @@ def run_ray(
     except ImportError:
         raise InputError("--engine ray needs Ray Tune: pip install 'edge-buffet[scale]'") from None
     owned = connect(ray, address)
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    biggest = max((int(n.get("Resources", {}).get("CPU", 0)) for n in nodes), default=0)
+    if cpus > biggest:
+        if owned:
+            ray.shutdown()
+        raise InputError(
+            f"cpus_per_trial is {cpus} but the largest Ray node has {biggest} CPUs: no trial "
+            "could start (lower cpus_per_trial in the sweep file)"
+        )
     finished = [0]
 
     class Lines(tune.Callback):
@@ -371,7 +400,9 @@ def run_ray(
                 report(_line(name, res, finished[0], len(todo)))
 
     try:
-        trainable = tune.with_parameters(_ray_trial, trials=[(t, str(p)) for _, t, p in todo])
+        trainable = tune.with_parameters(
+            _ray_trial, trials=[(t, str(p)) for _, t, p in todo], cwd=os.getcwd()
+        )
         tuner = tune.Tuner(
             tune.with_resources(trainable, {"cpu": cpus}),
             param_space={"trial": tune.grid_search(list(range(len(todo))))},
@@ -389,7 +420,7 @@ def run_ray(
             name = todo[(r.config or {})["trial"]][0]
             metrics = r.metrics or {}
             if r.error is not None:
-                errors[name] = f"its process failed {RAY_RETRIES + 1} times: {first_line(r.error)}"
+                errors[name] = f"its process failed {RAY_RETRIES + 1} times: {_cause(r.error)}"
             elif metrics.get("error"):
                 errors[name] = str(metrics["error"])
         for name, msg in errors.items():
@@ -436,6 +467,9 @@ def run_sweep(
             errors = run_ray(todo, out, sweep.cpus_per_trial, address, report)
         else:
             errors = run_local(todo, report, progress)
+    for name, t, _ in todo:  # e.g. Tune returns after a Ctrl-C with trials unfinished
+        if name not in errors and not (Path(t.out) / "result.json").is_file():
+            errors[name] = "it did not finish (interrupted?)"
     manifest = finish(sweep, out, report)
     if errors:
         first = next(iter(errors))
