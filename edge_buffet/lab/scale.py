@@ -95,6 +95,13 @@ def connect(ray: Any, address: str | None) -> bool:
     return True
 
 
+def largest_node(ray: Any, default: int = 0) -> int:
+    """The CPUs of the biggest live node of the cluster ``ray`` is connected to
+    (``default`` where it reports none)."""
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    return max((int(n.get("Resources", {}).get("CPU", 0)) for n in nodes), default=default)
+
+
 class RayEngine:
     """A Ray connection for one table build: ``with RayEngine(address, workers) as e``.
 
@@ -121,9 +128,7 @@ class RayEngine:
         ctx.enable_progress_bars = False  # the build's own progress bars say it
         ctx.print_on_execution_start = False
         cpus = int(ray.cluster_resources().get("CPU", 1))
-        nodes = [n for n in ray.nodes() if n.get("Alive")]
-        node_cpus = max((int(n.get("Resources", {}).get("CPU", 0)) for n in nodes), default=cpus)
-        self.workers, self.threads = plan(self._workers, cpus, node_cpus)
+        self.workers, self.threads = plan(self._workers, cpus, largest_node(ray, cpus))
         self._cpus = cpus
         return self
 
@@ -210,7 +215,7 @@ class RayEngine:
                     out[key] = [decode(bytes(row[f"d{k}"])) for k in range(n)]
         except Exception as exc:  # Ray's own failures: an actor that cannot start, ...
             raise InputError(
-                f"table build --engine ray: the detectors failed: {first_line(_cause(exc))}"
+                f"table build --engine ray: the detectors failed: {first_line(ray_cause(exc))}"
             ) from None
         return errors
 
@@ -252,7 +257,7 @@ class RayEngine:
             except Exception as exc:  # RayTaskError wrapping the cause, or a lost worker
                 raise InputError(
                     f"table build --engine ray: shard {seqs[i].name} failed {self.attempts} "
-                    f"times: {first_line(_cause(exc))}"
+                    f"times: {first_line(ray_cause(exc))}"
                 ) from None
         table = join_shards([t for t in shards if t is not None])
         table.meta = {"source": source or dataset.source, **_stamp()}
@@ -363,7 +368,7 @@ def _stamp() -> dict[str, str]:
     return {"built": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
 
 
-def _cause(exc: BaseException) -> BaseException:
+def ray_cause(exc: BaseException) -> BaseException:
     """The user's exception inside a Ray error (``RayTaskError.cause``), else ``exc``."""
     cause = getattr(exc, "cause", None)
     return cause if isinstance(cause, BaseException) else exc

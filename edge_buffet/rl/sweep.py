@@ -52,6 +52,7 @@ from edge_buffet.core.errors import InputError
 from edge_buffet.core.fileio import atomic_write, load_yaml
 from edge_buffet.lab.evaluate import SWEEP_MANIFEST as MANIFEST
 from edge_buffet.lab.evaluate import read_sweep as read_manifest
+from edge_buffet.lab.scale import connect, first_line, import_ray, largest_node, ray_cause
 from edge_buffet.rl.training import PolicyTraining
 
 #: keys of a sweep file that are not ``train`` options
@@ -321,9 +322,7 @@ def run_local(
         try:
             res = run_trial(t, policy, progress)
         except Exception as exc:  # InputError, or torch's / ONNX's: the other trials still run
-            errors[name] = (
-                str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            )
+            errors[name] = first_line(exc)
             report(f"trial {i}/{len(todo)} {name} failed: {errors[name]}")
             continue
         report(_line(name, res, i, len(todo)))
@@ -353,9 +352,10 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
 def _cause(exc: BaseException) -> str:
-    """What a Ray trial's error says at its end (a RayTaskError's first line only names the
-    task; the cause is the traceback's last line), without terminal colours."""
-    lines = [_ANSI.sub("", ln).strip() for ln in str(exc).splitlines()]
+    """What a Ray trial's error says at its end: the user's exception inside it
+    (:func:`~edge_buffet.lab.scale.ray_cause`), else the last line of its text (a
+    RayTaskError's first line only names the task), without terminal colours."""
+    lines = [_ANSI.sub("", ln).strip() for ln in str(ray_cause(exc)).splitlines()]
     lines = [ln for ln in lines if ln]
     return lines[-1][:300] if lines else type(exc).__name__
 
@@ -369,8 +369,6 @@ def run_ray(
 ) -> dict[str, str]:
     """The trials as Ray Tune trials of ``cpus`` CPUs each (Tune's own files under
     ``out/.tune``). Returns the errors by trial."""
-    from edge_buffet.lab.scale import connect, import_ray
-
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's console tables: off
     ray = import_ray()
     try:
@@ -378,8 +376,7 @@ def run_ray(
     except ImportError:
         raise InputError("--engine ray needs Ray Tune: pip install 'edge-buffet[scale]'") from None
     owned = connect(ray, address)
-    nodes = [n for n in ray.nodes() if n.get("Alive")]
-    biggest = max((int(n.get("Resources", {}).get("CPU", 0)) for n in nodes), default=0)
+    biggest = largest_node(ray)
     if cpus > biggest:
         if owned:
             ray.shutdown()
