@@ -9,7 +9,7 @@
    objects, only the light differs): the lidar connected-components baseline's AP@0.5
    and the fraction of objects each sensor can see (edge_buffet.data.difficulty).
 3. The drive: the share of frames the ego is stopped and its mean speed over 1,000 drawn
-   12 s sequences; over the demo preset's 32 policy-train and test sequences, the
+   12 s sequences; over the demo preset's sequences 16-47 (16 policy-train, 16 test), the
    pedestrian labels per car and what blocking costs a perfect detector: the per-frame
    AP of the ground truth of k frames ago (k = 1..3), and of a big model's credit under
    eq. 1 at 10 Hz on the Xavier profile (it blocks 3 frames: a decision frame gets its
@@ -130,7 +130,7 @@ def drive() -> None:
         f"\nthe drive (default Driving, 1,000 sequences of 12 s): {100 * stopped:.1f} % of frames "
         f"stopped, mean speed {speed:.2f} m/s ({3.6 * speed:.1f} km/h)"
     )
-    # the demo preset's 32 planned sequences (policy-train and test splits)
+    # the demo preset's sequences 16-47 (16 policy-train, 16 test; not 48-55, added later)
     by: dict[str, list] = {}
     for f in generate(with_overrides(preset("demo"), sequences=48)):
         if f.tags["split"] != "detector-train":
@@ -140,7 +140,7 @@ def drive() -> None:
     people = sum(int((g.labels == SYNTH_CLASSES.label("pedestrian")).sum()) for g in gts)
     cars = sum(int((g.labels == SYNTH_CLASSES.label("car")).sum()) for g in gts)
     print(
-        f"\nthe demo preset's policy-train and test sequences ({len(gts)} frames, "
+        f"\nthe demo preset's sequences 16-47 ({len(gts)} frames, "
         f"{100 * stop.mean():.1f} % stopped): {people / cars:.2f} pedestrian labels per car"
     )
     rows = []

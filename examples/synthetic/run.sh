@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The synthetic experiment (paper Tables III-V) on the demo buffet's table, on a fixed split
-# written down before any training: the 16 policy-train sequences minus four train the
-# policies, those four (policy-train-025, -027, -029, -031: glare, fog, dusk to night, night
-# in rain) validate, the 8 test sequences are only evaluated. Per IoU setting: the paper's
+# written down before any training: policy-train-016 to -031 (each of the demo preset's 8
+# planned mixes twice) train the policies, policy-train-048 to -055 (each mix once) validate,
+# the 16 test sequences are only evaluated. (Validation was 4 of the 16 first ones, glare,
+# fog, dusk to night and night in rain: the small RGB model was the best single there and
+# not on the rest, and every learner picked by it ran that model too often.) Per IoU setting: the paper's
 # Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the guided learner (the
 # default learner of this project: rgb84 + decision state, oracle or rollout target). The
 # learner with the best *validation* AP is exported with --safe as
@@ -16,8 +18,7 @@
 #   LEARNERS=guided-oracle TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
 #   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
 # The lighting heuristic's pair (big lidar when dark, big RGB when bright) was chosen on the
-# 16 policy-train sequences: 0.187 AP@0.5:0.95 there, against 0.157 for the small pair
-# and 0.176 for the best single (`evaluate --sequences 'policy-train-*' --lighting ...`).
+# 24 policy-train sequences: PAIR-FIGURES (`evaluate --sequences 'policy-train-*' --lighting ...`).
 # GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3);
 # MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process).
 set -euo pipefail
@@ -30,8 +31,8 @@ ABLATION=${ABLATION:-1}
 LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout}
 TRAIN_ONLY=${TRAIN_ONLY:-0}
 MAIN=${MAIN:-1}
-VAL=policy-train-025,policy-train-027,policy-train-029,policy-train-031
-TRAIN=policy-train-016,policy-train-017,policy-train-018,policy-train-019,policy-train-020,policy-train-021,policy-train-022,policy-train-023,policy-train-024,policy-train-026,policy-train-028,policy-train-030
+VAL=$(printf 'policy-train-%03d,' $(seq 48 55)); VAL=${VAL%,}
+TRAIN=$(printf 'policy-train-%03d,' $(seq 16 31)); TRAIN=${TRAIN%,}
 OUT=examples/synthetic
 [ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' first" >&2; exit 2; }
 common=(--table "$TABLE" --profile jetson-agx-xavier --train-sequences "$TRAIN" --val-sequences "$VAL" --quiet)
