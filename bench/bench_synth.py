@@ -3,8 +3,9 @@
     .venv/bin/python bench/bench_synth.py [--frames 150] [--width 480 --height 288]
 
 1. Frames per second of rendering (RGB + lidar + ground truth) per condition, on one
-   core (OpenCV and BLAS limited to one thread), and of the full write path (PNG
-   encoding and annotations). Target: >= 50 frames/s rendering at 480x288.
+   core (OpenCV and BLAS limited to one thread), and of the full write path (PNG or,
+   as the demo preset writes, JPEG encoding, and annotations). Targets at 480x288:
+   >= 50 frames/s rendering, >= 30 rendering and writing JPEG.
 2. The same scenes rendered by day, at dusk and by night (same seed: same road, same
    objects, only the light differs): the lidar connected-components baseline's AP@0.5
    and the fraction of objects each sensor can see (edge_buffet.data.difficulty).
@@ -70,23 +71,37 @@ def main() -> None:
         t0 = time.perf_counter()
         n = sum(1 for _ in generate(cfg))
         render = n / (time.perf_counter() - t0)
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            write_dataset(cfg, tmp)
-            write = n / (time.perf_counter() - t0)
-        rows.append([name, n, render, write])
-    print(f"\ngeneration at {args.width}x{args.height} (target >= 50 frames/s rendering)")
-    print(format_rows(["condition", "frames", "render fps", "render+write fps"], rows, digits=1))
-    worst = min(r[2] for r in rows)
+        writes = []
+        for fmt in ("png", "jpg"):  # lossless, and the demo preset's JPEG
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                write_dataset(with_overrides(cfg, rgb_format=fmt), tmp)
+                writes.append(n / (time.perf_counter() - t0))
+        rows.append([name, n, render, *writes])
     print(
-        f"slowest condition renders at {worst:.1f} frames/s: target {'met' if worst >= 50 else 'NOT met'}"
+        f"\ngeneration at {args.width}x{args.height} (targets: >= 50 frames/s rendering, >= 30 "
+        "rendering and writing with the demo preset's JPEG)"
+    )
+    print(
+        format_rows(
+            ["condition", "frames", "render fps", "+write png fps", "+write jpg fps"],
+            rows,
+            digits=1,
+        )
+    )
+    worst, worst_jpg = min(r[2] for r in rows), min(r[4] for r in rows)
+    met = worst >= 50 and worst_jpg >= 30
+    print(
+        f"slowest condition renders at {worst:.1f} frames/s, {worst_jpg:.1f} written as JPEG: "
+        f"target {'met' if met else 'NOT met'}"
     )
     row(
         f"synthetic world at {args.width}x{args.height}, one core",
         f"render {worst:.0f}-{max(r[2] for r in rows):.0f} frames/s by condition; render and "
-        f"write {min(r[3] for r in rows):.0f}-{max(r[3] for r in rows):.0f}",
-        "render >= 50",
-        verdict(worst >= 50, f"{worst:.1f}"),
+        f"write {min(r[3] for r in rows):.0f}-{max(r[3] for r in rows):.0f} (PNG), "
+        f"{worst_jpg:.0f}-{max(r[4] for r in rows):.0f} (JPEG)",
+        "render >= 50, render and write (JPEG) >= 30",
+        verdict(met, f"{worst:.1f} / {worst_jpg:.1f}"),
     )
 
     rows = []
