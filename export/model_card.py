@@ -102,27 +102,61 @@ def main() -> None:
         )
     train_min = sum(float(row[-1]) for row in info)
     counts = {c: int(m.sum()) for (_, c), m in cond.items()}
-    # the order of the paper's Table I, checked on these numbers (mean per-frame AP@0.5:0.95)
+    # the order of the paper's Table I, checked on these numbers: mean per-frame AP@0.5:0.95
+    # (the agent's reward) and dataset-level COCO AP@0.5:0.95 (the metric of Table I)
     keys = list(cond)
-    night = {row[0]: row[1 + keys.index(("lighting", "night"))] for row in by_light}
-    coco_col = 2 + 5  # frame AP@0.5:0.95 in table1 rows: name, modality, 3 dataset APs, 0.7, 0.5
-    overall = {row[0]: row[coco_col] for row in table1}
-    checks = [
-        (
-            "big RGB beats big lidar overall",
+    night_rows = cond[("lighting", "night")]
+    n_set = len(t.settings)  # table1 rows: name, modality, dataset APs, frame APs
+    frame_overall = {row[0]: row[2 + n_set + coco] for row in table1}
+    frame_night = {row[0]: row[1 + keys.index(("lighting", "night"))] for row in by_light}
+    dataset_overall = {row[0]: row[2 + coco] for row in table1}
+    dataset_night = {}
+    night_gts = [gts[i] for i in np.flatnonzero(night_rows)]
+    for name in MODELS:
+        d = t.detector(name)
+        night_preds = [t.prediction(d, int(r)) for r in rows[night_rows]]
+        dataset_night[name] = float(
+            dataset_ap_settings(night_gts, night_preds, [t.thresholds[coco]])[0]
+        )
+
+    def ordering(overall: dict[str, float], night: dict[str, float]) -> list[bool]:
+        return [
             overall["resnet50-fpn-rgb"] > overall["resnet50-fpn-lidar"],
-        ),
-        ("small RGB beats small lidar overall", overall["fbnet-rgb"] > overall["fbnet-lidar"]),
-        (
-            "each lidar model beats its RGB twin at night",
+            overall["fbnet-rgb"] > overall["fbnet-lidar"],
             night["resnet50-fpn-lidar"] > night["resnet50-fpn-rgb"]
             and night["fbnet-lidar"] > night["fbnet-rgb"],
-        ),
-        (
-            "each small model is weaker than its big twin",
             overall["fbnet-rgb"] < overall["resnet50-fpn-rgb"]
             and overall["fbnet-lidar"] < overall["resnet50-fpn-lidar"],
-        ),
+        ]
+
+    def figures(overall: dict[str, float], night: dict[str, float]) -> list[str]:
+        def pair(x: dict[str, float], a: str, b: str) -> str:
+            return f"{x[a]:.3f} vs {x[b]:.3f}"
+
+        big, small = ("resnet50-fpn-rgb", "resnet50-fpn-lidar"), ("fbnet-rgb", "fbnet-lidar")
+        return [
+            pair(overall, *big),
+            pair(overall, *small),
+            f"{pair(night, big[1], big[0])}, {pair(night, small[1], small[0])}",
+            f"{pair(overall, small[0], big[0])}, {pair(overall, small[1], big[1])}",
+        ]
+
+    texts = [
+        "big RGB beats big lidar overall",
+        "small RGB beats small lidar overall",
+        "each lidar model beats its RGB twin at night",
+        "each small model is weaker than its big twin",
+    ]
+    checks = [
+        (text, f_ok, f_fig, d_ok, d_fig)
+        for text, f_ok, f_fig, d_ok, d_fig in zip(
+            texts,
+            ordering(frame_overall, frame_night),
+            figures(frame_overall, frame_night),
+            ordering(dataset_overall, dataset_night),
+            figures(dataset_overall, dataset_night),
+            strict=True,
+        )
     ]
     card = [
         "# Demo buffet: model card",
@@ -218,10 +252,15 @@ def main() -> None:
         format_rows(["detector", *(c for _, c in cond)], by_light),
         "```",
         "",
-        "The order of the paper's Table I (Waymo), checked on these numbers (mean per-frame",
-        "AP@0.5:0.95):",
+        "The order of the paper's Table I (Waymo), checked on these numbers at AP@0.5:0.95, as",
+        "the mean per-frame AP (the agent's reward) and as dataset-level COCO AP (the metric of",
+        "Table I):",
         "",
-        *(f"- {text}: {'yes' if ok else '**no**'}" for text, ok in checks),
+        *(
+            f"- {text}: per-frame {'yes' if f_ok else '**no**'} ({f_fig}); dataset-level "
+            f"{'yes' if d_ok else '**no**'} ({d_fig})"
+            for text, f_ok, f_fig, d_ok, d_fig in checks
+        ),
         "",
         "Conditions are not the only thing that differs between these columns: each comes from",
         "other sequences with other traffic. With blocking counted (the Jetson AGX Xavier",
