@@ -66,10 +66,17 @@ def main() -> None:
 
     table1, by_light, info, recipe = [], [], [], []
     coco = t.setting("AP@0.5:0.95")
+    night_idx = np.flatnonzero(cond[("lighting", "night")])
+    night_gts = [gts[i] for i in night_idx]
+    dataset_night = {}  # dataset-level AP@0.5:0.95 on the night frames
     for name, (run, arch, modality) in MODELS.items():
         d = t.detector(name)
         preds = [t.prediction(d, int(r)) for r in rows]
         dap = dataset_ap_settings(gts, preds, list(t.thresholds))
+        night_preds = [preds[i] for i in night_idx]
+        dataset_night[name] = float(
+            dataset_ap_settings(night_gts, night_preds, [t.thresholds[coco]])[0]
+        )
         fap = t.ap_cache[:, d, rows, 0].mean(axis=1)
         table1.append([name, modality, *dap.tolist(), *fap.tolist()])
         per = t.ap_cache[coco, d, rows, 0]
@@ -104,60 +111,39 @@ def main() -> None:
     counts = {c: int(m.sum()) for (_, c), m in cond.items()}
     # the order of the paper's Table I, checked on these numbers: mean per-frame AP@0.5:0.95
     # (the agent's reward) and dataset-level COCO AP@0.5:0.95 (the metric of Table I)
-    keys = list(cond)
-    night_rows = cond[("lighting", "night")]
     n_set = len(t.settings)  # table1 rows: name, modality, dataset APs, frame APs
-    frame_overall = {row[0]: row[2 + n_set + coco] for row in table1}
-    frame_night = {row[0]: row[1 + keys.index(("lighting", "night"))] for row in by_light}
-    dataset_overall = {row[0]: row[2 + coco] for row in table1}
-    dataset_night = {}
-    night_gts = [gts[i] for i in np.flatnonzero(night_rows)]
-    for name in MODELS:
-        d = t.detector(name)
-        night_preds = [t.prediction(d, int(r)) for r in rows[night_rows]]
-        dataset_night[name] = float(
-            dataset_ap_settings(night_gts, night_preds, [t.thresholds[coco]])[0]
-        )
-
-    def ordering(overall: dict[str, float], night: dict[str, float]) -> list[bool]:
-        return [
-            overall["resnet50-fpn-rgb"] > overall["resnet50-fpn-lidar"],
-            overall["fbnet-rgb"] > overall["fbnet-lidar"],
-            night["resnet50-fpn-lidar"] > night["resnet50-fpn-rgb"]
-            and night["fbnet-lidar"] > night["fbnet-rgb"],
-            overall["fbnet-rgb"] < overall["resnet50-fpn-rgb"]
-            and overall["fbnet-lidar"] < overall["resnet50-fpn-lidar"],
-        ]
-
-    def figures(overall: dict[str, float], night: dict[str, float]) -> list[str]:
-        def pair(x: dict[str, float], a: str, b: str) -> str:
-            return f"{x[a]:.3f} vs {x[b]:.3f}"
-
-        big, small = ("resnet50-fpn-rgb", "resnet50-fpn-lidar"), ("fbnet-rgb", "fbnet-lidar")
-        return [
-            pair(overall, *big),
-            pair(overall, *small),
-            f"{pair(night, big[1], big[0])}, {pair(night, small[1], small[0])}",
-            f"{pair(overall, small[0], big[0])}, {pair(overall, small[1], big[1])}",
-        ]
-
-    texts = [
-        "big RGB beats big lidar overall",
-        "small RGB beats small lidar overall",
-        "each lidar model beats its RGB twin at night",
-        "each small model is weaker than its big twin",
+    night_col = 1 + list(cond).index(("lighting", "night"))
+    metrics = {  # metric -> (overall, night) AP by detector
+        "per-frame": (
+            {row[0]: row[2 + n_set + coco] for row in table1},
+            {row[0]: row[night_col] for row in by_light},
+        ),
+        "dataset-level": ({row[0]: row[2 + coco] for row in table1}, dataset_night),
+    }
+    big_rgb, big_lidar = "resnet50-fpn-rgb", "resnet50-fpn-lidar"
+    small_rgb, small_lidar = "fbnet-rgb", "fbnet-lidar"
+    # (what, whether on the night frames, the (better, worse) pairs that must all hold)
+    orders = [
+        ("big RGB beats big lidar overall", False, [(big_rgb, big_lidar)]),
+        ("small RGB beats small lidar overall", False, [(small_rgb, small_lidar)]),
+        (
+            "each lidar model beats its RGB twin at night",
+            True,
+            [(big_lidar, big_rgb), (small_lidar, small_rgb)],
+        ),
+        (
+            "each big model beats its small twin",
+            False,
+            [(big_rgb, small_rgb), (big_lidar, small_lidar)],
+        ),
     ]
-    checks = [
-        (text, f_ok, f_fig, d_ok, d_fig)
-        for text, f_ok, f_fig, d_ok, d_fig in zip(
-            texts,
-            ordering(frame_overall, frame_night),
-            figures(frame_overall, frame_night),
-            ordering(dataset_overall, dataset_night),
-            figures(dataset_overall, dataset_night),
-            strict=True,
-        )
-    ]
+
+    def verdict(metric: str, at_night: bool, pairs: list[tuple[str, str]]) -> str:
+        ap = metrics[metric][at_night]
+        ok = all(ap[a] > ap[b] for a, b in pairs)
+        figures = ", ".join(f"{ap[a]:.3f} vs {ap[b]:.3f}" for a, b in pairs)
+        return f"{metric} {'yes' if ok else '**no**'} ({figures})"
+
     card = [
         "# Demo buffet: model card",
         "",
@@ -171,7 +157,8 @@ def main() -> None:
         "(`profiles/jetson-agx-xavier.yaml`) they borrow by name.",
         "",
         f"Rebuild all of it with `make demo-assets`: on that VM its four trainings took {train_min:.0f}",
-        "minutes, and the data, the exports and the table about 5 more.",
+        "minutes, and the data, the exports and the table about 15 more (3 and 12 on the",
+        "2026-12-17 run).",
         "",
         "## Models",
         "",
@@ -257,9 +244,8 @@ def main() -> None:
         "Table I):",
         "",
         *(
-            f"- {text}: per-frame {'yes' if f_ok else '**no**'} ({f_fig}); dataset-level "
-            f"{'yes' if d_ok else '**no**'} ({d_fig})"
-            for text, f_ok, f_fig, d_ok, d_fig in checks
+            f"- {text}: " + "; ".join(verdict(m, at_night, pairs) for m in metrics)
+            for text, at_night, pairs in orders
         ),
         "",
         "Conditions are not the only thing that differs between these columns: each comes from",
