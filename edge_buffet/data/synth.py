@@ -185,7 +185,7 @@ class SynthConfig:
 #: physical range, 10^4 lux by day to 10-50 lux on a lit street at night, but not its
 #: noise). Night was 0.05 with noise up to 0.07 and low beams reaching 22 m: the demo's
 #: RGB models then lost nothing at night (big RGB 0.315 AP@0.5:0.95 on the test nights,
-#: big lidar 0.311), where on Waymo (the paper) and in every night drive lidar leads
+#: big lidar 0.311), where lidar leads at night in the paper's premise (Waymo)
 _NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.35, "night": 0.02}
 #: the camera's noise, fraction of full scale: GAIN_NOISE[0] by day, plus GAIN_NOISE[1] x
 #: (1 - ambient / 0.5)^2 as the auto-exposure raises the gain in the dark (assumed: a

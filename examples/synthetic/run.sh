@@ -4,10 +4,10 @@
 # planned mixes twice) train the policies, policy-train-048 to -055 (each mix once) validate,
 # the 16 test sequences are only evaluated. (Validation was 4 of the 16 first ones, glare,
 # fog, dusk to night and night in rain: the small RGB model was the best single there and
-# not on the rest, and every learner picked by it ran that model too often.) Per IoU setting: the paper's
-# Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the guided learner (the
-# default learner of this project: rgb84 + decision state, oracle or rollout target). The
-# learner with the best *validation* AP is exported with --safe as
+# not on the rest, and every learner picked by it ran that model too often.) Per IoU
+# setting: the paper's Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the
+# guided learner (the default learner of this project: rgb84 + decision state, oracle or
+# rollout target). The learner with the best *validation* AP is exported with --safe as
 # examples/synthetic/policy-SETTING.onnx (the AP@0.5:0.95 one is also the demo's
 # policy.onnx); then everything is evaluated on the test sequences, and the 2-detector
 # ablation (big RGB, small lidar; paper Table V) the same way. Reruns skip finished runs.
