@@ -362,6 +362,7 @@ def _export_policy(args: argparse.Namespace) -> int:
     _need_torch()
     from edge_buffet.core.fileio import check_writable
     from edge_buffet.rl.export import export_policy
+    from edge_buffet.rl.margin import parse_margin
     from edge_buffet.rl.quantize import Reduction
 
     red = Reduction(
@@ -376,21 +377,26 @@ def _export_policy(args: argparse.Namespace) -> int:
     )  # --quantize with --precision fp16 is refused here, before any work
     check_writable(args.out)
     ckpt = args.run / f"{args.which}.pt" if args.run.is_dir() else args.run
-    res = export_policy(ckpt, args.out, safe=args.safe, reduction=red)
+    margin = parse_margin(args.margin) if args.margin else "auto" if args.safe else "off"
+    if margin != "off" and args.run.suffix.lower() == ".onnx":
+        margin = "off" if args.margin is None else margin  # --safe on an exported policy
+    res = export_policy(ckpt, args.out, safe=args.safe, reduction=red, margin=margin)
+    line = _margin_line(res.get("fallback_margin"))
     if red.active and res["learner"] != "single":
-        print(_reduced_line(args.out, res))
+        print(_reduced_line(args.out, res) + line)
         return 0
     if res["learner"] == "single":
         print(
             f"wrote {args.out}: the policy lost to {res['single']} on its validation sequences "
-            f"({res['stands_in_for']['val_ap']:.4f} < {res['val_ap']:.4f}), so this file always "
-            f"chooses {res['single']} (--safe); {res['setting']}, observation {res['observation']}"
+            f"({res['stands_in_for']['val_ap']:.4f} <= {res['val_ap']:.4f}{line and ', with the best margin'}), "
+            f"so this file always chooses {res['single']} (--safe); {res['setting']}, "
+            f"observation {res['observation']}"
         )
         return 0
     print(
         f"wrote {args.out}: actions {res['actions']}, observation {res['observation']}, {res['setting']}, "
         f"{res['accounting']} accounting; max |Q torch - Q onnx| {res['max_q_diff']:.2e} "
-        f"({res['relative_diff']:.1e} of max |Q| {res['max_q']:.1f}), argmax equal"
+        f"({res['relative_diff']:.1e} of max |Q| {res['max_q']:.1f}), argmax equal{line}"
     )
     if res["lost_to"]:
         _stderr(
@@ -398,6 +404,17 @@ def _export_policy(args: argparse.Namespace) -> int:
             "export with --safe to ship that detector instead"
         )
     return 0
+
+
+def _margin_line(rec: dict[str, Any] | None) -> str:
+    """What ``export policy`` adds to its line of a fallback margin (empty: none)."""
+    if not rec:
+        return ""
+    return (
+        f"; behind {rec['action']} with margin {rec['delta']:.4g} ({rec['chosen'].split(':')[0]}): "
+        f"validation AP {rec['val_ap']:.4f} (without the margin {rec['val_ap_without']:.4f}, "
+        f"{rec['action']} alone {rec['val_ap_fallback']:.4f})"
+    )
 
 
 def _reduced_line(out: object, res: dict[str, Any]) -> str:

@@ -70,6 +70,29 @@ def _world(n_seqs: int = 10, length: int = 60, seed: int = 0) -> PredictionTable
     return PredictionTable.build(ds, sets, max_age=3, images=False)
 
 
+def switching_run(d, train, val):
+    """``d`` with the switching world's table (``w.npz``), the toy profile (``toy.yaml``),
+    a guided policy trained on it through the command line, as a user would (``g/``),
+    and that policy's plain float export (``float.onnx``)."""
+    import yaml
+    from cli_helpers import run as cli
+
+    from edge_buffet.core.latency import profile_to_doc
+
+    _world().save(d / "w.npz")
+    (d / "toy.yaml").write_text(yaml.safe_dump(profile_to_doc(PROFILE)))
+    seqs = f"--train-sequences {','.join(train)} --val-sequences {','.join(val)}"
+    assert (
+        cli(
+            f"train --table {d}/w.npz --profile {d}/toy.yaml --observation raster84 {seqs} "
+            f"--learner guided --rounds 2 --epochs 8 --members 1 --threads 1 --out {d}/g --quiet"
+        )
+        == 0
+    )
+    assert cli(f"export policy --run {d}/g --out {d}/float.onnx") == 0
+    return d
+
+
 @pytest.fixture(scope="module")
 def world():
     return _world()
@@ -215,7 +238,8 @@ def test_guided_learner_trains_exports_and_runs_with_safe_deployment(world, tmp_
     torch.save(st, tmp_path / "lost.pt")
     assert cli(f"export policy --run {tmp_path}/lost.pt --out {tmp_path}/lost.onnx") == 0
     assert "lost to fast alone on its validation sequences" in capsys.readouterr().err
-    assert cli(f"export policy --run {tmp_path}/lost.pt --out {tmp_path}/safe.onnx --safe") == 0
+    safe_cmd = f"export policy --run {tmp_path}/lost.pt --out {tmp_path}/safe.onnx --safe"
+    assert cli(f"{safe_cmd} --margin off") == 0  # the record alone decides
     assert "always chooses fast" in capsys.readouterr().out
     safe = json.loads(onnx.load(str(tmp_path / "safe.onnx")).metadata_props[0].value)
     assert safe["learner"] == "single" and safe["single"] == "fast"

@@ -12,7 +12,7 @@ pytest.importorskip("onnxruntime.quantization")
 onnx = pytest.importorskip("onnx")
 
 from cli_helpers import run as cli  # noqa: E402
-from test_learn import PROFILE, _world  # noqa: E402
+from test_learn import PROFILE, switching_run  # noqa: E402
 
 from edge_buffet.core.fileio import temps_of  # noqa: E402
 from edge_buffet.lab.env import BuffetEnv, play  # noqa: E402
@@ -26,23 +26,7 @@ TRAIN, VAL = ["s0", "s1", "s2", "s3", "s4", "s5"], ["s6", "s7"]
 def trained(tmp_path_factory):
     """A guided policy on the switching world (trained through the command line, as a user
     would) and its float export."""
-    import yaml
-
-    from edge_buffet.core.latency import profile_to_doc
-
-    d = tmp_path_factory.mktemp("quantize")
-    _world().save(d / "w.npz")
-    (d / "toy.yaml").write_text(yaml.safe_dump(profile_to_doc(PROFILE)))
-    seqs = f"--train-sequences {','.join(TRAIN)} --val-sequences {','.join(VAL)}"
-    assert (
-        cli(
-            f"train --table {d}/w.npz --profile {d}/toy.yaml --observation raster84 {seqs} "
-            f"--learner guided --rounds 2 --epochs 8 --members 1 --threads 1 --out {d}/g --quiet"
-        )
-        == 0
-    )
-    assert cli(f"export policy --run {d}/g --out {d}/float.onnx") == 0
-    return d
+    return switching_run(tmp_path_factory.mktemp("quantize"), TRAIN, VAL)
 
 
 def _meta(path):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ import torch
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.fileio import replacing
 from edge_buffet.rl.agent import QValues, agent_from_state, read_checkpoint
+from edge_buffet.rl.margin import AP_TIE, add_margin, choose_margin
 from edge_buffet.rl.quantize import Reduction, reduce_policy, write_meta
 from edge_buffet.stream.policies import POLICY_KEY as KEY
 from edge_buffet.stream.policies import OnnxPolicy, lost_on_validation
@@ -122,37 +124,70 @@ def export_policy(
     seed: int = 0,
     safe: bool = False,
     reduction: Reduction | None = None,
+    margin: float | str = "off",
 ) -> dict[str, Any]:
     """Write the ONNX policy and check it against torch on random observations; with
     ``safe``, a policy that lost to a single detector on its validation sequences is
     written as that single (:func:`export_single`) instead. ``out`` is written only once
     the model has passed the check: a failed export leaves it as it was.
 
+    ``margin`` (``auto`` or a number; ``off``: none): the policy is deployed behind its
+    fallback, the best single detector on its validation sequences
+    (:mod:`edge_buffet.rl.margin`); its validation AP is then the margined policy's.
+
     ``reduction`` (``--quantize int8``, ``--precision fp16``): the checked float model is
     reduced and gated on the validation sequences (:mod:`edge_buffet.rl.quantize`);
     ``checkpoint`` may then be an exported float ONNX policy instead."""
     red = reduction if reduction is not None and reduction.active else None
     if Path(checkpoint).suffix.lower() == ".onnx":
+        if margin != "off":
+            raise InputError(
+                f"--margin needs the run (or its checkpoint), not the exported {checkpoint}"
+            )
         return _reduce_onnx(Path(checkpoint), Path(out), red)
     model, meta = _load_exportable(checkpoint)
     c = int(meta["channels"])
     out = Path(out)
     doc = _policy_doc(meta, c)
-    loser = lost_on_validation(doc)
-    if safe and loser is not None:
-        return {**export_single(out, doc, loser), "lost_to": loser}
-    if red is None:
-        with replacing(out, ".onnx") as tmp:  # renamed onto out once it matches torch
-            check = _write_checked(model, doc, c, tmp, out, samples, seed)
-        return {"path": str(out), **check, "lost_to": loser, **doc}
-    red = dataclasses.replace(  # where the run was trained, unless told otherwise
-        red,
-        table=red.table or meta.get("table"),
-        profile=red.profile or meta.get("profile_file") or meta.get("profile"),
-    )
+    table = (reduction.table if reduction else None) or meta.get("table")
+    profile = (reduction.profile if reduction else None) or meta.get("profile_file")
+    profile = profile or meta.get("profile")
+    if red is not None:  # where the run was trained, unless told otherwise
+        red = dataclasses.replace(red, table=table, profile=profile)
+    if margin == "off":
+        loser = lost_on_validation(doc)
+        if safe and loser is not None:
+            return {**export_single(out, doc, loser), "lost_to": loser}
+        if red is None:
+            with replacing(out, ".onnx") as tmp:  # renamed onto out once it matches torch
+                check = _write_checked(model, doc, c, tmp, out, samples, seed)
+            return {"path": str(out), **check, "lost_to": loser, **doc}
     with tempfile.TemporaryDirectory(prefix="edge-buffet-export.") as work:
         flt = Path(work) / "float.onnx"
         check = _write_checked(model, doc, c, flt, out, samples, seed)
+        if margin != "off":
+            rec = choose_margin(flt, doc, margin, table, profile, str(checkpoint))
+            doc = {
+                **doc,
+                "val_ap": rec["val_ap"],
+                "values": f"{doc['values']}, plus {rec['delta']:g} on {rec['action']} "
+                "(the fallback margin)",
+                "fallback_margin": rec,
+            }
+            # lost when the margin, chosen without a sequence, does not beat the
+            # fallback on it (leave-one-out): the pooled figure is the choice's own
+            behind = rec["val_ap_leave_one_out"] <= rec["val_ap_fallback"] + AP_TIE
+            loser = rec["action"] if behind else lost_on_validation(doc)
+            if safe and loser is not None:
+                return {**export_single(out, doc, loser), "lost_to": loser}
+            add_margin(flt, doc["actions"], rec["action"], rec["delta"])
+            write_meta(flt, doc)
+        else:
+            loser = lost_on_validation(doc)
+        if red is None:
+            with replacing(out, ".onnx") as tmp:
+                shutil.copyfile(flt, tmp)
+            return {"path": str(out), **check, "lost_to": loser, **doc}
         small = reduce_policy(flt, out, doc, red, str(checkpoint))
     return {"path": str(out), **check, "lost_to": loser, **small}
 

@@ -88,26 +88,31 @@ class Reduction:
 # ------------------------------------------------------------------------ environments
 
 
-def policy_envs(doc: dict[str, Any], red: Reduction, what: str) -> tuple[Any, Any]:
+def policy_envs(
+    doc: dict[str, Any],
+    table: str | Path | None,
+    profile: str | Path | None,
+    what: str,
+    purpose: str,
+) -> tuple[Any, Any]:
     """The environments of the policy described by ``doc`` (its metadata): its training
-    sequences and its validation ones, on ``red``'s table and profile or those ``doc``
-    records; ``what`` names the policy in errors."""
+    sequences and its validation ones, on ``table`` and ``profile`` or those ``doc``
+    records; ``what`` names the policy in errors, ``purpose`` what the envs are for
+    (``check --quantize int8``, ``choose --margin``)."""
     from edge_buffet.core.latency import load_profile
     from edge_buffet.data.table import PredictionTable
     from edge_buffet.lab.env import BuffetEnv
 
-    table_path, profile_name = red.table or doc.get("table"), red.profile or doc.get("profile")
+    table_path, profile_name = table or doc.get("table"), profile or doc.get("profile")
     if not table_path or not profile_name:
         missing = " and ".join(
             f"--{n}" for n, v in (("table", table_path), ("profile", profile_name)) if not v
         )
-        raise InputError(
-            f"{what} records no table or profile to check --{red.label} on: give {missing}"
-        )
+        raise InputError(f"{what} records no table or profile to {purpose} on: give {missing}")
     train, val = doc.get("train_sequences"), doc.get("val_sequences")
     if not train or not val:
         raise InputError(f"{what} records no training and validation sequences to check on")
-    table, profile = PredictionTable.load(table_path), load_profile(profile_name)
+    tab, prof = PredictionTable.load(table_path), load_profile(profile_name)
     kw: dict[str, Any] = dict(
         detectors=doc["actions"],
         setting=doc["setting"],
@@ -117,8 +122,8 @@ def policy_envs(doc: dict[str, Any], red: Reduction, what: str) -> tuple[Any, An
         age_scale=doc.get("age_scale"),
     )
     return (
-        BuffetEnv(table, profile, sequences=list(train), **kw),
-        BuffetEnv(table, profile, sequences=list(val), **kw),
+        BuffetEnv(tab, prof, sequences=list(train), **kw),
+        BuffetEnv(tab, prof, sequences=list(val), **kw),
     )
 
 
@@ -290,7 +295,7 @@ def reduce_policy(
     ``doc``) to ``out`` once it passes :func:`gate`; returns its metadata. ``out`` is
     left as it was, with no temporary file beside it, when anything fails."""
     out = Path(out)
-    train_env, val_env = policy_envs(doc, red, what)
+    train_env, val_env = policy_envs(doc, red.table, red.profile, what, f"check --{red.label}")
     t0 = time.perf_counter()
     with replacing(out, ".onnx") as tmp:
         if red.quantize is not None:

@@ -7,7 +7,9 @@
 # not on the rest, and every learner picked by it ran that model too often.) Per IoU
 # setting: the paper's Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the
 # guided learner (the default learner of this project: rgb84 + decision state, oracle or
-# rollout target). The learner with the best *validation* AP is exported with --safe as
+# rollout target). Each is exported behind its fallback, the best single detector on the
+# validation sequences, with the margin chosen there (--margin auto); the learner with the
+# best *validation* AP so deployed is exported with --safe as
 # examples/synthetic/policy-SETTING.onnx (the AP@0.5:0.95 one is also the demo's
 # policy.onnx); then everything is evaluated on the test sequences, and the 2-detector
 # ablation (big RGB, small lidar; paper Table V) the same way. Reruns skip finished runs.
@@ -23,7 +25,8 @@
 # RGB when bright, and 0.183 for the best single, big lidar (`evaluate --sequences
 # 'policy-train-*' --lighting ...`).
 # GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3);
-# MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process).
+# MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process); OUT
+# writes the policies and results elsewhere (the demo's policy.onnx is then left alone).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
@@ -36,7 +39,7 @@ TRAIN_ONLY=${TRAIN_ONLY:-0}
 MAIN=${MAIN:-1}
 VAL=$(printf 'policy-train-%03d,' $(seq 48 55)); VAL=${VAL%,}
 TRAIN=$(printf 'policy-train-%03d,' $(seq 16 31)); TRAIN=${TRAIN%,}
-OUT=examples/synthetic
+OUT=${OUT:-examples/synthetic}  # where the shipped policies and results go
 [ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' first" >&2; exit 2; }
 common=(--table "$TABLE" --profile jetson-agx-xavier --train-sequences "$TRAIN" --val-sequences "$VAL" --quiet)
 mkdir -p "$RUNS/policies"
@@ -63,7 +66,7 @@ train_set() {  # TAG DETECTORS(or empty) LEARNERS...: train, export, pick the be
       fi
       [ "$TRAIN_ONLY" = 1 ] && continue
       local policy="$RUNS/policies/$tag-$name-$iou.onnx"
-      $PY -m edge_buffet export policy --run "$run" --out "$policy" 2>/dev/null
+      $PY -m edge_buffet export policy --run "$run" --out "$policy" --margin auto 2>/dev/null
       evals+=(--policy "$policy")
       local ap; ap=$(val_ap "$policy")
       echo "$tag $iou $name: validation AP $ap"
@@ -81,7 +84,7 @@ train_set() {  # TAG DETECTORS(or empty) LEARNERS...: train, export, pick the be
 }
 
 learners=(
-  "rainbow|--observation rgb84 --discount decision --config $OUT/config.yaml"
+  "rainbow|--observation rgb84 --discount decision --config examples/synthetic/config.yaml"
   "guided-oracle|--observation rgb84+state --learner guided --target oracle --threads 1 --rounds ${GUIDED_ROUNDS:-3}"
   "guided-rollout|--observation rgb84+state --learner guided --target rollout --threads 1 --rounds ${GUIDED_ROUNDS:-3}"
 )
@@ -90,7 +93,7 @@ evals=()
 [ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || $PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
     --probe-train "$TRAIN,$VAL" --lighting resnet50-fpn-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar \
     "${evals[@]}" --out "$OUT/results-4models"
-[ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || [ ! -f "$OUT/policy-coco.onnx" ] || cp "$OUT/policy-coco.onnx" edge_buffet/assets/demo/policy.onnx
+[ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || [ "$OUT" != examples/synthetic ] || [ ! -f "$OUT/policy-coco.onnx" ] || cp "$OUT/policy-coco.onnx" edge_buffet/assets/demo/policy.onnx
 if [ "$ABLATION" = 1 ]; then
   evals=()
   train_set 2models resnet50-fpn-rgb,fbnet-lidar "${learners[1]}"
