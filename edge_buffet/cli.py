@@ -377,9 +377,7 @@ def _export_policy(args: argparse.Namespace) -> int:
     )  # --quantize with --precision fp16 is refused here, before any work
     check_writable(args.out)
     ckpt = args.run / f"{args.which}.pt" if args.run.is_dir() else args.run
-    margin = parse_margin(args.margin) if args.margin else "auto" if args.safe else "off"
-    if margin != "off" and args.run.suffix.lower() == ".onnx":
-        margin = "off" if args.margin is None else margin  # --safe on an exported policy
+    margin = parse_margin(args.margin) if args.margin else "off"
     res = export_policy(ckpt, args.out, safe=args.safe, reduction=red, margin=margin)
     line = _margin_line(res.get("fallback_margin"))
     if red.active and res["learner"] != "single":
@@ -413,7 +411,8 @@ def _margin_line(rec: dict[str, Any] | None) -> str:
     return (
         f"; behind {rec['action']} with margin {rec['delta']:.4g} ({rec['chosen'].split(':')[0]}): "
         f"validation AP {rec['val_ap']:.4f} (without the margin {rec['val_ap_without']:.4f}, "
-        f"{rec['action']} alone {rec['val_ap_fallback']:.4f})"
+        f"{rec['action']} alone {rec['val_ap_fallback']:.4f}; margin chosen leaving each "
+        f"validation sequence out in turn: {rec['val_ap_leave_one_out']:.4f})"
     )
 
 

@@ -547,16 +547,16 @@ def export_policy(p: Args) -> None:
     add_flag(
         p,
         "--safe",
-        "deploy the policy behind its fallback (the best single detector on its validation "
-        "sequences, --margin auto) and, if it still lost to a single detector there, write "
-        "that detector as the policy instead (metadata says so)",
+        "if the policy lost to a single detector on its validation sequences (with --margin: "
+        "the margined policy), write that detector as the policy instead (metadata says so)",
     )
     p.add_argument(
         "--margin",
         metavar="auto|off|DELTA",
-        help="follow the policy only where its choice scores more than DELTA above the "
-        "fallback's (in the network's units); auto: the best of a grid on the validation "
-        "sequences (default with --safe; off otherwise)",
+        help="deploy the policy behind its fallback, the best single detector on its "
+        "validation sequences: follow it only where its choice scores more than DELTA above "
+        "the fallback's (in the network's units); auto: the best of a grid on the validation "
+        "sequences (default: off)",
     )
     add_out(p)
     _export_reduction(p)

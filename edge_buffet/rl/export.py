@@ -174,9 +174,7 @@ def export_policy(
                 "(the fallback margin)",
                 "fallback_margin": rec,
             }
-            # lost when the margin, chosen without a sequence, does not beat the
-            # fallback on it (leave-one-out): the pooled figure is the choice's own
-            behind = rec["val_ap_leave_one_out"] <= rec["val_ap_fallback"] + AP_TIE
+            behind = rec["val_ap"] <= rec["val_ap_fallback"] + AP_TIE
             loser = rec["action"] if behind else lost_on_validation(doc)
             if safe and loser is not None:
                 return {**export_single(out, doc, loser), "lost_to": loser}

@@ -13,12 +13,18 @@ guided learner). ``--margin auto`` chooses it on the validation sequences: the f
 policy is played there once, the gaps ``q(s, a*) - q(s, fallback)`` of the decisions where
 it leaves the fallback give a grid (0 and their 5th..95th percentiles), each margin on the
 grid is played over the same sequences, and the one with the highest validation AP is
-kept (of equals, the larger: closer to the fallback). That AP is optimistic: the margin
-was chosen on the sequences it is scored on. So the choice is also made leave one
-sequence out (the margin chosen on the other validation sequences, scored on the one left
-out, for each in turn), and a policy whose leave-one-out AP does not beat the fallback
-alone is said to have lost (``--safe`` then writes the fallback instead). The test
-sequences are never played.
+kept (of equals, the larger: closer to the fallback). A policy that does not beat the
+fallback alone with it is said to have lost (``--safe`` then writes the fallback instead).
+That AP is optimistic: the margin was chosen on the sequences it is scored on. So the
+record also holds a leave-one-sequence-out estimate (the margin chosen on the other
+validation sequences, scored on the one left out, for each in turn). The test sequences
+are never played.
+
+Measured (``examples/*/run.sh`` with ``--margin auto`` in the exports, 2026-12-17): the
+margin chosen on validation did not carry over to the test sequences, on the synthetic
+table (guided learner behind big lidar: +0.015 on validation, -0.008 on test) nor on
+KITTI (below the unmargined policies on test at every IoU setting); so it is off unless
+asked for.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ SETTINGS=${SETTINGS:-coco 0.5 0.7}
 TRAIN=0000,0001,0002,0003,0004
 VAL=0005,0006
 TEST=0007,0008,0009,0010
-OUT=examples/kitti
+OUT=${OUT:-examples/kitti}  # where the shipped policies and results go (to try a change)
 [ -f "$TABLE" ] || $PY -m edge_buffet table build --from kitti --root "$ROOT" --out "$TABLE" --quiet
 common=(--table "$TABLE" --profile kitti-buffet --train-sequences "$TRAIN" --val-sequences "$VAL" --quiet)
 mkdir -p "$RUNS/kitti-policies"
@@ -26,8 +26,8 @@ evals=()
 for iou in $SETTINGS; do
   # name | train arguments (the paper's Rainbow on raster84; the others with the decision state)
   runs=(
-    "rainbow-decision-$iou|--observation raster84 --discount decision --config $OUT/config.yaml"
-    "rainbow-frame-$iou|--observation raster84 --discount frame --config $OUT/config.yaml"
+    "rainbow-decision-$iou|--observation raster84 --discount decision --config examples/kitti/config.yaml"
+    "rainbow-frame-$iou|--observation raster84 --discount frame --config examples/kitti/config.yaml"
     "rainbowall-$iou|--observation raster84+state-noimage --learner rainbow-all --steps 30000 --threads 1"
     "guided-rollout-$iou|--observation raster84+state-noimage --learner guided --target rollout --threads 1"
     "guided-oracle-$iou|--observation raster84+state-noimage --learner guided --target oracle --threads 1"

@@ -7,9 +7,7 @@
 # not on the rest, and every learner picked by it ran that model too often.) Per IoU
 # setting: the paper's Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the
 # guided learner (the default learner of this project: rgb84 + decision state, oracle or
-# rollout target). Each is exported behind its fallback, the best single detector on the
-# validation sequences, with the margin chosen there (--margin auto); the learner with the
-# best *validation* AP so deployed is exported with --safe as
+# rollout target). The learner with the best *validation* AP is exported with --safe as
 # examples/synthetic/policy-SETTING.onnx (the AP@0.5:0.95 one is also the demo's
 # policy.onnx); then everything is evaluated on the test sequences, and the 2-detector
 # ablation (big RGB, small lidar; paper Table V) the same way. Reruns skip finished runs.
@@ -66,7 +64,7 @@ train_set() {  # TAG DETECTORS(or empty) LEARNERS...: train, export, pick the be
       fi
       [ "$TRAIN_ONLY" = 1 ] && continue
       local policy="$RUNS/policies/$tag-$name-$iou.onnx"
-      $PY -m edge_buffet export policy --run "$run" --out "$policy" --margin auto 2>/dev/null
+      $PY -m edge_buffet export policy --run "$run" --out "$policy" 2>/dev/null
       evals+=(--policy "$policy")
       local ap; ap=$(val_ap "$policy")
       echo "$tag $iou $name: validation AP $ap"
