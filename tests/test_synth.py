@@ -185,7 +185,7 @@ def test_fewer_lidar_beams_thin_the_returns_and_leave_the_camera_alone():
 def test_demo_preset_splits_hold_every_light():
     cfg = preset("demo")
     assert cfg.lidar_beams == 16 and cfg.conditions is not None
-    for split, count in (("policy-train", 24), ("test", 16)):
+    for split, count in (("policy-train", 56), ("test", 16)):
         conds = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == split]
         assert None not in conds and len(conds) == count
         assert {level for c in conds if c for _, level in c.lighting} == {"day", "dusk", "night"}
@@ -193,9 +193,12 @@ def test_demo_preset_splits_hold_every_light():
         assert any(c.glare for c in conds if c) and any(c.tunnels for c in conds if c)
     train = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == "detector-train"]
     assert train == [None] * 16  # drawn from the seed
-    # the 8 policy-train sequences appended last (the synthetic example's validation) hold
-    # each planned mix once
-    assert cfg.splits[48:] == ("policy-train",) * 8 and len(set(cfg.conditions[48:])) == 8
+    # the 40 policy-train sequences appended after the test ones hold each planned mix
+    # five times, once in every block of 8 (the synthetic example trains on 16-31 and
+    # 56-79 and validates on 48-55 and 80-87)
+    assert cfg.splits[48:] == ("policy-train",) * 40 and len(cfg.splits) == 88
+    for block in range(48, 88, 8):
+        assert cfg.conditions[block : block + 8] == cfg.conditions[16:24]
 
 
 def test_urban_driving_stops_often_and_traffic_waits_with_the_ego():

@@ -220,17 +220,20 @@ def preset(name: str, seed: int = 0) -> SynthConfig:
         # (DEMO_PLAN, twice per split) so both splits hold every light and weather twice (one
         # 12 s drive per mix left a split's per-condition figures to one scene), then 8 more
         # policy-training sequences, one per mix (48-55: examples/synthetic validates on
-        # them, so validation holds every mix; sequences 0-47 are as they were without
-        # them); a 16-beam lidar (a VLP-16-class sensor, as on many Jetson robots); RGB as
-        # JPEG keeps the 6,720 frames near 400 MB.
+        # them, so validation holds every mix), then 32 more, four per mix (56-87: with
+        # 24 sequences the learned policies won on validation and lost on test, so they
+        # get more drives to learn from and to be validated on); each block appended
+        # leaves the sequences before it byte for byte as they were. A 16-beam lidar (a
+        # VLP-16-class sensor, as on many Jetson robots); RGB as JPEG keeps the 10,560
+        # frames near 650 MB.
         n_plan = len(DEMO_PLAN)
         splits = (
             ("detector-train",) * 16
             + ("policy-train",) * 2 * n_plan
             + ("test",) * 2 * n_plan
-            + ("policy-train",) * n_plan
+            + ("policy-train",) * 5 * n_plan
         )
-        plan: tuple[Conditions | None, ...] = (None,) * 16 + DEMO_PLAN * 5
+        plan: tuple[Conditions | None, ...] = (None,) * 16 + DEMO_PLAN * 9
         return SynthConfig(
             len(splits), 120, seed, 480, 288, splits, plan, rgb_format="jpg", lidar_beams=16
         )

@@ -24,7 +24,8 @@
 # 'policy-train-*' --lighting ...`).
 # GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3);
 # MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process); OUT
-# writes the policies and results elsewhere (the demo's policy.onnx is then left alone).
+# writes the policies and results elsewhere (the demo's policy.onnx is then left alone);
+# TRAIN and VAL (comma-separated sequence names) replace the split.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
@@ -35,8 +36,8 @@ ABLATION=${ABLATION:-1}
 LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout}
 TRAIN_ONLY=${TRAIN_ONLY:-0}
 MAIN=${MAIN:-1}
-VAL=$(printf 'policy-train-%03d,' $(seq 48 55)); VAL=${VAL%,}
-TRAIN=$(printf 'policy-train-%03d,' $(seq 16 31)); TRAIN=${TRAIN%,}
+VAL=${VAL:-$(printf 'policy-train-%03d,' $(seq 48 55))}; VAL=${VAL%,}
+TRAIN=${TRAIN:-$(printf 'policy-train-%03d,' $(seq 16 31))}; TRAIN=${TRAIN%,}
 OUT=${OUT:-examples/synthetic}  # where the shipped policies and results go
 [ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' first" >&2; exit 2; }
 common=(--table "$TABLE" --profile jetson-agx-xavier --train-sequences "$TRAIN" --val-sequences "$VAL" --quiet)
