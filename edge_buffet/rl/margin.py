@@ -61,9 +61,9 @@ def parse_margin(text: str) -> float | str:
 
 def fallback_of(doc: dict[str, Any], what: str) -> str:
     """The best single detector of a policy's validation record (``val_singles``)."""
-    singles = doc.get("val_singles") or {}
-    scored = {k: float(v) for k, v in singles.items() if isinstance(v, (int, float))}
-    scored = {k: v for k, v in scored.items() if k in doc["actions"]}
+    from edge_buffet.stream.policies import recorded_singles
+
+    scored = {k: v for k, v in recorded_singles(doc).items() if k in doc["actions"]}
     if not scored:
         raise InputError(
             f"{what} records no validation AP of the single detectors: cannot pick the "

@@ -338,6 +338,17 @@ class OnnxPolicy:
         return one
 
 
+def recorded_singles(doc: Mapping[str, object]) -> dict[str, float]:
+    """The numeric entries of a metadata document's ``val_singles`` record (each single
+    detector's AP on the policy's validation sequences); empty when there is none."""
+    raw = doc.get("val_singles")
+    return {
+        str(k): float(v)
+        for k, v in (raw.items() if isinstance(raw, Mapping) else ())
+        if isinstance(v, (int, float))
+    }
+
+
 def lost_on_validation(meta: PolicyMeta | Mapping[str, object]) -> str | None:
     """The single detector that beat a policy on the policy's own validation sequences
     (as recorded in its metadata by ``export policy``: a policy's :class:`PolicyMeta`, or
@@ -345,13 +356,9 @@ def lost_on_validation(meta: PolicyMeta | Mapping[str, object]) -> str | None:
     if isinstance(meta, PolicyMeta):
         val, singles, learner = meta.val_ap, dict(meta.val_singles), meta.text("learner", "")
     else:
-        raw_val, raw_singles = meta.get("val_ap"), meta.get("val_singles")
+        raw_val = meta.get("val_ap")
         val = float(raw_val) if isinstance(raw_val, (int, float)) else None
-        singles = {
-            str(k): float(v)
-            for k, v in (raw_singles.items() if isinstance(raw_singles, Mapping) else ())
-            if isinstance(v, (int, float))
-        }
+        singles = recorded_singles(meta)
         learner = str(meta.get("learner", ""))
     if not singles or val is None or learner == "single":
         return None
