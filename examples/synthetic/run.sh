@@ -18,10 +18,11 @@
 #   LEARNERS=guided-oracle TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
 #   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
 # The lighting heuristic's pair (big lidar when dark, big RGB when bright) was chosen on the
-# 24 policy-train sequences: 0.189 AP@0.5:0.95 there, against 0.157 for the small pair, 0.183
-# for big lidar when dark and small RGB when bright, 0.178 for small lidar when dark and big
-# RGB when bright, and 0.183 for the best single, big lidar (`evaluate --sequences
-# 'policy-train-*' --lighting ...`).
+# 24 training and validation sequences: 0.189 AP@0.5:0.95 there, against 0.157 for the small
+# pair, 0.183 for big lidar when dark and small RGB when bright, 0.178 for small lidar when
+# dark and big RGB when bright, and 0.183 for the best single, big lidar (`evaluate
+# --sequences "$TRAIN,$VAL" --lighting ...`, when the preset had no policy-train sequences
+# past 55).
 # GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3);
 # MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process); OUT
 # writes the policies and results elsewhere (the demo's policy.onnx is then left alone);
