@@ -13,6 +13,7 @@ import argparse
 import json
 import platform
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +43,38 @@ CONDITIONS = (
 )
 
 
+def training_of(run: Path, onnx_path: Path) -> dict[str, Any]:
+    """How a model was trained: read from its run folder (``checkpoint.pt`` and the
+    ``done`` file of ``export/demo_assets.sh``: wall seconds) when that is here, else from
+    the ``training`` record its ONNX metadata carries (a buffet whose runs were trained
+    on another machine or in an earlier checkout)."""
+    if (run / "checkpoint.pt").is_file():
+        from edge_buffet.zoo.export import training_record
+        from edge_buffet.zoo.train import load_checkpoint
+
+        model, state = load_checkpoint(run / "checkpoint.pt")
+        rec = training_record(model, state, run)
+        rec.update({k: state["args"][k] for k in ("lr", "batch_size", "threads")})
+        if (run / "done").is_file():
+            rec["seconds"] = int((run / "done").read_text().strip())
+        return rec
+    import onnx
+
+    from edge_buffet.detectors.metadata import KEY, parse_metadata
+
+    props = {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
+    if KEY not in props:
+        raise SystemExit(f"{onnx_path}: no edge_buffet metadata")
+    rec = parse_metadata(props[KEY], str(onnx_path)).extra.get("training")
+    need = ("parameters", "iterations", "seconds", "lr", "batch_size", "threads")
+    if not isinstance(rec, dict) or any(k not in rec for k in need):
+        raise SystemExit(
+            f"{run}/checkpoint.pt is missing and {onnx_path} records no training "
+            f"({', '.join(need)}): rerun export/demo_assets.sh"
+        )
+    return rec
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", type=Path, required=True)
@@ -49,9 +82,6 @@ def main() -> None:
     ap.add_argument("--assets", type=Path, required=True)
     ap.add_argument("--data", type=Path, default=Path("build/demo-data"))
     args = ap.parse_args()
-
-    from edge_buffet.zoo.models import count_parameters
-    from edge_buffet.zoo.train import load_checkpoint
 
     t = PredictionTable.load(args.table)
     test = [s for s in t.sequences if s.name.startswith("test-")]
@@ -81,30 +111,28 @@ def main() -> None:
         table1.append([name, modality, *dap.tolist(), *fap.tolist()])
         per = t.ap_cache[coco, d, rows, 0]
         by_light.append([name, *(float(per[m].mean()) if m.any() else "-" for m in cond.values())])
-        model, state = load_checkpoint(args.runs / run / "checkpoint.pt")
-        seconds = int((args.runs / run / "done").read_text().strip())
+        rec = training_of(args.runs / run, args.assets / f"{run}.onnx")
         size = (args.assets / f"{run}.onnx").stat().st_size / 2**20
         info.append(
             [
                 name,
                 arch,
                 modality,
-                count_parameters(model),
+                rec["parameters"],
                 f"{size:.1f}",
-                state["iteration"],
-                f"{seconds / 60:.1f}",
+                rec["iterations"],
+                f"{rec['seconds'] / 60:.1f}",
             ]
         )
-        a = state["args"]
         recipe.append(
             [
                 name,
-                f"{a['lr']:g}",
-                a.get("schedule", "constant"),
-                a.get("roi_samples", 512),
-                a.get("input_scale", 1.0),
-                a["batch_size"],
-                a["threads"],
+                f"{rec['lr']:g}",
+                rec.get("schedule", "constant"),
+                rec.get("roi_samples", 512),
+                rec.get("input_scale", 1.0),
+                rec["batch_size"],
+                rec["threads"],
             ]
         )
     train_min = sum(float(row[-1]) for row in info)

@@ -66,6 +66,17 @@ def test_training_reduces_the_loss_and_resumes(tiny, tmp_path):
     ]
     with pytest.raises(InputError, match="no checkpoint"):
         train(TrainArgs("fbnet-fpn-lite", "rgb", str(tiny), str(tmp_path / "empty")), resume=True)
+    # the exported model says how it was trained: the recipe, the iterations of both
+    # sessions and the seconds their epochs took, read from the run's log
+    from edge_buffet.zoo.export import export_checkpoint
+
+    export_checkpoint(tmp_path / "run" / "checkpoint.pt", tmp_path / "det.onnx")
+    rec = OnnxDetector(tmp_path / "det.onnx").meta.extra["training"]
+    model, _ = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert rec["iterations"] == 24 and rec["parameters"] == count_parameters(model)
+    assert (rec["lr"], rec["batch_size"], rec["threads"], rec["warmup_iters"]) == (1e-3, 2, 1, 4)
+    assert rec["seconds"] == pytest.approx(sum(r["seconds"] for r in lines), abs=0.1)
+    assert rec["seconds"] > 0 and "seed" in rec and "schedule" in rec
 
 
 def test_learning_rate_warms_up_then_follows_the_schedule():

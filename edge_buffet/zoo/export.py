@@ -12,9 +12,11 @@ tie within float noise may swap places in the output order).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -137,6 +139,12 @@ def parity(model: nn.Module, onnx_path: str | Path, frames: Sequence[np.ndarray]
             eager = model([x])[0]
         b, s, lab = sess.run({"images": x[None].numpy()})
         eb, es, el = eager["boxes"].numpy(), eager["scores"].numpy(), eager["labels"].numpy()
+        # a score below float32's normal range is zero to ONNX Runtime where it flushes
+        # subnormals (seen on an AMD EPYC: eager kept a box scored 8.9e-41 that ONNX did
+        # not); such a box is no detection on either side
+        tiny = np.finfo(np.float32).tiny
+        eb, es, el = eb[es >= tiny], es[es >= tiny], el[es >= tiny]
+        b, s, lab = b[s >= tiny], s[s >= tiny], lab[s >= tiny]
         rep.frames += 1
         rep.boxes += len(eb)
         if len(eb) != len(b):
@@ -160,6 +168,41 @@ def parity(model: nn.Module, onnx_path: str | Path, frames: Sequence[np.ndarray]
                 rep.max_box_diff = max(rep.max_box_diff, float(np.abs(b[j] - eb[k]).max()))
                 rep.max_score_diff = max(rep.max_score_diff, float(abs(s[j] - es[k])))
     return rep
+
+
+#: the training settings a detector's ONNX metadata records (``extra.training``)
+TRAINING_FIELDS = (
+    "split",
+    "optimizer",
+    "lr",
+    "weight_decay",
+    "schedule",
+    "warmup_iters",
+    "roi_samples",
+    "input_scale",
+    "batch_size",
+    "threads",
+    "seed",
+)
+
+
+def training_record(model: nn.Module, state: dict[str, Any], run: Path) -> dict[str, Any]:
+    """How a checkpoint was trained, for its ONNX metadata: the recipe (``TRAINING_FIELDS``
+    of its arguments), the iterations done, the parameter count and, where the run's
+    ``log.jsonl`` is beside it, the seconds its epochs took."""
+    from edge_buffet.zoo.models import count_parameters
+
+    args = state.get("args", {})
+    record: dict[str, Any] = {k: args[k] for k in TRAINING_FIELDS if k in args}
+    record["iterations"] = int(state.get("iteration", 0))
+    record["parameters"] = count_parameters(model)
+    log = run / "log.jsonl"
+    if log.is_file():
+        lines = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+        seconds = [r["seconds"] for r in lines if isinstance(r.get("seconds"), (int, float))]
+        if seconds:
+            record["seconds"] = round(float(sum(seconds)), 1)
+    return record
 
 
 def export_checkpoint(
@@ -199,7 +242,11 @@ def export_checkpoint(
             modality,
             (h, w),
             dynamic=dynamic,
-            extra={"arch": state["args"]["arch"], "epochs": state.get("epoch")},
+            extra={
+                "arch": state["args"]["arch"],
+                "epochs": state.get("epoch"),
+                "training": training_record(model, state, Path(checkpoint).parent),
+            },
         )
         report = parity(model, tmp, frames)
         if not report.ok:
