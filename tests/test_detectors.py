@@ -250,6 +250,22 @@ def test_table_from_running_a_portfolio(tmp_path, monkeypatch, capsys):
     assert PredictionTable.load(out).sequences[0].name == "train-000"
     assert main(["table", "build", "--out", str(out)]) == 2
     assert "either --from kitti|coco or --portfolio" in capsys.readouterr().err
+    # --sequences picks sequences of the data set by name or prefix (it was ignored with
+    # --portfolio); a name it lacks, or --detectors (for recorded outputs), is one line
+    both = build_from_portfolio(tmp_path / "buffet.yaml", data, None, work, max_age=1)
+    assert [s.name for s in both.sequences] == ["train-000", "test-001"]
+    some = build_from_portfolio(
+        tmp_path / "buffet.yaml", data, None, work, max_age=1, sequences=["test-*"]
+    )
+    assert [s.name for s in some.sequences] == ["test-001"] and some.num_frames == 12
+    np.testing.assert_array_equal(some.ap_cache, both.ap_cache[:, :, 12:])
+    base = ["table", "build", "--portfolio", str(tmp_path / "buffet.yaml"), "--data", str(data)]
+    assert main([*base, "--sequences", "train-000,val-9", "--out", str(out), "--quiet"]) == 2
+    assert "no sequence 'val-9'" in capsys.readouterr().err
+    assert main([*base, "--splits", "test", "--sequences", "train-000", "--out", str(out)]) == 2
+    assert "no sequence 'train-000' with split test" in capsys.readouterr().err
+    assert main([*base, "--detectors", "fake", "--out", str(out)]) == 2
+    assert "--detectors is for recorded outputs" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("setting", ["fast", "balanced", "accurate"])

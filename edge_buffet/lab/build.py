@@ -107,10 +107,12 @@ def build_from_portfolio(
     providers: Seq[str] = ("cpu",),
     progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
     engine: Any = None,
+    sequences: Iterable[str] | None = None,
 ) -> PredictionTable:
     """A table by running every detector of a portfolio on every frame of a data set.
 
-    ``splits`` keeps only sequences whose frames carry one of these ``split`` tags.
+    ``splits`` keeps only sequences whose frames carry one of these ``split`` tags, and
+    ``sequences`` only those named (in the data set's order).
     Finished sequences are kept in ``work_dir`` (one ``.npz`` per sequence), so an
     interrupted build resumes where it stopped. ``engine``: a
     :class:`~edge_buffet.lab.scale.RayEngine` runs the detectors and computes the table on
@@ -119,7 +121,7 @@ def build_from_portfolio(
     from edge_buffet.data.types import Dataset as _Dataset
     from edge_buffet.detectors import build_portfolio
 
-    spec, dataset, seqs = portfolio_sequences(portfolio, data, splits)
+    spec, dataset, seqs = portfolio_sequences(portfolio, data, splits, sequences)
     detectors = build_portfolio(spec, providers=providers)  # checked here, before any run
     names, modalities = [d.name for d in detectors], [d.modality for d in detectors]
     buffet = _buffet_digest(spec)
@@ -148,9 +150,14 @@ def build_from_portfolio(
 
 
 def portfolio_sequences(
-    portfolio: str | Path, data: str | Path, splits: Iterable[str] | None
+    portfolio: str | Path,
+    data: str | Path,
+    splits: Iterable[str] | None,
+    sequences: Iterable[str] | None = None,
 ) -> tuple[Any, Any, list[Any]]:
-    """The portfolio spec, the data set and its sequences of ``splits`` (all: None)."""
+    """The portfolio spec, the data set and its sequences of ``splits`` named in
+    ``sequences`` (names or prefixes ending in ``*``; all: None); one that matches none
+    is an :class:`InputError`."""
     from edge_buffet.data.coco import read_coco_dataset
     from edge_buffet.detectors.portfolio import load_portfolio
 
@@ -163,6 +170,18 @@ def portfolio_sequences(
         seqs = [s for s in seqs if s.frames and s.frames[0].tags.get("split") in wanted]
         if not seqs:
             raise InputError(f"{path}: no sequence has split {', '.join(sorted(wanted))}")
+    if sequences is not None:  # names, or prefixes ending in * (as evaluate and train take)
+        have = [s.name for s in seqs]
+        keep: set[str] = set()
+        for it in sequences:
+            hit = {n for n in have if n == it or (it.endswith("*") and n.startswith(it[:-1]))}
+            if not hit:
+                where = f" with split {', '.join(sorted(set(splits)))}" if splits else ""
+                raise InputError(
+                    f"{path}: no sequence {it!r}{where} (a name, or a prefix ending in *)"
+                )
+            keep |= hit
+        seqs = [s for s in seqs if s.name in keep]
     return spec, dataset, seqs
 
 
@@ -313,8 +332,20 @@ def _build(
     if portfolio is not None:
         assert data is not None
         work = out.with_name(out.name + ".parts")
+        if detectors is not None:
+            raise InputError(
+                "table build --portfolio runs every detector of the portfolio: "
+                "--detectors is for recorded outputs (write a portfolio of just those)"
+            )
         return build_from_portfolio(
-            portfolio, data, splits, work, max_age, progress=progress, engine=engine
+            portfolio,
+            data,
+            splits,
+            work,
+            max_age,
+            progress=progress,
+            engine=engine,
+            sequences=sequences,
         )
     if source == "kitti":
         assert root is not None
