@@ -15,6 +15,9 @@
    AP of the ground truth of k frames ago (k = 1..3), and of a big model's credit under
    eq. 1 at 10 Hz on the Xavier profile (it blocks 3 frames: a decision frame gets its
    own boxes, the next 3 the previous decision's), while moving and while stopped.
+4. The lidar's beams: over the demo preset's policy-train sequences 16-23 (every 4th
+   frame), the lidar returns inside each labelled (not ignored) box, by box height, for
+   a 16- and an 8-beam sensor (the same scenes: the beam count changes only the lidar).
 """
 
 from __future__ import annotations
@@ -130,6 +133,38 @@ def main() -> None:
         )
     )
     drive()
+    beams()
+
+
+def beams() -> None:
+    rows = []
+    for n in (16, 8):
+        counts: dict[str, list[float]] = {}
+        for f in generate(with_overrides(preset("demo"), sequences=24, lidar_beams=n)):
+            if f.tags["split"] == "detector-train" or f.index % 4:
+                continue
+            hit = f.lidar.any(-1)
+            for box, ignore in zip(f.gt.xyxy, f.gt.ignore, strict=True):
+                if ignore:
+                    continue
+                x0, y0, x1, y1 = np.round(box).astype(int)
+                h = y1 - y0
+                band = (
+                    "< 15 px"
+                    if h < 15
+                    else "15-30 px"
+                    if h < 30
+                    else "30-60 px"
+                    if h < 60
+                    else ">= 60 px"
+                )
+                # each return is drawn 2 pixels wide
+                counts.setdefault(band, []).append(hit[y0 : y1 + 1, x0 : x1 + 1].sum() / 2)
+        for band in ("< 15 px", "15-30 px", "30-60 px", ">= 60 px"):
+            c = np.array(counts.get(band, [np.nan]))
+            rows.append([n, band, len(c), float(np.median(c)), float((c >= 3).mean())])
+    print("\nlidar returns per labelled object, demo preset sequences 16-23, every 4th frame")
+    print(format_rows(["beams", "box height", "objects", "median returns", ">= 3 returns"], rows))
 
 
 def _held(gt: GroundTruth) -> Detections:

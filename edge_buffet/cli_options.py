@@ -864,7 +864,7 @@ def dataset_synth(p: Args) -> None:
         "--lidar-beams",
         type=int,
         choices=[8, 16, 32],
-        help="lidar beams (default 32, or the preset's: the demo and stream presets use 16)",
+        help="lidar beams (default 32, or the preset's: the demo and stream presets use 8)",
     )
     p.add_argument(
         "--lidar-lag",

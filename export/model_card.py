@@ -43,6 +43,17 @@ CONDITIONS = (
 )
 
 
+def cpu_name() -> str:
+    """This machine's CPU as /proc/cpuinfo names it (else the architecture)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{platform.machine()} {line.split(':', 1)[1].strip()}"
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def training_of(run: Path, onnx_path: Path) -> dict[str, Any]:
     """How a model was trained: read from its run folder (``checkpoint.pt`` and the
     ``done`` file of ``export/demo_assets.sh``: wall seconds) when that is here, else from
@@ -57,6 +68,7 @@ def training_of(run: Path, onnx_path: Path) -> dict[str, Any]:
         rec.update({k: state["args"][k] for k in ("lr", "batch_size", "threads")})
         if (run / "done").is_file():
             rec["seconds"] = int((run / "done").read_text().strip())
+        rec.setdefault("machine", cpu_name())  # a run folder here was trained here
         return rec
     import onnx
 
@@ -122,6 +134,7 @@ def main() -> None:
                 f"{size:.1f}",
                 rec["iterations"],
                 f"{rec['seconds'] / 60:.1f}",
+                rec.get("machine", "?"),
             ]
         )
         recipe.append(
@@ -135,7 +148,7 @@ def main() -> None:
                 rec["threads"],
             ]
         )
-    train_min = sum(float(row[-1]) for row in info)
+    train_min = sum(float(row[-2]) for row in info)
     counts = {c: int(m.sum()) for (_, c), m in cond.items()}
     # the order of the paper's Table I, checked on these numbers: mean per-frame AP@0.5:0.95
     # (the agent's reward) and dataset-level COCO AP@0.5:0.95 (the metric of Table I)
@@ -178,15 +191,18 @@ def main() -> None:
         "Four detectors mirroring the paper's buffet, {big, small} x {RGB, lidar}, trained from random",
         "initialisation on the synthetic world's `detector-train` split",
         f"({len(train_seqs)} sequences, {n_train:,} frames of",
-        "`edge-buffet dataset synth --preset demo --seed 0`) on the 2-core development VM",
-        f"({platform.machine()}, CPU only, 2 threads), exported to ONNX with a passing parity check.",
+        "`edge-buffet dataset synth --preset demo --seed 0`) on a 2-core development VM",
+        "(CPU only, 2 threads; which CPU trained each model is in the table below), exported to",
+        "ONNX with a passing parity check.",
         "They are small on purpose, so that all four fit in 30 MB and train on a CPU: they stand in",
         "for the paper's ResNet-50-FPN and FBNet models, whose Jetson AGX Xavier timings",
-        "(`profiles/jetson-agx-xavier.yaml`) they borrow by name.",
+        "(`profiles/jetson-agx-xavier.yaml`) they borrow by name. The lidar models see the demo",
+        "preset's 8-beam lidar; on its 16-beam lidar (until 2026-12-17, see the CHANGELOG) the big",
+        "lidar model was ahead of big RGB per frame, 0.279 vs 0.276 on the test split.",
         "",
-        f"Rebuild all of it with `make demo-assets`: on that VM its four trainings took {train_min:.0f}",
-        "minutes, and the data, the exports and the table about 25 more (the 88-sequence",
-        "data 3.5 and its 72-sequence table 20 on a 2026-12-17 run).",
+        f"Rebuild all of it with `make demo-assets`: its four trainings took {train_min:.0f} minutes",
+        "on those VMs, and the data, the exports and the table about 25 more (on the Xeon, the",
+        "88-sequence data 3.5 and its 72-sequence table 20 on a 2026-12-17 run).",
         "",
         "## Models",
         "",
@@ -200,6 +216,7 @@ def main() -> None:
                 "ONNX MiB",
                 "iterations",
                 "train min",
+                "trained on",
             ],
             info,
         ),
@@ -283,7 +300,8 @@ def main() -> None:
         "",
         "Computed by `python export/model_card.py` from the table written by `edge-buffet table build",
         "--portfolio edge_buffet/assets/demo/portfolio.yaml --data build/demo-data --splits",
-        "policy-train,test`.",
+        f"policy-train,test` (this card's held {len(t.sequences)} of those sequences, every",
+        "test one among them).",
         "",
     ]
     (args.assets / "MODEL_CARD.md").write_text("\n".join(card))

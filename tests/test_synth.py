@@ -184,7 +184,7 @@ def test_fewer_lidar_beams_thin_the_returns_and_leave_the_camera_alone():
 
 def test_demo_preset_splits_hold_every_light():
     cfg = preset("demo")
-    assert cfg.lidar_beams == 16 and cfg.conditions is not None
+    assert cfg.lidar_beams == 8 and preset("stream").lidar_beams == 8 and cfg.conditions is not None
     for split, count in (("policy-train", 56), ("test", 16)):
         conds = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == split]
         assert None not in conds and len(conds) == count
