@@ -18,12 +18,13 @@
 #   LEARNERS=guided-oracle TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
 #   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
 # The lighting heuristic's pair (big lidar when dark, big RGB when bright) was chosen on the
-# 24 training and validation sequences: 0.189 AP@0.5:0.95 there, against 0.157 for the small
-# pair, 0.183 for big lidar when dark and small RGB when bright, 0.178 for small lidar when
-# dark and big RGB when bright, and 0.183 for the best single, big lidar (`evaluate
-# --sequences "$TRAIN,$VAL" --lighting ...`, when the preset had no policy-train sequences
-# past 55).
+# 24 training and validation sequences: 0.172 AP@0.5:0.95 there, against 0.150 for the small
+# pair, 0.156 for big lidar when dark and small RGB when bright, 0.168 for small lidar when
+# dark and big RGB when bright, and 0.168 for the best single, big RGB (`evaluate
+# --sequences "$TRAIN,$VAL" --lighting ...`, on the 8-beam buffet of 2026-12-17).
 # GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3);
+# SKIP_MISSING=1 trains nothing: each setting's selection is among the learners whose runs
+# are finished (e.g. Rainbow in every setting, the guided learners in some);
 # MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process); OUT
 # writes the policies and results elsewhere (the demo's policy.onnx is then left alone);
 # TRAIN and VAL (comma-separated sequence names) replace the split.
@@ -36,6 +37,7 @@ SETTINGS=${SETTINGS:-coco 0.5 0.7}
 ABLATION=${ABLATION:-1}
 LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout}
 TRAIN_ONLY=${TRAIN_ONLY:-0}
+SKIP_MISSING=${SKIP_MISSING:-0}
 MAIN=${MAIN:-1}
 VAL=${VAL:-$(printf 'policy-train-%03d,' $(seq 48 55))}; VAL=${VAL%,}
 TRAIN=${TRAIN:-$(printf 'policy-train-%03d,' $(seq 16 31))}; TRAIN=${TRAIN%,}
@@ -59,6 +61,8 @@ train_set() {  # TAG DETECTORS(or empty) LEARNERS...: train, export, pick the be
       [[ " $LEARNERS " == *" $name "* ]] || continue
       read -r -a args <<< "${spec#*|}"
       local run="$RUNS/$tag-$name-$iou"
+      # SKIP_MISSING=1: select among the runs that are there, train none
+      [ "$SKIP_MISSING" = 1 ] && [ ! -f "$run/best.pt" ] && continue
       if [ -f "$run/last.pt" ]; then  # Rainbow: continue (or say there is nothing to do)
         $PY -m edge_buffet train "${common[@]}" "${det_args[@]}" --iou "$iou" "${args[@]}" --out "$run" --resume
       elif [ ! -f "$run/best.pt" ]; then  # a finished guided run has best.pt and no last.pt
@@ -75,6 +79,7 @@ train_set() {  # TAG DETECTORS(or empty) LEARNERS...: train, export, pick the be
       fi
     done
     [ "$TRAIN_ONLY" = 1 ] && continue
+    [ -n "$best" ] || { echo "$tag $iou: no finished run to select from (SKIP_MISSING)"; continue; }
     echo "$tag $iou: best by validation $best ($best_ap)"
     local shipped="$OUT/policy-$tag-$iou.onnx"
     [ "$tag" = 4models ] && shipped="$OUT/policy-$iou.onnx"
