@@ -274,3 +274,44 @@ def test_hog_on_images_smaller_than_its_window(setting):
     det = OpenCvHogDetector("hog", setting=setting)
     img = np.random.default_rng(0).integers(0, 256, (96, 160, 3)).astype(np.uint8)
     assert len(det.detect(img)) == 0 and len(det.detect(img[:40, :30])) == 0
+
+
+def test_an_engine_build_keeps_each_pass_before_the_next(tmp_path):
+    """With an engine (Ray), the sequences are given to it a pass at a time and each pass's
+    are kept before the next starts: a build that dies in its second pass resumes with the
+    first pass's sequences done."""
+    from edge_buffet.data.synth import preset, write_dataset
+    from edge_buffet.detectors import build_portfolio
+    from edge_buffet.detectors.portfolio import load_portfolio
+    from edge_buffet.lab.build import _run_sequence, build_from_portfolio
+
+    data = tmp_path / "data"
+    write_dataset(preset("tiny", seed=2), data)
+    fake_detector(tmp_path / "fake.onnx", size=(72, 120))
+    (tmp_path / "buffet.yaml").write_text(
+        "classes: [car, pedestrian, cyclist]\ndetectors:\n"
+        "  - {name: fake, modality: rgb, kind: onnx, model: fake.onnx}\n"
+    )
+    local = build_portfolio(load_portfolio(tmp_path / "buffet.yaml"))
+
+    class DiesInItsSecondPass:
+        sequences_per_pass = 1
+
+        def __init__(self) -> None:
+            self.passes: list[list[str]] = []
+
+        def predict(self, spec, providers, seqs, progress):
+            self.passes.append([s.name for s in seqs])
+            if len(self.passes) == 2:
+                raise RuntimeError("the cluster went away")
+            return [_run_sequence(local, s, None) for s in seqs]
+
+    work = tmp_path / "parts"
+    engine = DiesInItsSecondPass()
+    with pytest.raises(RuntimeError, match="went away"):
+        build_from_portfolio(tmp_path / "buffet.yaml", data, None, work, engine=engine)
+    assert engine.passes == [["train-000"], ["test-001"]]
+    assert sorted(p.name for p in work.iterdir()) == ["train-000.npz"]
+    table = build_from_portfolio(tmp_path / "buffet.yaml", data, None, work)  # resumes here
+    fresh = build_from_portfolio(tmp_path / "buffet.yaml", data, None, tmp_path / "fresh")
+    np.testing.assert_array_equal(table.ap_cache, fresh.ap_cache)

@@ -113,8 +113,8 @@ def build_from_portfolio(
 
     ``splits`` keeps only sequences whose frames carry one of these ``split`` tags, and
     ``sequences`` only those named (in the data set's order).
-    Finished sequences are kept in ``work_dir`` (one ``.npz`` per sequence), so an
-    interrupted build resumes where it stopped. ``engine``: a
+    Finished sequences are kept in ``work_dir`` (one ``.npz`` per sequence; an engine's
+    after each of its passes), so an interrupted build resumes where it stopped. ``engine``: a
     :class:`~edge_buffet.lab.scale.RayEngine` runs the detectors and computes the table on
     a Ray cluster, the same table (None: here, one frame at a time).
     """
@@ -133,9 +133,18 @@ def build_from_portfolio(
         _load_partial(work, s.name, names, len(s), h) for s, h in zip(seqs, digests, strict=True)
     ]
     todo = [i for i, c in enumerate(done) if c is None]
+    runs: Iterable[list[tuple[Detections, ...]]]
     if engine is not None:
         del detectors  # the engine makes its own, on the cluster
-        runs = engine.predict(spec, providers, [seqs[i] for i in todo], progress)
+        # a pass at a time, each pass's sequences kept before the next one starts
+        step = max(1, int(engine.sequences_per_pass))
+        runs = (
+            preds
+            for c in range(0, len(todo), step)
+            for preds in engine.predict(
+                spec, providers, [seqs[i] for i in todo[c : c + step]], progress
+            )
+        )
     else:
         runs = (_run_sequence(detectors, seqs[i], progress) for i in todo)
     for i, preds in zip(todo, runs, strict=True):

@@ -142,6 +142,13 @@ class RayEngine:
             self.ray.shutdown()
             self._owned = False
 
+    @property
+    def sequences_per_pass(self) -> int:
+        """How many sequences :meth:`predict` is given at a time by a portfolio build,
+        which keeps each pass's finished sequences before the next pass starts (so an
+        interrupted build loses at most one pass): four per detector actor."""
+        return 4 * self.workers
+
     # ----------------------------------------------------------------------- detectors
 
     def predict(
