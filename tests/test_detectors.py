@@ -169,20 +169,30 @@ def test_portfolio_validation(tmp_path, doc, message):
         parse_portfolio(doc, tmp_path / "p.yaml")
 
 
+def _tiny_buffet(tmp_path: Path, detectors: str) -> Path:
+    """The tiny synthetic preset in tmp_path/data, a fake ONNX model (fake.onnx) and
+    tmp_path/buffet.yaml with these detector lines; returns the data folder."""
+    from edge_buffet.data.synth import preset, write_dataset
+
+    data = tmp_path / "data"
+    write_dataset(preset("tiny", seed=2), data)
+    fake_detector(tmp_path / "fake.onnx", size=(72, 120))
+    (tmp_path / "buffet.yaml").write_text(
+        "classes: [car, pedestrian, cyclist]\ndetectors:\n" + detectors
+    )
+    return data
+
+
 def test_table_from_running_a_portfolio(tmp_path, monkeypatch, capsys):
     from edge_buffet.cli import main
     from edge_buffet.data.synth import preset, write_dataset
     from edge_buffet.data.table import PredictionTable
     from edge_buffet.lab.build import build_from_portfolio
 
-    data = tmp_path / "data"
-    write_dataset(preset("tiny", seed=2), data)
-    fake_detector(tmp_path / "fake.onnx", size=(72, 120))
-    (tmp_path / "buffet.yaml").write_text(
-        "classes: [car, pedestrian, cyclist]\n"
-        "detectors:\n"
+    data = _tiny_buffet(
+        tmp_path,
         "  - {name: fake, modality: rgb, kind: onnx, model: fake.onnx, options: {score_threshold: -10}}\n"
-        "  - {name: hog, modality: lidar, kind: opencv-hog, options: {setting: fast}}\n"
+        "  - {name: hog, modality: lidar, kind: opencv-hog, options: {setting: fast}}\n",
     )
     work = tmp_path / "parts"
     table = build_from_portfolio(tmp_path / "buffet.yaml", data, ["test"], work, max_age=2)
@@ -280,18 +290,11 @@ def test_an_engine_build_keeps_each_pass_before_the_next(tmp_path):
     """With an engine (Ray), the sequences are given to it a pass at a time and each pass's
     are kept before the next starts: a build that dies in its second pass resumes with the
     first pass's sequences done."""
-    from edge_buffet.data.synth import preset, write_dataset
     from edge_buffet.detectors import build_portfolio
     from edge_buffet.detectors.portfolio import load_portfolio
     from edge_buffet.lab.build import _run_sequence, build_from_portfolio
 
-    data = tmp_path / "data"
-    write_dataset(preset("tiny", seed=2), data)
-    fake_detector(tmp_path / "fake.onnx", size=(72, 120))
-    (tmp_path / "buffet.yaml").write_text(
-        "classes: [car, pedestrian, cyclist]\ndetectors:\n"
-        "  - {name: fake, modality: rgb, kind: onnx, model: fake.onnx}\n"
-    )
+    data = _tiny_buffet(tmp_path, "  - {name: fake, modality: rgb, kind: onnx, model: fake.onnx}\n")
     local = build_portfolio(load_portfolio(tmp_path / "buffet.yaml"))
 
     class DiesInItsSecondPass:
