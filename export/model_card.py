@@ -43,32 +43,22 @@ CONDITIONS = (
 )
 
 
-def cpu_name() -> str:
-    """This machine's CPU as /proc/cpuinfo names it (else the architecture)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return f"{platform.machine()} {line.split(':', 1)[1].strip()}"
-    except OSError:
-        pass
-    return platform.machine()
-
-
 def training_of(run: Path, onnx_path: Path) -> dict[str, Any]:
     """How a model was trained: read from its run folder (``checkpoint.pt`` and the
     ``done`` file of ``export/demo_assets.sh``: wall seconds) when that is here, else from
     the ``training`` record its ONNX metadata carries (a buffet whose runs were trained
     on another machine or in an earlier checkout)."""
     if (run / "checkpoint.pt").is_file():
+        from edge_buffet.lab.calibrate import cpu_model
         from edge_buffet.zoo.export import training_record
         from edge_buffet.zoo.train import load_checkpoint
 
         model, state = load_checkpoint(run / "checkpoint.pt")
         rec = training_record(model, state, run)
-        rec.update({k: state["args"][k] for k in ("lr", "batch_size", "threads")})
         if (run / "done").is_file():
             rec["seconds"] = int((run / "done").read_text().strip())
-        rec.setdefault("machine", cpu_name())  # a run folder here was trained here
+        cpu, arch = cpu_model(), platform.machine()  # a run folder here was trained here
+        rec.setdefault("machine", cpu if cpu.startswith(arch) else f"{arch} {cpu}")
         return rec
     import onnx
 

@@ -180,16 +180,10 @@ def portfolio_sequences(
         if not seqs:
             raise InputError(f"{path}: no sequence has split {', '.join(sorted(wanted))}")
     if sequences is not None:  # names, or prefixes ending in * (as evaluate and train take)
-        have = [s.name for s in seqs]
-        keep: set[str] = set()
-        for it in sequences:
-            hit = {n for n in have if n == it or (it.endswith("*") and n.startswith(it[:-1]))}
-            if not hit:
-                where = f" with split {', '.join(sorted(set(splits)))}" if splits else ""
-                raise InputError(
-                    f"{path}: no sequence {it!r}{where} (a name, or a prefix ending in *)"
-                )
-            keep |= hit
+        from edge_buffet.lab.learn import match_sequences
+
+        where = f" with split {', '.join(sorted(set(splits)))}" if splits else ""
+        keep = set(match_sequences([s.name for s in seqs], sequences, f"{path}: ", where))
         seqs = [s for s in seqs if s.name in keep]
     return spec, dataset, seqs
 

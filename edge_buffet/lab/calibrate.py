@@ -81,7 +81,7 @@ def device_fingerprint() -> dict[str, Any]:
     ort = import_ort()
 
     fp: dict[str, Any] = {
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "machine": platform.machine(),
         "logical_cores": os.cpu_count(),
         "physical_cores": psutil.cpu_count(logical=False),
@@ -108,7 +108,8 @@ def device_fingerprint() -> dict[str, Any]:
     return fp
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
+    """This machine's CPU as /proc/cpuinfo names it (else what platform says)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.lower().startswith(("model name", "hardware", "cpu model")):

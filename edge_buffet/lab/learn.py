@@ -25,7 +25,7 @@ learnable from what a policy can observe before they spend compute on a network.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -181,13 +181,21 @@ VAL_EVERY = 5
 
 def expand_sequences(table: Any, items: Sequence[str]) -> list[str]:
     """Sequence names from names or prefixes ending in ``*``, in table order per item."""
-    names = [s.name for s in table.sequences]
+    return match_sequences([s.name for s in table.sequences], items)
+
+
+def match_sequences(
+    names: Sequence[str], items: Iterable[str], prefix: str = "", where: str = " in the table"
+) -> list[str]:
+    """Those of ``names`` that ``items`` name, each item a name or a prefix ending in
+    ``*``, in ``names`` order per item; an item that matches none is an
+    :class:`InputError` (``prefix`` + "no sequence ..." + ``where``)."""
     out: list[str] = []
     for it in items:
         hit = [n for n in names if n == it or (it.endswith("*") and n.startswith(it[:-1]))]
         if not hit:
             raise InputError(
-                f"no sequence {it!r} in the table (a name, or a prefix ending in *)"
+                f"{prefix}no sequence {it!r}{where} (a name, or a prefix ending in *)"
                 f"{suggest(it, names)}"
             )
         out += [n for n in hit if n not in out]

@@ -143,8 +143,9 @@ def parity(model: nn.Module, onnx_path: str | Path, frames: Sequence[np.ndarray]
         # subnormals (seen on an AMD EPYC: eager kept a box scored 8.9e-41 that ONNX did
         # not); such a box is no detection on either side
         tiny = np.finfo(np.float32).tiny
-        eb, es, el = eb[es >= tiny], es[es >= tiny], el[es >= tiny]
-        b, s, lab = b[s >= tiny], s[s >= tiny], lab[s >= tiny]
+        keep_e, keep_o = es >= tiny, s >= tiny
+        eb, es, el = eb[keep_e], es[keep_e], el[keep_e]
+        b, s, lab = b[keep_o], s[keep_o], lab[keep_o]
         rep.frames += 1
         rep.boxes += len(eb)
         if len(eb) != len(b):
