@@ -515,7 +515,7 @@ def _train_buffet(p: Args) -> None:
         "--observation",
         default="rgb84",
         help="what the policy sees: rgb84 (the paper's), raster84, both or none, each optionally "
-        "with decision-state features: +prev +age +boxes +bright +motion, +state (all five), "
+        "with decision-state features: +prev +age +boxes +bright +motion +flow, +state (all six), "
         "+state-noimage (prev, age, boxes), e.g. raster84+state-noimage (default rgb84)",
     )
     add_accounting(p)

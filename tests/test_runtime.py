@@ -800,6 +800,7 @@ def image_table(tmp_path_factory):
         ("rgb84+state", True, "quantile"),
         ("both+prev+motion", True, "sampled"),
         ("none+bright+motion+age", True, "quantile"),
+        ("none+flow+prev", True, "sampled"),
     ],
 )
 def test_decision_state_observations_equal_the_env_at_every_decision(
@@ -854,15 +855,33 @@ def test_decision_state_planes_hand_computed_and_bad_variants():
     rgb = np.full((3, 84, 84), 100, np.uint8)
     prev = rgb.copy()
     prev[0] = 40  # the red channel moved by 60: mean |diff| over colours 20
+    last = rgb.copy()
+    last[2, :42] = 109  # the top half's blue moved by 9: grey 3 there (x16: 48), 0 below
     st = DecisionState(
-        3, 4.0, prev_action=1, age=3, boxes=5, mean_pixel=99.6, rgb84=rgb, prev_rgb84=prev
+        3,
+        4.0,
+        prev_action=1,
+        age=3,
+        boxes=5,
+        mean_pixel=99.6,
+        rgb84=rgb,
+        prev_rgb84=prev,
+        last_rgb84=last,
     )
     full = parse_observation("none+state")
-    assert state_values(full, st).tolist() == [0, 255, 0, 191, 40, 100, 20]  # 255*3/4, 8*5
+    assert full.name == "none+prev+age+boxes+bright+motion+flow"
+    # 255*3/4, 8*5; flow's plane mean is half of 48
+    assert state_values(full, st).tolist() == [0, 255, 0, 191, 40, 100, 20, 24]
     planes = state_planes(full, st)
-    assert planes.shape == (7, 84, 84) and (planes == planes[:, :1, :1]).all()
-    first = DecisionState(3, 4.0, mean_pixel=10.0, rgb84=rgb)  # no prediction yet
-    assert state_values(full, first).tolist() == [0, 0, 0, 255, 0, 10, 0]
+    assert planes.shape == (8, 84, 84) and (planes[:7] == planes[:7, :1, :1]).all()
+    assert (planes[7, :42] == 48).all() and (planes[7, 42:] == 0).all()
+    noisy = rgb.copy()
+    noisy[:, ::2, ::2] += 8  # pixel noise, |diff| 4 on average (x16: 64), mostly gone ...
+    noisy[:, 1::2, 1::2] -= 8  # ... in the 7x7 blocks: half keep 8 x 7/49 grey (18), half 0
+    noisy_state = DecisionState(3, 4.0, rgb84=noisy, last_rgb84=rgb)
+    assert state_values(parse_observation("none+flow"), noisy_state).tolist() == [9]
+    first = DecisionState(3, 4.0, mean_pixel=10.0, rgb84=rgb, last_rgb84=last)  # no prediction
+    assert state_values(full, first).tolist() == [0, 0, 0, 255, 0, 10, 0, 24]  # flow still
     assert state_values(
         full, DecisionState(3, 4.0, 0, age=9, boxes=99, mean_pixel=1, rgb84=rgb)
     ).tolist()[3:5] == [255, 255]
@@ -875,6 +894,10 @@ def test_decision_state_planes_hand_computed_and_bad_variants():
             parse_observation(bad)
     with pytest.raises(InputError, match="'bright' needs the frame's image"):
         state_planes(parse_observation("none+bright"), DecisionState(3, 4.0))
+    with pytest.raises(InputError, match="'flow' needs the frame's image"):
+        state_planes(parse_observation("none+flow"), DecisionState(3, 4.0, last_rgb84=last))
+    # a stream's first frame: no frame before it, flow 0
+    assert state_values(parse_observation("none+flow"), DecisionState(3, 4.0, rgb84=rgb)) == [0]
 
 
 def test_a_policy_of_another_state_variant_is_refused_in_one_line(tmp_path, table):

@@ -344,9 +344,10 @@ class BuffetEnv(_Base):
 
     def decision_state(self, key: tuple[int, int, int, int]) -> DecisionState:
         """What the decision-state features of :meth:`key` are made of."""
-        row, det, prow, _ = key
+        row, det, prow, seq = key
         t = self.table
         has = det >= 0
+        first = row == self.seqs[seq].start  # a sequence's first frame has no frame before it
         offsets = t.pred_rows[det].offsets if has else None
         return DecisionState(
             actions=len(self.names),
@@ -357,6 +358,7 @@ class BuffetEnv(_Base):
             mean_pixel=float(t.mean_pixel[row]),
             rgb84=t.observation(row),
             prev_rgb84=t.observation(prow) if has else None,
+            last_rgb84=None if first else t.observation(row - 1),
         )
 
     def _raster_boxes(

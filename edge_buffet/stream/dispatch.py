@@ -599,6 +599,10 @@ class Runtime:
         )
         #: 84x84 RGB of the latest decision frames (the motion feature's reference)
         self._rgb84_at: dict[int, U8] = {}
+        #: the flow feature's reference: the 84x84 RGB of the frame handled before
+        self._flow = self._spec is not None and "flow" in self._spec.features
+        self._last_rgb84: U8 | None = None
+        self._seen_rgb84: tuple[int, U8 | None] = (-1, None)  # the latest one _observe made
         self.sinks = list(sinks)
         self.rank = rank
         self.health = Health(len(self.detectors), settings.cooldown)
@@ -781,6 +785,7 @@ class Runtime:
         if self._spec.features:
             if rgb84 is None and rgb is not None and self._spec.needs_images:
                 rgb84 = observation(rgb)
+            self._seen_rgb84 = (cap.index, rgb84)
             if rgb84 is not None and "motion" in self._spec.features:
                 self._rgb84_at[cap.index] = rgb84
                 for old in [f for f in self._rgb84_at if f < cap.index - 4 * self.age_scale]:
@@ -794,6 +799,7 @@ class Runtime:
                 mean_pixel=mean,
                 rgb84=rgb84,
                 prev_rgb84=None if latest is None else self._rgb84_at.get(latest.frame),
+                last_rgb84=self._last_rgb84,
             )
         spec = self._spec
         out = self._obs_buf[0] if self._obs_buf is not None else self._new_observation()
@@ -850,6 +856,7 @@ class Runtime:
         """Start the run: the sinks' :meth:`Sink.start`, then the clock (its reference
         times; the wall clock's worker). :meth:`step` calls it if it was not."""
         self._latest = self._before = self._pending = None  # a run starts afresh
+        self._last_rgb84, self._seen_rgb84 = None, (-1, None)
         for s in self.sinks:
             s.start(self)
         self._timing = DeviceClock(self) if self.clock == "device" else WallClock(self)
@@ -873,7 +880,20 @@ class Runtime:
         self.stats.overhead_ms.append((time.perf_counter() - tick) * 1e3 - blocking_ms)
         ready = timing.collect(cap)
         emit_time, late = timing.answer(cap)
+        if self._flow:
+            self._remember_frame(cap)
         return self._emit(cap, made, ready, emit_time, late)
+
+    def _remember_frame(self, cap: Capture) -> None:
+        """The flow feature: keep this frame's 84x84 RGB for the next frame's decision
+        (the one a decision here already made, else made now; None without RGB)."""
+        index, rgb84 = self._seen_rgb84
+        if index != cap.index:
+            rgb84 = cap.rgb84
+            rgb = cap.images.get("rgb")
+            if rgb84 is None and rgb is not None:
+                rgb84 = observation(rgb)
+        self._last_rgb84 = rgb84
 
     def end(self) -> None:
         """End the run: a detection in flight when the source ended is waited for

@@ -8,8 +8,8 @@
 * ``none``: no image part (only decision-state planes, below).
 
 **Decision state** (issue 14): any of these may follow the base kind, joined with ``+``
-(``raster84+prev+age+boxes``, ``rgb84+prev+age+boxes+bright+motion``; ``+state`` is all
-five, ``+state-noimage`` the three that need no image). Each is one or more 84x84 uint8
+(``raster84+prev+age+boxes``, ``rgb84+prev+age+boxes+bright+motion+flow``; ``+state`` is
+all six, ``+state-noimage`` the three that need no image). Each is one or more 84x84 uint8
 planes after the base channels, in this order, made by :func:`state_planes` for the env,
 the evaluation and the runtime alike:
 
@@ -21,7 +21,13 @@ the evaluation and the runtime alike:
 * ``bright``: the frame's mean pixel value (0..255) - needs images;
 * ``motion``: |this frame - the latest prediction's frame|, the 84x84 RGB observations'
   absolute difference averaged over the colour channels (0 before the first prediction)
-  - needs images.
+  - needs images;
+* ``flow``: |this frame - the frame before it| in grey level, averaged over blocks of 7x7
+  cells and x16 (:func:`flow_plane`; 0 on a stream's first frame) - needs images. Where
+  ``motion`` says how far the scene moved since the held boxes were made (so it grows
+  with their age), ``flow`` is the scene's speed whatever the age: a stop shows in it.
+  The runtime takes the frame it handled before this one, whether or not it decided on
+  it.
 """
 
 from __future__ import annotations
@@ -41,11 +47,13 @@ if TYPE_CHECKING:
 
 OBSERVATIONS = ("rgb84", "raster84", "both")
 BASES = (*OBSERVATIONS, "none")
-FEATURES = ("prev", "age", "boxes", "bright", "motion")
+FEATURES = ("prev", "age", "boxes", "bright", "motion", "flow")
 #: the features that need the frame's image
-IMAGE_FEATURES = ("bright", "motion")
+IMAGE_FEATURES = ("bright", "motion", "flow")
 ALIASES = {"state": FEATURES, "state-noimage": ("prev", "age", "boxes")}
 BOX_SCALE = 8
+#: the flow plane: blocks a side (84 = 12 x 7 cells) and the grey-level scale
+FLOW_BLOCKS, FLOW_SCALE = 12, 16
 U8 = npt.NDArray[np.uint8]
 Ints = npt.NDArray[np.int_]
 
@@ -111,6 +119,7 @@ class DecisionState:
     mean_pixel: float = float("nan")  # this frame's mean pixel value
     rgb84: U8 | None = None  # this frame's 84x84 RGB observation
     prev_rgb84: U8 | None = None  # the latest prediction's frame's
+    last_rgb84: U8 | None = None  # the frame before this one's (None: the first frame)
 
 
 def default_age_scale(
@@ -125,8 +134,8 @@ def default_age_scale(
 
 
 def state_values(spec: ObservationSpec, st: DecisionState) -> U8:
-    """The features as one uint8 value each (``prev``: one per action; ``motion``: the
-    mean of its plane), in plane order: the learnability probe's input."""
+    """The features as one uint8 value each (``prev``: one per action; ``motion`` and
+    ``flow``: the mean of their plane), in plane order: the learnability probe's input."""
     return state_planes(spec, st).mean(axis=(1, 2)).round().astype(np.uint8)
 
 
@@ -159,19 +168,37 @@ def write_state_planes(out: U8, spec: ObservationSpec, st: DecisionState) -> U8:
             if not np.isfinite(st.mean_pixel):
                 raise InputError("decision-state feature 'bright' needs the frame's image")
             v = int(np.clip(round(st.mean_pixel), 0, 255))
-        else:  # motion
+        else:  # motion (against the held boxes' frame), flow (against the frame before)
             if st.rgb84 is None:
-                raise InputError("decision-state feature 'motion' needs the frame's image")
-            if none or st.prev_rgb84 is None:
+                raise InputError(f"decision-state feature {f!r} needs the frame's image")
+            other = st.last_rgb84 if f == "flow" else (None if none else st.prev_rgb84)
+            if other is None:
                 out[i].fill(0)
+            elif f == "flow":
+                out[i] = flow_plane(st.rgb84, other)
             else:
-                diff = np.abs(st.rgb84.astype(np.int16) - st.prev_rgb84.astype(np.int16))
+                diff = np.abs(st.rgb84.astype(np.int16) - other.astype(np.int16))
                 out[i] = np.round(diff.mean(axis=0))
             i += 1
             continue
         out[i].fill(v)
         i += 1
     return out
+
+
+def flow_plane(now: U8, before: U8) -> U8:
+    """The ``flow`` plane of two 84x84 RGB observations: the absolute difference of their
+    grey levels averaged over each of 12x12 blocks of 7x7 cells (which averages the
+    sensor's per-pixel noise away: at night it was as large as a car's motion), times
+    :data:`FLOW_SCALE`, clipped to 255, each block's value on its 49 cells."""
+    k = OBS_SIZE // FLOW_BLOCKS
+
+    def blocks(a: U8) -> npt.NDArray[np.float32]:
+        grey = a.astype(np.float32).mean(axis=0)
+        return grey.reshape(FLOW_BLOCKS, k, FLOW_BLOCKS, k).mean(axis=(1, 3))
+
+    v = np.clip(np.round(FLOW_SCALE * np.abs(blocks(now) - blocks(before))), 0, 255)
+    return np.repeat(np.repeat(v.astype(np.uint8), k, axis=0), k, axis=1)
 
 
 def raster_cells(
