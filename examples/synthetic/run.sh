@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # The synthetic experiment (paper Tables III-V) on the demo buffet's table, on a fixed split
-# written down before any training: policy-train-016 to -031 (each of the demo preset's 8
-# planned mixes twice) train the policies, policy-train-048 to -055 (each mix once) validate,
-# the 16 test sequences are only evaluated. (Validation was 4 of the 16 first ones, glare,
-# fog, dusk to night and night in rain: the small RGB model was the best single there and
-# not on the rest, and every learner picked by it ran that model too often.) Per IoU
+# written down before any training: policy-train-016 to -031 and -056 to -079 (40
+# sequences, each of the demo preset's 8 planned mixes five times) train the policies,
+# policy-train-048 to -055 and -080 to -087 (each mix twice) validate, the 16 test
+# sequences are only evaluated. (Until 2026-12-17 it was 016-031 and 048-055: on 8
+# validation sequences big lidar led big RGB by 0.018, on the 24 together big RGB led by
+# 0.012, too few to choose on. Before that validation was 4 of the 16 first ones, where
+# the small RGB model was the best single and not on the rest.) Per IoU
 # setting: the paper's Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the
 # guided learner (the default learner of this project: rgb84 + decision state, oracle or
 # rollout target). The learner with the best *validation* AP is exported with --safe as
@@ -18,7 +20,7 @@
 #   LEARNERS=guided-oracle TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
 #   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
 # The lighting heuristic's pair (big lidar when dark, big RGB when bright) was chosen on the
-# 24 training and validation sequences: 0.172 AP@0.5:0.95 there, against 0.150 for the small
+# previous split's 24 training and validation sequences (016-031, 048-055): 0.172 AP@0.5:0.95 there, against 0.150 for the small
 # pair, 0.156 for big lidar when dark and small RGB when bright, 0.168 for small lidar when
 # dark and big RGB when bright, and 0.168 for the best single, big RGB (`evaluate
 # --sequences "$TRAIN,$VAL" --lighting ...`, on the 8-beam buffet of 2026-12-17).
@@ -39,8 +41,8 @@ LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout}
 TRAIN_ONLY=${TRAIN_ONLY:-0}
 SKIP_MISSING=${SKIP_MISSING:-0}
 MAIN=${MAIN:-1}
-VAL=${VAL:-$(printf 'policy-train-%03d,' $(seq 48 55))}; VAL=${VAL%,}
-TRAIN=${TRAIN:-$(printf 'policy-train-%03d,' $(seq 16 31))}; TRAIN=${TRAIN%,}
+VAL=${VAL:-$(printf 'policy-train-%03d,' $(seq 48 55) $(seq 80 87))}; VAL=${VAL%,}
+TRAIN=${TRAIN:-$(printf 'policy-train-%03d,' $(seq 16 31) $(seq 56 79))}; TRAIN=${TRAIN%,}
 OUT=${OUT:-examples/synthetic}  # where the shipped policies and results go
 [ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' first" >&2; exit 2; }
 common=(--table "$TABLE" --profile jetson-agx-xavier --train-sequences "$TRAIN" --val-sequences "$VAL" --quiet)
