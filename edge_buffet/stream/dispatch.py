@@ -783,8 +783,8 @@ class Runtime:
         state = None
         rgb84 = cap.rgb84
         if self._spec.features:
-            if rgb84 is None and rgb is not None and self._spec.needs_images:
-                rgb84 = observation(rgb)
+            if self._spec.needs_images:
+                rgb84 = self._frame_rgb84(cap)
             self._seen_rgb84 = (cap.index, rgb84)
             if rgb84 is not None and "motion" in self._spec.features:
                 self._rgb84_at[cap.index] = rgb84
@@ -886,14 +886,18 @@ class Runtime:
 
     def _remember_frame(self, cap: Capture) -> None:
         """The flow feature: keep this frame's 84x84 RGB for the next frame's decision
-        (the one a decision here already made, else made now; None without RGB)."""
+        (the one a decision here already made, else made now)."""
         index, rgb84 = self._seen_rgb84
-        if index != cap.index:
-            rgb84 = cap.rgb84
-            rgb = cap.images.get("rgb")
-            if rgb84 is None and rgb is not None:
-                rgb84 = observation(rgb)
-        self._last_rgb84 = rgb84
+        self._last_rgb84 = rgb84 if index == cap.index else self._frame_rgb84(cap)
+
+    @staticmethod
+    def _frame_rgb84(cap: Capture) -> U8 | None:
+        """``cap``'s 84x84 RGB observation: the source's, else made from its RGB frame
+        (None without one)."""
+        if cap.rgb84 is not None:
+            return cap.rgb84
+        rgb = cap.images.get("rgb")
+        return None if rgb is None else observation(rgb)
 
     def end(self) -> None:
         """End the run: a detection in flight when the source ended is waited for
