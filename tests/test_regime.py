@@ -10,7 +10,7 @@ from edge_buffet.data.merge import merge
 from edge_buffet.data.table import PredictionTable, frame_conditions
 from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence
 from edge_buffet.lab.evaluate import evaluate, format_results
-from edge_buffet.lab.regime import patterns
+from edge_buffet.lab.regime import condition_cells, fit_condition_policy, patterns
 
 
 def _profile():
@@ -24,11 +24,16 @@ def _profile():
 
 @pytest.fixture(scope="module")
 def drive():
-    """Two sequences of 24 frames: the box moves 8 px a frame for 12 frames (the ego
-    drives), then stands still (the ego waits). 'fast' is 3 px off on every frame,
-    'slow' is exact but blocks two frames, whose held box is stale while moving."""
+    return _drive(("a", "b"))
+
+
+def _drive(names):
+    """Sequences of 24 frames (day, night, day, ...): the box moves 8 px a frame for 12
+    frames (the ego drives), then stands still (the ego waits). 'fast' is 3 px off on
+    every frame, 'slow' is exact but blocks two frames, whose held box is stale while
+    moving."""
     seqs, fast, slow = [], {}, {}
-    for name in ("a", "b"):
+    for k, name in enumerate(names):
         frames, f_rows, s_rows = [], [], []
         x = 10.0
         for i in range(24):
@@ -36,7 +41,7 @@ def drive():
             x += 8.0 if moving else 0.0
             box = np.array([[x, 10, x + 30, 40]], np.float32)
             tags = {
-                "lighting": "day" if name == "a" else "night",
+                "lighting": "day" if k % 2 == 0 else "night",
                 "weather": "clear",
                 "glare": False,
                 "ego_speed": 6.0 if moving else 0.0,
@@ -98,6 +103,63 @@ def test_regime_by_condition(drive):
     assert rows[("all", "all")]["policies"]["oracle"] >= rows[("all", "all")]["best_single"][1]
     text = format_results(res)
     assert "By condition, AP@0.5:0.95 (blocking counted)" in text and "stopped" in text
+
+
+def test_the_condition_policy_learns_each_cells_detector_on_other_sequences():
+    from edge_buffet.lab.env import BuffetEnv
+
+    table = _drive(("a", "b", "c", "d", "e"))
+    cells = condition_cells(table.conditions)
+    assert cells is not None and cells[0] == "day / moving" and cells[24 + 12] == "night / stopped"
+    assert condition_cells({"weather": cells}) is None  # no lighting, no motion: no cells
+    train = BuffetEnv(table, _profile(), observation="none+prev", sequences=["a", "b", "c"])
+    pol, train_ap = fit_condition_policy(train, cells)
+    # blocking counted, the fast detector in motion, the exact slow one at a stop, by night
+    # and by day; the best single (slow: its stops outweigh its stale boxes) is the default
+    assert pol.choice == {
+        "day / moving": 0,
+        "day / stopped": 1,
+        "night / moving": 0,
+        "night / stopped": 1,
+    }
+    assert pol.default == 1
+    res = evaluate(table, _profile(), sequences=["d", "e"], probe_train=["a", "b", "c"])
+    label = "known conditions (privileged: true lighting x motion, fitted on 3 other sequences)"
+    rows = res["rows"]
+    s = "AP@0.5:0.95"
+    assert rows[label][s] > max(rows["fast"][s], rows["slow"][s]) + 0.05
+    assert rows[label][s] <= rows["oracle (hindsight bound)"][s] + 1e-9
+    assert res["conditions"][s]["choice"]["night / stopped"] == "slow"
+    # the fast detector's boxes (3 px off a 30 px box) always match at IoU 0.5, never at
+    # 0.7: one detector everywhere, and the policy scores what it scores
+    for s, only in (("AP@0.5", "fast"), ("AP@0.7", "slow")):
+        assert set(res["conditions"][s]["choice"].values()) == {only}
+        assert rows[label][s] == rows[only][s]
+    by = {(r["group"], r["condition"]): r for r in res["regime"]["AP@0.5:0.95"]}
+    # per condition it scores at least what the cell's detector alone scores there (at a
+    # stop more: it enters the stop with fresh boxes of the fast one, not stale ones)
+    for m, det in (("moving", "fast"), ("stopped", "slow")):
+        r = by[("motion", m)]
+        assert r["policies"]["conditions"] >= r["singles"][det] - 1e-9
+        assert r["policies"]["conditions"] == max(
+            r["policies"]["conditions"], *r["singles"].values()
+        )
+    # on its training sequences it scores what it was fitted to, above both singles
+    from edge_buffet.lab.env import play
+
+    assert play(train, pol.act, pol.reset)[0] == pytest.approx(train_ap)
+    assert train_ap > max(play(train, lambda o, i, a=a: a)[0] for a in (0, 1)) + 0.05
+    from edge_buffet.lab.evaluate import conditions_line
+
+    closed = res["conditions"]["AP@0.5:0.95"]["gap_closed"]
+    oracle, best = rows["oracle (hindsight bound)"]["AP@0.5:0.95"], rows["slow"]["AP@0.5:0.95"]
+    assert closed == pytest.approx((rows[label]["AP@0.5:0.95"] - best) / (oracle - best))
+    line = conditions_line(res)
+    assert line.startswith("known conditions, share of the best-single-to-oracle gap: ")
+    assert f"AP@0.7 no gap, AP@0.5 no gap, AP@0.5:0.95 {100 * closed:.0f} % (" in line
+    assert conditions_line(res) in format_results(res)
+    # without training sequences there is no such row
+    assert not any(k.startswith("known") for k in evaluate(table, _profile())["rows"])
 
 
 def test_regime_in_evaluate_cli_outputs(drive, tmp_path, capsys):

@@ -51,6 +51,8 @@ def _schedules(env: BuffetEnv, plans: Sequence[Sequence[int]]) -> dict[str, list
 #: the row of the lighting heuristic, its threshold tuned on the evaluated data
 LIGHTING_ROW = "lighting heuristic (tuned on this data)"
 ORACLE_ROW = "oracle (hindsight bound)"
+#: the privileged condition policy's row starts so (then: the cells' groups, the training)
+CONDITION_ROW = "known conditions"
 
 #: per IoU setting: each frame's credited AP under the singles, patterns and other policies
 PerFrame = dict[str, dict[str, dict[str, np.ndarray]]]
@@ -129,6 +131,8 @@ def evaluate(
         if lighting is not None and has_images:
             res[LIGHTING_ROW] = _lighting_row(buffet, env, lighting, pf, out, schedules)
         res.update(_probe_rows(buffet, env, probe_train, pf, out))
+        if regime:
+            res.update(_condition_rows(buffet, env, probe_train, pf, out))
         res[ORACLE_ROW] = _oracle_row(env, pf, schedules, regime)
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
@@ -138,6 +142,8 @@ def evaluate(
             "(evaluate a subset with --sequences, or name them with --probe-train)"
         )
     out["best_single"] = {s: max(out["rows"][n][s] for n in names) for s in table.settings}
+    for s, info in out.get("conditions", {}).items():
+        info["gap_closed"] = _gap_closed(out, s, info["ap"])
     for path in policies:
         chosen = _pick_best(buffet, str(path), out) if str(path).startswith("best:") else path
         if chosen is not None:
@@ -279,14 +285,35 @@ def _learned_row(
     per_frame[s]["others"][pol.name] = pf_learned
     schedules[label] = _schedules(env, plan)
     out["rows"].setdefault(label, {})[s] = float(value)
-    best_single = out["best_single"][s]
-    gap = out["rows"][ORACLE_ROW][s] - best_single
     out.setdefault("learned", {})[label] = {
         "setting": s,
         "ap": float(value),
         "usage": {n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)},
-        "gap_closed": float((value - best_single) / gap) if gap > 0 else float("nan"),
+        "gap_closed": _gap_closed(out, s, float(value)),
     }
+
+
+def _gap_closed(out: dict[str, Any], s: str, value: float) -> float:
+    """(value - best single) / (oracle - best single) at setting ``s`` (NaN: no gap)."""
+    best_single = out["best_single"][s]
+    gap = out["rows"][ORACLE_ROW][s] - best_single
+    return float((value - best_single) / gap) if gap > 0 else float("nan")
+
+
+def conditions_line(res: dict[str, Any]) -> str:
+    """One line: the share of the gap the known-conditions policy closes per setting
+    ("" without that row)."""
+    info = res.get("conditions", {})
+    if not info:
+        return ""
+    parts = ", ".join(
+        f"{s} {100 * v['gap_closed']:.0f} %" if np.isfinite(v["gap_closed"]) else f"{s} no gap"
+        for s, v in info.items()
+    )
+    return (
+        f"known conditions, share of the best-single-to-oracle gap: {parts} (about what a "
+        "policy that recognised lighting and stops perfectly could take)"
+    )
 
 
 def _regime(table: PredictionTable, per_frame: PerFrame) -> dict[str, Any]:
@@ -319,6 +346,55 @@ def _probe_rows(
     return {probe[0]: probe[1]}
 
 
+def _condition_rows(
+    buffet: _Buffet,
+    env: BuffetEnv,
+    probe_train: Sequence[str] | str | None,
+    pf: dict[str, dict[str, np.ndarray]],
+    out: dict[str, Any],
+) -> dict[str, float]:
+    """The privileged condition policy's row (:class:`edge_buffet.lab.regime.ConditionPolicy`),
+    fitted on the probe's training sequences (all of them) and scored on ``env``'s; its
+    choice per cell and per-frame AP recorded. None where the probe has no training
+    sequences or the table no lighting or motion tags."""
+    from edge_buffet.lab.regime import CONDITION_CELLS, condition_cells, fit_condition_policy
+
+    table = buffet.table
+    cells = condition_cells(table.conditions)
+    train = _training_sequences(table, env, probe_train)
+    if cells is None or len(train) < 2:
+        return {}
+    kw: dict[str, Any] = dict(accounting=buffet.accounting, extrapolation=buffet.extrapolation)
+    s = env.setting_name
+    tr = BuffetEnv(
+        table, buffet.profile, buffet.names, s, observation="none+prev", sequences=train, **kw
+    )
+    pol, train_ap = fit_condition_policy(tr, cells)
+    pf["others"]["conditions"] = buffet.frames()
+    ap = run_policy(env, pol, pf["others"]["conditions"])[0]
+    out.setdefault("conditions", {})[s] = {
+        "ap": float(ap),
+        "train_ap": train_ap,
+        "choice": {c: buffet.names[a] for c, a in pol.choice.items()},
+    }
+    groups = " x ".join(g for g in CONDITION_CELLS if g in table.conditions)
+    label = f"{CONDITION_ROW} (privileged: true {groups}, fitted on {len(train)} other sequences)"
+    return {label: float(ap)}
+
+
+def _training_sequences(
+    table: PredictionTable, env: BuffetEnv, probe_train: Sequence[str] | str | None
+) -> list[str]:
+    """``probe_train`` as sequence names, less the ones ``env`` evaluates (``"rest"``: every
+    other sequence of the table; None: none)."""
+    if probe_train is None:
+        return []
+    evaluated = {s.name for s in env.seqs}
+    if isinstance(probe_train, str):
+        probe_train = [s.name for s in table.sequences]
+    return [n for n in probe_train if n not in evaluated]
+
+
 def _probe_row(
     table: PredictionTable,
     profile: LatencyProfile,
@@ -334,12 +410,7 @@ def _probe_row(
     from edge_buffet.lab.env import play
     from edge_buffet.lab.learn import ProbePolicy, fit_probe, probe_spec, split_sequences
 
-    if probe_train is None:
-        return None
-    evaluated = {s.name for s in env.seqs}
-    if isinstance(probe_train, str):
-        probe_train = [s.name for s in table.sequences if s.name not in evaluated]
-    probe_train = [n for n in probe_train if n not in evaluated]
+    probe_train = _training_sequences(table, env, probe_train)
     if len(probe_train) < 2:
         return None
     train, val, _ = split_sequences(table, probe_train, None)
@@ -454,6 +525,8 @@ def format_results(res: dict[str, Any]) -> str:
     for label, info in res.get("learned", {}).items():
         usage = ", ".join(f"{n} {100 * u:.0f}%" for n, u in info["usage"].items())
         text += f"\n{label}: usage {usage}; closes {100 * info['gap_closed']:.0f}% of the best-single-to-oracle gap"
+    if conditions_line(res):
+        text += "\n" + conditions_line(res)
     for note in res.get("notes", []):
         text += f"\nnote: {note}"
     from edge_buffet.lab.regime import format_regime
@@ -527,6 +600,8 @@ def markdown_results(res: dict[str, Any]) -> str:
             "\nGap closed: (learned - best single detector) / (oracle - best single detector), "
             "at the policy's own IoU setting.\n"
         )
+    if conditions_line(res):
+        text += "\n" + conditions_line(res) + ".\n"
     from edge_buffet.lab.regime import markdown_regime
 
     for s, rows in res.get("regime", {}).items():

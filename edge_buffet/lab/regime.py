@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -90,6 +91,78 @@ def pattern_scores(env: BuffetEnv, max_length: int = 3) -> dict[str, F64]:
         pol = AlternatingPolicy(p)
         out[pattern_name(p, env.names)] = frame_scores(env, pol.act, pol.reset)
     return out
+
+
+#: the condition groups the privileged condition policy keys its choice on
+CONDITION_CELLS = ("lighting", "motion")
+
+
+@dataclass
+class ConditionPolicy:
+    """A privileged policy: the detector per cell of the decision frame's *true*
+    conditions (e.g. ``night / stopped``), read from the table's condition tags, which
+    a deployed policy does not see. Fitted on training sequences, it says how much of
+    the best-single-to-oracle gap a policy that recognised lighting and motion perfectly
+    could gain: the rest of the oracle's lead is per-frame chance, or needs more than
+    those conditions."""
+
+    cells: npt.NDArray[np.str_]  # each table row's cell
+    choice: dict[str, int]  # cell -> action
+    default: int  # cells not seen in training
+    name: str = "known conditions"
+
+    def act(self, observation: Any, info: Mapping[str, Any] | None = None) -> int:
+        if info is None or "row" not in info:
+            raise ValueError("the known-conditions policy needs the decision's table row")
+        return self.choice.get(str(self.cells[int(info["row"])]), self.default)
+
+    def reset(self) -> None:
+        pass
+
+
+def condition_cells(
+    conditions: Mapping[str, npt.NDArray[np.str_]], groups: Sequence[str] = CONDITION_CELLS
+) -> npt.NDArray[np.str_] | None:
+    """Each table row's cell over the ``groups`` the table has (``night / stopped``);
+    None when it has none of them."""
+    have = [conditions[g] for g in groups if g in conditions]
+    if not have:
+        return None
+    out = have[0].astype(object)
+    for v in have[1:]:
+        out = out + " / " + v.astype(object)
+    return out.astype(str)
+
+
+def fit_condition_policy(
+    env: BuffetEnv, cells: npt.NDArray[np.str_], sweeps: int = 2
+) -> tuple[ConditionPolicy, float]:
+    """Coordinate ascent on ``env``'s mean per-frame AP from its best single detector:
+    each cell in turn takes the action that scores best with the others held (``sweeps``
+    passes, stopping early when nothing changes). Returns the policy and its AP there."""
+    rows = [r for q in env.seqs for r in range(q.start, q.start + q.length)]
+    seen = sorted(set(cells[np.asarray(rows, np.int64)].tolist()))
+    n = len(env.names)
+
+    def score(pol: ConditionPolicy) -> float:
+        return play(env, pol.act, pol.reset)[0]
+
+    singles = [score(ConditionPolicy(cells, {}, a)) for a in range(n)]
+    best = int(np.argmax(singles))
+    pol, cur = ConditionPolicy(cells, dict.fromkeys(seen, best), best), singles[best]
+    for _ in range(sweeps):
+        changed = False
+        for cell in seen:
+            for a in range(n):
+                if a == pol.choice[cell]:
+                    continue
+                trial = ConditionPolicy(cells, {**pol.choice, cell: a}, best)
+                value = score(trial)
+                if value > cur + 1e-12:
+                    pol, cur, changed = trial, value, True
+        if not changed:
+            break
+    return pol, cur
 
 
 def by_condition(
