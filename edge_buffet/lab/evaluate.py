@@ -130,9 +130,7 @@ def evaluate(
         res = _baseline_rows(buffet, env, seed, without, pf, regime)
         if lighting is not None and has_images:
             res[LIGHTING_ROW] = _lighting_row(buffet, env, lighting, pf, out, schedules)
-        res.update(_probe_rows(buffet, env, probe_train, pf, out))
-        if regime:
-            res.update(_condition_rows(buffet, env, probe_train, pf, out))
+        res.update(_fitted_rows(buffet, env, probe_train, pf, out, regime))
         res[ORACLE_ROW] = _oracle_row(env, pf, schedules, regime)
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
@@ -326,31 +324,36 @@ def _regime(table: PredictionTable, per_frame: PerFrame) -> dict[str, Any]:
     }
 
 
-def _probe_rows(
+def _fitted_rows(
     buffet: _Buffet,
     env: BuffetEnv,
     probe_train: Sequence[str] | str | None,
     pf: dict[str, dict[str, np.ndarray]],
     out: dict[str, Any],
+    regime: bool,
 ) -> dict[str, float]:
-    """The probe's row on ``env`` where it can be fitted (:func:`_probe_row`), its details
-    and per-frame AP recorded; else none."""
+    """The rows fitted on ``probe_train``, where they can be: the probe's
+    (:func:`_probe_row`) and, with ``regime``, the known-conditions policy's
+    (:func:`_condition_row`); their details and per-frame AP recorded."""
     b, s = buffet, env.setting_name
+    res: dict[str, float] = {}
     probe = _probe_row(
         b.table, b.profile, b.names, s, b.accounting, b.extrapolation, env, probe_train
     )
-    if probe is None:
-        return {}
-    out.setdefault("probe", {})[s] = probe[2]
-    pf["others"]["probe"] = probe[3]
-    return {probe[0]: probe[1]}
+    if probe is not None:
+        out.setdefault("probe", {})[s] = probe[2]
+        pf["others"]["probe"] = probe[3]
+        res[probe[0]] = probe[1]
+    if regime:
+        res.update(_condition_row(buffet, env, probe_train, pf, out))
+    return res
 
 
-def _condition_rows(
+def _condition_row(
     buffet: _Buffet,
     env: BuffetEnv,
     probe_train: Sequence[str] | str | None,
-    pf: dict[str, dict[str, np.ndarray]],
+    pf: dict[str, Any],
     out: dict[str, Any],
 ) -> dict[str, float]:
     """The privileged condition policy's row (:class:`edge_buffet.lab.regime.ConditionPolicy`),
