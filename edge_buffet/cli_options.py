@@ -804,10 +804,11 @@ def evaluate(p: Args) -> None:
     add_csv(
         p,
         "--probe-train",
-        "sequences to fit the learnability probe on (default: the table's sequences "
-        "that are not evaluated; a probe needs at least 2)",
+        "sequences to fit the learnability probe (and, where frames carry lighting and "
+        "motion tags, the known-conditions yardstick) on (default: the table's sequences "
+        "that are not evaluated; at least 2)",
     )
-    add_flag(p, "--no-probe", "leave out the probe row")
+    add_flag(p, "--no-probe", "leave out the probe and known-conditions rows")
 
 
 group("dataset", "convert datasets", "Convert datasets between layouts.")
@@ -916,7 +917,7 @@ def dataset_check(p: Args) -> None:
         p,
         help="a prediction table of a buffet on this data: also show the regime per condition "
         "(best single and best fixed pattern with blocking counted, lighting heuristic, "
-        "probe fitted on the table's other sequences, oracle)",
+        "probe and known-conditions yardstick fitted on the table's other sequences, oracle)",
     )
     add_profile(p, " for --table")
     add_csv(
