@@ -24,7 +24,11 @@
 # pair, 0.156 for big lidar when dark and small RGB when bright, 0.168 for small lidar when
 # dark and big RGB when bright, and 0.168 for the best single, big RGB (`evaluate
 # --sequences "$TRAIN,$VAL" --lighting ...`, on the 8-beam buffet of 2026-12-17).
-# GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3);
+# GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3),
+# GUIDED_EPOCHS their passes over the states per round (default 4: with the learner's
+# default of 12, chosen on KITTI, the rollout target scored 0.212 on the training
+# sequences and 0.176 on validation at AP@0.5:0.95, with 4 0.206 and 0.189, in a third
+# of the time);
 # SKIP_MISSING=1 trains nothing: each setting's selection is among the learners whose runs
 # are finished (e.g. Rainbow in every setting, the guided learners in some);
 # MAIN=0 skips the 4-detector set (e.g. to train the ablation in a second process); OUT
@@ -92,8 +96,8 @@ train_set() {  # TAG DETECTORS(or empty) LEARNERS...: train, export, pick the be
 
 learners=(
   "rainbow|--observation rgb84 --discount decision --config examples/synthetic/config.yaml"
-  "guided-oracle|--observation rgb84+state --learner guided --target oracle --threads 1 --rounds ${GUIDED_ROUNDS:-3}"
-  "guided-rollout|--observation rgb84+state --learner guided --target rollout --threads 1 --rounds ${GUIDED_ROUNDS:-3}"
+  "guided-oracle|--observation rgb84+state --learner guided --target oracle --threads 1 --rounds ${GUIDED_ROUNDS:-3} --epochs ${GUIDED_EPOCHS:-4}"
+  "guided-rollout|--observation rgb84+state --learner guided --target rollout --threads 1 --rounds ${GUIDED_ROUNDS:-3} --epochs ${GUIDED_EPOCHS:-4}"
 )
 evals=()
 [ "$MAIN" = 0 ] || train_set 4models "" "${learners[@]}"
@@ -103,7 +107,7 @@ evals=()
 [ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || [ "$OUT" != examples/synthetic ] || [ ! -f "$OUT/policy-coco.onnx" ] || cp "$OUT/policy-coco.onnx" edge_buffet/assets/demo/policy.onnx
 if [ "$ABLATION" = 1 ]; then
   evals=()
-  train_set 2models resnet50-fpn-rgb,fbnet-lidar "${learners[1]}"
+  train_set 2models resnet50-fpn-rgb,fbnet-lidar "${learners[@]:1}"
   [ "$TRAIN_ONLY" = 1 ] || $PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
       --detectors resnet50-fpn-rgb,fbnet-lidar --probe-train "$TRAIN,$VAL" \
       --lighting fbnet-lidar,resnet50-fpn-rgb "${evals[@]}" --out "$OUT/results-2models"
