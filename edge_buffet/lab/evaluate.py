@@ -528,8 +528,9 @@ def format_results(res: dict[str, Any]) -> str:
     for label, info in res.get("learned", {}).items():
         usage = ", ".join(f"{n} {100 * u:.0f}%" for n, u in info["usage"].items())
         text += f"\n{label}: usage {usage}; closes {100 * info['gap_closed']:.0f}% of the best-single-to-oracle gap"
-    if conditions_line(res):
-        text += "\n" + conditions_line(res)
+    line = conditions_line(res)
+    if line:
+        text += "\n" + line
     for note in res.get("notes", []):
         text += f"\nnote: {note}"
     from edge_buffet.lab.regime import format_regime
@@ -603,8 +604,9 @@ def markdown_results(res: dict[str, Any]) -> str:
             "\nGap closed: (learned - best single detector) / (oracle - best single detector), "
             "at the policy's own IoU setting.\n"
         )
-    if conditions_line(res):
-        text += "\n" + conditions_line(res) + ".\n"
+    line = conditions_line(res)
+    if line:
+        text += "\n" + line + ".\n"
     from edge_buffet.lab.regime import markdown_regime
 
     for s, rows in res.get("regime", {}).items():

@@ -140,7 +140,7 @@ def fit_condition_policy(
     """Coordinate ascent on ``env``'s mean per-frame AP from its best single detector:
     each cell in turn takes the action that scores best with the others held (``sweeps``
     passes, stopping early when nothing changes). Returns the policy and its AP there."""
-    rows = [r for q in env.seqs for r in range(q.start, q.start + q.length)]
+    rows = [r for q in env.seqs for r in q.rows]
     seen = sorted(set(cells[np.asarray(rows, np.int64)].tolist()))
     n = len(env.names)
 

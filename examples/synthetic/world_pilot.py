@@ -64,9 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     train = [q.name for q in table.sequences if q.name.startswith("policy-train-")]
     stopped = table.conditions["motion"] == "stopped"
     for name, seqs in (("policy-train", train), ("test", test)):
-        rows = [
-            r for q in table.sequences if q.name in seqs for r in range(q.start, q.start + q.length)
-        ]
+        rows = [r for q in table.sequences if q.name in seqs for r in q.rows]
         print(
             f"{name}: {len(seqs)} sequences, {100 * stopped[rows].mean():.0f} % of frames stopped"
         )
