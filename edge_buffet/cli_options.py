@@ -483,21 +483,23 @@ def _train_learner(p: Args) -> None:
     """Which learner, and the guided learner's target, rounds, epochs and ensemble."""
     p.add_argument(
         "--learner",
-        choices=["rainbow", "rainbow-all", "guided"],
+        choices=["rainbow", "rainbow-all", "guided", "linear"],
         default="rainbow",
         help="rainbow: the paper's agent (default); rainbow-all: Rainbow whose every sampled "
         "state also learns every action's target from the table; guided: a policy network "
         "fitted to the table's exact action values (policy iteration from the best single, or "
-        "the oracle's)",
+        "the oracle's); linear: evaluate's learnability probe with squares as a policy, "
+        "linear in the decision-state features and their squares (--observation none+state)",
     )
     p.add_argument(
         "--target",
         choices=["rollout", "oracle"],
         help="guided: fit the hindsight oracle's values (oracle, default) or those of the "
-        "previous round's policy, starting from the best single (rollout)",
+        "previous round's policy, starting from the best single (rollout); linear: the same "
+        "choice, rollout by default",
     )
     for name, hi, what in (
-        ("rounds", 1000, "policy-iteration rounds (default 3"),
+        ("rounds", 1000, "policy-iteration rounds (guided and linear; default 3"),
         ("epochs", 10_000, "passes over the states per round (default 12"),
         ("members", 100, "networks averaged in an ensemble (default 5"),
     ):

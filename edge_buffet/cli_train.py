@@ -59,7 +59,7 @@ def train_command(args: argparse.Namespace) -> int:
         progress=progress(not args.quiet),
         report=None if args.quiet else _stderr,
     )
-    if args.learner != "guided":
+    if args.learner not in ("guided", "linear"):
         if record.get("new_steps") == 0:
             print(
                 f"{args.out}: already trained to step {record['step']} (--steps {args.steps}); nothing to do"

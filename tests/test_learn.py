@@ -334,3 +334,65 @@ def test_the_probe_with_squares_sends_both_ends_of_a_feature_to_one_detector():
         hits[squares] = float(np.mean(choice == np.where(ends, 1, 0)))
     assert hits[True] > 0.97
     assert hits[False] < 0.8  # a threshold in x gets one end and the middle at most
+
+
+def test_linear_learner_ships_the_probe_as_an_onnx_policy(world, tmp_path, capsys):
+    """train --learner linear -> export policy: the ONNX graph scores every state as the
+    NumPy probe does, evaluate and run take it, and it learned the switch (beats both
+    singles on held-out drives); a wrong observation or setting is one line."""
+    pytest.importorskip("torch")
+    import json
+
+    import onnx
+    import yaml
+    from cli_helpers import run as cli
+
+    from edge_buffet.core.latency import profile_to_doc
+    from edge_buffet.detectors.onnxrt import create_session
+    from edge_buffet.lab.learn import features
+    from edge_buffet.rl.agent import read_checkpoint
+    from edge_buffet.rl.linear import load_linear
+
+    world.save(tmp_path / "w.npz")
+    (tmp_path / "toy.yaml").write_text(yaml.safe_dump(profile_to_doc(PROFILE)))
+    common = f"--table {tmp_path}/w.npz --profile {tmp_path}/toy.yaml"
+    seqs = "--train-sequences s0,s1,s2,s3,s4,s5 --val-sequences s6,s7"
+    run = f"train {common} {seqs} --learner linear --out {tmp_path}/lin --quiet"
+    assert cli(f"{run} --observation none+state-noimage --rounds 2") == 0
+    assert "validation mean per-frame AP" in capsys.readouterr().out
+    assert cli(f"export policy --run {tmp_path}/lin --out {tmp_path}/lin.onnx") == 0
+    meta = json.loads(onnx.load(str(tmp_path / "lin.onnx")).metadata_props[0].value)
+    assert meta["learner"] == "linear" and meta["observation"] == "none+prev+age+boxes"
+    assert meta["channels"] == 2 + 1 + 1 and meta["values"] == "scores"
+    assert meta["val_ap"] > max(meta["val_singles"].values())
+    # the graph against the NumPy model, on every training state's planes
+    net, _ = load_linear(read_checkpoint(tmp_path / "lin" / "best.pt"))
+    model = net.model()
+    assert model.squares is True
+    env = BuffetEnv(world, PROFILE, observation="none+state-noimage", sequences=["s8", "s9"])
+    keys = action_values(env).keys
+    obs = np.stack([env.observe(tuple(int(v) for v in k)) for k in keys])
+    q = create_session(tmp_path / "lin.onnx", threads=1).run({"observation": obs})[0]
+    want = model.scores(features(env, model.spec, keys))
+    assert q.shape == (len(keys), 2)
+    np.testing.assert_allclose(q, want, rtol=1e-5, atol=1e-5)
+    assert (q.argmax(1) == want.argmax(1)).all()
+    capsys.readouterr()
+    assert (
+        cli(f"evaluate {common} --sequences s8,s9 --policy {tmp_path}/lin.onnx --no-plots --json")
+        == 0
+    )
+    res = json.loads(capsys.readouterr().out)
+    learned = res["rows"]["learned lin (AP@0.5:0.95)"]["AP@0.5:0.95"]
+    assert learned > max(res["rows"][n]["AP@0.5:0.95"] for n in ("fast", "slow")) + 0.01
+    assert (
+        cli(f"run {common} --sequence s8 --policy {tmp_path}/lin.onnx --out {tmp_path}/r --quiet")
+        == 0
+    )
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert 0 < summary["usage"]["slow"] < 1  # it switches on the stream too
+    capsys.readouterr()
+    assert cli(f"{run} --observation raster84+state") == 2
+    assert "reads the decision-state features only" in capsys.readouterr().err
+    assert cli(f"{run} --observation none+state-noimage --epochs 3") == 2
+    assert "--epochs is not a setting of --learner linear" in capsys.readouterr().err

@@ -344,11 +344,13 @@ def fit_probe(
     rounds: int = 3,
     log: Callable[[Round], None] | None = None,
     squares: bool = False,
+    spec: str | None = None,
 ) -> tuple[LinearModel, list[Round]]:
     """The learnability probe: a policy linear in the decision-state features (and, with
     ``squares``, their squares), fitted by :func:`policy_iteration` on ``env``'s
-    sequences, its round picked on ``val_env``'s."""
-    spec = probe_spec(env)
+    sequences, its round picked on ``val_env``'s. ``spec``: the observation whose features
+    it reads (``none+FEATURE...``; default :func:`probe_spec`, all the table supports)."""
+    spec = probe_spec(env) if spec is None else spec
     cache: dict[bytes, F64] = {}  # every round sees the same states: features once
 
     def raw_of(keys: npt.NDArray[np.int64]) -> F64:

@@ -45,6 +45,12 @@ def _load_exportable(checkpoint: str | Path) -> tuple[torch.nn.Module, dict[str,
         net, meta = load_guided(st, checkpoint)
         _check_meta(meta, checkpoint)
         return net.eval(), meta
+    if st.get("kind") == "linear":
+        from edge_buffet.rl.linear import load_linear
+
+        lin, meta = load_linear(st, checkpoint)
+        _check_meta(meta, checkpoint)
+        return lin, meta
     agent, z, meta = agent_from_state(st, checkpoint)
     _check_meta(meta, checkpoint)
     if "val_ap" not in meta:  # a Rainbow checkpoint keeps its best validation AP beside
@@ -256,7 +262,7 @@ def _policy_doc(meta: dict[str, Any], c: int) -> dict[str, Any]:
         "age_scale": meta.get("age_scale"),
         "learner": meta.get("learner", "rainbow"),
         "values": "scores"
-        if meta.get("learner") == "guided"
+        if meta.get("learner") in ("guided", "linear")
         else "expected return (frame discount)"
         if meta.get("discount", "decision") == "frame"
         else "expected return",

@@ -243,12 +243,15 @@ class _RoundLog:
         self._fh.close()
 
 
-def _run_meta(env: Any, channels: int, best: Round, meta: dict[str, Any] | None) -> dict[str, Any]:
-    """The checkpoint's metadata: the caller's ``meta``, the env's interface, the best round."""
+def run_meta(
+    env: Any, channels: int, best: Round, meta: dict[str, Any] | None, learner: str = "guided"
+) -> dict[str, Any]:
+    """A table learner's checkpoint metadata: the caller's ``meta``, the env's interface,
+    the best round."""
     info = dict(meta or {})
     info.update(
         {
-            "learner": "guided",
+            "learner": learner,
             "actions": list(env.names),
             "observation": env.observation_kind,
             "setting": env.setting_name,
@@ -309,7 +312,13 @@ def train_guided(
     finally:
         log.close()
     best = max(history, key=lambda r: r.val_ap)
-    _save_best(out, net, cfg, _run_meta(env, fitter.channels, best, meta))
+    _save_best(out, net, cfg, run_meta(env, fitter.channels, best, meta))
+    return run_record(history, t0)
+
+
+def run_record(history: Sequence[Round], t0: float) -> dict[str, Any]:
+    """What a table learner's run returns: its best round by validation, every round."""
+    best = max(history, key=lambda r: r.val_ap)
     return {
         "round": best.round,
         "eval_ap": best.val_ap,

@@ -281,7 +281,7 @@ def run_trial(t: PolicyTraining, policy: Path, progress: Any = None) -> dict[str
         out / "trial.json",
         {"settings": _settings(t), "pid": os.getpid(), "host": socket.gethostname()},
     )
-    resume = t.learner != "guided" and (out / "last.pt").is_file()
+    resume = t.learner not in ("guided", "linear") and (out / "last.pt").is_file()
     record, singles = train_policy(dataclasses.replace(t, resume=resume), progress=progress)
     policy.parent.mkdir(parents=True, exist_ok=True)
     exported = export_policy(out / "best.pt", policy)

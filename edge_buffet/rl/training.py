@@ -4,8 +4,9 @@ settings (:class:`PolicyTraining`) to the run folder (:func:`train_policy`).
 The training and validation environments come from the table's sequences
 (:func:`~edge_buffet.lab.learn.split_sequences`: validation is never trained on), and each
 single detector's validation AP is recorded beside the run, so a policy that loses to one
-is flagged. The learner is the paper's Rainbow agent (:mod:`edge_buffet.rl.agent`) or the
-guided learner (:mod:`edge_buffet.rl.guided`).
+is flagged. The learner is the paper's Rainbow agent (:mod:`edge_buffet.rl.agent`), the
+guided learner (:mod:`edge_buffet.rl.guided`) or the linear one (:mod:`edge_buffet.rl.linear`,
+the learnability probe as a policy).
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ class PolicyTraining:
     iou: str = "coco"
     """reward IoU setting: 0.5, 0.7 or coco"""
     learner: str = "rainbow"
-    """rainbow, rainbow-all (every sampled state learns every action's target) or guided"""
+    """rainbow, rainbow-all (every sampled state learns every action's target), guided or
+    linear"""
     detectors: Sequence[str] | None = None
     observation: str = "rgb84"
     accounting: str = "paper"
@@ -52,7 +54,7 @@ class PolicyTraining:
     discount: str | None = None
     support: str | None = None
     target: str | None = None
-    """guided: rollout or oracle"""
+    """guided and linear: rollout or oracle"""
     rounds: int | None = None
     epochs: int | None = None
     members: int | None = None
@@ -84,6 +86,29 @@ def guided_config(t: PolicyTraining) -> Any:
     if given.get("threads") == "auto":  # no probe for the guided learner: its default
         del given["threads"]
     return GuidedConfig(**given)
+
+
+def linear_config(t: PolicyTraining) -> Any:
+    """The linear learner's settings: its defaults, with the target and rounds ``t`` gives
+    (the guided learner's other settings are refused: they would be ignored)."""
+    from edge_buffet.rl.linear import LinearConfig, check_observation
+
+    check_observation(t.observation)
+    for name in ("epochs", "members", "threads", "config", "steps", "precision", "support"):
+        if getattr(t, name) is not None:
+            raise InputError(
+                f"--{name} is not a setting of --learner linear (it takes --target and --rounds)"
+            )
+    return LinearConfig(**_given(t, ("target", "rounds")))
+
+
+def learner_config(t: PolicyTraining) -> Any:
+    """The settings of ``t``'s learner, checked."""
+    if t.learner == "guided":
+        return guided_config(t)
+    if t.learner == "linear":
+        return linear_config(t)
+    return rainbow_config(t)
 
 
 def make_envs(
@@ -152,7 +177,7 @@ def check_training(t: PolicyTraining, tables: dict[str, Any] | None = None) -> N
         extrapolation=t.extrapolate,
         sequences=val_seqs,
     )
-    guided_config(t) if t.learner == "guided" else rainbow_config(t)
+    learner_config(t)
 
 
 def train_policy(
@@ -162,23 +187,27 @@ def train_policy(
 ) -> tuple[dict[str, Any], dict[str, float]]:
     """Train as ``t`` says into ``t.out``: the learner's last record and each single
     detector's validation AP (``progress``: a progress bar hook, None for none)."""
+    if t.learner in ("guided", "linear") and t.resume:
+        raise InputError(
+            f"--resume is for --learner rainbow (a {t.learner} run takes minutes: rerun it)"
+        )
+    cfg = learner_config(t)  # before the envs: a wrong setting fails at once
     env, val_env, meta = make_envs(t, report)
     if t.learner == "guided":
         from edge_buffet.rl.guided import train_guided
 
-        if t.resume:
-            raise InputError(
-                "--resume is for --learner rainbow (a guided run takes minutes: rerun it)"
-            )
-        cfg = guided_config(t)
         record = train_guided(env, val_env, cfg, t.out, meta=meta, progress=progress is not None)
+    elif t.learner == "linear":
+        from edge_buffet.rl.linear import train_linear
+
+        record = train_linear(env, val_env, cfg, t.out, meta=meta, progress=progress is not None)
     else:
         from edge_buffet.rl.agent import train
 
         record = train(
             env,
             val_env,
-            rainbow_config(t),
+            cfg,
             t.out,
             resume=t.resume,
             progress=progress,

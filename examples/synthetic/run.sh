@@ -9,7 +9,8 @@
 # the small RGB model was the best single and not on the rest.) Per IoU
 # setting: the paper's Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the
 # guided learner (the default learner of this project: rgb84 + decision state, oracle or
-# rollout target). The learner with the best *validation* AP is exported with --safe as
+# rollout target) and the linear learner (evaluate's probe with squares, as a policy:
+# none+state, rollout target). The learner with the best *validation* AP is exported with --safe as
 # examples/synthetic/policy-SETTING.onnx (the AP@0.5:0.95 one is also the demo's
 # policy.onnx); then everything is evaluated on the test sequences, and the 2-detector
 # ablation (big RGB, small lidar; paper Table V) the same way. Reruns skip finished runs.
@@ -41,7 +42,7 @@ TABLE=${TABLE:-build/demo-table.npz}
 RUNS=${RUNS:-build/synthetic-runs}
 SETTINGS=${SETTINGS:-coco 0.5 0.7}
 ABLATION=${ABLATION:-1}
-LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout}
+LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout linear}
 TRAIN_ONLY=${TRAIN_ONLY:-0}
 SKIP_MISSING=${SKIP_MISSING:-0}
 MAIN=${MAIN:-1}
@@ -98,6 +99,7 @@ learners=(
   "rainbow|--observation rgb84 --discount decision --config examples/synthetic/config.yaml"
   "guided-oracle|--observation rgb84+state --learner guided --target oracle --threads 1 --rounds ${GUIDED_ROUNDS:-3} --epochs ${GUIDED_EPOCHS:-4}"
   "guided-rollout|--observation rgb84+state --learner guided --target rollout --threads 1 --rounds ${GUIDED_ROUNDS:-3} --epochs ${GUIDED_EPOCHS:-4}"
+  "linear|--observation none+state --learner linear"
 )
 evals=()
 [ "$MAIN" = 0 ] || train_set 4models "" "${learners[@]}"
