@@ -879,6 +879,8 @@ class World:
         self.ray = np.stack(
             np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), -1
         )
+        self.on = np.flatnonzero(self.beam_on)  # the beams cast against the boxes
+        self.ray_on = self.ray[self.on]
 
     # ------------------------------------------------------------------ conditions
 
@@ -1168,8 +1170,10 @@ class World:
     def _cast(
         self, boxes_world: list[tuple[np.ndarray, Thing, Part, int]], max_range: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Ray-cast every beam against the ground and the boxes: the range of the first hit
-        (inf: none) and its reflectivity, per (beam, azimuth)."""
+        """Ray-cast every beam against the ground, and the sensor's beams (``beam_on``)
+        against the boxes: the range of the first hit (inf: none) and its reflectivity, per
+        (beam, azimuth). The beams that are off see the ground only; :meth:`lidar` drops
+        them (their random draws are still made, so a seed gives the same sweep)."""
         ray = self.ray  # (B, A, 3)
         B, A = ray.shape[:2]
         t = np.full((B, A), np.inf)
@@ -1188,14 +1192,15 @@ class World:
             cols = np.flatnonzero((self.az >= lo) & (self.az <= hi))
             if cols.size == 0:
                 continue
-            tmin, hit = _slab_hits(ray[:, cols], corners, centre, p, origin)
-            sub = t[:, cols]
+            tmin, hit = _slab_hits(self.ray_on[:, cols], corners, centre, p, origin)
+            cell = np.ix_(self.on, cols)
+            sub = t[cell]
             closer = hit & (tmin < sub)
             sub[closer] = tmin[closer]
-            t[:, cols] = sub
-            rsub = refl[:, cols]
+            t[cell] = sub
+            rsub = refl[cell]
             rsub[closer] = p.reflect
-            refl[:, cols] = rsub
+            refl[cell] = rsub
         return t, refl
 
     def _returns(
