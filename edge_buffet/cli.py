@@ -319,7 +319,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     table = PredictionTable.load(args.table)
     profile = load_profile(args.profile)
     lighting = ev.lighting_pair(args.lighting, args.detectors or table.detector_names)
-    probe = None if args.no_probe else "rest"
+    rest = expand_sequences(table, args.probe_train) if args.probe_train else "rest"
+    probe = None if args.no_probe else rest
     manifest = ev.read_sweep(args.sweep) if args.sweep is not None else None
     policies = [*args.policy, *(ev.sweep_policies(args.sweep, manifest) if manifest else [])]
     res = ev.evaluate(
@@ -332,8 +333,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         policies=policies,
         sequences=expand_sequences(table, args.sequences) if args.sequences else None,
         extrapolation=args.extrapolate,
-        probe_train=expand_sequences(table, args.probe_train) if args.probe_train else probe,
+        probe_train=probe,
         probe_squares=args.probe_squares,
+        lighting_train=rest,
     )
     if manifest is not None:
         res["sweep"] = ev.sweep_rows(manifest, res)

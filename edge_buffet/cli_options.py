@@ -807,8 +807,9 @@ def evaluate(p: Args) -> None:
         p,
         "--probe-train",
         "sequences to fit the learnability probe (and, where frames carry lighting and "
-        "motion tags, the known-conditions yardstick) on (default: the table's sequences "
-        "that are not evaluated; at least 2)",
+        "motion tags, the known-conditions yardstick) and to tune the lighting heuristic's "
+        "threshold on (default: the table's sequences that are not evaluated; at least 2 for "
+        "the probe; with none, the heuristic is tuned on the evaluated ones and says so)",
     )
     add_flag(p, "--no-probe", "leave out the probe and known-conditions rows")
     add_flag(

@@ -265,3 +265,52 @@ def yaml_profile() -> str:
     from edge_buffet.core.latency import profile_to_doc
 
     return yaml.safe_dump(profile_to_doc(_profile()))
+
+
+def test_the_lighting_heuristic_is_tuned_on_other_sequences_when_there_are_some():
+    """Two cameras, one exact by night and one by day. The training drives' nights are
+    darker (mean pixel 50 against 200 by day) than the evaluated ones' (120 against 220):
+    the threshold tuned on the training drives (the lowest that splits them) sends the
+    evaluated nights to the day camera, and the row says where it was tuned; tuned on the
+    evaluated drives themselves (no others given), it splits them and says so."""
+    from edge_buffet.lab.evaluate import LIGHTING_ROW
+
+    names = ("a", "b", "c", "d")  # a, c by day; b, d by night
+    seqs, night_cam, day_cam = [], {}, {}
+    for k, name in enumerate(names):
+        frames, n_rows, d_rows = [], [], []
+        night = k % 2 == 1
+        for i in range(20):
+            box = np.array([[10 + 4 * i, 10, 40 + 4 * i, 40]], np.float32)
+            tags = {"lighting": "night" if night else "day", "ego_speed": 5.0}
+            frames.append(Frame(name, i, i / 10, GroundTruth(box, [0]), tags=tags))
+            off = box + np.float32(12)
+            n_rows.append(Detections(box if night else off, [0.9], [0]))
+            d_rows.append(Detections(off if night else box, [0.9], [0]))
+        seqs.append(Sequence(name, 10.0, tuple(frames), 200, 60))
+        night_cam[name], day_cam[name] = tuple(n_rows), tuple(d_rows)
+    ds = Dataset(ClassList(("car",)), tuple(seqs))
+    sets = [PredictionSet("night", "rgb", night_cam), PredictionSet("day", "rgb", day_cam)]
+    table = PredictionTable.build(ds, sets, max_age=3, images=False)
+    pixel = {"a": 200.0, "b": 50.0, "c": 220.0, "d": 120.0}
+    for s in table.sequences:
+        table.mean_pixel[list(s.rows)] = pixel[s.name]
+    profile = parse_profile(
+        {
+            "device": {"name": "toy", "provenance": {"type": "recorded", "source": "test"}},
+            "detectors": {"night": {"samples_ms": [50.0]}, "day": {"samples_ms": [50.0]}},
+        }
+    )
+    kw = dict(lighting=("night", "day"), sequences=["c", "d"], probe_train=None)
+    other = evaluate(table, profile, lighting_train=["a", "b"], **kw)
+    label = "lighting heuristic (tuned on 2 other sequences)"
+    assert LIGHTING_ROW not in other["rows"] and label in other["rows"]
+    th = other["lighting_threshold"]["AP@0.5"]
+    assert 50 < th <= 120  # splits the training drives, not the evaluated ones
+    row = other["rows"][label]["AP@0.5"]
+    assert row == pytest.approx(other["rows"]["day"]["AP@0.5"])  # every frame to the day camera
+    own = evaluate(table, profile, **kw)  # no other sequences: tuned on c and d
+    assert label not in own["rows"]
+    assert 120 < own["lighting_threshold"]["AP@0.5"] <= 220
+    assert own["rows"][LIGHTING_ROW]["AP@0.5"] == pytest.approx(1.0)
+    assert row < 0.6

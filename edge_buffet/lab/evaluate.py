@@ -3,8 +3,9 @@
 For each IoU setting (AP@0.7, AP@0.5, AP@0.5:0.95): every single detector, random and
 alternating (also without a named detector, as the paper drops ResNet lidar), the
 lighting heuristic (dark detector below a mean-pixel threshold; the best of 10 evenly
-spaced thresholds in [0, 255], **tuned on the evaluated data**, as in the paper), and the
-hindsight oracle, an upper bound. The report says which accounting it uses. Where the
+spaced thresholds in [0, 255], tuned on the probe's training sequences where
+``probe_train`` names some, else **on the evaluated data**, as in the paper; its label
+says which), and the hindsight oracle, an upper bound. The report says which accounting it uses. Where the
 table's frames carry conditions (lighting, weather, moving / stopped), it also breaks every
 policy down by condition, with the best single and the best fixed pattern of each
 (:mod:`edge_buffet.lab.regime`).
@@ -48,7 +49,8 @@ def _schedules(env: BuffetEnv, plans: Sequence[Sequence[int]]) -> dict[str, list
     return out
 
 
-#: the row of the lighting heuristic, its threshold tuned on the evaluated data
+#: the row of the lighting heuristic, its threshold tuned on the evaluated data (where no
+#: other sequences are given to tune it on: ``--probe-train``)
 LIGHTING_ROW = "lighting heuristic (tuned on this data)"
 ORACLE_ROW = "oracle (hindsight bound)"
 #: the privileged condition policy's row starts so (then: the cells' groups, the training)
@@ -102,6 +104,7 @@ def evaluate(
     extrapolation: str = "hold",
     probe_train: Sequence[str] | str | None = None,
     probe_squares: bool = False,
+    lighting_train: Sequence[str] | str | None = None,
 ) -> dict[str, Any]:
     """Results per policy and setting; ``lighting`` = (dark detector, bright detector).
 
@@ -112,7 +115,9 @@ def evaluate(
     ``probe_train``: the sequences the learnability probe (:func:`edge_buffet.lab.learn.fit_probe`)
     is fitted on (every fifth of them validates), ``"rest"`` for the table's sequences that
     are not evaluated, None for no probe row; ``probe_squares``: the probe also weighs each
-    feature's square (:func:`edge_buffet.lab.learn.fit_probe`)."""
+    feature's square (:func:`edge_buffet.lab.learn.fit_probe`); ``lighting_train``: the
+    sequences the lighting heuristic's threshold is tuned on, like ``probe_train`` (default:
+    ``probe_train``'s; with none that are not evaluated, the evaluated ones)."""
     names = list(detectors) if detectors else list(table.detector_names)
     buffet = _Buffet(table, profile, names, accounting, extrapolation, sequences)
     has_images = bool(np.isfinite(table.mean_pixel).all())
@@ -131,7 +136,9 @@ def evaluate(
         env = buffet.env(s)
         res = _baseline_rows(buffet, env, seed, without, pf, regime)
         if lighting is not None and has_images:
-            res[LIGHTING_ROW] = _lighting_row(buffet, env, lighting, pf, out, schedules)
+            tune = _training_sequences(table, env, lighting_train or probe_train)
+            label, value = _lighting_row(buffet, env, lighting, pf, out, schedules, tune)
+            res[label] = value
         res.update(_fitted_rows(buffet, env, probe_train, pf, out, regime, probe_squares))
         res[ORACLE_ROW] = _oracle_row(env, pf, schedules, regime)
         for policy, value in res.items():
@@ -190,22 +197,38 @@ def _lighting_row(
     pf: dict[str, dict[str, np.ndarray]],
     out: dict[str, Any],
     schedules: Schedules,
-) -> float:
-    """The lighting heuristic at the best of :data:`LIGHTING_THRESHOLDS` on ``env`` (tuned on
-    the evaluated data); records its threshold, per-frame AP and schedule."""
+    tune: Sequence[str] = (),
+) -> tuple[str, float]:
+    """The lighting heuristic at the best of :data:`LIGHTING_THRESHOLDS` on the sequences
+    ``tune`` (the probe's training sequences), scored on ``env``'s; with none, tuned on
+    ``env``'s own (:data:`LIGHTING_ROW`, said in its label). Records its threshold,
+    per-frame AP and schedule; returns the row's label and value."""
     names, s = buffet.names, env.setting_name
     dark, bright = names.index(lighting[0]), names.index(lighting[1])
+    on = env
+    if tune:
+        kw: dict[str, Any] = dict(accounting=buffet.accounting, extrapolation=buffet.extrapolation)
+        on = BuffetEnv(
+            buffet.table,
+            buffet.profile,
+            names,
+            s,
+            observation="raster84",
+            sequences=list(tune),
+            **kw,
+        )
     scores = [
-        run_policy(env, LightingPolicy(dark, bright, float(th)))[0] for th in LIGHTING_THRESHOLDS
+        run_policy(on, LightingPolicy(dark, bright, float(th)))[0] for th in LIGHTING_THRESHOLDS
     ]
     best = int(np.argmax(scores))
     out.setdefault("lighting_threshold", {})[s] = float(LIGHTING_THRESHOLDS[best])
     pf["others"]["lighting"] = buffet.frames()
-    _, _, plan = run_policy(
+    ap, _, plan = run_policy(
         env, LightingPolicy(dark, bright, LIGHTING_THRESHOLDS[best]), pf["others"]["lighting"]
     )
     schedules[f"lighting heuristic ({s})"] = _schedules(env, plan)
-    return scores[best]
+    label = f"lighting heuristic (tuned on {len(tune)} other sequences)" if tune else LIGHTING_ROW
+    return label, float(ap)
 
 
 def _oracle_row(

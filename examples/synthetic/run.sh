@@ -51,7 +51,7 @@ TRAIN=${TRAIN:-$(printf 'policy-train-%03d,' $(seq 16 31) $(seq 56 79))}; TRAIN=
 OUT=${OUT:-examples/synthetic}  # where the shipped policies and results go
 [ -f "$TABLE" ] || { echo "no $TABLE: run 'make demo-assets' first" >&2; exit 2; }
 common=(--table "$TABLE" --profile jetson-agx-xavier --train-sequences "$TRAIN" --val-sequences "$VAL" --quiet)
-mkdir -p "$RUNS/policies"
+mkdir -p "$RUNS/policies" "$OUT"
 
 val_ap() {  # the validation AP an exported policy carries in its metadata
   $PY -c "import json,onnx,sys; print(json.loads(onnx.load(sys.argv[1]).metadata_props[0].value)['val_ap'])" "$1"
