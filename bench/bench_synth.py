@@ -1,6 +1,7 @@
 """Synthetic world: generation speed on one core, and how hard the data is.
 
-    .venv/bin/python bench/bench_synth.py [--frames 150] [--width 480 --height 288] [--traffic 1]
+    .venv/bin/python bench/bench_synth.py [--frames 150] [--width 480 --height 288]
+        [--traffic X] [--lidar-beams N]   (default: the demo preset's traffic and beams)
 
 1. Frames per second of rendering (RGB + lidar + ground truth) per condition, on one
    core (OpenCV and BLAS limited to one thread), and of the full write path (PNG or,
@@ -57,8 +58,18 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--width", type=int, default=480)
     ap.add_argument("--height", type=int, default=288)
+    demo = preset("demo")
     ap.add_argument(
-        "--traffic", type=float, default=1.0, help="SynthConfig.traffic for part 1 (default 1)"
+        "--traffic",
+        type=float,
+        default=demo.traffic,
+        help=f"SynthConfig.traffic for part 1 (default {demo.traffic:g}, the demo preset's)",
+    )
+    ap.add_argument(
+        "--lidar-beams",
+        type=int,
+        default=demo.lidar_beams,
+        help=f"SynthConfig.lidar_beams for part 1 (default {demo.lidar_beams}, the demo preset's)",
     )
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -71,11 +82,18 @@ def main() -> None:
         "fog": Conditions(((0.0, "day"),), "fog"),
         "rain, dusk": Conditions(((0.0, "dusk"),), "rain"),
     }
-    traffic = "" if args.traffic == 1 else f", traffic {args.traffic:g}"
+    traffic = f", traffic {args.traffic:g}, {args.lidar_beams} beams"
     rows = []
     for name, cond in conditions.items():
         cfg = SynthConfig(
-            1, args.frames, 1, args.width, args.height, conditions=(cond,), traffic=args.traffic
+            1,
+            args.frames,
+            1,
+            args.width,
+            args.height,
+            conditions=(cond,),
+            traffic=args.traffic,
+            lidar_beams=args.lidar_beams,
         )
         t0 = time.perf_counter()
         n = sum(1 for _ in generate(cfg))
