@@ -1,7 +1,7 @@
 """Synthetic world: generation speed on one core, and how hard the data is.
 
     .venv/bin/python bench/bench_synth.py [--frames 150] [--width 480 --height 288]
-        [--traffic X] [--lidar-beams N]   (default: the demo preset's traffic and beams)
+        [--traffic 1] [--lidar-beams 32]   (the demo preset: --lidar-beams 8)
 
 1. Frames per second of rendering (RGB + lidar + ground truth) per condition, on one
    core (OpenCV and BLAS limited to one thread), and of the full write path (PNG or,
@@ -58,18 +58,14 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--width", type=int, default=480)
     ap.add_argument("--height", type=int, default=288)
-    demo = preset("demo")
     ap.add_argument(
-        "--traffic",
-        type=float,
-        default=demo.traffic,
-        help=f"SynthConfig.traffic for part 1 (default {demo.traffic:g}, the demo preset's)",
+        "--traffic", type=float, default=1.0, help="SynthConfig.traffic for part 1 (default 1)"
     )
     ap.add_argument(
         "--lidar-beams",
         type=int,
-        default=demo.lidar_beams,
-        help=f"SynthConfig.lidar_beams for part 1 (default {demo.lidar_beams}, the demo preset's)",
+        default=32,
+        help="SynthConfig.lidar_beams for part 1 (default 32, SynthConfig's; the demo preset's 8)",
     )
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -82,7 +78,8 @@ def main() -> None:
         "fog": Conditions(((0.0, "day"),), "fog"),
         "rain, dusk": Conditions(((0.0, "dusk"),), "rain"),
     }
-    traffic = f", traffic {args.traffic:g}, {args.lidar_beams} beams"
+    traffic = "" if args.traffic == 1 else f", traffic {args.traffic:g}"
+    traffic += "" if args.lidar_beams == 32 else f", {args.lidar_beams} lidar beams"
     rows = []
     for name, cond in conditions.items():
         cfg = SynthConfig(
