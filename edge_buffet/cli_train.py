@@ -52,14 +52,14 @@ def train_command(args: argparse.Namespace) -> int:
             raise InputError(f"train: --{name} is required (or --sweep SWEEP.yaml)")
     if args.engine != "local" or args.address is not None or args.dry_run:
         raise InputError("train: --engine, --address and --dry-run are for --sweep")
-    from edge_buffet.rl.training import PolicyTraining, train_policy
+    from edge_buffet.rl.training import TABLE_LEARNERS, PolicyTraining, train_policy
 
     record, singles = train_policy(
         from_args(PolicyTraining, args),
         progress=progress(not args.quiet),
         report=None if args.quiet else _stderr,
     )
-    if args.learner not in ("guided", "linear"):
+    if args.learner not in TABLE_LEARNERS:
         if record.get("new_steps") == 0:
             print(
                 f"{args.out}: already trained to step {record['step']} (--steps {args.steps}); nothing to do"

@@ -264,6 +264,16 @@ class LinearModel:
         return self.design(raw) @ self.w
 
 
+def design_rows(spec: str, actions: int, squares: bool = False) -> int:
+    """The width of :func:`_design`'s matrix (the rows of a :class:`LinearModel`'s
+    weights): per previous-action group (each action and 'none'), a bias and each
+    non-``prev`` feature (and, with ``squares``, its square)."""
+    s = parse_observation(spec)
+    n_prev = actions if "prev" in s.features else 0
+    other = s.feature_channels(actions) - n_prev
+    return (n_prev + 1) * (1 + other * (2 if squares else 1))
+
+
 def _design(raw: F64, mean: F64, scale: F64, spec: str, actions: int, squares: bool = False) -> F64:
     """[prev one-hot (with 'none'), prev one-hot x standardized other features (and, with
     ``squares``, their squares - 1)]. The squares let one feature send both of its ends

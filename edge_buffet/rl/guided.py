@@ -266,8 +266,17 @@ def run_meta(
     return info
 
 
+def save_best(out: Path, state: dict[str, Any]) -> None:
+    """Write a table learner's ``state`` to ``out``/best.pt through a temporary file beside
+    it (:func:`~edge_buffet.core.fileio.replacing`), so a crash leaves no half-written one."""
+    from edge_buffet.core.fileio import replacing
+
+    with replacing(out / "best.pt", ".pt") as tmp:
+        torch.save(state, tmp)
+
+
 def _save_best(out: Path, net: PolicyNet, cfg: GuidedConfig, info: dict[str, Any]) -> None:
-    """Write ``out``/best.pt (through best.tmp, so a crash leaves no half-written file)."""
+    """Write ``out``/best.pt (:func:`save_best`)."""
     state = {
         "kind": "guided",
         "net": net.state_dict(),
@@ -276,9 +285,7 @@ def _save_best(out: Path, net: PolicyNet, cfg: GuidedConfig, info: dict[str, Any
         "hidden": cfg.hidden,
         "members": cfg.members,
     }
-    tmp = out / "best.tmp"
-    torch.save(state, tmp)
-    tmp.replace(out / "best.pt")
+    save_best(out, state)
 
 
 def train_guided(

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from edge_buffet.core.errors import InputError
-from edge_buffet.lab.learn import LinearModel, fit_probe
+from edge_buffet.lab.learn import LinearModel, design_rows, fit_probe
 from edge_buffet.stream.observe import parse_observation
 
 
@@ -75,8 +75,9 @@ class LinearNet(nn.Module):
         self.spec = model.spec
         groups = self.n_prev + 1
         w = np.asarray(model.w, np.float64)
-        if w.shape[0] % groups or w.shape[1] != self.actions:
-            raise ValueError(f"weights of shape {w.shape} do not fit {groups} groups")
+        want = (design_rows(model.spec, self.actions, self.squares), self.actions)
+        if w.shape != want:
+            raise ValueError(f"weights of shape {w.shape} do not fit {spec.name}: {want}")
         self.register_buffer("mean", torch.from_numpy(np.asarray(model.mean, np.float64)))
         self.register_buffer("scale", torch.from_numpy(np.asarray(model.scale, np.float64)))
         # (G, D, A): the weights of each previous action (and of 'none yet', the last)
@@ -117,7 +118,7 @@ def train_linear(
 ) -> dict[str, Any]:
     """Fit the linear learner on ``env``'s sequences, its round picked on ``val_env``'s;
     write ``out``/best.pt and log.csv. Returns the best round's record."""
-    from edge_buffet.rl.guided import _RoundLog, run_meta, run_record
+    from edge_buffet.rl.guided import _RoundLog, run_meta, run_record, save_best
 
     check_observation(env.observation_kind)
     out = Path(out)
@@ -148,9 +149,7 @@ def train_linear(
         "w": np.asarray(model.w).tolist(),
         "squares": bool(model.squares),
     }
-    tmp = out / "best.tmp"
-    torch.save(state, tmp)
-    tmp.replace(out / "best.pt")
+    save_best(out, state)
     return run_record(history, t0)
 
 
@@ -170,10 +169,9 @@ def load_linear(
         mean = np.asarray(state["mean"], np.float64)
         scale = np.asarray(state["scale"], np.float64)
         w = np.asarray(state["w"], np.float64)
-        n_prev = actions if "prev" in spec.features else 0
-        other = spec.feature_channels(actions) - n_prev
+        other = spec.feature_channels(actions) - (actions if "prev" in spec.features else 0)
         squares = bool(state["squares"])
-        rows = (n_prev + 1) * (1 + other * (2 if squares else 1))
+        rows = design_rows(spec.name, actions, squares)
         if mean.shape != (other,) or scale.shape != (other,) or w.shape != (rows, actions):
             raise ValueError(
                 f"weights {w.shape}, mean {mean.shape}, scale {scale.shape} do not fit "

@@ -53,7 +53,7 @@ from edge_buffet.core.fileio import atomic_write, load_yaml
 from edge_buffet.lab.evaluate import SWEEP_MANIFEST as MANIFEST
 from edge_buffet.lab.evaluate import read_sweep as read_manifest
 from edge_buffet.lab.scale import connect, first_line, import_ray, largest_node, ray_cause
-from edge_buffet.rl.training import PolicyTraining
+from edge_buffet.rl.training import TABLE_LEARNERS, PolicyTraining
 
 #: keys of a sweep file that are not ``train`` options
 SWEEP_KEYS = ("grid", "trials", "cpus_per_trial")
@@ -281,7 +281,7 @@ def run_trial(t: PolicyTraining, policy: Path, progress: Any = None) -> dict[str
         out / "trial.json",
         {"settings": _settings(t), "pid": os.getpid(), "host": socket.gethostname()},
     )
-    resume = t.learner not in ("guided", "linear") and (out / "last.pt").is_file()
+    resume = t.learner not in TABLE_LEARNERS and (out / "last.pt").is_file()
     record, singles = train_policy(dataclasses.replace(t, resume=resume), progress=progress)
     policy.parent.mkdir(parents=True, exist_ok=True)
     exported = export_policy(out / "best.pt", policy)

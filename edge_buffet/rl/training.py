@@ -19,6 +19,9 @@ from typing import Any
 from edge_buffet.core.errors import InputError
 
 Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
+#: the learners fitted to the table's exact action values in rounds (minutes a run: never
+#: resumed, and no Rainbow step count to report)
+TABLE_LEARNERS = ("guided", "linear")
 
 
 @dataclass
@@ -187,7 +190,7 @@ def train_policy(
 ) -> tuple[dict[str, Any], dict[str, float]]:
     """Train as ``t`` says into ``t.out``: the learner's last record and each single
     detector's validation AP (``progress``: a progress bar hook, None for none)."""
-    if t.learner in ("guided", "linear") and t.resume:
+    if t.learner in TABLE_LEARNERS and t.resume:
         raise InputError(
             f"--resume is for --learner rainbow (a {t.learner} run takes minutes: rerun it)"
         )
