@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Rebuild the bundled demo buffet from scratch: data, four detectors, ONNX export with
 # parity, and the model card. `make demo-assets` runs this. On the 2-core development VM
-# it takes about an hour (62.7 min for the committed buffet): four trainings. The big
+# it takes under two hours (75 min of training for the committed buffet, partly beside
+# other jobs, and about 25 for the data, the exports and the table): four trainings. The big
 # models are ResNet-18 at 3/8 width (resnet18-fpn-narrow), the small ones at 1/4 width
 # (resnet18-fpn-slim; the FBNet-C x0.5 of the zoo learned about three times slower here)
 # on frames they shrink to 0.4 of their size first

@@ -57,6 +57,10 @@ def training_of(run: Path, onnx_path: Path) -> dict[str, Any]:
         rec = training_record(model, state, run)
         if (run / "done").is_file():
             rec["seconds"] = int((run / "done").read_text().strip())
+        if (run / "log.jsonl").is_file():  # a resumed run's ``done`` times its last leg only
+            lines = (run / "log.jsonl").read_text().splitlines()
+            logged = sum(json.loads(line).get("seconds", 0) for line in lines if line.strip())
+            rec["seconds"] = max(rec.get("seconds", 0), round(logged))
         cpu, arch = cpu_model(), platform.machine()  # a run folder here was trained here
         rec.setdefault("machine", cpu if cpu.startswith(arch) else f"{arch} {cpu}")
         return rec
@@ -187,12 +191,15 @@ def main() -> None:
         "They are small on purpose, so that all four fit in 30 MB and train on a CPU: they stand in",
         "for the paper's ResNet-50-FPN and FBNet models, whose Jetson AGX Xavier timings",
         "(`profiles/jetson-agx-xavier.yaml`) they borrow by name. The lidar models see the demo",
-        "preset's 8-beam lidar; on its 16-beam lidar (until 2026-12-17, see the CHANGELOG) the big",
-        "lidar model was ahead of big RGB per frame, 0.279 vs 0.276 on the test split.",
+        "preset's 8-beam lidar; the world is the demo preset's urban one (twice the default",
+        "traffic; the CHANGELOG keeps the earlier worlds and buffets).",
         "",
         f"Rebuild all of it with `make demo-assets`: its four trainings took {train_min:.0f} minutes",
-        "on those VMs, and the data, the exports and the table about 25 more (on the Xeon, the",
-        "88-sequence data 3.5 and its 72-sequence table 20 on a 2026-12-17 run).",
+        "on those VMs (the sum of each run's logged epochs; these ran partly beside other jobs on",
+        "the same 2 cores, a CI run or a second training, so a quiet machine takes less: the",
+        "previous buffet's four, on 2026-12-17, took 72, the RGB ones on the Xeon), and the data,",
+        "the exports and the table about 25 more (on the Xeon, the 88-sequence data 3.5 and its",
+        "72-sequence table 20 on a 2026-12-17 run).",
         "",
         "## Models",
         "",

@@ -67,8 +67,8 @@ LIDAR_RANGE = 70.0
 LIDAR_REFERENCE_REFLECTIVITY = 0.5
 #: range for that reflectivity and chance of a lost return, per weather (assumed): fog and
 #: rain scatter the beam
-LIDAR_WEATHER_RANGE = {"fog": 25.0, "rain": 45.0}
-LIDAR_WEATHER_DROPOUT = {"fog": 0.3, "rain": 0.2}
+LIDAR_WEATHER_RANGE = {"fog": 20.0, "rain": 45.0}
+LIDAR_WEATHER_DROPOUT = {"fog": 0.55, "rain": 0.2}
 #: people on the sidewalks per metre of road (assumed). With the crossers below, the demo's
 #: policy-train and test labels hold 0.62 pedestrians per car (``bench/bench_synth.py``):
 #: recorded driving data is vehicle-heavy (the KITTI tracking sequences in ../shared have
@@ -197,14 +197,14 @@ class SynthConfig:
 #: noise). Night was 0.05 with noise up to 0.07 and low beams reaching 22 m: the demo's
 #: RGB models then lost nothing at night (big RGB 0.315 AP@0.5:0.95 on the test nights,
 #: big lidar 0.311), where lidar leads at night in the paper's premise (Waymo)
-_NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.35, "night": 0.02}
+_NIGHT_TO_DAY = {"day": 1.0, "dusk": 0.35, "night": 0.01}
 #: the camera's noise, fraction of full scale: GAIN_NOISE[0] by day, plus GAIN_NOISE[1] x
 #: (1 - ambient / 0.5)^2 as the auto-exposure raises the gain in the dark (assumed: a
 #: small automotive sensor at its highest gain)
-GAIN_NOISE = (0.012, 0.14)
+GAIN_NOISE = (0.012, 0.2)
 #: distance, m, at which the ego's low beams light the road at half their strength near
 #: the car (falling as 1 / (1 + (d / reach)^2); assumed)
-HEADLIGHT_REACH = 16.0
+HEADLIGHT_REACH = 12.0
 
 #: the demo preset's policy-training and test sequences: every light and weather in
 #: each split, day the most common (as in recorded driving data)
@@ -247,7 +247,8 @@ def preset(name: str, seed: int = 0) -> SynthConfig:
         )
         plan: tuple[Conditions | None, ...] = (None,) * 16 + DEMO_PLAN * 9
         return SynthConfig(
-            len(splits), 120, seed, 480, 288, splits, plan, rgb_format="jpg", lidar_beams=8
+            len(splits), 120, seed, 480, 288, splits, plan, rgb_format="jpg", lidar_beams=8,
+            traffic=2.0,
         )
     if name == "stream":
         cond = Conditions(
