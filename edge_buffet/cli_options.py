@@ -906,7 +906,8 @@ def dataset_synth(p: Args) -> None:
         type=bounded(float, 0, 10, "--traffic"),
         metavar="X",
         help="density of the road users beside the ego lane, relative to the defaults "
-        "(default 1; 0: only the cars ahead; at most 10)",
+        "(default 1, or the preset's: the demo and stream presets use 2; 0: only the cars "
+        "ahead; at most 10)",
     )
     p.add_argument(
         "--preview", type=output_file, help="write a contact sheet PNG of the first sequence"

@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--stop-probability", type=float, default=0.6)
     ap.add_argument("--start-stopped", type=float, default=0.4)
-    ap.add_argument("--traffic", type=float, default=1.0)
+    ap.add_argument("--traffic", type=float, default=2.0)  # the demo preset's
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--workers", type=int, default=2)
