@@ -42,7 +42,7 @@ evaluate: $(VENV)/.runtime-installed
 	@[ -f $(OUT)/stream/annotations.json ] || $(PY) -m edge_buffet dataset synth --preset stream --frames 300 --out $(OUT)/stream --quiet
 	$(PY) -m edge_buffet table build --portfolio $(DEMO_PORTFOLIO) --data $(OUT)/stream --out $(OUT)/stream-table.npz --quiet
 	$(PY) -m edge_buffet evaluate --table $(OUT)/stream-table.npz --profile jetson-agx-xavier \
-	    --lighting resnet50-fpn-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar --out $(OUT)/evaluate
+	    --lighting resnet50-fpn-lidar,fbnet-rgb --without resnet50-fpn-lidar --out $(OUT)/evaluate
 	$(PY) -m edge_buffet table build --from kitti --root $(KITTI_ROOT) --out $(OUT)/kitti-table.npz --quiet
 	$(PY) -m edge_buffet evaluate --table $(OUT)/kitti-table.npz --profile kitti-buffet \
 	    $(KITTI_TEST) --policy examples/kitti/policy-coco.onnx --policy examples/kitti/policy-0.5.onnx \

@@ -7,10 +7,11 @@
 # validation sequences big lidar led big RGB by 0.018, on the 24 together big RGB led by
 # 0.012, too few to choose on. Before that validation was 4 of the 16 first ones, where
 # the small RGB model was the best single and not on the rest.) Per IoU
-# setting: the paper's Rainbow (rgb84, decision discount, 20k steps: config.yaml) and the
-# guided learner (the default learner of this project: rgb84 + decision state, oracle or
-# rollout target) and the linear learner (evaluate's probe with squares, as a policy:
-# none+state, rollout target). The learner with the best *validation* AP is exported with --safe as
+# setting: the paper's Rainbow (rgb84, decision discount, 20k steps: config.yaml), the
+# guided learner (rgb84 + decision state, rollout target; the oracle target,
+# LEARNERS=guided-oracle, never won validation on the earlier worlds and is left out by
+# default) and the linear learner (evaluate's probe with squares, as a policy: none+state,
+# rollout target). The learner with the best *validation* AP is exported with --safe as
 # examples/synthetic/policy-SETTING.onnx (the AP@0.5:0.95 one is also the demo's
 # policy.onnx); then everything is evaluated on the test sequences, and the 2-detector
 # ablation (big RGB, small lidar; paper Table V) the same way. Reruns skip finished runs.
@@ -18,13 +19,15 @@
 #   bash examples/synthetic/run.sh                  # all three settings and the ablation
 #   SETTINGS="coco" ABLATION=0 bash examples/synthetic/run.sh
 #   LEARNERS=rainbow TRAIN_ONLY=1 bash examples/synthetic/run.sh &   # train in two processes,
-#   LEARNERS=guided-oracle TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
+#   LEARNERS=guided-rollout TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
 #   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
-# The lighting heuristic's pair (big lidar when dark, big RGB when bright) was chosen on the
-# previous split's 24 training and validation sequences (016-031, 048-055): 0.172 AP@0.5:0.95 there, against 0.150 for the small
-# pair, 0.156 for big lidar when dark and small RGB when bright, 0.168 for small lidar when
-# dark and big RGB when bright, and 0.168 for the best single, big RGB (`evaluate
-# --sequences "$TRAIN,$VAL" --lighting ...`, on the 8-beam buffet of 2026-12-17).
+# The lighting heuristic's pair (big lidar when dark, small RGB when bright) was chosen on
+# the 56 training and validation sequences of the urban world (2026-12-18), each pair's
+# threshold tuned there: AP@0.7 / 0.5 / 0.5:0.95 0.184 / 0.351 / 0.164, against 0.183 /
+# 0.343 / 0.161 for the big pair, 0.184 / 0.331 / 0.163 for the small pair and 0.183 /
+# 0.326 / 0.161 for small lidar when dark and big RGB when bright; the best single there
+# is small RGB (0.184 / 0.331 / 0.163) (`evaluate --sequences "$TRAIN,$VAL" --probe-train
+# "$TRAIN,$VAL" --no-probe --lighting DARK,BRIGHT`). The ablation has one pair.
 # GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3),
 # GUIDED_EPOCHS their passes over the states per round (default 4: with the learner's
 # default of 12, chosen on KITTI, the rollout target scored 0.212 on the training
@@ -42,7 +45,7 @@ TABLE=${TABLE:-build/demo-table.npz}
 RUNS=${RUNS:-build/synthetic-runs}
 SETTINGS=${SETTINGS:-coco 0.5 0.7}
 ABLATION=${ABLATION:-1}
-LEARNERS=${LEARNERS:-rainbow guided-oracle guided-rollout linear}
+LEARNERS=${LEARNERS:-rainbow guided-rollout linear}  # or add guided-oracle (below)
 TRAIN_ONLY=${TRAIN_ONLY:-0}
 SKIP_MISSING=${SKIP_MISSING:-0}
 MAIN=${MAIN:-1}
@@ -104,7 +107,7 @@ learners=(
 evals=()
 [ "$MAIN" = 0 ] || train_set 4models "" "${learners[@]}"
 [ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || $PY -m edge_buffet evaluate --table "$TABLE" --profile jetson-agx-xavier --sequences 'test-*' \
-    --probe-train "$TRAIN,$VAL" --probe-squares --lighting resnet50-fpn-lidar,resnet50-fpn-rgb --without resnet50-fpn-lidar \
+    --probe-train "$TRAIN,$VAL" --probe-squares --lighting resnet50-fpn-lidar,fbnet-rgb --without resnet50-fpn-lidar \
     "${evals[@]}" --out "$OUT/results-4models"
 [ "$TRAIN_ONLY" = 1 ] || [ "$MAIN" = 0 ] || [ "$OUT" != examples/synthetic ] || [ ! -f "$OUT/policy-coco.onnx" ] || cp "$OUT/policy-coco.onnx" edge_buffet/assets/demo/policy.onnx
 if [ "$ABLATION" = 1 ]; then
