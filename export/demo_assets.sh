@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Rebuild the bundled demo buffet from scratch: data, four detectors, ONNX export with
-# parity, and the model card. `make demo-assets` runs this. On the 2-core development VM
-# it takes under two hours (75 min of training for the committed buffet, partly beside
-# other jobs, and about 25 for the data, the exports and the table): four trainings. The big
+# parity, and the model card. `make demo-assets` runs this. On the 2-core development VM it
+# takes four trainings and about 25 min for the data, the exports and the table (the
+# committed buffet's trainings: 173 min on the AMD EPYC VM, partly beside other jobs; the
+# previous buffet's 72, its RGB models on the Xeon; see the model card). The big
 # models are ResNet-18 at 3/8 width (resnet18-fpn-narrow), the small ones at 1/4 width
 # (resnet18-fpn-slim; the FBNet-C x0.5 of the zoo learned about three times slower here)
 # on frames they shrink to 0.4 of their size first
