@@ -5,7 +5,7 @@
 
 1. Frames per second of rendering (RGB + lidar + ground truth) per condition (and at
    night with a 33 ms longest exposure, whose motion blur costs up to 8 image samples a
-   pixel), on one core (OpenCV and BLAS limited to one thread), and of the full write
+   pixel, and at night with the lamps' veiling glare at 16), on one core (OpenCV and BLAS limited to one thread), and of the full write
    path (PNG or,
    as the demo preset writes, JPEG encoding, and annotations). Targets at 480x288:
    >= 50 frames/s rendering, >= 30 rendering and writing JPEG.
@@ -81,6 +81,8 @@ def main() -> None:
         "rain, dusk": Conditions(((0.0, "dusk"),), "rain"),
         # the motion blur of a long exposure (dataset synth --max-exposure; off by default)
         "night, 33 ms exposure": Conditions(((0.0, "night"),)),
+        # the veiling glare of oncoming headlights (dataset synth --lamp-glare; off by default)
+        "night, lamp glare 16": Conditions(((0.0, "night"),)),
     }
     traffic = "" if args.traffic == 1 else f", traffic {args.traffic:g}"
     traffic += "" if args.lidar_beams == 32 else f", {args.lidar_beams} lidar beams"
@@ -96,6 +98,7 @@ def main() -> None:
             traffic=args.traffic,
             lidar_beams=args.lidar_beams,
             max_exposure=0.033 if "exposure" in name else 0.0,
+            lamp_glare=16.0 if "glare" in name else 0.0,
         )
         t0 = time.perf_counter()
         n = sum(1 for _ in generate(cfg))

@@ -126,7 +126,14 @@ def _dataset_synth(args: argparse.Namespace) -> int:
         **{k: getattr(args, k) for k in ("sequences", "frames", "width", "height")},
         **{
             k: getattr(args, k)
-            for k in ("rgb_format", "lidar_beams", "lidar_lag", "traffic", "max_exposure")
+            for k in (
+                "rgb_format",
+                "lidar_beams",
+                "lidar_lag",
+                "traffic",
+                "max_exposure",
+                "lamp_glare",
+            )
         },
     )
     if args.preview is not None:

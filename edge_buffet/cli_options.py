@@ -918,6 +918,14 @@ def dataset_synth(p: Args) -> None:
         "at most 0.1, a frame)",
     )
     p.add_argument(
+        "--lamp-glare",
+        type=bounded(float, 0, 100, "--lamp-glare"),
+        metavar="G",
+        help="the veiling glare of oncoming headlights in the dark: a halo around each "
+        "lamp, G times full scale at its centre for a lamp 25 m away (default 0: only the "
+        "lamps' own glow; at most 100)",
+    )
+    p.add_argument(
         "--preview", type=output_file, help="write a contact sheet PNG of the first sequence"
     )
     add_quiet(p, "no progress bar")

@@ -547,3 +547,89 @@ def test_max_exposure_on_the_command_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["dataset", "synth", "--max-exposure", "0.5", "--out", str(tmp_path / "x")])
     assert "--max-exposure must lie in [0, 0.1], got '0.5'" in capsys.readouterr().err
+
+
+def _lamp_world(lamp_glare: float, lighting: str, lights: str, ped_d: float) -> World:
+    """A car 15 m ahead, 3 m to the side (oncoming, headlights on, or ahead, tail lamps
+    on), and a pedestrian standing ``ped_d`` m to the side of the ego lane beside it."""
+    cfg = SynthConfig(1, 1, 0, 240, 144, lamp_glare=lamp_glare)
+    world = World(cfg, 0, Conditions(((0.0, lighting),)), np.random.default_rng(0))
+    car = _car(1, 15.0, 3.0)
+    car.yaw, car.lights = (math.pi, "head") if lights == "head" else (0.0, "tail")
+    car.parts[0] = Part(0, 0, 0.25, 4.5, 1.8, 1.4, (0.2, 0.2, 0.25), 0.6)
+    ped = Thing(
+        1,
+        2,
+        [Part(0, 0, 0, 0.4, 0.5, 1.8, (0.5, 0.5, 0.45), 0.3)],
+        np.array([13.0]),
+        np.array([ped_d]),
+    )
+    world.things = [car, ped]
+    world.thing_s = np.stack([t.s for t in world.things])
+    world.thing_d = np.stack([t.d for t in world.things])
+    world.thing_yaw = np.array([t.yaw for t in world.things])
+    world.ego_s = np.array([0.0])
+    return world
+
+
+def test_oncoming_headlights_whiten_the_camera_around_them_at_night_and_leave_the_lidar_alone():
+    """At night a near oncoming car's headlights saturate the camera around them: most of
+    the pedestrian standing in front of the car turns white; the lidar and the ground
+    truth stay."""
+    frames = {g: _lamp_world(g, "night", "head", 2.0).render(0) for g in (0.0, 16.0)}
+    (rgb0, lidar0, gt0, _), (rgb1, lidar1, gt1, _) = frames[0.0], frames[16.0]
+    assert np.array_equal(lidar0, lidar1) and gt0 == gt1
+    x0, y0, x1, y1 = gt1.xyxy[gt1.track_ids.tolist().index(2)].round().astype(int)
+
+    def white(rgb: np.ndarray) -> float:
+        return float((rgb[y0:y1, x0:x1] == 255).all(-1).mean())
+
+    assert white(rgb0) < 0.2 and white(rgb1) > 0.7  # the lamps' own glow, then the glare
+    # a tail lamp glares a twentieth as much: the same pedestrian by a car ahead stays
+    assert white(_lamp_world(16.0, "night", "tail", 2.0).render(0)[0]) < 0.05
+    # by day the lamps are off: nothing changes
+    day = [_lamp_world(g, "day", "head", 2.0).render(0)[0] for g in (0.0, 16.0)]
+    assert np.array_equal(day[0], day[1])
+
+
+def test_lamp_glare_halo_shape_and_bounds():
+    from edge_buffet.data.synth import LAMP_HALO_ANGLES, LAMP_HALO_RANGE, _lamps
+
+    world = _lamp_world(1.0, "night", "head", 5.0)
+    halo = world.halo
+    core, radius = (world.cam.f * math.tan(math.radians(a)) for a in LAMP_HALO_ANGLES)
+    assert halo is not None and halo.shape == (2 * math.ceil(radius) + 1,) * 2
+    c = math.ceil(radius)
+    r = np.arange(c + 1)
+    expected = np.clip(1 - r**2 / radius**2, 0, 1) ** 2 / (1 + r**2 / core**2)
+    np.testing.assert_allclose(halo[c, c:], expected, rtol=1e-6, atol=1e-7)
+    assert halo[c, c] == 1.0 and 0.4 < halo[c, c + round(core)] < 0.6  # half at the core
+    assert halo[c, c + 12] / halo[c, c + 6] < 0.3  # then as 1 / r^2, and the taper
+    assert halo[c, 0] == 0 and halo[0, 0] == 0  # tapered to nothing at the cut
+    assert np.all(np.diff(halo[c, c:]) <= 0)  # falls all the way out
+    assert _lamp_world(0.0, "night", "head", 5.0).halo is None
+    # its centre: gain x (1 - ambient) x (25 m / d)^2, for a lamp d m away
+    car = _car(1, 0.0)
+    car.lights = "head"
+    img, glow = np.zeros((2, 144, 240, 3), np.float32)
+    _lamps(img, world.cam, 20.0, 3.0, math.pi, car, world.glare, 0.01, halo, 16.0)
+    _lamps(glow, world.cam, 20.0, 3.0, math.pi, car, world.glare, 0.01)  # the glow alone
+    img -= glow
+    d = math.hypot(20.0 - 4.5 / 2, 3.0 - 0.35 * 1.8, 0.25 + 0.6 * 1.4 - 1.65)  # the near lamp
+    # (the other lamp's halo adds under 1 % there)
+    assert img[..., 0].max() == pytest.approx(16 * 0.99 * (LAMP_HALO_RANGE / d) ** 2, rel=0.01)
+    with pytest.raises(InputError, match=r"lamp glare must lie in \[0, 100\], got 120"):
+        SynthConfig(1, 3, lamp_glare=120)
+
+
+def test_lamp_glare_on_the_command_line(tmp_path, capsys):
+    out = {}
+    for g in (0, 8):
+        out[g] = tmp_path / f"g{g}"
+        cmd = f"dataset synth --preset tiny --frames 4 --lamp-glare {g} --out {out[g]} --quiet"
+        assert run(cmd) == 0
+    assert _digest(out[0] / "lidar") == _digest(out[8] / "lidar")
+    assert (out[0] / "annotations.json").read_bytes() == (out[8] / "annotations.json").read_bytes()
+    with pytest.raises(SystemExit):
+        main(["dataset", "synth", "--lamp-glare", "200", "--out", str(tmp_path / "x")])
+    assert "--lamp-glare must lie in [0, 100], got '200'" in capsys.readouterr().err

@@ -7,8 +7,8 @@ pedestrians (on the sidewalks and crossing) and cyclists, plus unlabelled scener
 
 * a pinhole **RGB camera** (1.65 m high, 80 degrees horizontal field of view) whose image
   depends on the light: day, dusk, night (dark, sensor noise, headlights and their
-  glare; optionally the motion blur of a long exposure), tunnels (sudden dark), fog and
-  rain;
+  glow; optionally the motion blur of a long exposure and the veiling glare of oncoming
+  headlights), tunnels (sudden dark), fog and rain;
 * a **lidar** (32 beams from +3 to -25 degrees, or every 2nd / 4th of them for a 16- or
   8-beam sensor, 0.35 degree azimuth steps, 70 m range,
   dropouts and range noise, shorter range and more dropouts in fog and rain) ray-cast
@@ -188,6 +188,16 @@ class SynthConfig:
     #: (big RGB retrained on it scored as before at night in motion: README, world table;
     #: ``examples/synthetic/camera_check.sh``)
     max_exposure: float = 0.0
+    #: the veiling glare of oncoming headlights in the dark: each lamp adds a halo whose
+    #: level falls as 1 / (1 + (angle / core)^2) with the angle from the lamp
+    #: (:data:`LAMP_HALO_ANGLES`), ``lamp_glare`` x (1 - ambient light) x
+    #: (:data:`LAMP_HALO_RANGE` / d)^2 at its centre for a lamp d m away (tail lamps a
+    #: twentieth of it); the camera clips what is brighter than full scale, so around the
+    #: lamps of a near car it sees white. 0 (the default, and the demo preset's) keeps
+    #: only the lamps' own glow, as before; at most 100. At 16 it did not take the
+    #: camera's night either (big and small RGB retrained on it lost 0.006 and 0.008 at
+    #: night in motion: README, world table; ``examples/synthetic/camera_check.sh``)
+    lamp_glare: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sequences < 1 or self.frames < 1:
@@ -208,6 +218,8 @@ class SynthConfig:
             raise InputError(
                 f"max exposure must lie in [0, {1 / FPS:g}] s (a frame), got {self.max_exposure}"
             )
+        if not 0 <= self.lamp_glare <= 100:
+            raise InputError(f"lamp glare must lie in [0, 100], got {self.lamp_glare}")
 
 
 #: ambient light relative to day (assumed; a camera's auto-exposure hides most of the
@@ -232,6 +244,14 @@ HEADLIGHT_REACH = 12.0
 #: the auto-exposure lengthens it as 1 / ambient light, up to ``SynthConfig.max_exposure``
 #: (at dusk 6 ms, in a tunnel 9 ms, at night the maximum)
 DAY_EXPOSURE = 0.002
+#: a lamp's veiling glare (``SynthConfig.lamp_glare``): the halo's core radius, degrees
+#: (its level falls to half there and as 1 / angle^2 beyond, the shape of the CIE glare
+#: spread function's tail; assumed), the radius it tapers to 0 at, degrees (by
+#: (1 - (r / radius)^2)^2, so that the cut leaves no edge), and the distance, m, at which
+#: its centre reaches ``lamp_glare`` times full scale (assumed). At the demo's 480 px and
+#: 80 degrees, 2 and 61 pixels
+LAMP_HALO_ANGLES = (0.4, 12.0)
+LAMP_HALO_RANGE = 25.0
 #: the most image samples a motion blur averages along each pixel's path; longer paths
 #: are sampled more sparsely (bilinear between the samples)
 MAX_BLUR_TAPS = 8
@@ -890,6 +910,13 @@ class World:
             -((np.arange(-24, 25)[:, None] ** 2 + np.arange(-24, 25)[None, :] ** 2) / (2 * 8.0**2))
         )
         self.glare = glare.astype(np.float32)
+        self.halo: np.ndarray | None = None
+        if config.lamp_glare > 0:
+            core, radius = (self.cam.f * math.tan(math.radians(a)) for a in LAMP_HALO_ANGLES)
+            r = np.arange(-math.ceil(radius), math.ceil(radius) + 1, dtype=np.float32)
+            r2 = r[:, None] ** 2 + r[None, :] ** 2
+            taper = np.clip(1 - r2 / radius**2, 0, 1) ** 2  # no edge at the cut
+            self.halo = (taper / (1 + r2 / core**2)).astype(np.float32)
         self.veil: np.ndarray | None = None
         self._pixel_grid: np.ndarray | None = None  # (2, H, W) rows, columns: motion blur
         if conditions.glare:  # a low sun ahead: stray light, strongest around the sun
@@ -1017,7 +1044,9 @@ class World:
         img = self._shade(img, depth, level, ambient, tunnel, weather)
         if ambient < 0.6 or tunnel:
             for ox, oy, yaw, th in lights:
-                _lamps(img, self.cam, ox, oy, yaw, th, self.glare, ambient)
+                _lamps(
+                    img, self.cam, ox, oy, yaw, th, self.glare, ambient, self.halo, cfg.lamp_glare
+                )
         glare = self.veil is not None and level != "night" and not tunnel
         if glare:
             assert self.veil is not None
@@ -1435,6 +1464,40 @@ def _fill(img: np.ndarray, poly: np.ndarray, value: Any) -> None:
     cv2.fillConvexPoly(img, poly, value, lineType=cv2.LINE_8, shift=2)
 
 
+def _lamp_pixels(
+    cam: Camera, ox: float, oy: float, yaw: float, th: Thing, shape: tuple[int, ...]
+) -> list[tuple[int, int, float, float]]:
+    """The image pixels (u, v) of a road user's two lamps in view, each with its forward
+    and its straight-line distance, m."""
+    body = th.parts[0]
+    c, s = math.cos(yaw), math.sin(yaw)
+    sign = 1 if th.lights == "head" else -1
+    out = []
+    for side in (-1, 1):
+        lx = ox + c * sign * body.length / 2 - s * side * body.width * 0.35
+        ly = oy + s * sign * body.length / 2 + c * side * body.width * 0.35
+        if lx < 1.0:
+            continue
+        lz = body.z0 + body.height * 0.6
+        u, v, _ = cam.project(np.array([lx, ly, lz]))
+        ui, vi = round(float(u)), round(float(v))
+        if 0 <= ui < shape[1] and 0 <= vi < shape[0]:
+            out.append((ui, vi, lx, math.sqrt(lx * lx + ly * ly + (lz - CAM_HEIGHT) ** 2)))
+    return out
+
+
+def _add_patch(
+    img: np.ndarray, kernel: np.ndarray, ui: int, vi: int, colour: np.ndarray, level: float
+) -> None:
+    """Add ``kernel`` (square, odd side) x ``colour`` x ``level`` to ``img`` centred on
+    pixel (``ui``, ``vi``), cut at the image's edges."""
+    H, W = img.shape[:2]
+    r = kernel.shape[0] // 2
+    y0, y1, x0, x1 = max(0, vi - r), min(H, vi + r + 1), max(0, ui - r), min(W, ui + r + 1)
+    k = kernel[y0 - (vi - r) : y1 - (vi - r), x0 - (ui - r) : x1 - (ui - r)]
+    img[y0:y1, x0:x1] += k[..., None] * colour * level
+
+
 def _lamps(
     img: np.ndarray,
     cam: Camera,
@@ -1444,31 +1507,27 @@ def _lamps(
     th: Thing,
     glare: np.ndarray,
     ambient: float,
+    halo: np.ndarray | None = None,
+    halo_gain: float = 0.0,
 ) -> None:
-    body = th.parts[0]
-    c, s = math.cos(yaw), math.sin(yaw)
+    """A road user's lamps: their own glow (white headlights, small red tail lamps) and,
+    given a ``halo``, their veiling glare (``SynthConfig.lamp_glare``, ``halo_gain``):
+    ``halo`` at each lamp, its centre ``halo_gain`` x (1 - ambient) x
+    (LAMP_HALO_RANGE / d)^2, tail lamps a twentieth of headlights."""
     front = th.lights == "head"
-    sign = 1 if front else -1
-    for side in (-1, 1):
-        lx = ox + c * sign * body.length / 2 - s * side * body.width * 0.35
-        ly = oy + s * sign * body.length / 2 + c * side * body.width * 0.35
-        if lx < 1.0:
-            continue
-        u, v, _ = cam.project(np.array([lx, ly, body.z0 + body.height * 0.6]))
-        ui, vi = round(float(u)), round(float(v))
-        H, W = img.shape[:2]
-        if not (0 <= ui < W and 0 <= vi < H):
-            continue
+    colour = np.array([1.0, 0.97, 0.9] if front else [1.0, 0.1, 0.05], np.float32)
+    r = glare.shape[0] // 2 if front else 6
+    c = glare.shape[0] // 2
+    kernel = glare[c - r : c + r + 1, c - r : c + r + 1]
+    lamps = _lamp_pixels(cam, ox, oy, yaw, th, img.shape)
+    for ui, vi, lx, _ in lamps:
         strength = (1.6 if front else 0.5) * (1 - ambient) / (1 + lx / 25)
-        colour = np.array([1.0, 0.97, 0.9] if front else [1.0, 0.1, 0.05], np.float32)
-        r = glare.shape[0] // 2 if front else 6
-        g = glare[
-            glare.shape[0] // 2 - r : glare.shape[0] // 2 + r + 1,
-            glare.shape[1] // 2 - r : glare.shape[1] // 2 + r + 1,
-        ]
-        y0, y1, x0, x1 = max(0, vi - r), min(H, vi + r + 1), max(0, ui - r), min(W, ui + r + 1)
-        gg = g[y0 - (vi - r) : y1 - (vi - r), x0 - (ui - r) : x1 - (ui - r)]
-        img[y0:y1, x0:x1] += gg[..., None] * colour * strength
+        _add_patch(img, kernel, ui, vi, colour, strength)
+    if halo is None:
+        return
+    for ui, vi, _, d in lamps:
+        level = halo_gain * (1 - ambient) * (LAMP_HALO_RANGE / max(d, 1.0)) ** 2
+        _add_patch(img, halo, ui, vi, colour, level if front else level / 20)
 
 
 # ------------------------------------------------------------------------------ dataset
