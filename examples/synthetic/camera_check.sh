@@ -11,7 +11,8 @@
 # unchanged world's table (the demo data, SHARP, generated when missing) the four
 # committed models on the same sequences. With big RGB alone about 90 min on the 2-core
 # AMD EPYC VM beside other jobs (data 6 each, the training 55, the tables 11 and 9; the
-# training took 43 alone in make demo-assets, small RGB 18).
+# training took 43 alone in make demo-assets); with both RGB models 87 min beside other
+# jobs, the changed world's data already written (trainings 47 and 21, tables 11 and 7).
 #
 #   bash examples/synthetic/camera_check.sh     # OUT=build/camera-check SHARP=build/demo-data
 #   SYNTH_ARGS="--lamp-glare 16" MODELS="resnet-rgb fbnet-rgb" OUT=build/glare16 \
