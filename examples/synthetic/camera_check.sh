@@ -6,7 +6,8 @@
 # MODELS (default resnet-rgb, big RGB; export/demo_assets.sh's names) retrained on it
 # with the demo recipe, then recall_by_size.py, moving and stopped, on the 21 clear day,
 # dusk-to-night and night policy-train sequences (training and validation ones: no test
-# sequence is looked at). The changed world's table holds each retrained model beside
+# sequence is looked at; WEATHER=rain: the 14 day-to-dusk and night ones in rain, scored
+# in rain; WEATHER=fog: the 7 foggy days). The changed world's table holds each retrained model beside
 # the committed one (its name with -sharp) and the other committed models; the
 # unchanged world's table (the demo data, SHARP, generated when missing) the four
 # committed models on the same sequences. With big RGB alone about 90 min on the 2-core
@@ -25,9 +26,17 @@ SYNTH_ARGS=${SYNTH_ARGS:---max-exposure 0.033}
 SHARP=${SHARP:-build/demo-data}
 MODELS=${MODELS:-resnet-rgb}  # the demo models to retrain (export/demo_assets.sh's names)
 ASSETS=edge_buffet/assets/demo
+# the weather to score in; its mixes of the demo plan (synth.DEMO_PLAN, 8 per cycle)
+WEATHER=${WEATHER:-clear}
+case $WEATHER in
+  clear) MIXES="0 5 6" ;;  # day, dusk-to-night, night
+  rain) MIXES="2 7" ;;     # day-to-dusk in rain, night in rain
+  fog) MIXES="3" ;;        # day in fog
+  *) echo "camera_check.sh: unknown WEATHER '$WEATHER' (clear, rain or fog)" >&2; exit 2 ;;
+esac
 SEQS=$(for i in $(seq 16 31) $(seq 48 87); do
-  case $(( (i - 16) % 8 )) in 0 | 5 | 6) printf 'policy-train-%03d,' "$i" ;; esac
-done)  # the demo plan's day, dusk-to-night and night mixes
+  if [[ " $MIXES " == *" $(( (i - 16) % 8 )) "* ]]; then printf 'policy-train-%03d,' "$i"; fi
+done)
 SEQS=${SEQS%,}
 mkdir -p "$OUT"
 [ -f "$OUT/data/annotations.json" ] ||
@@ -58,6 +67,7 @@ detectors:"
       --sequences "$SEQS" --out "$OUT/sharp-table.npz" --quiet
 for table in "$OUT/table.npz" "$OUT/sharp-table.npz"; do
   for motion in moving stopped; do
-    $PY examples/synthetic/recall_by_size.py "$table" --sequences policy-train --motion "$motion"
+    $PY examples/synthetic/recall_by_size.py "$table" --sequences policy-train --motion "$motion" \
+        --weather "$WEATHER"
   done
 done
