@@ -5,9 +5,9 @@
 
 1. Frames per second of rendering (RGB + lidar + ground truth) per condition (and at
    night with a 33 ms longest exposure, whose motion blur costs up to 8 image samples a
-   pixel, and at night with the lamps' veiling glare at 16), on one core (OpenCV and BLAS limited to one thread), and of the full write
-   path (PNG or,
-   as the demo preset writes, JPEG encoding, and annotations). Targets at 480x288:
+   pixel, and at night with the lamps' veiling glare at 16), on one core (OpenCV and
+   BLAS limited to one thread), and of the full write path (PNG or, as the demo preset
+   writes, JPEG encoding, and annotations). Targets at 480x288:
    >= 50 frames/s rendering, >= 30 rendering and writing JPEG.
 2. The same scenes rendered by day, at dusk and by night (same seed: same road, same
    objects, only the light differs): the lidar connected-components baseline's AP@0.5

@@ -27,7 +27,7 @@ ITERS=${ITERS:-1500}          # lidar models
 RGB_ITERS=${RGB_ITERS:-3000}  # RGB models: they learn slowest from scratch
 SMALL_RGB_ITERS=${SMALL_RGB_ITERS:-4500}
 SMALL_SCALE=${SMALL_SCALE:-0.4}  # the small models' input scale
-# the runs to train and export (examples/synthetic/camera_check.sh retrains one of them)
+# the runs to train and export (examples/synthetic/camera_check.sh retrains some of them)
 MODELS=${MODELS:-resnet-rgb resnet-lidar fbnet-rgb fbnet-lidar}
 for name in $MODELS; do
   case $name in resnet-rgb | resnet-lidar | fbnet-rgb | fbnet-lidar) ;;

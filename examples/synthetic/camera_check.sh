@@ -7,9 +7,9 @@
 # with the demo recipe, then recall_by_size.py, moving and stopped, on the 21 clear day,
 # dusk-to-night and night policy-train sequences (training and validation ones: no test
 # sequence is looked at; WEATHER=rain: the 14 day-to-dusk and night ones in rain, scored
-# in rain; WEATHER=fog: the 7 foggy days). The changed world's table holds each retrained model beside
-# the committed one (its name with -sharp) and the other committed models; the
-# unchanged world's table (the demo data, SHARP, generated when missing) the four
+# in rain; WEATHER=fog: the 7 foggy days). The changed world's table holds each
+# retrained model beside the committed one (its name with -sharp) and the other
+# committed models; the unchanged world's table (the demo data, SHARP, generated when missing) the four
 # committed models on the same sequences. With big RGB alone about 90 min on the 2-core
 # AMD EPYC VM beside other jobs (data 6 each, the training 55, the tables 11 and 9; the
 # training took 43 alone in make demo-assets); with both RGB models 87 min beside other
@@ -46,17 +46,22 @@ DATA="$OUT/data" RUNS="$OUT/runs" ASSETS="$OUT" MODELS="$MODELS" PY="$PY" bash e
 # portfolio name:ONNX file:modality of the four demo models
 specs="resnet50-fpn-rgb:resnet-rgb:rgb resnet50-fpn-lidar:resnet-lidar:lidar fbnet-rgb:fbnet-rgb:rgb fbnet-lidar:fbnet-lidar:lidar"
 entry() { echo "  - {name: $1, modality: $3, kind: onnx, model: $2.onnx, options: {score_threshold: 0.05}}"; }
-header="schema: edge-buffet-portfolio/1
+portfolio="schema: edge-buffet-portfolio/1
 classes: [car, pedestrian, cyclist]
 detectors:"
-{ echo "$header"; for spec in $specs; do IFS=: read -r name file modality <<<"$spec"
-    if [[ " $MODELS " == *" $file "* ]]; then  # retrained, and the committed one beside it
-      entry "$name" "$file" "$modality"; cp "$ASSETS/$file.onnx" "$OUT/sharp-$file.onnx"
-      entry "$name-sharp" "sharp-$file" "$modality"
-    else cp "$ASSETS/$file.onnx" "$OUT/sharp-$file.onnx"; entry "$name" "sharp-$file" "$modality"; fi
-  done; } > "$OUT/portfolio.yaml"
-{ echo "$header"; for spec in $specs; do IFS=: read -r name file modality <<<"$spec"
-    entry "$name" "sharp-$file" "$modality"; done; } > "$OUT/sharp.yaml"
+sharp=$portfolio
+for spec in $specs; do
+  IFS=: read -r name file modality <<<"$spec"
+  cp "$ASSETS/$file.onnx" "$OUT/sharp-$file.onnx"
+  sharp+=$'\n'$(entry "$name" "sharp-$file" "$modality")
+  if [[ " $MODELS " == *" $file "* ]]; then  # retrained, and the committed one beside it
+    portfolio+=$'\n'$(entry "$name" "$file" "$modality")$'\n'$(entry "$name-sharp" "sharp-$file" "$modality")
+  else
+    portfolio+=$'\n'$(entry "$name" "sharp-$file" "$modality")
+  fi
+done
+echo "$portfolio" > "$OUT/portfolio.yaml"
+echo "$sharp" > "$OUT/sharp.yaml"
 [ -f "$OUT/table.npz" ] ||
   $PY -m edge_buffet table build --portfolio "$OUT/portfolio.yaml" --data "$OUT/data" \
       --sequences "$SEQS" --out "$OUT/table.npz" --quiet
