@@ -5,7 +5,8 @@
 
 1. Frames per second of rendering (RGB + lidar + ground truth) per condition (and at
    night with a 33 ms longest exposure, whose motion blur costs up to 8 image samples a
-   pixel, and at night with the lamps' veiling glare at 16), on one core (OpenCV and
+   pixel, at night with the lamps' veiling glare at 16, and on a rainy night with drops
+   on the windshield covering up to 0.4 of the image), on one core (OpenCV and
    BLAS limited to one thread), and of the full write path (PNG or, as the demo preset
    writes, JPEG encoding, and annotations). Targets at 480x288:
    >= 50 frames/s rendering, >= 30 rendering and writing JPEG.
@@ -83,6 +84,8 @@ def main() -> None:
         "night, 33 ms exposure": Conditions(((0.0, "night"),)),
         # the veiling glare of oncoming headlights (dataset synth --lamp-glare; off by default)
         "night, lamp glare 16": Conditions(((0.0, "night"),)),
+        # rain on the windshield (dataset synth --wet-glass; off by default)
+        "rain, night, wet glass 0.4": Conditions(((0.0, "night"),), "rain"),
     }
     traffic = "" if args.traffic == 1 else f", traffic {args.traffic:g}"
     traffic += "" if args.lidar_beams == 32 else f", {args.lidar_beams} lidar beams"
@@ -98,7 +101,8 @@ def main() -> None:
             traffic=args.traffic,
             lidar_beams=args.lidar_beams,
             max_exposure=0.033 if "exposure" in name else 0.0,
-            lamp_glare=16.0 if "glare" in name else 0.0,
+            lamp_glare=16.0 if "lamp glare" in name else 0.0,
+            wet_glass=0.4 if "wet glass" in name else 0.0,
         )
         t0 = time.perf_counter()
         n = sum(1 for _ in generate(cfg))

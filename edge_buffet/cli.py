@@ -133,6 +133,7 @@ def _dataset_synth(args: argparse.Namespace) -> int:
                 "traffic",
                 "max_exposure",
                 "lamp_glare",
+                "wet_glass",
             )
         },
     )

@@ -926,6 +926,14 @@ def dataset_synth(p: Args) -> None:
         "lamps' own glow; at most 100)",
     )
     p.add_argument(
+        "--wet-glass",
+        type=bounded(float, 0, 0.9, "--wet-glass"),
+        metavar="F",
+        help="rain on the windshield: drops gather between two sweeps of the wiper until "
+        "they cover F of the image, show the scene out of focus and scatter the lamps' "
+        "light (default 0: a dry windshield; at most 0.9)",
+    )
+    p.add_argument(
         "--preview", type=output_file, help="write a contact sheet PNG of the first sequence"
     )
     add_quiet(p, "no progress bar")

@@ -533,20 +533,14 @@ def test_a_long_exposure_blurs_the_camera_in_the_dark_and_leaves_the_lidar_alone
         SynthConfig(1, 3, max_exposure=0.2)
 
 
-def test_max_exposure_on_the_command_line(tmp_path, capsys):
-    out = tmp_path / "blur"
-    assert (
-        run(f"dataset synth --preset tiny --frames 4 --max-exposure 0.04 --out {out} --quiet") == 0
-    )
+def test_max_exposure_on_the_command_line(tmp_path):
+    (out,) = _synth_with(tmp_path, "max-exposure", (0.04,))
     frames = list(read_coco_dataset(out / "annotations.json").frames())
     exposures = {f.tags["lighting"]: f.tags["exposure"] for f in frames}
     assert (
         exposures["dusk"] == pytest.approx(0.002 / 0.35, abs=1e-4)
         and max(exposures.values()) <= 0.04
     )
-    with pytest.raises(SystemExit):
-        main(["dataset", "synth", "--max-exposure", "0.5", "--out", str(tmp_path / "x")])
-    assert "--max-exposure must lie in [0, 0.1], got '0.5'" in capsys.readouterr().err
 
 
 def _lamp_world(lamp_glare: float, lighting: str, lights: str, ped_d: float) -> World:
@@ -622,14 +616,100 @@ def test_lamp_glare_halo_shape_and_bounds():
         SynthConfig(1, 3, lamp_glare=120)
 
 
-def test_lamp_glare_on_the_command_line(tmp_path, capsys):
-    out = {}
-    for g in (0, 8):
-        out[g] = tmp_path / f"g{g}"
-        cmd = f"dataset synth --preset tiny --frames 4 --lamp-glare {g} --out {out[g]} --quiet"
+def _synth_with(tmp_path: Path, flag: str, values: tuple[float, ...]) -> list[Path]:
+    """The tiny preset's first 4 frames written by ``dataset synth`` with ``flag`` at each
+    of ``values``: their folders."""
+    out = []
+    for x in values:
+        out.append(tmp_path / f"{flag}-{x}")
+        cmd = f"dataset synth --preset tiny --frames 4 --{flag} {x} --out {out[-1]} --quiet"
         assert run(cmd) == 0
-    assert _digest(out[0] / "lidar") == _digest(out[8] / "lidar")
-    assert (out[0] / "annotations.json").read_bytes() == (out[8] / "annotations.json").read_bytes()
+    return out
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "bounds"),
+    [
+        ("max-exposure", "0.5", "[0, 0.1]"),
+        ("lamp-glare", "200", "[0, 100]"),
+        ("wet-glass", "1", "[0, 0.9]"),
+    ],
+)
+def test_camera_flags_out_of_bounds_on_the_command_line(tmp_path, capsys, flag, value, bounds):
     with pytest.raises(SystemExit):
-        main(["dataset", "synth", "--lamp-glare", "200", "--out", str(tmp_path / "x")])
-    assert "--lamp-glare must lie in [0, 100], got '200'" in capsys.readouterr().err
+        main(["dataset", "synth", f"--{flag}", value, "--out", str(tmp_path / "x")])
+    assert f"--{flag} must lie in {bounds}, got '{value}'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_lamp_glare_on_the_command_line(tmp_path):
+    off, on = _synth_with(tmp_path, "lamp-glare", (0, 8))
+    assert _digest(off / "lidar") == _digest(on / "lidar")
+    assert (off / "annotations.json").read_bytes() == (on / "annotations.json").read_bytes()
+    assert _digest(off / "rgb") != _digest(on / "rgb")
+
+
+def _wet_world(wet_glass: float, lighting: str = "night", weather: str = "rain") -> World:
+    cfg = SynthConfig(1, 40, 2, 240, 144, wet_glass=wet_glass)
+    return World(cfg, 0, Conditions(((0.0, lighting),), weather), np.random.default_rng(2))
+
+
+def test_drops_gather_on_the_windshield_between_two_sweeps_of_the_wiper():
+    from edge_buffet.data.synth import WIPE_PERIOD
+
+    world = _wet_world(0.4)
+    covered = [world.render(i)[3]["wet_glass"] for i in range(40)]
+    # the wiper sweeps every 1.5 s (15 frames): the glass is clear just after a sweep and
+    # about 0.4 covered just before the next (independent drops: 1 - exp(-N a / image))
+    sweeps = [i for i in range(1, 40) if covered[i] < covered[i - 1]]
+    assert len(sweeps) in (2, 3) and np.all(np.diff(sweeps) == round(WIPE_PERIOD * FPS))
+    assert min(covered[s] for s in sweeps) < 0.05
+    assert 0.33 < max(covered) < 0.42
+    for a, b in zip([0, *sweeps], [*sweeps, 40], strict=True):  # they only gather between
+        assert np.all(np.diff(covered[a:b]) >= 0)
+    # the same drops for a seed; the lidar and the ground truth never change
+    again = _wet_world(0.4)
+    dry = _wet_world(0.0)
+    i = int(np.argmax(covered))
+    (rgb, lidar, gt, _), (rgb_d, lidar_d, gt_d, tags_d) = world.render(i), dry.render(i)
+    assert np.array_equal(again.render(i)[0], rgb) and "wet_glass" not in tags_d
+    assert np.array_equal(lidar, lidar_d) and gt == gt_d
+    assert np.abs(rgb.astype(float) - rgb_d).mean() > 0.5
+    # only rain wets the glass
+    clear = [_wet_world(g, weather="clear").render(i) for g in (0.0, 0.4)]
+    assert np.array_equal(clear[0][0], clear[1][0]) and clear[1][3]["wet_glass"] == 0.0
+
+
+def test_a_drop_shows_the_scene_out_of_focus_and_scatters_the_lamps_near_it():
+    world = _wet_world(0.4)
+    i = int(np.argmax([world.render(k)[3]["wet_glass"] for k in range(16)]))
+    mask = world._drop_mask(world.drops(i))
+    yy, xx = np.mgrid[0:144, 0:240]
+    checks = (((yy // 2 + xx // 2) % 2)[..., None] * np.ones(3)).astype(np.float32)
+    seen, covered = world.wet_glass(checks.copy(), i, None)
+    assert covered == pytest.approx(float(mask.mean()))
+    dry, wet = mask == 0, mask == 1
+    assert wet.sum() > 2000 and np.array_equal(seen[dry], checks[dry])  # untouched outside
+    # inside a drop the 2-pixel checks blur to their mean
+    assert np.abs(seen[wet] - 0.5).max() < 0.1 and np.abs(checks[wet] - 0.5).min() == 0.5
+    # a lamp lights the drops near it (3 degrees of blur, 15 px here), not those far off
+    lamp = np.zeros((144, 240, 3), np.float32)
+    lamp[70:74, 118:122] = 20.0
+    lit, _ = world.wet_glass(np.zeros_like(lamp), i, lamp)
+    r = np.hypot(yy - 72, xx - 120)
+    near, far = wet & (r < 10), wet & (r > 60)
+    assert near.any() and far.any()
+    assert lit[near].min() > 0.1 and lit[far].max() < 1e-3
+    assert lit[dry].max() == 0  # the lamp itself is added outside wet_glass
+
+
+def test_wet_glass_bounds_and_command_line(tmp_path):
+    with pytest.raises(InputError, match=r"wet glass must lie in \[0, 0.9\], got 1.0"):
+        SynthConfig(1, 3, wet_glass=1.0)
+    off, on = _synth_with(tmp_path, "wet-glass", (0, 0.5))
+    assert _digest(off / "lidar") == _digest(on / "lidar")
+    frames = list(read_coco_dataset(on / "annotations.json").frames())
+    assert all(0 <= f.tags["wet_glass"] <= 0.5 for f in frames)
+    assert all(
+        "wet_glass" not in f.tags for f in read_coco_dataset(off / "annotations.json").frames()
+    )

@@ -198,6 +198,14 @@ class SynthConfig:
     #: camera's night either (big and small RGB retrained on it lost 0.006 and 0.008 at
     #: night in motion: README, world table; ``examples/synthetic/camera_check.sh``)
     lamp_glare: float = 0.0
+    #: rain on the windshield in front of the camera: drops gather between two sweeps of
+    #: the wiper (:data:`WIPE_PERIOD`), from none just after a sweep to ``wet_glass`` of
+    #: the image covered just before the next; each drop shows the scene out of focus
+    #: and, in the dark, scatters the light of the lamps near it
+    #: (:data:`DROP_RADIUS`, :data:`DROP_BLUR`, :data:`DROP_SCATTER`). Only in rain; the lidar and the ground truth do not
+    #: change. 0 (the default, and the demo preset's) keeps the glass dry, as before; at
+    #: most 0.9
+    wet_glass: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sequences < 1 or self.frames < 1:
@@ -220,6 +228,8 @@ class SynthConfig:
             )
         if not 0 <= self.lamp_glare <= 100:
             raise InputError(f"lamp glare must lie in [0, 100], got {self.lamp_glare}")
+        if not 0 <= self.wet_glass <= 0.9:
+            raise InputError(f"wet glass must lie in [0, 0.9], got {self.wet_glass}")
 
 
 #: ambient light relative to day (assumed; a camera's auto-exposure hides most of the
@@ -252,6 +262,17 @@ DAY_EXPOSURE = 0.002
 #: 80 degrees, 2 and 61 pixels
 LAMP_HALO_ANGLES = (0.4, 12.0)
 LAMP_HALO_RANGE = 25.0
+#: the windshield's wiper (``SynthConfig.wet_glass``): the time, s, between two sweeps
+#: (assumed 40 a minute, between the two speeds US cars must offer, at least 20 and at
+#: least 45 cycles a minute: FMVSS No. 104, 49 CFR 571.104, S4.1.1)
+WIPE_PERIOD = 1.5
+#: a drop on the windshield, in degrees of the camera's view (all assumed; at the demo's
+#: 480 px and 80 degrees one degree is 5 pixels): its radius, drawn uniformly from
+#: (min, max); the blur (Gaussian sigma) of the scene seen through it; and the blur of the
+#: lamps' light it scatters, with that light's gain
+DROP_RADIUS = (0.5, 2.0)
+DROP_BLUR = 1.2
+DROP_SCATTER = (3.0, 4.0)
 #: the most image samples a motion blur averages along each pixel's path; longer paths
 #: are sampled more sparsely (bilinear between the samples)
 MAX_BLUR_TAPS = 8
@@ -917,6 +938,11 @@ class World:
             r2 = r[:, None] ** 2 + r[None, :] ** 2
             taper = np.clip(1 - r2 / radius**2, 0, 1) ** 2  # no edge at the cut
             self.halo = (taper / (1 + r2 / core**2)).astype(np.float32)
+        #: where the wiper's cycle stands at frame 0, s (``SynthConfig.wet_glass``; from the
+        #: sequence's own stream, so the world's other draws do not change)
+        self.wipe_phase = float(
+            np.random.default_rng((config.seed, index, 0x57E7)).uniform(0, WIPE_PERIOD)
+        )
         self.veil: np.ndarray | None = None
         self._pixel_grid: np.ndarray | None = None  # (2, H, W) rows, columns: motion blur
         if conditions.glare:  # a low sun ahead: stray light, strongest around the sun
@@ -1042,17 +1068,33 @@ class World:
         img, depth, ids = self._background(i)
         boxes_world, lights = self._draw_things(i, img, depth, ids)
         img = self._shade(img, depth, level, ambient, tunnel, weather)
+        wet = cfg.wet_glass > 0 and weather == "rain"
+        lamp_light = np.zeros_like(img) if wet and lights and (ambient < 0.6 or tunnel) else None
         if ambient < 0.6 or tunnel:
             for ox, oy, yaw, th in lights:
                 _lamps(
-                    img, self.cam, ox, oy, yaw, th, self.glare, ambient, self.halo, cfg.lamp_glare
+                    img if lamp_light is None else lamp_light,
+                    self.cam,
+                    ox,
+                    oy,
+                    yaw,
+                    th,
+                    self.glare,
+                    ambient,
+                    self.halo,
+                    cfg.lamp_glare,
                 )
+            if lamp_light is not None:
+                img += lamp_light
         glare = self.veil is not None and level != "night" and not tunnel
         if glare:
             assert self.veil is not None
             img *= 1 - self.veil
             img += self.veil * np.array([1.0, 0.96, 0.85], np.float32)
         img = self.motion_blur(img, depth, i, ambient)
+        covered = 0.0
+        if wet:
+            img, covered = self.wet_glass(img, i, lamp_light)
         rgb = self._expose(img, weather, ambient, rng)
         lag = float(rng.uniform(0, cfg.lidar_lag)) if cfg.lidar_lag > 0 else 0.0
         lag = lag if i > 0 else 0.0  # the first frame has no earlier scene
@@ -1070,6 +1112,8 @@ class World:
         }
         if cfg.max_exposure > 0:  # (absent otherwise: the sharp world's files stay as they were)
             tags["exposure"] = round(self.exposure(ambient), 4)
+        if cfg.wet_glass > 0:  # (likewise)
+            tags["wet_glass"] = round(covered, 3)
         return rgb, lidar, gt, tags
 
     def _background(self, i: int) -> tuple[F32, F32, npt.NDArray[np.int32]]:
@@ -1208,6 +1252,60 @@ class World:
             )
         out /= taps
         return out
+
+    def drops(self, i: int) -> npt.NDArray[np.float64]:
+        """The drops on the windshield at frame ``i`` (``SynthConfig.wet_glass``), rows of
+        (u, v, radius) in pixels. They gather at a steady rate between two sweeps of the
+        wiper, each sweep's drops from its own random stream (the same for a seed,
+        whatever else the world draws): none just after a sweep, and just before the next
+        as many as would cover ``wet_glass`` of the image if they fell independently
+        (N mean drop areas = -ln(1 - wet_glass) images)."""
+        cfg, cam = self.cfg, self.cam
+        t = i * DT + self.wipe_phase
+        sweep, phase = divmod(t / WIPE_PERIOD, 1.0)
+        lo, hi = (cam.f * math.tan(math.radians(a)) for a in DROP_RADIUS)
+        mean_area = math.pi * (lo * lo + lo * hi + hi * hi) / 3  # E[r^2] of a uniform radius
+        n_full = -math.log(1 - cfg.wet_glass) * cfg.width * cfg.height / mean_area
+        n = min(math.ceil(n_full), math.floor(n_full * phase + 0.5))
+        rng = np.random.default_rng((cfg.seed, self.index, 0x57E7, int(sweep)))
+        size = (math.ceil(n_full), 3)
+        uvr: npt.NDArray[np.float64] = rng.uniform((0, 0, lo), (cfg.width, cfg.height, hi), size)
+        return uvr[:n]
+
+    def _drop_mask(self, uvr: npt.NDArray[np.float64]) -> F32:
+        """How much of each pixel the drops ``uvr`` (u, v, radius rows, pixels centred on
+        whole numbers) cover: 1 inside, 0 outside, the share of the pixel at the rim (the
+        distance's linear approximation, so a drop covers pi r^2 pixels in all)."""
+        H, W = self.cfg.height, self.cfg.width
+        if len(uvr) == 0:
+            return np.zeros((H, W), np.float32)
+        reach = math.ceil(float(uvr[:, 2].max())) + 1
+        off = np.arange(-reach, reach + 1)
+        u, v, r = (uvr[:, k, None, None] for k in range(3))
+        xs = np.round(u).astype(np.int64) + off[None, None, :]
+        ys = np.round(v).astype(np.int64) + off[None, :, None]
+        share = np.clip(r + 0.5 - np.sqrt((xs - u) ** 2 + (ys - v) ** 2), 0, 1)
+        keep = (share > 0) & (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
+        mask = np.bincount((ys * W + xs)[keep], share[keep], H * W)  # drops overlap: at most 1
+        return np.minimum(mask, 1).astype(np.float32).reshape(H, W)
+
+    def wet_glass(self, img: F32, i: int, lamp_light: F32 | None) -> tuple[F32, float]:
+        """``img`` (modified in place) seen through the drops on the windshield at frame
+        ``i``: inside each drop the scene out of focus, plus (given ``lamp_light``, the
+        lamps' light alone) the light of the lamps near it, scattered; returns it and the
+        share of the image the drops cover."""
+        mask = self._drop_mask(self.drops(i))
+        covered = float(mask.mean())
+        if covered == 0:
+            return img, 0.0
+        deg = self.cam.f * math.tan(math.radians(1.0))
+        seen = _soft(img, DROP_BLUR * deg)
+        if lamp_light is not None:
+            seen += _soft(lamp_light, DROP_SCATTER[0] * deg) * DROP_SCATTER[1]
+        seen -= img
+        seen *= mask[..., None]
+        img += seen
+        return img, covered
 
     def _expose(
         self, img: np.ndarray, weather: str, ambient: float, rng: np.random.Generator
@@ -1456,6 +1554,17 @@ def _ground_colors(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     edges = (np.abs(lat + LANE / 2) < 0.07) | (np.abs(lat - LANE * 1.5) < 0.07)
     out[centre | edges] = np.array([0.85, 0.85, 0.8], np.float32)
     return out
+
+
+def _soft(img: F32, sigma: float) -> F32:
+    """``img`` blurred by a Gaussian of ``sigma`` pixels, fast: on a quarter-size copy
+    (an area average), scaled back up bilinearly."""
+    import cv2
+
+    H, W = img.shape[:2]
+    small = cv2.resize(img, (max(1, W // 4), max(1, H // 4)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), max(sigma / 4, 0.5))
+    return np.asarray(cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR), np.float32)
 
 
 def _fill(img: np.ndarray, poly: np.ndarray, value: Any) -> None:
