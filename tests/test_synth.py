@@ -706,10 +706,22 @@ def test_a_drop_shows_the_scene_out_of_focus_and_scatters_the_lamps_near_it():
 def test_wet_glass_bounds_and_command_line(tmp_path):
     with pytest.raises(InputError, match=r"wet glass must lie in \[0, 0.9\], got 1.0"):
         SynthConfig(1, 3, wet_glass=1.0)
+    # the tiny preset has no rain: the flag reaches every frame's tags, and no drop falls
     off, on = _synth_with(tmp_path, "wet-glass", (0, 0.5))
     assert _digest(off / "lidar") == _digest(on / "lidar")
-    frames = list(read_coco_dataset(on / "annotations.json").frames())
-    assert all(0 <= f.tags["wet_glass"] <= 0.5 for f in frames)
-    assert all(
-        "wet_glass" not in f.tags for f in read_coco_dataset(off / "annotations.json").frames()
-    )
+    assert _digest(off / "rgb") == _digest(on / "rgb")
+
+    def tags(root: Path) -> list[float | None]:
+        return [
+            f.tags.get("wet_glass") for f in read_coco_dataset(root / "annotations.json").frames()
+        ]
+
+    assert tags(off) == [None] * 8 and tags(on) == [0.0] * 8
+    # in rain the frames change, and so do their tags
+    rain = Conditions(((0.0, "dusk"),), "rain")
+    out = {g: tmp_path / f"rain{g}" for g in (0.0, 0.5)}
+    for g, root in out.items():
+        write_dataset(SynthConfig(1, 12, 0, 96, 64, conditions=(rain,), wet_glass=g), root)
+    assert _digest(out[0.0] / "rgb") != _digest(out[0.5] / "rgb")
+    assert _digest(out[0.0] / "lidar") == _digest(out[0.5] / "lidar")
+    assert tags(out[0.0]) == [None] * 12 and 0.3 < max(tags(out[0.5])) <= 0.5  # type: ignore[type-var]

@@ -941,7 +941,7 @@ class World:
         #: where the wiper's cycle stands at frame 0, s (``SynthConfig.wet_glass``; from the
         #: sequence's own stream, so the world's other draws do not change)
         self.wipe_phase = float(
-            np.random.default_rng((config.seed, index, 0x57E7)).uniform(0, WIPE_PERIOD)
+            np.random.default_rng(_wet_stream(config.seed, index, 0)).uniform(0, WIPE_PERIOD)
         )
         self.veil: np.ndarray | None = None
         self._pixel_grid: np.ndarray | None = None  # (2, H, W) rows, columns: motion blur
@@ -1094,6 +1094,9 @@ class World:
         img = self.motion_blur(img, depth, i, ambient)
         covered = 0.0
         if wet:
+            if glare and lamp_light is not None:  # the sun's stray light dims it too
+                assert self.veil is not None
+                lamp_light *= 1 - self.veil
             img, covered = self.wet_glass(img, i, lamp_light)
         rgb = self._expose(img, weather, ambient, rng)
         lag = float(rng.uniform(0, cfg.lidar_lag)) if cfg.lidar_lag > 0 else 0.0
@@ -1263,13 +1266,15 @@ class World:
         cfg, cam = self.cfg, self.cam
         t = i * DT + self.wipe_phase
         sweep, phase = divmod(t / WIPE_PERIOD, 1.0)
-        lo, hi = (cam.f * math.tan(math.radians(a)) for a in DROP_RADIUS)
-        mean_area = math.pi * (lo * lo + lo * hi + hi * hi) / 3  # E[r^2] of a uniform radius
+        lo, hi = (max(0.5, cam.f * math.tan(math.radians(a))) for a in DROP_RADIUS)
+        # a drop's mean area in the mask: pi (E[r^2] + 1/12) for a uniform radius (its
+        # rim's linear share, :meth:`_drop_mask`, adds pi / 12)
+        mean_area = math.pi * ((lo * lo + lo * hi + hi * hi) / 3 + 1 / 12)
         n_full = -math.log(1 - cfg.wet_glass) * cfg.width * cfg.height / mean_area
         n = min(math.ceil(n_full), math.floor(n_full * phase + 0.5))
-        rng = np.random.default_rng((cfg.seed, self.index, 0x57E7, int(sweep)))
-        size = (math.ceil(n_full), 3)
-        uvr: npt.NDArray[np.float64] = rng.uniform((0, 0, lo), (cfg.width, cfg.height, hi), size)
+        rng = np.random.default_rng(_wet_stream(cfg.seed, self.index, 1 + int(sweep)))
+        low, high = (-0.5, -0.5, lo), (cfg.width - 0.5, cfg.height - 0.5, hi)  # the image's edges
+        uvr: npt.NDArray[np.float64] = rng.uniform(low, high, (math.ceil(n_full), 3))
         return uvr[:n]
 
     def _drop_mask(self, uvr: npt.NDArray[np.float64]) -> F32:
@@ -1554,6 +1559,13 @@ def _ground_colors(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     edges = (np.abs(lat + LANE / 2) < 0.07) | (np.abs(lat - LANE * 1.5) < 0.07)
     out[centre | edges] = np.array([0.85, 0.85, 0.8], np.float32)
     return out
+
+
+def _wet_stream(seed: int, index: int, k: int) -> tuple[int, ...]:
+    """The seed of sequence ``index``'s wet-glass stream ``k`` (0: the wiper's phase, 1 + n:
+    the drops of sweep n): its own, apart from the per-frame streams ``(seed, index, i)``
+    (NumPy pads a shorter seed with zeros, so a nonzero fourth entry keeps them apart)."""
+    return (seed, index, 0x57E7, 1, k)
 
 
 def _soft(img: F32, sigma: float) -> F32:
