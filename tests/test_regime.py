@@ -399,3 +399,56 @@ def test_recall_by_size_counts_each_box_in_its_bin_and_light(tmp_path, capsys):
     assert run_script(lambda: main_fn([table, "--sequences", "nope"]), "recall_by_size.py") == 2
     err = capsys.readouterr().err
     assert err == f"recall_by_size.py: error: {table}: no sequence starts with 'nope'\n"
+
+
+def test_ap_by_tag_splits_the_frames_by_a_numeric_tag_of_the_data_set(tmp_path, capsys):
+    """examples/synthetic/ap_by_tag.py on a hand-made rainy drive whose glass grows wetter
+    (``wet_glass`` 0, 0.1, ..., 0.5): 'camera' finds every box while under 0.2 of it is
+    wet and nothing after, 'lidar' sits 3 px off always (IoU 0.83 with the 64 px box, 0.49
+    with the 16 px one)."""
+    import runpy
+    from pathlib import Path
+
+    from edge_buffet.cli_types import run_script
+    from edge_buffet.core.errors import InputError
+    from edge_buffet.data.coco import write_coco_dataset
+
+    boxes = np.array([[10, 10, 26, 26], [40, 10, 104, 74]], np.float32)
+    frames, camera, lidar = [], [], []
+    for i in range(6):
+        wet = round(0.1 * i, 1)
+        tags = {"lighting": "night", "weather": "rain", "glare": False, "ego_speed": 5.0}
+        tags |= {"wet_glass": wet} if i != 5 else {}  # the last frame lacks the tag
+        frames.append(Frame("r", i, i / 10, GroundTruth(boxes, [0, 0]), tags=tags))
+        n = 2 * (wet < 0.2)
+        camera.append(Detections(boxes[:n], [0.9] * n, [0] * n))
+        lidar.append(Detections(boxes + np.float32(3), [0.9, 0.9], [0, 0]))
+    ds = Dataset(ClassList(("car",)), (Sequence("r", 10.0, tuple(frames), 480, 288),))
+    (tmp_path / "data").mkdir()
+    write_coco_dataset(ds, tmp_path / "data" / "annotations.json")
+    sets = [PredictionSet("camera", "rgb", {"r": tuple(camera)})]
+    sets.append(PredictionSet("lidar", "lidar", {"r": tuple(lidar)}))
+    table = str(tmp_path / "t.npz")
+    PredictionTable.build(ds, sets, max_age=1, images=False).save(table)
+    script = Path(__file__).parents[1] / "examples" / "synthetic" / "ap_by_tag.py"
+    main_fn = runpy.run_path(str(script))["main"]
+    args = [table, str(tmp_path / "data"), "--tag", "wet_glass", "--edges", "0.1,0.2"]
+    assert main_fn([*args, "--weather", "rain", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["below_first_edge"] == 1  # the dry frame; the untagged one is out too
+    for setting in ("AP@0.7", "AP@0.5", "AP@0.5:0.95"):
+        bins = res["settings"][setting]
+        assert {k: v["frames"] for k, v in bins.items()} == {"0.1-0.2": 1, ">=0.2": 3}
+        assert bins["0.1-0.2"]["frame_ap"]["camera"] == 1.0 and bins["0.1-0.2"]["best"] == "camera"
+        assert bins[">=0.2"]["frame_ap"]["camera"] == 0.0 and bins[">=0.2"]["best"] == "lidar"
+        assert 0 < bins[">=0.2"]["frame_ap"]["lidar"] < 1
+    assert main_fn([*args, "--motion", "moving"]) == 0
+    text = capsys.readouterr().out
+    assert "(5 frames, moving; 1 below the first edge left out)" in text and ">=0.2" in text
+    with pytest.raises(InputError, match="no frame chosen has the tag 'wet_glass'"):
+        main_fn([*args, "--weather", "fog"])
+    with pytest.raises(InputError, match=r"--edges must rise, got '0.2,0.1'"):
+        main_fn([table, str(tmp_path / "data"), "--tag", "wet_glass", "--edges", "0.2,0.1"])
+    assert run_script(lambda: main_fn([*args[:3], "lighting", *args[4:]]), "ap_by_tag.py") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ap_by_tag.py: error: ") and "is not a number: 'night'" in err
