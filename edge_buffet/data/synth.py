@@ -204,7 +204,9 @@ class SynthConfig:
     #: and, in the dark, scatters the light of the lamps near it
     #: (:data:`DROP_RADIUS`, :data:`DROP_BLUR`, :data:`DROP_SCATTER`). Only in rain; the lidar and the ground truth do not
     #: change. 0 (the default, and the demo preset's) keeps the glass dry, as before; at
-    #: most 0.9
+    #: most 0.9. At 0.4 it took the camera's rainy night: big and small RGB retrained on
+    #: it fell behind big and small lidar there (README, world table;
+    #: ``examples/synthetic/camera_check.sh``)
     wet_glass: float = 0.0
 
     def __post_init__(self) -> None:

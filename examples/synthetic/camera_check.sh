@@ -13,10 +13,14 @@
 # committed models on the same sequences. With big RGB alone about 90 min on the 2-core
 # AMD EPYC VM beside other jobs (data 6 each, the training 55, the tables 11 and 9; the
 # training took 43 alone in make demo-assets); with both RGB models 87 min beside other
-# jobs, the changed world's data already written (trainings 47 and 21, tables 11 and 7).
+# jobs, the changed world's data already written (trainings 47 and 21, tables 11 and 7);
+# in rain (14 sequences) with both RGB models 86 min, partly beside a CI run (data 10,
+# trainings 51 and 18, tables 7).
 #
 #   bash examples/synthetic/camera_check.sh     # OUT=build/camera-check SHARP=build/demo-data
 #   SYNTH_ARGS="--lamp-glare 16" MODELS="resnet-rgb fbnet-rgb" OUT=build/glare16 \
+#     bash examples/synthetic/camera_check.sh
+#   SYNTH_ARGS="--wet-glass 0.4" MODELS="resnet-rgb fbnet-rgb" WEATHER=rain OUT=build/wet40 \
 #     bash examples/synthetic/camera_check.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
