@@ -201,9 +201,9 @@ class SynthConfig:
     #: rain on the windshield in front of the camera: drops gather between two sweeps of
     #: the wiper (:data:`WIPE_PERIOD`), from none just after a sweep to ``wet_glass`` of
     #: the image covered just before the next; each drop shows the scene out of focus
-    #: and, in the dark, scatters the light of the lamps near it
-    #: (:data:`DROP_RADIUS`, :data:`DROP_BLUR`, :data:`DROP_SCATTER`). Only in rain; the lidar and the ground truth do not
-    #: change. 0 (the default, and the demo preset's) keeps the glass dry, as before; at
+    #: and, in the dark, scatters the light of the lamps near it (:data:`DROP_RADIUS`,
+    #: :data:`DROP_BLUR`, :data:`DROP_SCATTER`). Only in rain; the lidar and the ground
+    #: truth do not change. 0 (the default, and the demo preset's) keeps the glass dry, as before; at
     #: most 0.9. At 0.4 it took the camera's rainy night: big and small RGB retrained on
     #: it fell behind big and small lidar there (README, world table;
     #: ``examples/synthetic/camera_check.sh``)
@@ -1073,18 +1073,10 @@ class World:
         wet = cfg.wet_glass > 0 and weather == "rain"
         lamp_light = np.zeros_like(img) if wet and lights and (ambient < 0.6 or tunnel) else None
         if ambient < 0.6 or tunnel:
+            into = img if lamp_light is None else lamp_light  # apart, for the drops to scatter
             for ox, oy, yaw, th in lights:
                 _lamps(
-                    img if lamp_light is None else lamp_light,
-                    self.cam,
-                    ox,
-                    oy,
-                    yaw,
-                    th,
-                    self.glare,
-                    ambient,
-                    self.halo,
-                    cfg.lamp_glare,
+                    into, self.cam, ox, oy, yaw, th, self.glare, ambient, self.halo, cfg.lamp_glare
                 )
             if lamp_light is not None:
                 img += lamp_light
@@ -1282,7 +1274,8 @@ class World:
     def _drop_mask(self, uvr: npt.NDArray[np.float64]) -> F32:
         """How much of each pixel the drops ``uvr`` (u, v, radius rows, pixels centred on
         whole numbers) cover: 1 inside, 0 outside, the share of the pixel at the rim (the
-        distance's linear approximation, so a drop covers pi r^2 pixels in all)."""
+        distance's linear approximation, so a drop covers about pi (r^2 + 1/12) pixels in
+        all, as :meth:`drops` counts them)."""
         H, W = self.cfg.height, self.cfg.width
         if len(uvr) == 0:
             return np.zeros((H, W), np.float32)
