@@ -272,7 +272,7 @@ class _Loop:
             g["lr"] = learning_rate(args, self.iteration, self.total)
         with torch.autocast("cuda", enabled=self.use_amp):
             loss_dict = self.model(images, targets)
-            loss = sum(loss_dict.values())
+            loss = sum(loss_dict.values(), torch.zeros((), device=self.device))
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.params, 10.0)
