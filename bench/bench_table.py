@@ -49,6 +49,7 @@ def synthetic_table(n: int, n_det: int, seed: int = 0) -> PredictionTable:
         frame_index=np.concatenate([np.arange(s.length) for s in seqs]),
         timestamp=np.concatenate([np.arange(s.length) / 10.0 for s in seqs]),
         mean_pixel=rng.uniform(0, 255, n).astype(np.float32),
+        sharpness=rng.uniform(0, 5000, n).astype(np.float32),
         obs_index=np.arange(n),
         obs=rng.integers(0, 256, (n, 3, 84, 84), dtype=np.uint8),
         gt_rows=pack_gt(gts),

@@ -517,8 +517,9 @@ def _train_buffet(p: Args) -> None:
         "--observation",
         default="rgb84",
         help="what the policy sees: rgb84 (the paper's), raster84, both or none, each optionally "
-        "with decision-state features: +prev +age +boxes +bright +motion +flow, +state (all six), "
-        "+state-noimage (prev, age, boxes), e.g. raster84+state-noimage (default rgb84)",
+        "with decision-state features: +prev +age +boxes +bright +motion +flow, +state (those "
+        "six), +state-noimage (prev, age, boxes), +sharp (the frame's full-resolution "
+        "sharpness), e.g. raster84+state-noimage or none+state+sharp (default rgb84)",
     )
     add_accounting(p)
     add_extrapolate(p)

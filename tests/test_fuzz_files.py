@@ -183,7 +183,8 @@ def test_table_byte_fuzz(tmp_path, table_file, changes, cut):
 
 def test_table_missing_entries(tmp_path, table_file):
     base = _arrays(table_file)
-    for key in [k for k in base if not k.startswith("cond_")]:  # conditions are optional
+    # conditions and the sharpness (tables written before it) are optional
+    for key in [k for k in base if not k.startswith("cond_") and k != "sharpness"]:
         path = tmp_path / f"without-{key}.npz"
         _write_npz(path, {k: v for k, v in base.items() if k != key})
         refused(lambda p=path: _load_table(p), path, key if key != "meta" else "meta")
@@ -226,6 +227,9 @@ def _bad_arrays(base: dict[str, np.ndarray]) -> dict[str, dict[str, Any]]:
         "condition-numbers": {"cond_lighting": np.zeros(n)},
         "condition-short": {"cond_lighting": np.array(["day"])},
         "mean-pixel-text": {"mean_pixel": np.array(["a"] * n)},
+        "sharpness-negative": {"sharpness": np.full(n, -1.0, np.float32)},
+        "sharpness-inf": {"sharpness": np.full(n, np.inf, np.float32)},
+        "sharpness-short": {"sharpness": np.zeros(1, np.float32)},
         "meta-not-json": {"meta": np.frombuffer(b"\xff{", np.uint8)},
         "meta-list": {"meta": np.frombuffer(b"[1, 2]", np.uint8)},
         "meta-2d": {"meta": np.zeros((2, 2), np.uint8)},

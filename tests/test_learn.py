@@ -154,6 +154,37 @@ def test_probe_learns_the_switch_and_beats_every_single_on_held_out_drives(world
     assert play(test_env, ProbePolicy(oracle_model, test_env).act)[0] > max(singles)
 
 
+def test_probe_reads_the_frames_sharpness_where_the_table_keeps_it(world):
+    """The busy stretches of the switching world, seen in the frame's sharpness (as drops on
+    the glass or rain would be): fitted on ``sharp`` (and the previous action) the probe
+    switches on the frame itself, so it beats the probe that reads the previous action
+    alone, and both singles. By default it reads the image features of ``+state`` where
+    the table has images, and not ``sharp``."""
+    import dataclasses
+
+    n = world.num_frames
+    busy = np.array([world.gt(r).num_evaluated > 1 for r in range(n)])
+    seen = dataclasses.replace(
+        world,
+        mean_pixel=np.full(n, 100, np.float32),
+        obs_index=np.arange(n),
+        obs=np.zeros((n, 3, 84, 84), np.uint8),
+        sharpness=np.where(busy, 2000.0, 50.0).astype(np.float32),
+        _extra={},
+    )
+    train, val, test = [f"s{i}" for i in range(6)], ["s6", "s7"], ["s8", "s9"]
+    env, val_env, test_env = (
+        BuffetEnv(seen, PROFILE, observation="raster84", sequences=q) for q in (train, val, test)
+    )
+    assert probe_spec(env) == "none+prev+age+boxes+bright+motion+flow"
+    singles = [play(test_env, lambda o, i, a=a: a)[0] for a in range(2)]
+    score = {}
+    for spec in ("none+prev", "none+prev+sharp"):
+        model, _ = fit_probe(env, val_env, rounds=2, spec=spec)
+        score[spec] = play(test_env, ProbePolicy(model, test_env).act)[0]
+    assert score["none+prev+sharp"] > max(score["none+prev"], *singles) + 0.03, (score, singles)
+
+
 def test_action_values_oracle_regret_is_zero_on_its_own_choices(world):
     env = BuffetEnv(world, PROFILE, observation="raster84", sequences=["s3"])
     st = action_values(env)

@@ -768,11 +768,17 @@ class _Recording:
 
 
 @pytest.fixture(scope="module")
-def image_table(tmp_path_factory):
-    """The tiny synthetic drive (day to night) with images; three detectors of different noise."""
+def image_data(tmp_path_factory):
+    """The tiny synthetic drive (day to night), written with its images."""
     from edge_buffet.data.synth import preset, write_dataset
 
-    ds = write_dataset(preset("tiny", seed=2), tmp_path_factory.mktemp("img") / "data")
+    return write_dataset(preset("tiny", seed=2), tmp_path_factory.mktemp("img") / "data")
+
+
+@pytest.fixture(scope="module")
+def image_table(image_data):
+    """The tiny synthetic drive with images; three detectors of different noise."""
+    ds = image_data
     rng = np.random.default_rng(0)
 
     def noisy(s, sd):
@@ -791,27 +797,12 @@ def image_table(tmp_path_factory):
     return PredictionTable.build(ds, sets, max_age=3)
 
 
-@pytest.mark.parametrize(
-    "kind,images,mode",
-    [
-        ("raster84+prev+age+boxes", False, "quantile"),
-        ("raster84+state-noimage", False, "sampled"),
-        ("none+prev+age+boxes", False, "quantile"),
-        ("rgb84+state", True, "quantile"),
-        ("both+prev+motion", True, "sampled"),
-        ("none+bright+motion+age", True, "quantile"),
-        ("none+flow+prev", True, "sampled"),
-    ],
-)
-def test_decision_state_observations_equal_the_env_at_every_decision(
-    table, image_table, kind, images, mode
-):
-    """The env and the device-clock runtime build the same observation, byte for byte, at
-    every decision, for every decision-state variant, and so take the same actions."""
-    tab = image_table if images else table
+def _env_and_runtime(tab, kind, mode="quantile", source=TableSource):
+    """The env and the device-clock runtime on every sequence of ``tab`` with one
+    recording policy each: the env's schedules, the runtime's actions, what each policy
+    saw, and both age scales. ``source(table, name)``: the runtime's source."""
     profile = _profile(sampled=mode == "sampled")
     env = BuffetEnv(tab, profile, observation=kind, latency_mode=mode, record=True)
-    classes = len(tab.classes)
     pol_env = _Recording(env.obs_shape[0], len(NAMES))
     _, _, schedules = play(env, pol_env.act)
     pol_rt = _Recording(env.obs_shape[0], len(NAMES))
@@ -822,22 +813,84 @@ def test_decision_state_observations_equal_the_env_at_every_decision(
         10.0,
         RuntimeSettings(latency_mode=mode),
         observation=kind,
-        classes=classes,
+        classes=len(tab.classes),
         keep_outputs=True,
     )
-    # slow: 330 ms at 10 Hz blocks 3 frames; sampled, its p99 (up to 528 ms) blocks 5
-    assert rt.age_scale == env.age_scale == (6 if mode == "sampled" else 4)
     actions = []
     for seq in tab.sequences:
         rt.decisions.clear()
-        rt.run(TableSource(tab, seq.name))
+        rt.run(source(tab, seq.name))
         actions.append([d.action for d in rt.decisions])
+    for a in pol_env.seen:
+        assert a.shape == env.obs_shape and a.dtype == np.uint8
+    return schedules, actions, pol_env.seen, pol_rt.seen, (env.age_scale, rt.age_scale)
+
+
+@pytest.mark.parametrize(
+    "kind,images,mode",
+    [
+        ("raster84+prev+age+boxes", False, "quantile"),
+        ("raster84+state-noimage", False, "sampled"),
+        ("none+prev+age+boxes", False, "quantile"),
+        ("rgb84+state", True, "quantile"),
+        ("both+prev+motion", True, "sampled"),
+        ("none+bright+motion+age", True, "quantile"),
+        ("none+flow+prev", True, "sampled"),
+        ("rgb84+sharp+prev", True, "quantile"),
+    ],
+)
+def test_decision_state_observations_equal_the_env_at_every_decision(
+    table, image_table, kind, images, mode
+):
+    """The env and the device-clock runtime build the same observation, byte for byte, at
+    every decision, for every decision-state variant, and so take the same actions."""
+    tab = image_table if images else table
+    schedules, actions, seen_env, seen_rt, scales = _env_and_runtime(tab, kind, mode)
+    # slow: 330 ms at 10 Hz blocks 3 frames; sampled, its p99 (up to 528 ms) blocks 5
+    assert scales == ((6, 6) if mode == "sampled" else (4, 4))
     assert actions == schedules
-    assert len(pol_rt.seen) == len(pol_env.seen) >= 4 * len(tab.sequences)  # several a sequence
-    for a, b in zip(pol_env.seen, pol_rt.seen, strict=True):
-        assert a.shape == b.shape == env.obs_shape and a.dtype == b.dtype == np.uint8
-        assert np.array_equal(a, b)
+    assert len(seen_rt) == len(seen_env) >= 4 * len(tab.sequences)  # several a sequence
+    for a, b in zip(seen_env, seen_rt, strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
     assert len({d for s in schedules for d in s}) >= 2  # the random map does switch detectors
+
+
+class _LiveFrames(TableSource):
+    """A table's sequence as a camera would give it: each frame's RGB image read from the
+    data set, and nothing the table computed (no 84x84 observation, no sharpness)."""
+
+    def __init__(self, table, name, dataset):
+        super().__init__(table, name)
+        self.frames = {f.index: f for f in dataset.sequence(name).frames}
+
+    def __iter__(self):
+        import dataclasses
+
+        for cap in super().__iter__():
+            rgb = self.frames[cap.frame.index].image("rgb")
+            yield dataclasses.replace(cap, images={"rgb": rgb}, rgb84=None, sharpness=math.nan)
+
+
+def test_sharp_feature_measured_on_the_live_frame_equals_the_tables(image_table, image_data):
+    """Where the source gives only the RGB frame, the runtime measures its sharpness itself,
+    and its observations are the env's byte for byte; the plane is 16 log2(1 + v) of the
+    table's own value; the tiny drive's night (noisier, darker) changes it."""
+    from edge_buffet.data.types import sharpness
+    from edge_buffet.stream.observe import SHARP_SCALE
+
+    tab = image_table
+    schedules, actions, seen_env, seen_rt, _ = _env_and_runtime(
+        tab, "none+sharp+prev", source=lambda t, name: _LiveFrames(t, name, image_data)
+    )
+    assert actions == schedules and len(seen_rt) == len(seen_env) > 0
+    for a, b in zip(seen_env, seen_rt, strict=True):
+        assert np.array_equal(a, b)
+    first = image_data.sequences[0].frames[0]
+    v = sharpness(first.image("rgb"))
+    assert v == pytest.approx(float(tab.sharpness[0]), rel=1e-6) and v > 0
+    # the planes: prev's three one-hot, then sharp
+    assert seen_env[0][3, 0, 0] == min(255, round(SHARP_SCALE * math.log2(1 + v)))
+    assert len({int(o[3, 0, 0]) for o in seen_env}) >= 3  # it varies along the drive
 
 
 def test_decision_state_planes_hand_computed_and_bad_variants():
@@ -869,7 +922,13 @@ def test_decision_state_planes_hand_computed_and_bad_variants():
         last_rgb84=last,
     )
     full = parse_observation("none+state")
-    assert full.name == "none+prev+age+boxes+bright+motion+flow"
+    assert full.name == "none+prev+age+boxes+bright+motion+flow"  # the six, not sharp
+    sharp = parse_observation("none+sharp+state")
+    assert sharp.name == "none+prev+age+boxes+bright+motion+flow+sharp"
+    # 16 log2(1 + 1023) = 160; clipped at 255; a variance of 0 (a flat frame) is 0
+    for v, plane in [(1023.0, 160), (1e9, 255), (0.0, 0)]:
+        got = state_values(parse_observation("none+sharp"), DecisionState(3, 4.0, sharpness=v))
+        assert got.tolist() == [plane]
     # 255*3/4, 8*5; flow's plane mean is half of 48
     assert state_values(full, st).tolist() == [0, 255, 0, 191, 40, 100, 20, 24]
     planes = state_planes(full, st)
@@ -896,6 +955,8 @@ def test_decision_state_planes_hand_computed_and_bad_variants():
         state_planes(parse_observation("none+bright"), DecisionState(3, 4.0))
     with pytest.raises(InputError, match="'flow' needs the frame's image"):
         state_planes(parse_observation("none+flow"), DecisionState(3, 4.0, last_rgb84=last))
+    with pytest.raises(InputError, match=r"'sharp' needs the frame's image .*rebuild it"):
+        state_planes(parse_observation("none+sharp"), DecisionState(3, 4.0, mean_pixel=9.0))
     # a stream's first frame: no frame before it, flow 0
     assert state_values(parse_observation("none+flow"), DecisionState(3, 4.0, rgb84=rgb)) == [0]
 

@@ -7,9 +7,17 @@ import pytest
 from edge_buffet import ClassList, Detections, GroundTruth
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.metrics import frame_ap
+from edge_buffet.data import tablefile
 from edge_buffet.data.merge import merge
 from edge_buffet.data.table import PredictionTable
-from edge_buffet.data.types import Dataset, Frame, PredictionSet, Sequence, observation
+from edge_buffet.data.types import (
+    Dataset,
+    Frame,
+    PredictionSet,
+    Sequence,
+    observation,
+    sharpness,
+)
 from edge_buffet.lab.build import build_from_kitti, parse_prediction_spec
 
 KITTI = Path(__file__).parent / "data" / "kitti-tracking"
@@ -120,6 +128,36 @@ def test_build_with_images(tmp_path):
     np.testing.assert_allclose(t.mean_pixel, [0, 10, 20, 30, 40, 50])
     assert (t.obs[3] == 30).all()
     assert observation(np.zeros((375, 1242, 3), np.uint8)).shape == (3, 84, 84)
+    np.testing.assert_array_equal(t.sharpness, 0)  # flat frames have no detail
+
+
+def test_sharpness_of_frames_kept_saved_and_optional(tmp_path, kitti_table):
+    """The table keeps each frame's sharpness (the Laplacian's variance: a checkerboard's
+    pixels at +-40 give a 3x3 Laplacian of +-320 everywhere, edges reflected, so 320**2), NaN
+    without an image; it round-trips, merges, and a file written before it was kept
+    loads with NaN throughout (the ``sharp`` feature then says to rebuild)."""
+    import cv2
+
+    board = np.where((np.indices((40, 60)).sum(axis=0) % 2) == 0, 140, 60).astype(np.uint8)
+    rgb = np.repeat(board[..., None], 3, axis=2)
+    v = sharpness(rgb)
+    assert v == pytest.approx(320**2) and sharpness(board) == v
+    assert sharpness(cv2.GaussianBlur(rgb, (0, 0), 1.5)) < 0.05 * v  # out of focus
+    t = kitti_table
+    rows = np.flatnonzero(t.obs_index >= 0)
+    assert np.isfinite(t.sharpness[rows]).all() and (t.sharpness[rows] > 0).all()
+    assert np.isnan(np.delete(t.sharpness, rows)).all()
+    t.save(tmp_path / "t.npz")
+    np.testing.assert_array_equal(PredictionTable.load(tmp_path / "t.npz").sharpness, t.sharpness)
+    m = merge([t, t], ["a-", "b-"])
+    np.testing.assert_array_equal(m.sharpness, np.concatenate([t.sharpness, t.sharpness]))
+    meta, arrays = t.contents()
+    old = {k: v for k, v in arrays.items() if k != "sharpness"}
+    tablefile.write(tmp_path / "old.npz", meta, old)
+    assert np.isnan(PredictionTable.load(tmp_path / "old.npz").sharpness).all()
+    tablefile.write(tmp_path / "neg.npz", meta, {**old, "sharpness": -t.sharpness})
+    with pytest.raises(InputError, match=r"neg\.npz: entry 'sharpness' holds values below 0"):
+        PredictionTable.load(tmp_path / "neg.npz")
 
 
 def test_load_10k_frames_quickly(tmp_path):

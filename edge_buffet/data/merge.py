@@ -55,6 +55,7 @@ def merge(
         frame_index=np.concatenate([t.frame_index for t in tables]),
         timestamp=np.concatenate([t.timestamp for t in tables]),
         mean_pixel=np.concatenate([t.mean_pixel for t in tables]),
+        sharpness=np.concatenate([t.sharpness for t in tables]),
         obs_index=obs_index,
         obs=np.concatenate([t.obs for t in tables]),
         gt_rows=concat([t.gt_rows for t in tables]),

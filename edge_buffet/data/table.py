@@ -6,8 +6,9 @@ A :class:`PredictionTable` holds, for a set of sequences:
 
 * the ground truth and each detector's prediction on every frame (ragged arrays:
   one flat array of boxes plus per-frame offsets);
-* per-frame image statistics (mean pixel value, for the lighting heuristic) and the
-  84x84 RGB observation of each frame that has an image;
+* per-frame image statistics (mean pixel value, for the lighting heuristic; sharpness, for
+  the ``sharp`` decision-state feature) and the 84x84 RGB observation of each frame that
+  has an image;
 * ``ap[s, d, g, a]``: the per-frame AP (IoU setting ``s``) of detector ``d``'s
   prediction *made on frame g* when it is scored on frame ``g + a`` of the same sequence,
   for ages ``a = 0..max_age``. Age 0 is the fresh prediction; older ages are what a frame
@@ -51,9 +52,11 @@ from edge_buffet.data.types import (
     PredictionSet,
     SequenceInfo,
     observation,
+    sharpness,
 )
 
 DEFAULT_MAX_AGE = 15
+F32 = npt.NDArray[np.float32]
 
 
 @dataclass
@@ -68,6 +71,9 @@ class PredictionTable:
     frame_index: npt.NDArray[np.int64]
     timestamp: npt.NDArray[np.float64]
     mean_pixel: npt.NDArray[np.float32]
+    #: each frame's :func:`~edge_buffet.data.types.sharpness` (NaN: no RGB image, or a
+    #: table file written before it was kept)
+    sharpness: npt.NDArray[np.float32]
     obs_index: npt.NDArray[np.int64]
     obs: npt.NDArray[np.uint8]
     gt_rows: Ragged
@@ -116,7 +122,7 @@ class PredictionTable:
         preds = [[d for s in dataset.sequences for d in p.for_sequence(s)] for p in predictions]
         n = len(frames)
 
-        mean_pixel, obs_index, obs = _image_stats(frames, images, wrap)
+        mean_pixel, sharp, obs_index, obs = _image_stats(frames, images, wrap)
         try:  # free-form tags: a data set's file may hold anything there
             conditions = frame_conditions([f.tags for f in frames])
         except InputError as exc:
@@ -131,6 +137,7 @@ class PredictionTable:
             frame_index=np.array([f.index for f in frames], np.int64),
             timestamp=np.array([f.timestamp for f in frames], np.float64),
             mean_pixel=mean_pixel,
+            sharpness=sharp,
             obs_index=obs_index,
             obs=obs,
             gt_rows=pack_gt(gts),
@@ -338,6 +345,7 @@ class PredictionTable:
             "frame_index": self.frame_index,
             "timestamp": self.timestamp,
             "mean_pixel": self.mean_pixel,
+            "sharpness": self.sharpness,
             "obs_index": self.obs_index,
             "obs": self.obs,
             "gt_offsets": self.gt_rows.offsets,
@@ -371,6 +379,7 @@ class PredictionTable:
             frame_index=data["frame_index"],
             timestamp=data["timestamp"],
             mean_pixel=data["mean_pixel"],
+            sharpness=data["sharpness"],
             obs_index=data["obs_index"],
             obs=data["obs"],
             gt_rows=rows("gt", GT_FIELDS),
@@ -384,21 +393,23 @@ class PredictionTable:
 
 def _image_stats(
     frames: Seq[Frame], images: bool, wrap: Callable[[Iterable[Any], int, str], Iterable[Any]]
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64], npt.NDArray[np.uint8]]:
-    """The mean pixel value, observation row (-1: none) and 84x84 observations of the
-    frames, from the RGB image of each frame that has one (``images``: else none)."""
+) -> tuple[F32, F32, npt.NDArray[np.int64], npt.NDArray[np.uint8]]:
+    """The mean pixel value, sharpness, observation row (-1: none) and 84x84 observations
+    of the frames, from the RGB image of each frame that has one (``images``: else none)."""
     n = len(frames)
     mean_pixel = np.full(n, np.nan, np.float32)
+    sharp = np.full(n, np.nan, np.float32)
     obs_index = np.full(n, -1, np.int64)
     obs_list: list[np.ndarray] = []
     for i, f in wrap(enumerate(frames), n, "images") if images else ():
         if f.has_image("rgb"):
             img = f.image("rgb")
             mean_pixel[i] = float(img.mean())
+            sharp[i] = sharpness(img)
             obs_index[i] = len(obs_list)
             obs_list.append(observation(img))
     obs = np.stack(obs_list) if obs_list else np.zeros((0, 3, OBS_SIZE, OBS_SIZE), np.uint8)
-    return mean_pixel, obs_index, obs
+    return mean_pixel, sharp, obs_index, obs
 
 
 def differences(a: PredictionTable, b: PredictionTable, ignore: Seq[str] = ("built",)) -> list[str]:

@@ -3,7 +3,8 @@
 File format (``.npz``, uncompressed, loaded without pickle): ``meta`` is UTF-8 JSON
 (format name and version, classes, sequences with frame counts and fps, detectors with
 modality, IoU settings and their thresholds, ``max_age``, source and build time); the
-arrays are ``frame_index``, ``timestamp``, ``mean_pixel``, ``obs_index`` (row of ``obs``
+arrays are ``frame_index``, ``timestamp``, ``mean_pixel``, ``sharpness`` (optional: NaN
+where a file written before it lacks it), ``obs_index`` (row of ``obs``
 or -1), ``obs`` (K, 3, 84, 84) uint8, ``gt_offsets``/``gt_xyxy``/``gt_labels``/
 ``gt_ignore``/``gt_track``, per detector ``pred{i}_offsets``/``_xyxy``/``_scores``/
 ``_labels``, ``ap`` (S, D, F, max_age + 1) float64 and ``empty_ap`` (F,); and, where the
@@ -284,6 +285,12 @@ def check_arrays(
     out["frame_index"] = check_array(path, "frame_index", data["frame_index"], "i", (n,))
     out["timestamp"] = check_array(path, "timestamp", data["timestamp"], "f", (n,))
     out["mean_pixel"] = check_array(path, "mean_pixel", data["mean_pixel"], "f", (n,), np.float32)
+    if "sharpness" in data:  # tables written before it have none: the feature is unavailable
+        out["sharpness"] = check_array(
+            path, "sharpness", data["sharpness"], "f", (n,), np.float32, lo=0.0
+        )
+    else:
+        out["sharpness"] = np.full(n, np.nan, np.float32)
     out["obs"] = check_array(path, "obs", data["obs"], "u", (None, 3, OBS_SIZE, OBS_SIZE), np.uint8)
     k_obs = int(out["obs"].shape[0])
     out["obs_index"] = check_array(

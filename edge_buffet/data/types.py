@@ -206,3 +206,17 @@ def observation(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
 
     small = cv2.resize(rgb, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(small.transpose(2, 0, 1))
+
+
+def sharpness(rgb: npt.NDArray[np.uint8]) -> float:
+    """The frame's focus measure: the variance of the Laplacian (the 3x3 kernel) of its
+    grey image (the mean of the channels) at full resolution (Pech-Pacheco et al., "Diatom
+    autofocusing in brightfield microscopy", ICPR 2000). It falls where the image loses
+    fine detail (out of focus, drops or dirt on the glass, fog, motion blur) and rises
+    with fine bright structure (rain streaks, sensor noise in the dark): things an 84x84
+    observation averages away. An H x W x C or H x W uint8 image; a float >= 0."""
+    import cv2
+
+    img = np.asarray(rgb)
+    grey = img.astype(np.float32).mean(axis=2) if img.ndim == 3 else img.astype(np.float32)
+    return float(cv2.Laplacian(grey, cv2.CV_32F).var())

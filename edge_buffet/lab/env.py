@@ -356,6 +356,7 @@ class BuffetEnv(_Base):
             age=row - prow if has else 0,
             boxes=int(offsets[prow + 1] - offsets[prow]) if offsets is not None else 0,
             mean_pixel=float(t.mean_pixel[row]),
+            sharpness=float(t.sharpness[row]),
             rgb84=t.observation(row),
             prev_rgb84=t.observation(prow) if has else None,
             last_rgb84=None if first else t.observation(row - 1),

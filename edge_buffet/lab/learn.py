@@ -35,7 +35,7 @@ import numpy.typing as npt
 from edge_buffet.core.errors import InputError, suggest
 from edge_buffet.lab.oracle import ActionValues, q_sweep
 from edge_buffet.stream.observe import (
-    FEATURES,
+    ALIASES,
     IMAGE_FEATURES,
     DecisionState,
     parse_observation,
@@ -238,10 +238,15 @@ def split_sequences(
 
 
 def probe_spec(env: Any) -> str:
-    """The probe's observation: every decision-state feature the env's table supports
-    (what a policy can observe without an image model)."""
+    """The probe's observation: every decision-state feature of ``+state`` the env's
+    table supports (what a policy can observe without an image model). Not ``sharp``: on
+    the demo world with ``--wet-glass 0.4`` (the committed buffet, fitted on the 40
+    training sequences, squares on) it did not help on the 16 validation ones: 0.206 /
+    0.371 / 0.183 at AP@0.7 / 0.5 / 0.5:0.95 with it against 0.213 / 0.377 / 0.185
+    without (at half and quarter resolution 0.216 / 0.366 / 0.186 and 0.219 / 0.376 /
+    0.182); pass ``spec`` to fit it on ``sharp`` too."""
     has_images = bool(np.isfinite(env.table.mean_pixel).all())
-    feats = [f for f in FEATURES if has_images or f not in IMAGE_FEATURES]
+    feats = [f for f in ALIASES["state"] if has_images or f not in IMAGE_FEATURES]
     return "none+" + "+".join(feats)
 
 

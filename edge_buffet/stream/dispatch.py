@@ -63,6 +63,7 @@ from edge_buffet.core.detections import Detections
 from edge_buffet.core.errors import InputError
 from edge_buffet.core.latency import LatencyModel, LatencyProfile
 from edge_buffet.core.timeline import ready_frame
+from edge_buffet.data.types import sharpness
 from edge_buffet.detectors.base import Detector
 from edge_buffet.stream.extrapolate import check_extrapolation, extrapolate
 from edge_buffet.stream.observe import (
@@ -797,6 +798,9 @@ class Runtime:
                 age=age,
                 boxes=0 if latest is None else len(latest.dets),
                 mean_pixel=mean,
+                sharpness=(
+                    self._frame_sharpness(cap) if "sharp" in self._spec.features else np.nan
+                ),
                 rgb84=rgb84,
                 prev_rgb84=None if latest is None else self._rgb84_at.get(latest.frame),
                 last_rgb84=self._last_rgb84,
@@ -822,7 +826,9 @@ class Runtime:
 
     def _run_detector(self, action: int, cap: Capture) -> Job:
         det = self.detectors[action]
-        image = cap.images.get(det.modality)
+        # a recorded detector replays the data set frame even where the source read the
+        # images too (as _allowed says); any other takes its modality's image
+        image = None if getattr(det, "replays", False) else cap.images.get(det.modality)
         target = cap.frame if image is None else image
         size = cap.size
 
@@ -889,6 +895,15 @@ class Runtime:
         (the one a decision here already made, else made now)."""
         index, rgb84 = self._seen_rgb84
         self._last_rgb84 = rgb84 if index == cap.index else self._frame_rgb84(cap)
+
+    @staticmethod
+    def _frame_sharpness(cap: Capture) -> float:
+        """``cap``'s sharpness: the source's, else measured on its RGB frame (NaN
+        without one)."""
+        if np.isfinite(cap.sharpness):
+            return cap.sharpness
+        rgb = cap.images.get("rgb")
+        return float("nan") if rgb is None else sharpness(rgb)
 
     @staticmethod
     def _frame_rgb84(cap: Capture) -> U8 | None:

@@ -9,7 +9,8 @@
 
 **Decision state** (issue 14): any of these may follow the base kind, joined with ``+``
 (``raster84+prev+age+boxes``, ``rgb84+prev+age+boxes+bright+motion+flow``; ``+state`` is
-all six, ``+state-noimage`` the three that need no image). Each is one or more 84x84 uint8
+the first six, ``+state-noimage`` the three that need no image; ``sharp`` is named on its
+own, ``none+state+sharp``). Each is one or more 84x84 uint8
 planes after the base channels, in this order, made by :func:`state_planes` for the env,
 the evaluation and the runtime alike:
 
@@ -28,6 +29,13 @@ the evaluation and the runtime alike:
   with their age), ``flow`` is the scene's speed whatever the age: a stop shows in it.
   The runtime takes the frame it handled before this one, whether or not it decided on
   it.
+* ``sharp``: the frame's :func:`~edge_buffet.data.types.sharpness` (the variance of the
+  Laplacian of its grey image at full resolution) as ``SHARP_SCALE * log2(1 + v)``,
+  clipped to 255 - needs images. It sees what the 84x84 observation averages away: drops
+  on the glass and fog take fine detail, rain streaks and the sensor noise of a dark
+  frame add it (at night on the 40 training sequences of the demo world with
+  ``--wet-glass 0.4``, it ranked a rainy frame above a clear one in 98 % of pairs, the
+  frame's mean pixel in 84 %).
 """
 
 from __future__ import annotations
@@ -47,11 +55,16 @@ if TYPE_CHECKING:
 
 OBSERVATIONS = ("rgb84", "raster84", "both")
 BASES = (*OBSERVATIONS, "none")
-FEATURES = ("prev", "age", "boxes", "bright", "motion", "flow")
+FEATURES = ("prev", "age", "boxes", "bright", "motion", "flow", "sharp")
 #: the features that need the frame's image
-IMAGE_FEATURES = ("bright", "motion", "flow")
-ALIASES = {"state": FEATURES, "state-noimage": ("prev", "age", "boxes")}
+IMAGE_FEATURES = ("bright", "motion", "flow", "sharp")
+#: ``state`` stays the six of issue 14, so a policy trained on it keeps its input
+ALIASES = {"state": FEATURES[:6], "state-noimage": ("prev", "age", "boxes")}
 BOX_SCALE = 8
+#: the ``sharp`` plane: 16 x log2(1 + variance of the Laplacian), 255 at a variance of
+#: about 63,000 (the demo world's frames lie between about 2**8 and 2**14: about 2**10 by
+#: day, 2**13.6 at night, where the sensor's noise dominates)
+SHARP_SCALE = 16
 #: the flow plane: blocks a side (84 = 12 x 7 cells) and the grey-level scale
 FLOW_BLOCKS, FLOW_SCALE = 12, 16
 U8 = npt.NDArray[np.uint8]
@@ -117,6 +130,7 @@ class DecisionState:
     age: int = 0  # its age in frames
     boxes: int = 0  # its number of boxes
     mean_pixel: float = float("nan")  # this frame's mean pixel value
+    sharpness: float = float("nan")  # this frame's sharpness (data.types.sharpness)
     rgb84: U8 | None = None  # this frame's 84x84 RGB observation
     prev_rgb84: U8 | None = None  # the latest prediction's frame's
     last_rgb84: U8 | None = None  # the frame before this one's (None: the first frame)
@@ -168,6 +182,13 @@ def write_state_planes(out: U8, spec: ObservationSpec, st: DecisionState) -> U8:
             if not np.isfinite(st.mean_pixel):
                 raise InputError("decision-state feature 'bright' needs the frame's image")
             v = int(np.clip(round(st.mean_pixel), 0, 255))
+        elif f == "sharp":
+            if not np.isfinite(st.sharpness):
+                raise InputError(
+                    "decision-state feature 'sharp' needs the frame's image (a prediction "
+                    "table written before the sharpness was kept has none: rebuild it)"
+                )
+            v = int(np.clip(round(SHARP_SCALE * np.log2(1 + max(0.0, st.sharpness))), 0, 255))
         else:  # motion (against the held boxes' frame), flow (against the frame before)
             if st.rgb84 is None:
                 raise InputError(f"decision-state feature {f!r} needs the frame's image")

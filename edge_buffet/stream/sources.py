@@ -104,6 +104,9 @@ class Capture:
     mean_pixel: float = float("nan")
     #: the frame's 84x84 RGB observation when the source has it ready (tables)
     rgb84: Image | None = None
+    #: the frame's sharpness when the source has it ready (tables; else NaN, and the
+    #: scheduler computes it from the RGB frame when its policy reads ``sharp``)
+    sharpness: float = float("nan")
 
     @property
     def size(self) -> tuple[float, float]:
@@ -539,6 +542,7 @@ class TableSource(Source):
                 h,
                 float(t.mean_pixel[row]),
                 t.observation(row),
+                float(t.sharpness[row]),
             )
 
 
