@@ -141,7 +141,7 @@ def test_sharpness_of_frames_kept_saved_and_optional(tmp_path, kitti_table):
     board = np.where((np.indices((40, 60)).sum(axis=0) % 2) == 0, 140, 60).astype(np.uint8)
     rgb = np.repeat(board[..., None], 3, axis=2)
     v = sharpness(rgb)
-    assert v == pytest.approx(320**2) and sharpness(board) == v
+    assert v == pytest.approx(320**2) and sharpness(board) == pytest.approx(v)
     assert sharpness(cv2.GaussianBlur(rgb, (0, 0), 1.5)) < 0.05 * v  # out of focus
     t = kitti_table
     rows = np.flatnonzero(t.obs_index >= 0)
