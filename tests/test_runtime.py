@@ -893,6 +893,28 @@ def test_sharp_feature_measured_on_the_live_frame_equals_the_tables(image_table,
     assert len({int(o[3, 0, 0]) for o in seen_env}) >= 3  # it varies along the drive
 
 
+def test_sharp_on_a_table_without_sharpness_is_refused_before_the_first_frame(
+    image_table, tmp_path
+):
+    """A table written before the sharpness was kept: the env and a run refuse a policy
+    that reads ``sharp`` up front, in one line that says to rebuild, and write nothing."""
+    import dataclasses
+
+    from edge_buffet.stream.runner import PolicyChoice, run
+
+    old = dataclasses.replace(
+        image_table, sharpness=np.full(image_table.num_frames, np.nan, np.float32), _extra={}
+    )
+    with pytest.raises(InputError, match=r"reads 'sharp'.*rebuild it with table build"):
+        BuffetEnv(old, _profile(), observation="none+sharp+prev")
+    BuffetEnv(old, _profile(), observation="none+state")  # the other features still work
+    choice = PolicyChoice(_Recording(4, len(NAMES)), "none+sharp+prev")
+    detectors = [RecordedDetector(old, n) for n in old.detector_names]
+    with pytest.raises(InputError, match=r"policy reads 'sharp'.*table:train-000.*rebuild"):
+        run(TableSource(old, "train-000"), detectors, choice, _profile(), tmp_path / "out")
+    assert not (tmp_path / "out" / "frames.jsonl").exists()
+
+
 def test_decision_state_planes_hand_computed_and_bad_variants():
     from edge_buffet.core.errors import InputError
     from edge_buffet.stream.observe import (

@@ -143,6 +143,12 @@ def test_sharpness_of_frames_kept_saved_and_optional(tmp_path, kitti_table):
     v = sharpness(rgb)
     assert v == pytest.approx(320**2) and sharpness(board) == pytest.approx(v)
     assert sharpness(cv2.GaussianBlur(rgb, (0, 0), 1.5)) < 0.05 * v  # out of focus
+    # other depths take the float path: a 16-bit frame 256 times brighter, 256**2 the variance
+    assert sharpness(rgb.astype(np.uint16) * 256) == pytest.approx(v * 256**2)
+    assert sharpness(rgb.astype(np.float32) / 255) == pytest.approx(v / 255**2, rel=1e-5)
+    for bad in (np.zeros((0, 5, 3), np.uint8), np.zeros(7, np.uint8)):
+        with pytest.raises(InputError, match="sharpness needs an H x W or H x W x C image"):
+            sharpness(bad)
     t = kitti_table
     rows = np.flatnonzero(t.obs_index >= 0)
     assert np.isfinite(t.sharpness[rows]).all() and (t.sharpness[rows] > 0).all()

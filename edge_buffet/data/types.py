@@ -214,13 +214,19 @@ def sharpness(rgb: npt.NDArray[np.uint8]) -> float:
     autofocusing in brightfield microscopy", ICPR 2000). It falls where the image loses
     fine detail (out of focus, drops or dirt on the glass, fog, motion blur) and rises
     with fine bright structure (rain streaks, sensor noise in the dark): things an 84x84
-    observation averages away. An H x W x C or H x W uint8 image; a float >= 0."""
+    observation averages away. An H x W x C or H x W image (uint8 for the fast path); a
+    float >= 0. Measured on the frame as it is: a rescaled or recompressed frame (a JPEG
+    of it) measures differently, so a policy should see frames as its table did."""
     import cv2
 
     img = np.asarray(rgb)
+    if img.ndim not in (2, 3) or img.size == 0:
+        raise InputError(f"sharpness needs an H x W or H x W x C image, got shape {img.shape}")
     channels = 1 if img.ndim == 2 else img.shape[2]
     if img.ndim == 2:
         total = img.astype(np.float32)
+    elif img.dtype != np.uint8 or channels > 257:  # 16 bits would not hold the sum
+        total = img.astype(np.float32).sum(axis=2)
     else:  # the channels' sum in 16 bits, then one float image: 16x faster than a float mean
         acc = img[..., 0].astype(np.uint16)
         for c in range(1, channels):

@@ -215,10 +215,16 @@ class BuffetEnv(_Base):
         if not self.obs_spec.needs_images:
             return
         observation = self.observation_kind
-        if (self.table.obs_index[np.concatenate([s.rows for s in self.seqs])] < 0).any():
+        rows = np.concatenate([s.rows for s in self.seqs])
+        if (self.table.obs_index[rows] < 0).any():
             raise InputError(
                 f"observation {observation} needs an image for every frame; this table has frames "
                 "without one (use raster84, with the features prev, age and boxes at most)"
+            )
+        if "sharp" in self.obs_spec.features and not np.isfinite(self.table.sharpness[rows]).all():
+            raise InputError(
+                f"observation {observation} reads 'sharp', and this table has no sharpness for "
+                "its frames (written before it was kept): rebuild it with table build"
             )
 
     def _set_transition_k(self, quantile: float) -> None:

@@ -55,6 +55,7 @@ from edge_buffet.stream.sources import (
     Source,
     SourceInfo,
     SourceLoss,
+    TableSource,
     open_source,
     paced,
 )
@@ -617,6 +618,17 @@ def _check_source(
             f"the policy looks at the RGB frame ({choice.observation}), the source "
             f"{source.info.name} has none (modalities: {', '.join(source.info.modalities) or 'none'})"
         )
+    reads_sharp = (
+        choice.observation != "none" and "sharp" in parse_observation(choice.observation).features
+    )
+    if reads_sharp and isinstance(source, TableSource):
+        t, q = source.table, source.seq
+        if not np.isfinite(t.sharpness[q.start : q.start + q.length]).all():
+            raise InputError(
+                f"the policy reads 'sharp' ({choice.observation}) and the table of "
+                f"{source.info.name} has no sharpness for its frames (written before it was "
+                "kept): rebuild it with table build"
+            )
     if video and not set(source.info.modalities) - {"rgb84"}:
         raise InputError(
             f"--video {video}: the source {source.info.name} has no images to draw the boxes on"
