@@ -84,7 +84,7 @@ def main() -> None:
         "night, 33 ms exposure": Conditions(((0.0, "night"),)),
         # the veiling glare of oncoming headlights (dataset synth --lamp-glare; off by default)
         "night, lamp glare 16": Conditions(((0.0, "night"),)),
-        # rain on the windshield (dataset synth --wet-glass; off by default)
+        # rain on the windshield (dataset synth --wet-glass; 0.4 in the demo and stream presets)
         "rain, night, wet glass 0.4": Conditions(((0.0, "night"),), "rain"),
     }
     traffic = "" if args.traffic == 1 else f", traffic {args.traffic:g}"

@@ -932,7 +932,8 @@ def dataset_synth(p: Args) -> None:
         metavar="F",
         help="rain on the windshield: drops gather between two sweeps of the wiper until "
         "they cover F of the image, show the scene out of focus and scatter the lamps' "
-        "light (default 0: a dry windshield; at most 0.9)",
+        "light (default: the preset's, 0.4 for demo and stream, else 0, a dry windshield; "
+        "at most 0.9)",
     )
     p.add_argument(
         "--preview", type=output_file, help="write a contact sheet PNG of the first sequence"

@@ -187,6 +187,10 @@ def test_fewer_lidar_beams_thin_the_returns_and_leave_the_camera_alone():
 def test_demo_preset_splits_hold_every_light():
     cfg = preset("demo")
     assert cfg.lidar_beams == 8 and preset("stream").lidar_beams == 8 and cfg.conditions is not None
+    # the buffet's RGB models were trained on wet glass (0.4), and the stream shows it
+    assert (
+        cfg.wet_glass == 0.4 and preset("stream").wet_glass == 0.4 and preset("tiny").wet_glass == 0
+    )
     for split, count in (("policy-train", 56), ("test", 16)):
         conds = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == split]
         assert None not in conds and len(conds) == count

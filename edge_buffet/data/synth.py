@@ -203,10 +203,10 @@ class SynthConfig:
     #: the image covered just before the next; each drop shows the scene out of focus
     #: and, in the dark, scatters the light of the lamps near it (:data:`DROP_RADIUS`,
     #: :data:`DROP_BLUR`, :data:`DROP_SCATTER`). Only in rain; the lidar and the ground
-    #: truth do not change. 0 (the default, and the demo preset's) keeps the glass dry, as before; at
-    #: most 0.9. At 0.4 it took the camera's rainy night: big and small RGB retrained on
-    #: it fell behind big and small lidar there (README, world table;
-    #: ``examples/synthetic/camera_check.sh``)
+    #: truth do not change. 0 (the default) keeps the glass dry; at most 0.9. At 0.4 (the
+    #: demo and stream presets', since the buffet was retrained on it, 2026-12-24) it took
+    #: the camera's rainy night: big and small RGB retrained on it fell behind big and
+    #: small lidar there (README, world table; ``examples/synthetic/camera_check.sh``)
     wet_glass: float = 0.0
 
     def __post_init__(self) -> None:
@@ -330,13 +330,14 @@ def preset(name: str, seed: int = 0) -> SynthConfig:
             rgb_format="jpg",
             lidar_beams=8,
             traffic=2.0,
+            wet_glass=0.4,
         )
     if name == "stream":
         cond = Conditions(
             ((0.0, "day"), (0.35, "dusk"), (0.6, "night")), "rain", (0.75, 0.9), tunnels=2
         )
         return SynthConfig(
-            1, 3000, seed, 480, 288, ("stream",), (cond,), lidar_beams=8, traffic=2.0
+            1, 3000, seed, 480, 288, ("stream",), (cond,), lidar_beams=8, traffic=2.0, wet_glass=0.4
         )
     raise InputError(f"unknown preset {name!r}; presets: tiny, demo, stream")
 

@@ -240,7 +240,8 @@ def split_sequences(
 def probe_spec(env: Any) -> str:
     """The probe's observation: every decision-state feature of ``+state`` the env's
     table supports (what a policy can observe without an image model). Not ``sharp``: on
-    the demo world with ``--wet-glass 0.4`` (the committed buffet, fitted on the 40
+    the demo world with ``--wet-glass 0.4`` (the buffet of 2026-12-18, its RGB models trained
+    with a dry windshield; fitted on the 40
     training sequences, squares on) it did not help on the 16 validation ones: 0.206 /
     0.371 / 0.183 at AP@0.7 / 0.5 / 0.5:0.95 with it against 0.213 / 0.377 / 0.185
     without (at half and quarter resolution 0.216 / 0.366 / 0.186 and 0.219 / 0.376 /
