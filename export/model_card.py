@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 from pathlib import Path
 from typing import Any
 
@@ -43,10 +42,6 @@ CONDITIONS = (
 )
 
 
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-
-
 def _spread(epoch_seconds: list[float] | None) -> str:
     """``fastest-slowest`` minutes of a run's logged epochs ('-' where none are logged)."""
     if not epoch_seconds:
@@ -60,27 +55,16 @@ def training_of(run: Path, onnx_path: Path) -> dict[str, Any]:
     the ``training`` record its ONNX metadata carries (a buffet whose runs were trained
     on another machine or in an earlier checkout)."""
     if (run / "checkpoint.pt").is_file():
-        from edge_buffet.lab.calibrate import cpu_model
+        from edge_buffet.lab.calibrate import machine_name
         from edge_buffet.zoo.export import training_record
         from edge_buffet.zoo.train import load_checkpoint
 
         model, state = load_checkpoint(run / "checkpoint.pt")
-        rec = training_record(model, state, run)
-        if (run / "done").is_file():
-            rec["seconds"] = int((run / "done").read_text().strip())
-        if (run / "log.jsonl").is_file():  # a resumed run's ``done`` times its last leg only
-            logs = [
-                json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if x.strip()
-            ]
-            secs = [float(r["seconds"]) if _number(r.get("seconds")) else 0.0 for r in logs]
-            rec["seconds"] = max(rec.get("seconds", 0), round(sum(secs)))
-            # the spread of its full epochs (a last one cut short by --max-iters is left
-            # out) says how much of the total was the machine's other work
-            its = [int(r["iteration"]) if _number(r.get("iteration")) else 0 for r in logs]
-            steps = np.diff([0, *its])
-            rec["epoch_seconds"] = [t for t, n in zip(secs, steps, strict=True) if n >= steps.max()]
-        cpu, arch = cpu_model(), platform.machine()  # a run folder here was trained here
-        rec.setdefault("machine", cpu if cpu.startswith(arch) else f"{arch} {cpu}")
+        rec = training_record(model, state, run)  # seconds and epoch_seconds from its log
+        if (run / "done").is_file():  # wall seconds; a resumed run's times its last leg only
+            done = int((run / "done").read_text().strip())
+            rec["seconds"] = max(done, round(float(rec.get("seconds", 0))))
+        rec.setdefault("machine", machine_name())  # a log without it was written here
         return rec
     import onnx
 

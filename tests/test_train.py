@@ -77,6 +77,11 @@ def test_training_reduces_the_loss_and_resumes(tiny, tmp_path):
     assert (rec["lr"], rec["batch_size"], rec["threads"], rec["warmup_iters"]) == (1e-3, 2, 1, 4)
     assert rec["seconds"] == pytest.approx(sum(r["seconds"] for r in lines), abs=0.1)
     assert rec["seconds"] > 0 and "seed" in rec and "schedule" in rec
+    # each full epoch's seconds and the machine they ran on (both legs here: named once)
+    from edge_buffet.lab.calibrate import machine_name
+
+    assert rec["epoch_seconds"] == [pytest.approx(r["seconds"], abs=0.01) for r in lines]
+    assert rec["machine"] == machine_name() and all(r["machine"] == rec["machine"] for r in lines)
 
 
 def test_learning_rate_warms_up_then_follows_the_schedule():

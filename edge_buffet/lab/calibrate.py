@@ -119,6 +119,13 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def machine_name() -> str:
+    """This machine as run records name it: the CPU model with the architecture before it
+    unless the model already starts with it (``x86_64 AMD EPYC 7B13``)."""
+    cpu, arch = cpu_model(), platform.machine()
+    return cpu if cpu.startswith(arch) else f"{arch} {cpu}"
+
+
 def _time_runs(
     fn: Callable[[], Any], runs: int, progress: Progress | None, desc: str
 ) -> list[float]:

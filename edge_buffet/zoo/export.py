@@ -190,7 +190,10 @@ TRAINING_FIELDS = (
 def training_record(model: nn.Module, state: dict[str, Any], run: Path) -> dict[str, Any]:
     """How a checkpoint was trained, for its ONNX metadata: the recipe (``TRAINING_FIELDS``
     of its arguments), the iterations done, the parameter count and, where the run's
-    ``log.jsonl`` is beside it, the seconds its epochs took."""
+    ``log.jsonl`` is beside it, the seconds its epochs took (``seconds`` in all,
+    ``epoch_seconds`` of each full epoch: a last one cut short by ``--max-iters`` is left
+    out, so their spread says how much of the time was the machine's other work) and the
+    machines they ran on (``machine``, in order, joined by '; ')."""
     from edge_buffet.zoo.models import count_parameters
 
     args = state.get("args", {})
@@ -200,9 +203,19 @@ def training_record(model: nn.Module, state: dict[str, Any], run: Path) -> dict[
     log = run / "log.jsonl"
     if log.is_file():
         lines = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
-        seconds = [r["seconds"] for r in lines if isinstance(r.get("seconds"), (int, float))]
-        if seconds:
-            record["seconds"] = round(float(sum(seconds)), 1)
+        timed = [r for r in lines if isinstance(r.get("seconds"), (int, float))]
+        if timed:
+            record["seconds"] = round(float(sum(r["seconds"] for r in timed)), 1)
+            its = [int(r["iteration"]) if isinstance(r.get("iteration"), int) else 0 for r in timed]
+            steps = np.diff([0, *its])
+            record["epoch_seconds"] = [
+                round(float(r["seconds"]), 2)
+                for r, n in zip(timed, steps, strict=True)
+                if n >= steps.max()
+            ]
+        machines = [str(r["machine"]) for r in lines if isinstance(r.get("machine"), str)]
+        if machines:
+            record["machine"] = "; ".join(dict.fromkeys(machines))
     return record
 
 

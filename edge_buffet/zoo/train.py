@@ -323,8 +323,12 @@ class _Loop:
 
 
 def _epoch_record(epoch: int, iteration: int, losses: list[float], t0: float) -> dict[str, Any]:
-    """The record of an epoch (validation AP is added to it)."""
+    """The record of an epoch (validation AP is added to it), with the machine it ran on
+    (a resumed run may move)."""
+    from edge_buffet.lab.calibrate import machine_name
+
     return {
+        "machine": machine_name(),
         "epoch": epoch,
         "iteration": iteration,
         "loss_first": losses[0] if losses else None,
