@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Does a change of the camera's world take what the camera sees? A check before the buffet
-# is retrained on it (examples/synthetic/README.md, "What the camera still sees at
+# is retrained on it (examples/synthetic/HISTORY.md, "What the camera still sees at
 # night"): the demo data with the `dataset synth` flags in SYNTH_ARGS (default
-# `--max-exposure 0.033`: a 1/30 s exposure's motion blur), the demo models named in
+# `--max-exposure 0.033`: a 1/30 s exposure's motion blur; they add to the demo preset,
+# which has wet glass 0.4 since 2026-12-24, so the runs below, made before, need
+# `--wet-glass 0` added and the buffet of that date), the demo models named in
 # MODELS (default resnet-rgb, big RGB; export/demo_assets.sh's names) retrained on it
 # with the demo recipe, then recall_by_size.py, moving and stopped, on the 21 clear day,
 # dusk-to-night and night policy-train sequences (training and validation ones: no test
