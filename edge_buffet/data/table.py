@@ -245,6 +245,16 @@ class PredictionTable:
         k = int(self.obs_index[row])
         return None if k < 0 else self.obs[k]
 
+    def require_sharpness(self, rows: npt.ArrayLike, reader: str, whose: str) -> None:
+        """A one-line :class:`InputError` unless every frame of ``rows`` has its sharpness
+        (a table written before it was kept has NaN): ``reader`` says who reads the 'sharp'
+        feature ("observation X reads 'sharp'"), ``whose`` names this table."""
+        if not np.isfinite(self.sharpness[np.asarray(rows)]).all():
+            raise InputError(
+                f"{reader}, and {whose} has no sharpness for its frames (written before it "
+                "was kept): rebuild it with table build"
+            )
+
     def ap(
         self, detector: str | int, pred_row: int, eval_row: int, setting: str | int = "AP@0.5:0.95"
     ) -> float:

@@ -221,10 +221,9 @@ class BuffetEnv(_Base):
                 f"observation {observation} needs an image for every frame; this table has frames "
                 "without one (use raster84, with the features prev, age and boxes at most)"
             )
-        if "sharp" in self.obs_spec.features and not np.isfinite(self.table.sharpness[rows]).all():
-            raise InputError(
-                f"observation {observation} reads 'sharp', and this table has no sharpness for "
-                "its frames (written before it was kept): rebuild it with table build"
+        if "sharp" in self.obs_spec.features:
+            self.table.require_sharpness(
+                rows, f"observation {observation} reads 'sharp'", "this table"
             )
 
     def _set_transition_k(self, quantile: float) -> None:

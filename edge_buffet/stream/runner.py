@@ -622,13 +622,12 @@ def _check_source(
         choice.observation != "none" and "sharp" in parse_observation(choice.observation).features
     )
     if reads_sharp and isinstance(source, TableSource):
-        t, q = source.table, source.seq
-        if not np.isfinite(t.sharpness[q.start : q.start + q.length]).all():
-            raise InputError(
-                f"the policy reads 'sharp' ({choice.observation}) and the table of "
-                f"{source.info.name} has no sharpness for its frames (written before it was "
-                "kept): rebuild it with table build"
-            )
+        q = source.seq
+        source.table.require_sharpness(
+            np.arange(q.start, q.start + q.length),
+            f"the policy reads 'sharp' ({choice.observation})",
+            f"the table of {source.info.name}",
+        )
     if video and not set(source.info.modalities) - {"rgb84"}:
         raise InputError(
             f"--video {video}: the source {source.info.name} has no images to draw the boxes on"
