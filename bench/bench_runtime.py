@@ -14,6 +14,9 @@
    replay with a 288x480 image per frame, without the view and with it and a browser-like
    client (the event stream read, the annotated frame fetched as fast as it comes), side
    by side in one run.
+5. The ``sharp`` feature's cost: ``data.types.sharpness`` (the frame's Laplacian variance
+   at full resolution) beside the 84x84 observation (``data.types.observation``) on one
+   random frame of 480x288 and of 1280x720, best of 10 each, and their ratio.
 """
 
 from __future__ import annotations
@@ -357,6 +360,28 @@ def replay(frames: int) -> None:
     row(f"device-clock replay, {rt.stats.frames:,} frames", figure, target, verdict(ok))
 
 
+def sharp_cost() -> None:
+    """Part 5: sharpness() beside observation() on the same frame, best of 10."""
+    from edge_buffet.data.types import observation, sharpness
+
+    rng = np.random.default_rng(0)
+    for h, w in ((288, 480), (720, 1280)):
+        frame = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        best = {}
+        for name, fn in (("sharpness", sharpness), ("84x84 observation", observation)):
+            fn(frame)  # warm-up: the first call loads OpenCV's kernels
+            times = []
+            for _ in range(10):
+                t0 = time.perf_counter()
+                fn(frame)
+                times.append(time.perf_counter() - t0)
+            best[name] = min(times) * 1e3
+        print(
+            f"sharp feature, {w}x{h}: sharpness {best['sharpness']:.2f} ms, 84x84 observation "
+            f"{best['84x84 observation']:.2f} ms (x{best['sharpness'] / best['84x84 observation']:.1f})"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=10_000)
@@ -367,6 +392,7 @@ def main() -> None:
     quantized(args.kitti)
     replay(args.frames)
     live_view(args.kitti)
+    sharp_cost()
 
 
 if __name__ == "__main__":
