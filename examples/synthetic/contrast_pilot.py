@@ -1,0 +1,244 @@
+"""How strongly must the conditions separate the detectors for a policy to take half the gap?
+
+A what-if on a built table, no rendering and no training of detectors: each scenario
+scales the per-frame AP (every age, so blocking and holding follow) of one modality's
+detectors on the frames of one condition, e.g. ``rgb:night=0.6`` (the camera models keep
+60 % of their AP at night) or ``lidar:rain=0.5``, then fits on the training sequences and
+scores on the validation ones (never the test ones: this is a design tool), at each IoU
+setting (paper accounting, hold, Jetson AGX Xavier profile):
+
+* the best single detector and the hindsight oracle of the validation sequences;
+* the lighting heuristic (every lidar-when-dark / RGB-when-bright pair, its threshold
+  and pair chosen on the training sequences; ``-`` without both modalities);
+* known conditions (a detector per true lighting x weather x glare x motion cell, fitted
+  on the training sequences);
+* the linear learner on ``--observation`` (default ``none+state``; ``train --learner
+  linear``'s fit: policy
+  iteration on the training sequences, its round picked on the validation ones, as
+  ``run.sh`` reports it);
+
+each with its share of the best-single-to-oracle gap. A multiplicative scale is a crude
+model of a sensor that degrades (a real one loses the far and small objects first), so a
+scenario says how far the world would have to move, not what a rebuilt world and buffet
+would score.
+
+    python examples/synthetic/contrast_pilot.py --table build/demo-table.npz \\
+        --scenario none --scenario rgb:night=0.6 \\
+        --scenario rgb:night=0.5,rgb:glare=0.5,lidar:rain=0.5,lidar:fog=0.5
+        # about 1 min a scenario on 2 cores
+
+The default split is ``run.sh``'s (40 training, 16 validation sequences).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import numpy as np
+
+TRAIN = ",".join(f"policy-train-{i:03d}" for i in (*range(16, 32), *range(56, 80)))
+VAL = ",".join(f"policy-train-{i:03d}" for i in (*range(48, 56), *range(80, 88)))
+
+
+def parse_scenario(
+    text: str, conditions: dict[str, Any], modalities: set[str]
+) -> list[tuple[str, str, float]]:
+    """``MODALITY:CONDITION=SCALE,...`` (``none``: unchanged) as (modality, condition,
+    scale) triples; a modality is one of the table's detectors', a condition any value of
+    its condition groups."""
+    from edge_buffet.core.errors import InputError
+
+    if text == "none":
+        return []
+    values = {str(v) for arr in conditions.values() for v in np.unique(arr)}
+    out: list[tuple[str, str, float]] = []
+    for part in text.split(","):
+        try:
+            head, scale = part.split("=")
+            modality, cond = head.split(":")
+            value = float(scale)
+        except ValueError:
+            raise InputError(
+                f"scenario part {part!r}: use MODALITY:CONDITION=SCALE (rgb:night=0.6)"
+            ) from None
+        if modality not in modalities:
+            raise InputError(
+                f"scenario part {part!r}: the table has no {modality!r} detector; "
+                f"its modalities: {', '.join(sorted(modalities))}"
+            )
+        if cond not in values:
+            raise InputError(
+                f"scenario part {part!r}: the table has no condition {cond!r}; "
+                f"it has {', '.join(sorted(values))}"
+            )
+        if not 0 <= value <= 1:  # NaN fails too
+            raise InputError(f"scenario part {part!r}: the scale must lie in [0, 1]")
+        out.append((modality, cond, value))
+    return out
+
+
+def scaled(table: Any, scenario: list[tuple[str, str, float]], modality_of: dict[str, str]) -> Any:
+    """A copy of ``table`` whose per-frame AP is scaled as ``scenario`` says, by the frame
+    the prediction was made on (a blocked detector keeps the conditions of its input):
+    the AP cache, and the older ages the table scores on demand. ``table`` is untouched."""
+    import copy
+
+    factor = np.ones((len(table.detector_names), table.num_frames))
+    for modality, cond, value in scenario:
+        rows = np.zeros(table.num_frames, bool)
+        for arr in table.conditions.values():
+            rows |= arr == cond
+        for d, name in enumerate(table.detector_names):
+            if modality_of[name] == modality:
+                factor[d, rows] *= value
+    out = copy.copy(table)
+    out.ap_cache = table.ap_cache * factor[None, :, :, None]
+    unscaled = table.ap
+
+    def ap(detector: Any, pred_row: int, eval_row: int, setting: Any = "AP@0.5:0.95") -> float:
+        value = unscaled(detector, pred_row, eval_row, setting)
+        return float(value * factor[table.detector(detector), pred_row])
+
+    out.ap = ap
+    return out
+
+
+def measure(
+    table: Any,
+    prof: Any,
+    setting: str,
+    train: list[str],
+    val: list[str],
+    pair_sets: tuple[list[int], list[int]],
+    observation: str | None,
+) -> dict[str, float]:
+    """The validation figures of one table at one setting (see the module docstring);
+    ``pair_sets``: the detectors the lighting heuristic may use when dark, and when bright
+    (NaN when either is empty)."""
+    from edge_buffet.lab.env import BuffetEnv, play
+    from edge_buffet.lab.evaluate import LIGHTING_THRESHOLDS
+    from edge_buffet.lab.learn import fit_probe, probe_spec
+    from edge_buffet.lab.oracle import oracle
+    from edge_buffet.lab.regime import CONDITION_CELLS, condition_cells, fit_condition_policy
+    from edge_buffet.stream.policies import LightingPolicy
+
+    def env_of(seqs: list[str], obs: str = "none+prev") -> Any:
+        return BuffetEnv(table, prof, None, setting, sequences=seqs, observation=obs)
+
+    tr, va = env_of(train), env_of(val)
+    n = len(table.detector_names)
+    best = max(play(va, lambda o, i, a=a: a)[0] for a in range(n))
+    orc = sum(oracle(va, i)[0] for i in range(len(va.seqs))) / sum(q.length for q in va.seqs)
+    # the lighting heuristic: its pair and threshold chosen on the training sequences
+    cands = [
+        (play(tr, LightingPolicy(d, b, float(th)).act)[0], d, b, float(th))
+        for d in pair_sets[0]
+        for b in pair_sets[1]
+        for th in LIGHTING_THRESHOLDS
+    ]
+    light = float("nan")
+    if cands:
+        _, d, b, th = max(cands)
+        light = play(va, LightingPolicy(d, b, th).act)[0]
+    cells = condition_cells(table.conditions, CONDITION_CELLS)
+    assert cells is not None  # main refuses a table without condition tags
+    pol, _ = fit_condition_policy(tr, cells)
+    obs = observation or probe_spec(tr)
+    _, history = fit_probe(env_of(train, obs), env_of(val, obs), squares=True, spec=obs)
+    return {
+        "best single": best,
+        "oracle": orc,
+        "lighting": light,
+        "conditions": play(va, pol.act, pol.reset)[0],
+        "linear": max(r.val_ap for r in history),
+    }
+
+
+def _cell(v: float, best: float, orc: float) -> str:
+    """A figure and its share of the best-single-to-oracle gap (``-``: not measured)."""
+    if not np.isfinite(v):
+        return "-"
+    shown = f"{round(100 * (v - best) / (orc - best))} %" if orc > best else "no gap"
+    return f"{v:.3f} ({shown})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--table", default="build/demo-table.npz")
+    ap.add_argument("--scenario", action="append", default=None)
+    ap.add_argument("--train", default=TRAIN)
+    ap.add_argument("--val", default=VAL)
+    ap.add_argument("--profile", default="jetson-agx-xavier")
+    ap.add_argument(
+        "--observation",
+        default=None,
+        help="the linear learner's, none+FEATURE... (default: the probe's, none+state on a "
+        "table with images)",
+    )
+    ap.add_argument("--json", action="store_true", help="print JSON instead of text")
+    args = ap.parse_args(argv)
+
+    from edge_buffet.core.errors import InputError
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.core.report import format_rows
+    from edge_buffet.data.table import PredictionTable
+    from edge_buffet.lab.regime import CONDITION_CELLS, condition_cells
+
+    base = PredictionTable.load(args.table)
+    prof = load_profile(args.profile)
+    names = list(base.detector_names)
+    modality_of = {d.name: d.modality for d in base.detectors}
+    train, val = args.train.split(","), args.val.split(",")
+    known = {q.name for q in base.sequences}
+    for name in (*train, *val):
+        if name not in known:
+            raise InputError(f"{args.table}: no sequence {name!r} (--train / --val)")
+    both = sorted(set(train) & set(val))
+    if both:
+        raise InputError(f"sequence {both[0]!r} is in both --train and --val")
+    cells = condition_cells(base.conditions, CONDITION_CELLS)
+    if cells is None or "lighting" not in base.conditions:
+        raise InputError(f"{args.table}: its frames carry no condition tags")
+    has_images = bool(np.isfinite(base.mean_pixel).all())
+    dark = [i for i, n in enumerate(names) if modality_of[n] == "lidar" and has_images]
+    bright = [i for i, n in enumerate(names) if modality_of[n] == "rgb" and has_images]
+    res: dict[str, dict[str, dict[str, float]]] = {}
+    rows: list[list[object]] = []
+    modalities = set(modality_of.values())
+    scenarios = [
+        (t, parse_scenario(t, base.conditions, modalities)) for t in args.scenario or ["none"]
+    ]
+    for text, scenario in scenarios:  # every scenario parsed before the first is measured
+        table = scaled(base, scenario, modality_of)
+        for si, setting in enumerate(table.settings):
+            got = measure(table, prof, setting, train, val, (dark, bright), args.observation)
+            res.setdefault(text, {})[setting] = got
+            best, orc = got["best single"], got["oracle"]
+            rows.append(
+                [text if si == 0 else "", setting, f"{best:.3f}", f"{orc:.3f}"]
+                + [_cell(got[k], best, orc) for k in ("lighting", "conditions", "linear")]
+            )
+    if args.json:
+        clean = {k: {s: {n: (v if np.isfinite(v) else None) for n, v in d.items()}
+                     for s, d in per.items()} for k, per in res.items()}  # fmt: skip
+        print(json.dumps({"table": args.table, "scenarios": clean}, indent=2))
+        return 0
+    print(
+        f"{args.table}: fitted on {len(train)} training sequences, scored on {len(val)} "
+        "validation ones (share of the best-single-to-oracle gap)"
+    )
+    print(
+        format_rows(
+            ["scenario", "setting", "best single", "oracle", "lighting", "conditions", "linear"],
+            rows,
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    from edge_buffet.cli_types import run_script
+
+    raise SystemExit(run_script(main, "contrast_pilot.py"))
