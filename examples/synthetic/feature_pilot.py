@@ -1,0 +1,193 @@
+"""Would one more decision-state feature help the linear learner? A pilot on a built table.
+
+Each candidate is one number per decision, read from what a robot has at that moment:
+
+* from the held prediction (the latest one, made by the detector that ran last):
+  ``conf`` its boxes' mean score, ``top`` their highest score, ``small`` the share of
+  boxes under 24 px tall, ``height`` their median height (log scale), ``lowconf`` the
+  number of boxes scored under 0.5;
+* from the data set's frame tags (``--data``, the data set the table was built from):
+  ``lag`` the age of the lidar sweep paired with the frame (a robot has both sensors'
+  timestamps), ``speed`` the ego's speed and ``accel`` its change since the frame before
+  (a robot has its odometry).
+
+For each, the linear learner (``train --learner linear``'s fit: the probe with squares,
+policy iteration on the training sequences, its round picked on the validation ones) is
+fitted on ``none+state`` plus the candidate and scored on the validation sequences (never
+the test ones), beside ``none+state`` alone, at each IoU setting (paper accounting, hold,
+Jetson AGX Xavier profile).
+
+The candidate takes the slot of the ``sharp`` feature (the env's decision state carries
+it as the sharpness that draws that plane value), so the learner, its squares and its
+per-previous-action weights treat it as they would a real feature; no code of the
+package changes.
+
+    python examples/synthetic/feature_pilot.py --table build/demo-table.npz \\
+        --data build/demo-data conf top small height lowconf lag speed accel
+        # about 20 s a feature and setting on 2 cores
+
+The default split is ``run.sh``'s (40 training, 16 validation sequences).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TRAIN = ",".join(f"policy-train-{i:03d}" for i in (*range(16, 32), *range(56, 80)))
+VAL = ",".join(f"policy-train-{i:03d}" for i in (*range(48, 56), *range(80, 88)))
+FROM_BOXES = ("conf", "top", "small", "height", "lowconf")
+FROM_TAGS = {"lag": "lidar_lag", "speed": "ego_speed", "accel": "ego_speed"}
+CANDIDATES = (*FROM_BOXES, *FROM_TAGS)
+SMALL_PX = 24.0  # a box under this many pixels tall counts as small
+
+
+def box_value(feature: str, scores: np.ndarray, xyxy: np.ndarray) -> float:
+    """A held-prediction candidate (0..255) from its boxes' scores and corners."""
+    if len(scores) == 0:
+        return 0.0
+    h = xyxy[:, 3] - xyxy[:, 1]
+    if feature == "conf":
+        return 255 * float(scores.mean())
+    if feature == "top":
+        return 255 * float(scores.max())
+    if feature == "small":
+        return 255 * float((h < SMALL_PX).mean())
+    if feature == "height":
+        return min(255.0, 40 * float(np.log2(1 + np.median(h))))
+    return min(255.0, 16 * float((scores < 0.5).sum()))  # lowconf
+
+
+def frame_tags(data: Path, table: Any, tag: str) -> np.ndarray:
+    """One tag's value at every table row, from the data set's ``annotations.json``."""
+    from edge_buffet.core.errors import InputError
+
+    path = data / "annotations.json"
+    if not path.is_file():
+        raise InputError(f"{path}: not found (--data names the table's data set)")
+    doc = json.loads(path.read_text())
+    video = {v["id"]: v["name"] for v in doc["videos"]}
+    got = {
+        (video[im["video_id"]], int(im["frame_index"])): im.get("tags", {}).get(tag)
+        for im in doc["images"]
+    }
+    out = np.empty(table.num_frames)
+    for q in table.sequences:
+        for j in range(q.length):
+            v = got.get((q.name, j))
+            if not isinstance(v, (int, float)):
+                raise InputError(f"{path}: frame {j} of {q.name!r} has no numeric {tag!r} tag")
+            out[q.start + j] = float(v)
+    return out
+
+
+def candidate_values(feature: str, table: Any, data: Path | None) -> Any:
+    """``value(key)`` for the env's observation keys (row, detector, prediction row, seq)."""
+    from edge_buffet.core.errors import InputError
+
+    if feature in FROM_BOXES:
+        rows = table.pred_rows
+
+        def held(key: tuple[int, int, int, int]) -> float:
+            _, det, prow, _ = key
+            if det < 0:
+                return 0.0
+            r = rows[det]
+            a, e = int(r.offsets[prow]), int(r.offsets[prow + 1])
+            return box_value(feature, r.fields["scores"][a:e], r.fields["xyxy"][a:e])
+
+        return held
+    if data is None:
+        raise InputError(f"candidate {feature!r} reads the frame tags: pass --data")
+    tags = frame_tags(data, table, FROM_TAGS[feature])
+    first = np.zeros(table.num_frames, bool)
+    first[[q.start for q in table.sequences]] = True
+
+    def tagged(key: tuple[int, int, int, int]) -> float:
+        row = key[0]
+        if feature == "lag":
+            return min(255.0, 255 * tags[row] / 0.1)  # 0.1 s: a sweep of a 10 Hz lidar
+        if feature == "speed":
+            return min(255.0, 255 * tags[row] / 15)  # 15 m/s: above the urban cruise
+        dv = 0.0 if first[row] else tags[row] - tags[row - 1]
+        return float(np.clip(128 + 128 * dv / 0.5, 0, 255))  # accel: +-0.5 m/s a frame
+
+    return tagged
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("features", nargs="+", help=f"candidates: {', '.join(CANDIDATES)}")
+    ap.add_argument("--table", default="build/demo-table.npz")
+    ap.add_argument("--data", type=Path, default=None, help="the table's data set (tags)")
+    ap.add_argument("--train", default=TRAIN)
+    ap.add_argument("--val", default=VAL)
+    ap.add_argument("--profile", default="jetson-agx-xavier")
+    ap.add_argument("--settings", default=None, help="comma-separated (default: all)")
+    args = ap.parse_args(argv)
+
+    from edge_buffet.core.errors import InputError, suggest
+    from edge_buffet.core.latency import load_profile
+    from edge_buffet.core.report import format_rows
+    from edge_buffet.data.table import PredictionTable
+    from edge_buffet.lab.env import BuffetEnv
+    from edge_buffet.lab.learn import fit_probe
+    from edge_buffet.stream.observe import SHARP_SCALE
+
+    for f in args.features:
+        if f not in CANDIDATES:
+            raise InputError(
+                f"unknown candidate {f!r}{suggest(f, CANDIDATES)}; use {', '.join(CANDIDATES)}"
+            )
+    table = PredictionTable.load(args.table)
+    if not np.isfinite(table.mean_pixel).all():
+        raise InputError(f"{args.table}: the table has no images (none+state needs them)")
+    prof = load_profile(args.profile)
+    train, val = args.train.split(","), args.val.split(",")
+    settings = args.settings.split(",") if args.settings else list(table.settings)
+    values = {f: candidate_values(f, table, args.data) for f in args.features}
+
+    class Env(BuffetEnv):  # the candidate in the sharp feature's slot
+        value: Any = None
+
+        def decision_state(self, key: tuple[int, int, int, int]) -> Any:
+            st = super().decision_state(key)
+            if self.value is None:
+                return st
+            v = float(self.value(tuple(int(k) for k in key)))
+            return replace(st, sharpness=2 ** (v / SHARP_SCALE) - 1)
+
+    def fit(setting: str, value: Any) -> float:
+        obs = "none+state" if value is None else "none+state+sharp"
+
+        def env_of(seqs: list[str]) -> Env:
+            e = Env(table, prof, None, setting, sequences=seqs, observation=obs)
+            e.value = value
+            return e
+
+        _, history = fit_probe(env_of(train), env_of(val), squares=True, spec=obs)
+        return max(r.val_ap for r in history)
+
+    rows: list[list[object]] = []
+    for setting in settings:
+        base = fit(setting, None)
+        rows.append([setting, "none+state", f"{base:.4f}", ""])
+        for f in args.features:
+            got = fit(setting, values[f])
+            rows.append(["", f"+ {f}", f"{got:.4f}", f"{got - base:+.4f}"])
+    print(
+        f"{args.table}: the linear learner fitted on {len(train)} sequences, validation AP on {len(val)}"
+    )
+    print(format_rows(["setting", "state", "validation AP", "vs none+state"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    from edge_buffet.cli_types import run_script
+
+    raise SystemExit(run_script(main, "feature_pilot.py"))
