@@ -1,4 +1,5 @@
 import json
+import re
 
 import numpy as np
 import pytest
@@ -452,3 +453,129 @@ def test_ap_by_tag_splits_the_frames_by_a_numeric_tag_of_the_data_set(tmp_path, 
     assert run_script(lambda: main_fn([*args[:3], "lighting", *args[4:]]), "ap_by_tag.py") == 2
     err = capsys.readouterr().err
     assert err.startswith("ap_by_tag.py: error: ") and "is not a number: 'night'" in err
+
+
+def _contrast_pilot():
+    import runpy
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "examples" / "synthetic" / "contrast_pilot.py"
+    return runpy.run_path(str(script))
+
+
+def test_contrast_pilot_scales_one_modality_in_one_condition_and_refuses_bad_scenarios():
+    """examples/synthetic/contrast_pilot.py: a scenario scales the AP cache (every age) of
+    the named modality's detectors on the frames of the named condition, and nothing else;
+    a bad scenario is one line naming it."""
+    from edge_buffet.core.errors import InputError
+
+    mod = _contrast_pilot()
+    table = _drive(("a", "b"))
+    modality_of = {d.name: d.modality for d in table.detectors}
+    before = table.ap_cache.copy()
+    parsed = mod["parse_scenario"]("rgb:night=0.25", table.conditions, {"rgb"})
+    assert parsed == [("rgb", "night", 0.25)]
+    out = mod["scaled"](table, parsed, modality_of)
+    night = table.conditions["lighting"] == "night"
+    assert night.sum() == 24 and (~night).sum() == 24  # sequence b drives at night
+    assert np.array_equal(table.ap_cache, before, equal_nan=True)  # the input is untouched
+    np.testing.assert_allclose(out.ap_cache[:, :, night], 0.25 * before[:, :, night])
+    np.testing.assert_array_equal(out.ap_cache[:, :, ~night], before[:, :, ~night])
+    assert np.nanmax(before[:, :, night]) > 0  # so the scaling changed something
+    assert mod["parse_scenario"]("none", table.conditions, {"rgb"}) == []
+    for bad, said in (
+        ("lidar:night=0.5", "no 'lidar' detector"),
+        ("rgb:fog=0.5", "no condition 'fog'"),
+        ("rgb:night=1.5", "must lie in [0, 1]"),
+        ("rgb:night=nan", "must lie in [0, 1]"),
+        ("rgb-night", "use MODALITY:CONDITION=SCALE"),
+    ):
+        with pytest.raises(InputError, match=re.escape(said)) as e:
+            mod["parse_scenario"](bad, table.conditions, {"rgb"})
+        assert bad in str(e.value) and "\n" not in str(e.value)
+
+
+def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_path, capsys):
+    """On the hand-made drive (the fast detector in motion, the slow one at a stop), fitted
+    on three drives and scored on two: known conditions take the gap they take in
+    gap_split; a scenario that takes every detector's AP at night to 0 halves the best
+    single and the oracle of the validation drives (one of the two is at night), blocked
+    and held frames too."""
+    from edge_buffet.core.errors import InputError
+
+    table = _drive(("tr-a", "tr-b", "tr-c", "va-d", "va-e"))
+    table.save(tmp_path / "t.npz")
+    (tmp_path / "p.yaml").write_text(yaml_profile())
+    main_fn = _contrast_pilot()["main"]
+    args = [
+        "--table", str(tmp_path / "t.npz"), "--profile", str(tmp_path / "p.yaml"),
+        "--train", "tr-a,tr-b,tr-c", "--val", "va-d,va-e", "--json",
+    ]  # fmt: skip
+    assert main_fn([*args, "--scenario", "none", "--scenario", "rgb:night=0"]) == 0
+    res = json.loads(capsys.readouterr().out)["scenarios"]
+    plain, dark = res["none"]["AP@0.5:0.95"], res["rgb:night=0"]["AP@0.5:0.95"]
+    assert plain["lighting"] is None  # no images, so no lighting heuristic
+    assert plain["best single"] < plain["conditions"] <= plain["oracle"]
+    assert plain["best single"] <= plain["linear"] <= plain["oracle"]
+    # va-d is the night drive (the same drive as va-e): what is left is the day drive's half
+    for k in ("best single", "oracle"):
+        assert dark[k] == pytest.approx(plain[k] / 2)
+    with pytest.raises(InputError, match="in both --train and --val"):
+        main_fn([*args[:-3], "--train", "tr-a,va-d", "--val", "va-d,va-e"])
+    assert main_fn([*args[:-1]]) == 0  # the text table
+    assert "fitted on 3 training sequences, scored on 2 validation ones" in capsys.readouterr().out
+
+
+def _feature_pilot():
+    import runpy
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "examples" / "synthetic" / "feature_pilot.py"
+    return runpy.run_path(str(script))
+
+
+def test_feature_pilot_candidates_read_the_held_boxes_and_the_frame_tags(tmp_path):
+    """examples/synthetic/feature_pilot.py: the held-prediction candidates come from the
+    boxes of the prediction a key holds (none held: 0), the tag candidates from the data
+    set's annotations.json, row by row; a missing tag is one line naming the frame."""
+    from edge_buffet.core.errors import InputError
+
+    mod = _feature_pilot()
+    scores = np.array([0.9, 0.4, 0.6])
+    xyxy = np.array([[0, 0, 10, 20], [0, 0, 10, 30], [0, 0, 10, 100]], np.float32)
+    bv = mod["box_value"]
+    assert bv("conf", scores, xyxy) == pytest.approx(255 * 0.6333333)
+    assert bv("top", scores, xyxy) == pytest.approx(255 * 0.9)
+    assert bv("small", scores, xyxy) == pytest.approx(255 / 3)  # only the 20 px box
+    assert bv("height", scores, xyxy) == pytest.approx(40 * np.log2(31))
+    assert bv("lowconf", scores, xyxy) == 16
+    assert bv("conf", scores[:0], xyxy[:0]) == 0
+    table = _drive(("a", "b"))
+    held = mod["candidate_values"]("top", table, None)
+    fast = table.detector("fast")
+    assert held((5, fast, 3, 0)) == pytest.approx(255 * 0.9)  # every box scores 0.9
+    assert held((5, -1, -1, 0)) == 0
+    with pytest.raises(InputError, match="pass --data"):
+        mod["candidate_values"]("speed", table, None)
+    images, videos = [], []
+    for v, q in enumerate(table.sequences):
+        videos.append({"id": v, "name": q.name})
+        for j in range(q.length):
+            tags = {"ego_speed": 6.0 if j < 12 else 0.0, "lidar_lag": 0.05}
+            images.append({"id": len(images), "video_id": v, "frame_index": j, "tags": tags})
+    (tmp_path / "annotations.json").write_text(json.dumps({"videos": videos, "images": images}))
+    speed = mod["candidate_values"]("speed", table, tmp_path)
+    accel = mod["candidate_values"]("accel", table, tmp_path)
+    lag = mod["candidate_values"]("lag", table, tmp_path)
+    b = table.sequence("b").start
+    assert speed((b + 3, -1, -1, 1)) == pytest.approx(255 * 6 / 15)
+    assert speed((b + 13, -1, -1, 1)) == 0
+    assert accel((b, -1, -1, 1)) == 128  # a sequence's first frame has no frame before
+    assert accel((b + 12, -1, -1, 1)) == 0  # -6 m/s in a frame: clipped
+    assert lag((b + 7, -1, -1, 1)) == pytest.approx(127.5)
+    del images[30]["tags"]["lidar_lag"]
+    (tmp_path / "annotations.json").write_text(json.dumps({"videos": videos, "images": images}))
+    with pytest.raises(InputError, match="frame 6 of 'b' has no numeric 'lidar_lag' tag"):
+        mod["candidate_values"]("lag", table, tmp_path)
+    with pytest.raises(InputError, match=r"unknown candidate 'spede'.*speed"):
+        mod["main"](["spede", "--table", str(tmp_path / "none.npz")])
