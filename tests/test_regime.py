@@ -28,11 +28,11 @@ def drive():
     return _drive(("a", "b"))
 
 
-def _drive(names):
+def _drive(names, modalities=("rgb", "rgb"), max_age=3, with_dataset=False):
     """Sequences of 24 frames (day, night, day, ...): the box moves 8 px a frame for 12
     frames (the ego drives), then stands still (the ego waits). 'fast' is 3 px off on
     every frame, 'slow' is exact but blocks two frames, whose held box is stale while
-    moving."""
+    moving. ``modalities``: fast's and slow's; ``with_dataset``: (table, data set)."""
     seqs, fast, slow = [], {}, {}
     for k, name in enumerate(names):
         frames, f_rows, s_rows = [], [], []
@@ -46,6 +46,7 @@ def _drive(names):
                 "weather": "clear",
                 "glare": False,
                 "ego_speed": 6.0 if moving else 0.0,
+                "lidar_lag": 0.05,
             }
             frames.append(Frame(name, i, i / 10, GroundTruth(box, [0]), tags=tags))
             f_rows.append(Detections(box + np.float32(3), [0.9], [0]))
@@ -53,8 +54,9 @@ def _drive(names):
         seqs.append(Sequence(name, 10.0, tuple(frames), 200, 60))
         fast[name], slow[name] = tuple(f_rows), tuple(s_rows)
     ds = Dataset(ClassList(("car",)), tuple(seqs))
-    sets = [PredictionSet("fast", "rgb", fast), PredictionSet("slow", "rgb", slow)]
-    return PredictionTable.build(ds, sets, max_age=3, images=False)
+    sets = [PredictionSet("fast", modalities[0], fast), PredictionSet("slow", modalities[1], slow)]
+    table = PredictionTable.build(ds, sets, max_age=max_age, images=False)
+    return (table, ds) if with_dataset else table
 
 
 def test_conditions_from_tags_round_trip_and_merge(drive, tmp_path):
@@ -470,18 +472,27 @@ def test_contrast_pilot_scales_one_modality_in_one_condition_and_refuses_bad_sce
     from edge_buffet.core.errors import InputError
 
     mod = _contrast_pilot()
-    table = _drive(("a", "b"))
+    table = _drive(("a", "b"), modalities=("rgb", "lidar"), max_age=0)
     modality_of = {d.name: d.modality for d in table.detectors}
     before = table.ap_cache.copy()
-    parsed = mod["parse_scenario"]("rgb:night=0.25", table.conditions, {"rgb"})
+    parsed = mod["parse_scenario"]("rgb:night=0.25", table.conditions, {"rgb", "lidar"})
     assert parsed == [("rgb", "night", 0.25)]
     out = mod["scaled"](table, parsed, modality_of)
     night = table.conditions["lighting"] == "night"
     assert night.sum() == 24 and (~night).sum() == 24  # sequence b drives at night
     assert np.array_equal(table.ap_cache, before, equal_nan=True)  # the input is untouched
-    np.testing.assert_allclose(out.ap_cache[:, :, night], 0.25 * before[:, :, night])
-    np.testing.assert_array_equal(out.ap_cache[:, :, ~night], before[:, :, ~night])
-    assert np.nanmax(before[:, :, night]) > 0  # so the scaling changed something
+    fast, slow = table.detector("fast"), table.detector("slow")
+    np.testing.assert_allclose(out.ap_cache[:, fast, night], 0.25 * before[:, fast, night])
+    np.testing.assert_array_equal(out.ap_cache[:, fast, ~night], before[:, fast, ~night])
+    np.testing.assert_array_equal(out.ap_cache[:, slow], before[:, slow])  # lidar: kept
+    assert np.nanmax(before[:, fast, night]) > 0  # so the scaling changed something
+    # ages past the cache (max_age 0 here) are scored on demand, and scaled the same way
+    b, a = table.sequence("b").start, table.sequence("a").start
+    old = table.ap("fast", b + 14, b + 17, "AP@0.5")  # at the stop: 3 frames old, still a hit
+    assert old == pytest.approx(1)
+    assert out.ap("fast", b + 14, b + 17, "AP@0.5") == pytest.approx(0.25)
+    assert out.ap("slow", b + 14, b + 17, "AP@0.5") == table.ap("slow", b + 14, b + 17, "AP@0.5")
+    assert out.ap("fast", a + 14, a + 17, "AP@0.5") == table.ap("fast", a + 14, a + 17, "AP@0.5")
     assert mod["parse_scenario"]("none", table.conditions, {"rgb"}) == []
     for bad, said in (
         ("lidar:night=0.5", "no 'lidar' detector"),
@@ -503,7 +514,7 @@ def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_pa
     and held frames too."""
     from edge_buffet.core.errors import InputError
 
-    table = _drive(("tr-a", "tr-b", "tr-c", "va-d", "va-e"))
+    table = _drive(("tr-a", "tr-b", "tr-c", "va-d", "va-e"), max_age=0)
     table.save(tmp_path / "t.npz")
     (tmp_path / "p.yaml").write_text(yaml_profile())
     main_fn = _contrast_pilot()["main"]
@@ -522,6 +533,8 @@ def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_pa
         assert dark[k] == pytest.approx(plain[k] / 2)
     with pytest.raises(InputError, match="in both --train and --val"):
         main_fn([*args[:-3], "--train", "tr-a,va-d", "--val", "va-d,va-e"])
+    with pytest.raises(InputError, match="the linear learner reads features only"):
+        main_fn([*args, "--observation", "rgb84+state"])
     assert main_fn([*args[:-1]]) == 0  # the text table
     assert "fitted on 3 training sequences, scored on 2 validation ones" in capsys.readouterr().out
 
@@ -551,31 +564,55 @@ def test_feature_pilot_candidates_read_the_held_boxes_and_the_frame_tags(tmp_pat
     assert bv("lowconf", scores, xyxy) == 16
     assert bv("conf", scores[:0], xyxy[:0]) == 0
     table = _drive(("a", "b"))
-    held = mod["candidate_values"]("top", table, None)
+    held = mod["candidate_values"]("top", table, None)  # needs no data set
     fast = table.detector("fast")
     assert held((5, fast, 3, 0)) == pytest.approx(255 * 0.9)  # every box scores 0.9
     assert held((5, -1, -1, 0)) == 0
     with pytest.raises(InputError, match="pass --data"):
         mod["candidate_values"]("speed", table, None)
-    images, videos = [], []
-    for v, q in enumerate(table.sequences):
-        videos.append({"id": v, "name": q.name})
-        for j in range(q.length):
-            tags = {"ego_speed": 6.0 if j < 12 else 0.0, "lidar_lag": 0.05}
-            images.append({"id": len(images), "video_id": v, "frame_index": j, "tags": tags})
-    (tmp_path / "annotations.json").write_text(json.dumps({"videos": videos, "images": images}))
-    speed = mod["candidate_values"]("speed", table, tmp_path)
-    accel = mod["candidate_values"]("accel", table, tmp_path)
-    lag = mod["candidate_values"]("lag", table, tmp_path)
+    from edge_buffet.data.coco import write_coco_dataset
+
+    table, ds = _drive(("a", "b"), with_dataset=True)
+    table.save(tmp_path / "t.npz")
+    write_coco_dataset(ds, tmp_path / "annotations.json")
+    t_path = str(tmp_path / "t.npz")
+    speed = mod["candidate_values"]("speed", table, tmp_path, t_path)
+    accel = mod["candidate_values"]("accel", table, tmp_path, t_path)
+    lag = mod["candidate_values"]("lag", table, tmp_path, t_path)
     b = table.sequence("b").start
     assert speed((b + 3, -1, -1, 1)) == pytest.approx(255 * 6 / 15)
     assert speed((b + 13, -1, -1, 1)) == 0
     assert accel((b, -1, -1, 1)) == 128  # a sequence's first frame has no frame before
     assert accel((b + 12, -1, -1, 1)) == 0  # -6 m/s in a frame: clipped
     assert lag((b + 7, -1, -1, 1)) == pytest.approx(127.5)
-    del images[30]["tags"]["lidar_lag"]
-    (tmp_path / "annotations.json").write_text(json.dumps({"videos": videos, "images": images}))
+    doc = json.loads((tmp_path / "annotations.json").read_text())
+    del doc["images"][30]["tags"]["lidar_lag"]  # frame 6 of b
+    (tmp_path / "annotations.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match="frame 6 of 'b' has no numeric 'lidar_lag' tag"):
-        mod["candidate_values"]("lag", table, tmp_path)
+        mod["candidate_values"]("lag", table, tmp_path, t_path)
     with pytest.raises(InputError, match=r"unknown candidate 'spede'.*speed"):
         mod["main"](["spede", "--table", str(tmp_path / "none.npz")])
+
+
+def test_feature_pilot_puts_the_candidate_in_the_sharp_slot():
+    """The pilot's env draws the candidate as the ``sharp`` plane's value (rounded), on a
+    table kept without sharpness too; ``None`` leaves the env's own decision state."""
+    from edge_buffet.stream.observe import parse_observation, state_values
+
+    mod = _feature_pilot()
+    table = _drive(("a", "b"))
+    # the hand-made drive has no images: give every frame one grey 84x84 observation
+    table.obs = np.full((1, 3, 84, 84), 128, np.uint8)
+    table.obs_index = np.zeros(table.num_frames, np.int64)
+    assert not np.isfinite(table.sharpness).any()  # kept without sharpness
+    slot = mod["without_sharpness"](table)
+    assert not np.isfinite(table.sharpness).any()  # the input is untouched
+    spec = parse_observation("none+prev+sharp")
+    for v in (0.0, 7.0, 100.4, 254.6):
+        env = mod["candidate_env"](
+            slot, _profile(), "AP@0.5:0.95", ["a", "b"], spec.name, lambda k, v=v: v
+        )
+        got = state_values(spec, env.decision_state((5, 0, 3, 0)))
+        assert got[-1] == round(v)
+    own = mod["candidate_env"](slot, _profile(), "AP@0.5:0.95", ["a"], spec.name, None)
+    assert state_values(spec, own.decision_state((5, 0, 3, 0)))[-1] == 0  # the zeros

@@ -12,8 +12,8 @@ setting (paper accounting, hold, Jetson AGX Xavier profile):
   and pair chosen on the training sequences; ``-`` without both modalities);
 * known conditions (a detector per true lighting x weather x glare x motion cell, fitted
   on the training sequences);
-* the linear learner on ``--observation`` (default ``none+state``; ``train --learner
-  linear``'s fit: policy
+* the linear learner on ``--observation`` (default: the probe's features, ``none+state``
+  on a table with images; ``train --learner linear``'s fit: policy
   iteration on the training sequences, its round picked on the validation ones, as
   ``run.sh`` reports it);
 
@@ -25,7 +25,7 @@ would score.
     python examples/synthetic/contrast_pilot.py --table build/demo-table.npz \\
         --scenario none --scenario rgb:night=0.6 \\
         --scenario rgb:night=0.5,rgb:glare=0.5,lidar:rain=0.5,lidar:fog=0.5
-        # about 1 min a scenario on 2 cores
+        # about 2 min a scenario on 2 cores
 
 The default split is ``run.sh``'s (40 training, 16 validation sequences).
 """
@@ -185,7 +185,13 @@ def main(argv: list[str] | None = None) -> int:
     from edge_buffet.core.report import format_rows
     from edge_buffet.data.table import PredictionTable
     from edge_buffet.lab.regime import CONDITION_CELLS, condition_cells
+    from edge_buffet.stream.observe import parse_observation
 
+    if args.observation is not None and parse_observation(args.observation).base != "none":
+        raise InputError(
+            f"--observation {args.observation!r}: the linear learner reads features only "
+            "(none+FEATURE..., e.g. none+state+sharp)"
+        )
     base = PredictionTable.load(args.table)
     prof = load_profile(args.profile)
     names = list(base.detector_names)

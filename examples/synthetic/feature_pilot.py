@@ -32,7 +32,6 @@ The default split is ``run.sh``'s (40 training, 16 validation sequences).
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -63,30 +62,26 @@ def box_value(feature: str, scores: np.ndarray, xyxy: np.ndarray) -> float:
     return min(255.0, 16 * float((scores < 0.5).sum()))  # lowconf
 
 
-def frame_tags(data: Path, table: Any, tag: str) -> np.ndarray:
-    """One tag's value at every table row, from the data set's ``annotations.json``."""
+def frame_tags(table_path: str, data: Path, table: Any, tag: str) -> np.ndarray:
+    """One numeric tag's value at every table row, from the data set the table was built
+    from (``ap_by_tag.py``'s reader); a frame without a finite value is one line naming it."""
+    import runpy
+
     from edge_buffet.core.errors import InputError
 
-    path = data / "annotations.json"
-    if not path.is_file():
-        raise InputError(f"{path}: not found (--data names the table's data set)")
-    doc = json.loads(path.read_text())
-    video = {v["id"]: v["name"] for v in doc["videos"]}
-    got = {
-        (video[im["video_id"]], int(im["frame_index"])): im.get("tags", {}).get(tag)
-        for im in doc["images"]
-    }
-    out = np.empty(table.num_frames)
-    for q in table.sequences:
-        for j in range(q.length):
-            v = got.get((q.name, j))
-            if not isinstance(v, (int, float)):
-                raise InputError(f"{path}: frame {j} of {q.name!r} has no numeric {tag!r} tag")
-            out[q.start + j] = float(v)
+    reader = runpy.run_path(str(Path(__file__).with_name("ap_by_tag.py")))["tag_values"]
+    out = np.asarray(reader(table_path, str(data), tag), np.float64)
+    bad = np.flatnonzero(~np.isfinite(out))
+    if bad.size:
+        r = int(bad[0])
+        q = table.sequences[int(table.sequence_of_rows()[r])]
+        raise InputError(
+            f"{data}: frame {int(table.frame_index[r])} of {q.name!r} has no numeric {tag!r} tag"
+        )
     return out
 
 
-def candidate_values(feature: str, table: Any, data: Path | None) -> Any:
+def candidate_values(feature: str, table: Any, data: Path | None, table_path: str = "") -> Any:
     """``value(key)`` for the env's observation keys (row, detector, prediction row, seq)."""
     from edge_buffet.core.errors import InputError
 
@@ -104,7 +99,7 @@ def candidate_values(feature: str, table: Any, data: Path | None) -> Any:
         return held
     if data is None:
         raise InputError(f"candidate {feature!r} reads the frame tags: pass --data")
-    tags = frame_tags(data, table, FROM_TAGS[feature])
+    tags = frame_tags(table_path, data, table, FROM_TAGS[feature])
     first = np.zeros(table.num_frames, bool)
     first[[q.start for q in table.sequences]] = True
 
@@ -118,6 +113,35 @@ def candidate_values(feature: str, table: Any, data: Path | None) -> Any:
         return float(np.clip(128 + 128 * dv / 0.5, 0, 255))  # accel: +-0.5 m/s a frame
 
     return tagged
+
+
+def without_sharpness(table: Any) -> Any:
+    """A shallow copy of ``table`` whose sharpness is 0 on every frame: the candidate
+    takes that feature's slot, so a table kept without sharpness is not refused."""
+    import copy
+
+    out = copy.copy(table)
+    out.sharpness = np.zeros(table.num_frames, np.float32)
+    return out
+
+
+def candidate_env(
+    table: Any, prof: Any, setting: str, seqs: list[str], obs: str, value: Any
+) -> Any:
+    """A BuffetEnv whose decision state carries ``value(key)`` (0..255, or None: the
+    env's own) as the sharpness that draws that plane value of ``sharp``."""
+    from edge_buffet.lab.env import BuffetEnv
+    from edge_buffet.stream.observe import SHARP_SCALE
+
+    class Env(BuffetEnv):
+        def decision_state(self, key: tuple[int, int, int, int]) -> Any:
+            st = super().decision_state(key)
+            if value is None:
+                return st
+            v = float(value(tuple(int(k) for k in key)))
+            return replace(st, sharpness=2 ** (v / SHARP_SCALE) - 1)
+
+    return Env(table, prof, None, setting, sequences=seqs, observation=obs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,9 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     from edge_buffet.core.latency import load_profile
     from edge_buffet.core.report import format_rows
     from edge_buffet.data.table import PredictionTable
-    from edge_buffet.lab.env import BuffetEnv
     from edge_buffet.lab.learn import fit_probe
-    from edge_buffet.stream.observe import SHARP_SCALE
 
     for f in args.features:
         if f not in CANDIDATES:
@@ -150,25 +172,17 @@ def main(argv: list[str] | None = None) -> int:
     prof = load_profile(args.profile)
     train, val = args.train.split(","), args.val.split(",")
     settings = args.settings.split(",") if args.settings else list(table.settings)
-    values = {f: candidate_values(f, table, args.data) for f in args.features}
-
-    class Env(BuffetEnv):  # the candidate in the sharp feature's slot
-        value: Any = None
-
-        def decision_state(self, key: tuple[int, int, int, int]) -> Any:
-            st = super().decision_state(key)
-            if self.value is None:
-                return st
-            v = float(self.value(tuple(int(k) for k in key)))
-            return replace(st, sharpness=2 ** (v / SHARP_SCALE) - 1)
+    both = sorted(set(train) & set(val))
+    if both:
+        raise InputError(f"sequence {both[0]!r} is in both --train and --val")
+    values = {f: candidate_values(f, table, args.data, args.table) for f in args.features}
+    slot = without_sharpness(table)
 
     def fit(setting: str, value: Any) -> float:
         obs = "none+state" if value is None else "none+state+sharp"
 
-        def env_of(seqs: list[str]) -> Env:
-            e = Env(table, prof, None, setting, sequences=seqs, observation=obs)
-            e.value = value
-            return e
+        def env_of(seqs: list[str]) -> Any:
+            return candidate_env(slot, prof, setting, seqs, obs, value)
 
         _, history = fit_probe(env_of(train), env_of(val), squares=True, spec=obs)
         return max(r.val_ap for r in history)
