@@ -531,7 +531,7 @@ def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_pa
     # va-d is the night drive (the same drive as va-e): what is left is the day drive's half
     for k in ("best single", "oracle"):
         assert dark[k] == pytest.approx(plain[k] / 2)
-    with pytest.raises(InputError, match="in both --train and --val"):
+    with pytest.raises(InputError, match=r"sequences in both training and validation: \['va-d'\]"):
         main_fn([*args[:-3], "--train", "tr-a,va-d", "--val", "va-d,va-e"])
     with pytest.raises(InputError, match="the linear learner reads features only"):
         main_fn([*args, "--observation", "rgb84+state"])
@@ -573,12 +573,10 @@ def test_feature_pilot_candidates_read_the_held_boxes_and_the_frame_tags(tmp_pat
     from edge_buffet.data.coco import write_coco_dataset
 
     table, ds = _drive(("a", "b"), with_dataset=True)
-    table.save(tmp_path / "t.npz")
     write_coco_dataset(ds, tmp_path / "annotations.json")
-    t_path = str(tmp_path / "t.npz")
-    speed = mod["candidate_values"]("speed", table, tmp_path, t_path)
-    accel = mod["candidate_values"]("accel", table, tmp_path, t_path)
-    lag = mod["candidate_values"]("lag", table, tmp_path, t_path)
+    speed = mod["candidate_values"]("speed", table, tmp_path)
+    accel = mod["candidate_values"]("accel", table, tmp_path)
+    lag = mod["candidate_values"]("lag", table, tmp_path)
     b = table.sequence("b").start
     assert speed((b + 3, -1, -1, 1)) == pytest.approx(255 * 6 / 15)
     assert speed((b + 13, -1, -1, 1)) == 0
@@ -589,7 +587,7 @@ def test_feature_pilot_candidates_read_the_held_boxes_and_the_frame_tags(tmp_pat
     del doc["images"][30]["tags"]["lidar_lag"]  # frame 6 of b
     (tmp_path / "annotations.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match="frame 6 of 'b' has no numeric 'lidar_lag' tag"):
-        mod["candidate_values"]("lag", table, tmp_path, t_path)
+        mod["candidate_values"]("lag", table, tmp_path)
     with pytest.raises(InputError, match=r"unknown candidate 'spede'.*speed"):
         mod["main"](["spede", "--table", str(tmp_path / "none.npz")])
 

@@ -18,18 +18,18 @@ import argparse
 import itertools
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 
-def tag_values(table_path: str, data: str, tag: str) -> np.ndarray:
-    """The value of ``tag`` for each of the table's rows, from the data set's frames (NaN
-    where a frame lacks it); the table's sequences must all be in the data set."""
+def tag_values(table: Any, data: str, tag: str) -> np.ndarray:
+    """The value of ``tag`` for each row of ``table`` (a PredictionTable), from the data
+    set's frames (NaN where a frame lacks it); the table's sequences must all be in the
+    data set."""
     from edge_buffet.core.errors import InputError
     from edge_buffet.data.coco import read_coco_dataset
-    from edge_buffet.data.table import PredictionTable
 
-    table = PredictionTable.load(table_path)
     path = Path(data)
     dataset = read_coco_dataset(path / "annotations.json" if path.is_dir() else path)
     values = np.full(table.num_frames, np.nan)
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     if not edges or np.any(np.diff(edges) <= 0):
         raise InputError(f"--edges must rise, got {args.edges!r}")
     table = PredictionTable.load(args.table)
-    values = tag_values(args.table, args.data, args.tag)
+    values = tag_values(table, args.data, args.tag)
     cond = table.conditions or {}
     seqs = [q for q in table.sequences if q.name.startswith(args.sequences)]
     if not seqs:

@@ -113,15 +113,16 @@ def measure(
     val: list[str],
     pair_sets: tuple[list[int], list[int]],
     observation: str | None,
+    cells: Any,
 ) -> dict[str, float]:
     """The validation figures of one table at one setting (see the module docstring);
     ``pair_sets``: the detectors the lighting heuristic may use when dark, and when bright
-    (NaN when either is empty)."""
+    (NaN when either is empty); ``cells``: each row's condition cell (known conditions)."""
     from edge_buffet.lab.env import BuffetEnv, play
     from edge_buffet.lab.evaluate import LIGHTING_THRESHOLDS
     from edge_buffet.lab.learn import fit_probe, probe_spec
     from edge_buffet.lab.oracle import oracle
-    from edge_buffet.lab.regime import CONDITION_CELLS, condition_cells, fit_condition_policy
+    from edge_buffet.lab.regime import fit_condition_policy
     from edge_buffet.stream.policies import LightingPolicy
 
     def env_of(seqs: list[str], obs: str = "none+prev") -> Any:
@@ -142,8 +143,6 @@ def measure(
     if cands:
         _, d, b, th = max(cands)
         light = play(va, LightingPolicy(d, b, th).act)[0]
-    cells = condition_cells(table.conditions, CONDITION_CELLS)
-    assert cells is not None  # main refuses a table without condition tags
     pol, _ = fit_condition_policy(tr, cells)
     obs = observation or probe_spec(tr)
     _, history = fit_probe(env_of(train, obs), env_of(val, obs), squares=True, spec=obs)
@@ -184,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     from edge_buffet.core.latency import load_profile
     from edge_buffet.core.report import format_rows
     from edge_buffet.data.table import PredictionTable
+    from edge_buffet.lab.learn import split_sequences
     from edge_buffet.lab.regime import CONDITION_CELLS, condition_cells
     from edge_buffet.stream.observe import parse_observation
 
@@ -196,14 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     prof = load_profile(args.profile)
     names = list(base.detector_names)
     modality_of = {d.name: d.modality for d in base.detectors}
-    train, val = args.train.split(","), args.val.split(",")
-    known = {q.name for q in base.sequences}
-    for name in (*train, *val):
-        if name not in known:
-            raise InputError(f"{args.table}: no sequence {name!r} (--train / --val)")
-    both = sorted(set(train) & set(val))
-    if both:
-        raise InputError(f"sequence {both[0]!r} is in both --train and --val")
+    train, val, _ = split_sequences(base, args.train.split(","), args.val.split(","))
     cells = condition_cells(base.conditions, CONDITION_CELLS)
     if cells is None or "lighting" not in base.conditions:
         raise InputError(f"{args.table}: its frames carry no condition tags")
@@ -219,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     for text, scenario in scenarios:  # every scenario parsed before the first is measured
         table = scaled(base, scenario, modality_of)
         for si, setting in enumerate(table.settings):
-            got = measure(table, prof, setting, train, val, (dark, bright), args.observation)
+            got = measure(table, prof, setting, train, val, (dark, bright), args.observation, cells)
             res.setdefault(text, {})[setting] = got
             best, orc = got["best single"], got["oracle"]
             rows.append(

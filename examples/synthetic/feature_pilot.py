@@ -62,7 +62,7 @@ def box_value(feature: str, scores: np.ndarray, xyxy: np.ndarray) -> float:
     return min(255.0, 16 * float((scores < 0.5).sum()))  # lowconf
 
 
-def frame_tags(table_path: str, data: Path, table: Any, tag: str) -> np.ndarray:
+def frame_tags(data: Path, table: Any, tag: str) -> np.ndarray:
     """One numeric tag's value at every table row, from the data set the table was built
     from (``ap_by_tag.py``'s reader); a frame without a finite value is one line naming it."""
     import runpy
@@ -70,7 +70,7 @@ def frame_tags(table_path: str, data: Path, table: Any, tag: str) -> np.ndarray:
     from edge_buffet.core.errors import InputError
 
     reader = runpy.run_path(str(Path(__file__).with_name("ap_by_tag.py")))["tag_values"]
-    out = np.asarray(reader(table_path, str(data), tag), np.float64)
+    out = np.asarray(reader(table, str(data), tag), np.float64)
     bad = np.flatnonzero(~np.isfinite(out))
     if bad.size:
         r = int(bad[0])
@@ -81,8 +81,11 @@ def frame_tags(table_path: str, data: Path, table: Any, tag: str) -> np.ndarray:
     return out
 
 
-def candidate_values(feature: str, table: Any, data: Path | None, table_path: str = "") -> Any:
-    """``value(key)`` for the env's observation keys (row, detector, prediction row, seq)."""
+def candidate_values(
+    feature: str, table: Any, data: Path | None, read: dict[str, np.ndarray] | None = None
+) -> Any:
+    """``value(key)`` for the env's observation keys (row, detector, prediction row, seq);
+    ``read``: the tags already read, by name (``speed`` and ``accel`` share one)."""
     from edge_buffet.core.errors import InputError
 
     if feature in FROM_BOXES:
@@ -99,7 +102,11 @@ def candidate_values(feature: str, table: Any, data: Path | None, table_path: st
         return held
     if data is None:
         raise InputError(f"candidate {feature!r} reads the frame tags: pass --data")
-    tags = frame_tags(table_path, data, table, FROM_TAGS[feature])
+    read = {} if read is None else read
+    tag = FROM_TAGS[feature]
+    if tag not in read:
+        read[tag] = frame_tags(data, table, tag)
+    tags = read[tag]
     first = np.zeros(table.num_frames, bool)
     first[[q.start for q in table.sequences]] = True
 
@@ -159,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     from edge_buffet.core.latency import load_profile
     from edge_buffet.core.report import format_rows
     from edge_buffet.data.table import PredictionTable
-    from edge_buffet.lab.learn import fit_probe
+    from edge_buffet.lab.learn import fit_probe, split_sequences
 
     for f in args.features:
         if f not in CANDIDATES:
@@ -170,12 +177,10 @@ def main(argv: list[str] | None = None) -> int:
     if not np.isfinite(table.mean_pixel).all():
         raise InputError(f"{args.table}: the table has no images (none+state needs them)")
     prof = load_profile(args.profile)
-    train, val = args.train.split(","), args.val.split(",")
+    train, val, _ = split_sequences(table, args.train.split(","), args.val.split(","))
     settings = args.settings.split(",") if args.settings else list(table.settings)
-    both = sorted(set(train) & set(val))
-    if both:
-        raise InputError(f"sequence {both[0]!r} is in both --train and --val")
-    values = {f: candidate_values(f, table, args.data, args.table) for f in args.features}
+    read: dict[str, np.ndarray] = {}
+    values = {f: candidate_values(f, table, args.data, read) for f in args.features}
     slot = without_sharpness(table)
 
     def fit(setting: str, value: Any) -> float:
