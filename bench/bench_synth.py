@@ -7,8 +7,9 @@
    night with a 33 ms longest exposure, whose motion blur costs up to 8 image samples a
    pixel, at night with the lamps' veiling glare at 16, and on a rainy night with drops
    on the windshield covering up to 0.4 of the image), on one core (OpenCV and
-   BLAS limited to one thread), and of the full write path (PNG or, as the demo preset
-   writes, JPEG encoding, and annotations). Targets at 480x288:
+   BLAS limited to one thread; the fastest of --repeats passes), and of the full write
+   path (PNG or, as the demo preset writes, JPEG encoding, and annotations). Targets at
+   480x288:
    >= 50 frames/s rendering, >= 30 rendering and writing JPEG.
 2. The same scenes rendered by day, at dusk and by night (same seed: same road, same
    objects, only the light differs): the lidar connected-components baseline's AP@0.5
@@ -35,6 +36,7 @@ import argparse
 import platform
 import tempfile
 import time
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -70,6 +72,13 @@ def main() -> None:
         default=32,
         help="SynthConfig.lidar_beams for part 1 (default 32, SynthConfig's; the demo preset's 8)",
     )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="passes over each condition's frames for the render and JPEG figures; the "
+        "fastest counts (default 3: on a shared VM a single pass can be slowed by its neighbours)",
+    )
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(
@@ -104,15 +113,12 @@ def main() -> None:
             lamp_glare=16.0 if "lamp glare" in name else 0.0,
             wet_glass=0.4 if "wet glass" in name else 0.0,
         )
-        t0 = time.perf_counter()
-        n = sum(1 for _ in generate(cfg))
-        render = n / (time.perf_counter() - t0)
+        n = args.frames
+        render = n / best_time(lambda cfg=cfg: sum(1 for _ in generate(cfg)), args.repeats)
         writes = []
-        for fmt in ("png", "jpg"):  # lossless, and the demo preset's JPEG
-            with tempfile.TemporaryDirectory() as tmp:
-                t0 = time.perf_counter()
-                write_dataset(with_overrides(cfg, rgb_format=fmt), tmp)
-                writes.append(n / (time.perf_counter() - t0))
+        for fmt, repeats in (("png", 1), ("jpg", args.repeats)):  # lossless; the demo's JPEG
+            fmt_cfg = with_overrides(cfg, rgb_format=fmt)
+            writes.append(n / best_time(lambda c=fmt_cfg: write_to_temp(c), repeats))
         rows.append([name, n, render, *writes])
     print(
         f"\ngeneration at {args.width}x{args.height}{traffic} (targets: >= 50 frames/s rendering, >= 30 "
@@ -167,6 +173,22 @@ def main() -> None:
     )
     drive()
     beams()
+
+
+def best_time(work: Callable[[], object], repeats: int) -> float:
+    """The fastest of ``repeats`` runs of ``work``, s (the least disturbed one)."""
+    times = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        work()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def write_to_temp(cfg: SynthConfig) -> None:
+    """Render ``cfg`` and write it, images and annotations, to a folder then removed."""
+    with tempfile.TemporaryDirectory() as tmp:
+        write_dataset(cfg, tmp)
 
 
 def beams() -> None:

@@ -70,6 +70,9 @@ def test_round_trip_through_the_reader(tiny):
     f = back.sequences[0][0]
     assert set(f.modalities) == {"rgb", "lidar"}
     assert {"lighting", "weather", "tunnel", "split"} <= set(f.tags)
+    # the lidar's PNG (unfiltered, fast deflate) keeps every return's three bytes
+    for made, read in zip(generate(preset("tiny", seed=4)), back.frames(), strict=True):
+        assert made.lidar.any() and np.array_equal(read.image("lidar"), made.lidar)
 
 
 def test_ground_truth_sanity(tiny):

@@ -1717,8 +1717,16 @@ def write_dataset(
     it: Iterable[SynthFrame] = generate(config)
     if progress is not None:
         it = progress(it, total, "frames")
-    params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
-    rgb_params = params if config.rgb_format == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92]
+    # PNG without row filters: the lidar image is mostly zeros, which deflate takes as
+    # they are; the adaptive filters cost three times the time for a larger file (a
+    # 480x288 rainy-night lidar frame encodes in 4.6 ms to 24.8 KB with them, 1.4 ms to
+    # 20.2 KB without, AMD EPYC VM; the pixels are the same)
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    rgb_params = (
+        [cv2.IMWRITE_PNG_COMPRESSION, 3]
+        if config.rgb_format == "png"
+        else [cv2.IMWRITE_JPEG_QUALITY, 92]
+    )
     for f in it:
         rgb_path = out / "rgb" / f.sequence / f"{f.index:06d}.{config.rgb_format}"
         lidar_path = out / "lidar" / f.sequence / f"{f.index:06d}.png"
