@@ -134,6 +134,7 @@ def _dataset_synth(args: argparse.Namespace) -> int:
                 "max_exposure",
                 "lamp_glare",
                 "wet_glass",
+                "lamp_layout",
             )
         },
     )

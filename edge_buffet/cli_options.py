@@ -936,6 +936,14 @@ def dataset_synth(p: Args) -> None:
         "at most 0.9)",
     )
     p.add_argument(
+        "--lamp-layout",
+        type=bounded(float, 0, 1, "--lamp-layout"),
+        metavar="X",
+        help="how much the places of the cars' lamps vary from car to car: at 1 they lie "
+        "0.25-0.45 of the width out and 0.46-1.3 m up (default 0: every car's at 0.35 of "
+        "its width and 0.6 of its body's height; at most 1)",
+    )
+    p.add_argument(
         "--preview", type=output_file, help="write a contact sheet PNG of the first sequence"
     )
     add_quiet(p, "no progress bar")

@@ -640,6 +640,7 @@ def _synth_with(tmp_path: Path, flag: str, values: tuple[float, ...]) -> list[Pa
         ("max-exposure", "0.5", "[0, 0.1]"),
         ("lamp-glare", "200", "[0, 100]"),
         ("wet-glass", "1", "[0, 0.9]"),
+        ("lamp-layout", "1.5", "[0, 1]"),
     ],
 )
 def test_camera_flags_out_of_bounds_on_the_command_line(tmp_path, capsys, flag, value, bounds):
@@ -654,6 +655,48 @@ def test_lamp_glare_on_the_command_line(tmp_path):
     assert _digest(off / "lidar") == _digest(on / "lidar")
     assert (off / "annotations.json").read_bytes() == (on / "annotations.json").read_bytes()
     assert _digest(off / "rgb") != _digest(on / "rgb")
+
+
+def test_lamp_layout_moves_each_cars_lamps_and_nothing_else(tmp_path):
+    """--lamp-layout 1 puts each car's lamps somewhere of their own, within the bounds
+    SynthConfig names (0.25-0.45 of the width out, 0.3-1.1 of the body's height up): at
+    night the camera changes, the lidar, the ground truth and the tags stay, and the rest
+    of the world draws as before."""
+    cond = Conditions(((0.0, "night"),))
+    worlds = [
+        World(
+            SynthConfig(1, 20, 3, 240, 144, traffic=4.0, lamp_layout=x),
+            0,
+            cond,
+            np.random.default_rng(3),
+        )
+        for x in (0.0, 1.0)
+    ]
+    lit = [th for th in worlds[1].things if th.lights]
+    assert len(lit) >= 5 and all(th.lamp_place == (0.35, 0.6) for th in worlds[0].things)
+    out, up = np.array([th.lamp_place for th in lit]).T
+    assert 0.25 <= out.min() < out.max() <= 0.45 and 0.3 <= up.min() < up.max() <= 1.1
+    assert out.std() > 0.03 and up.std() > 0.1  # spread, not one shared layout
+    for a, b in zip(worlds[0].things, worlds[1].things, strict=True):
+        assert np.array_equal(a.s, b.s) and np.array_equal(a.d, b.d) and a.parts == b.parts
+    changed = 0
+    for i in (0, 10, 19):
+        (rgb0, lidar0, gt0, tags0), (rgb1, lidar1, gt1, tags1) = (w.render(i) for w in worlds)
+        assert np.array_equal(lidar0, lidar1) and gt0 == gt1 and tags0 == tags1
+        changed += int(not np.array_equal(rgb0, rgb1))
+    assert changed >= 2
+    # by day the lamps are off: the same image
+    day = Conditions(((0.0, "day"),))
+    rgb = [
+        World(
+            SynthConfig(1, 5, 3, 240, 144, lamp_layout=x), 0, day, np.random.default_rng(3)
+        ).render(2)[0]
+        for x in (0.0, 1.0)
+    ]
+    assert np.array_equal(rgb[0], rgb[1])
+    off, on = _synth_with(tmp_path, "lamp-layout", (0, 1))
+    assert _digest(off / "lidar") == _digest(on / "lidar")
+    assert (off / "annotations.json").read_bytes() == (on / "annotations.json").read_bytes()
 
 
 def _wet_world(wet_glass: float, lighting: str = "night", weather: str = "rain") -> World:

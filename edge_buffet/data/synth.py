@@ -208,6 +208,16 @@ class SynthConfig:
     #: the camera's rainy night: big and small RGB retrained on it fell behind big and
     #: small lidar there (README, world table; ``examples/synthetic/camera_check.sh``)
     wet_glass: float = 0.0
+    #: how much the places of a car's lamps vary from one car to the next: each car's
+    #: lamps sit at (0.35 + lamp_layout x U(-0.1, 0.1)) of its width either side of its
+    #: centre and (0.6 + lamp_layout x U(-0.3, 0.5)) of its body's height above the
+    #: body's bottom. 0 (the default, and the demo preset's) puts every car's at 0.35 and
+    #: 0.6, as before; at 1 (at most) they lie 0.25-0.45 of the width out and 0.46-1.3 m
+    #: above the road, about the mounting heights FMVSS No. 108 allows tail lamps
+    #: (0.38-1.83 m, 49 CFR 571.108 Table II). In the dark a far car shows little but its
+    #: lamps, so where they sit says less about its box. Drawn from the sequence's own
+    #: stream, so the world's other draws, the lidar and the ground truth do not change.
+    lamp_layout: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sequences < 1 or self.frames < 1:
@@ -232,6 +242,8 @@ class SynthConfig:
             raise InputError(f"lamp glare must lie in [0, 100], got {self.lamp_glare}")
         if not 0 <= self.wet_glass <= 0.9:
             raise InputError(f"wet glass must lie in [0, 0.9], got {self.wet_glass}")
+        if not 0 <= self.lamp_layout <= 1:
+            raise InputError(f"lamp layout must lie in [0, 1], got {self.lamp_layout}")
 
 
 #: ambient light relative to day (assumed; a camera's auto-exposure hides most of the
@@ -417,6 +429,9 @@ class Thing:
     d: np.ndarray  # per-frame lateral position
     yaw: float = 0.0  # heading relative to the road (pi: oncoming)
     lights: str = ""  # "head" (oncoming), "tail" (ahead) or ""
+    #: where its lamps sit: out from the centre as a share of the body's width, and up
+    #: from the body's bottom as a share of its height (``SynthConfig.lamp_layout``)
+    lamp_place: tuple[float, float] = (0.35, 0.6)
 
 
 def _car_parts(rng: np.random.Generator) -> list[Part]:
@@ -924,6 +939,15 @@ class World:
             rng, self.road, self.ego_s, conditions.tunnels, n
         )
         self.things += tunnel_things
+        if config.lamp_layout > 0:  # from the sequence's own stream (the rest unchanged)
+            lamp_rng = np.random.default_rng(_wet_stream(config.seed, index, 0, tag=0x1A4B))
+            for th in self.things:
+                side, up = lamp_rng.uniform((-0.1, -0.3), (0.1, 0.5))
+                if th.lights:
+                    th.lamp_place = (
+                        0.35 + config.lamp_layout * float(side),
+                        0.6 + config.lamp_layout * float(up),
+                    )
         self.thing_s = np.stack([th.s for th in self.things])
         self.thing_d = np.stack([th.d for th in self.things])
         self.thing_yaw = np.array([th.yaw for th in self.things])
@@ -1557,11 +1581,12 @@ def _ground_colors(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     return out
 
 
-def _wet_stream(seed: int, index: int, k: int) -> tuple[int, ...]:
+def _wet_stream(seed: int, index: int, k: int, tag: int = 0x57E7) -> tuple[int, ...]:
     """The seed of sequence ``index``'s wet-glass stream ``k`` (0: the wiper's phase, 1 + n:
-    the drops of sweep n): its own, apart from the per-frame streams ``(seed, index, i)``
-    (NumPy pads a shorter seed with zeros, so a nonzero fourth entry keeps them apart)."""
-    return (seed, index, 0x57E7, 1, k)
+    the drops of sweep n), or with another ``tag`` another stream of its own (0x1A4B: the
+    lamps' places): apart from the per-frame streams ``(seed, index, i)`` (NumPy pads a
+    shorter seed with zeros, so a nonzero fourth entry keeps them apart)."""
+    return (seed, index, tag, 1, k)
 
 
 def _soft(img: F32, sigma: float) -> F32:
@@ -1590,12 +1615,13 @@ def _lamp_pixels(
     c, s = math.cos(yaw), math.sin(yaw)
     sign = 1 if th.lights == "head" else -1
     out = []
+    out_share, up_share = th.lamp_place
     for side in (-1, 1):
-        lx = ox + c * sign * body.length / 2 - s * side * body.width * 0.35
-        ly = oy + s * sign * body.length / 2 + c * side * body.width * 0.35
+        lx = ox + c * sign * body.length / 2 - s * side * body.width * out_share
+        ly = oy + s * sign * body.length / 2 + c * side * body.width * out_share
         if lx < 1.0:
             continue
-        lz = body.z0 + body.height * 0.6
+        lz = body.z0 + body.height * up_share
         u, v, _ = cam.project(np.array([lx, ly, lz]))
         ui, vi = round(float(u)), round(float(v))
         if 0 <= ui < shape[1] and 0 <= vi < shape[0]:
