@@ -614,3 +614,49 @@ def test_feature_pilot_puts_the_candidate_in_the_sharp_slot():
         assert got[-1] == round(v)
     own = mod["candidate_env"](slot, _profile(), "AP@0.5:0.95", ["a"], spec.name, None)
     assert state_values(spec, own.decision_state((5, 0, 3, 0)))[-1] == 0  # the zeros
+
+
+def test_feature_pilot_image_candidates_read_each_frames_rgb_image(tmp_path):
+    """The image candidates come from each row's full-size RGB image in the data set:
+    the grey levels' spread, red minus blue, the share under grey 16; rows outside the
+    sequences asked for stay 0, and a frame without an RGB image is one line naming it."""
+    from dataclasses import replace
+
+    import cv2
+
+    from edge_buffet.core.errors import InputError
+    from edge_buffet.data.coco import write_coco_dataset
+
+    mod = _feature_pilot()
+    table, ds = _drive(("a", "b"), with_dataset=True)
+    seqs = []
+    for q in ds.sequences:
+        frames = []
+        for f in q.frames:
+            img = np.full((60, 200, 3), 100, np.uint8)  # RGB
+            if q.name == "a" and f.index == 4:
+                img[:, :50] = 0  # a quarter black: grey 0 and 100
+            if q.name == "a" and f.index == 5:
+                img[..., 0], img[..., 2] = 110, 90  # red 20 over blue: 128 + 4 x 20
+            path = tmp_path / "rgb" / q.name / f"{f.index:06d}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            frames.append(replace(f, image_paths={"rgb": path}))
+        seqs.append(Sequence(q.name, q.fps, tuple(frames), q.width, q.height))
+    write_coco_dataset(Dataset(ds.classes, tuple(seqs)), tmp_path / "annotations.json")
+    stats = mod["image_stats"](tmp_path, table, ["a"])
+    a, b = table.sequence("a").start, table.sequence("b").start
+    assert stats["contrast"][a + 4] == pytest.approx(4 * np.std([0] * 50 + [100] * 150), abs=0.1)
+    assert stats["contrast"][a + 3] == 0 and stats["dark"][a + 3] == 0
+    assert stats["dark"][a + 4] == pytest.approx(255 * 0.25)
+    assert stats["warm"][a + 5] == pytest.approx(128 + 4 * 20) and stats["warm"][a + 3] == 128
+    assert not stats["warm"][b:].any()  # b was not asked for
+    warm = mod["candidate_values"]("warm", table, tmp_path, stats)
+    assert warm((a + 5, -1, -1, 0)) == pytest.approx(208)  # the row's, whatever is held
+    with pytest.raises(InputError, match="images were not read"):
+        mod["candidate_values"]("dark", table, tmp_path, {})
+    doc = json.loads((tmp_path / "annotations.json").read_text())
+    doc["images"][3]["file_name"] = "rgb/a/missing.png"
+    (tmp_path / "annotations.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"missing\.png"):
+        mod["image_stats"](tmp_path, table, ["a"])

@@ -9,7 +9,11 @@ Each candidate is one number per decision, read from what a robot has at that mo
 * from the data set's frame tags (``--data``, the data set the table was built from):
   ``lag`` the age of the lidar sweep paired with the frame (a robot has both sensors'
   timestamps), ``speed`` the ego's speed and ``accel`` its change since the frame before
-  (a robot has its odometry).
+  (a robot has its odometry);
+* from the frame's RGB image at full size (``--data``): ``contrast`` the standard
+  deviation of its grey levels (fog and a low sun's veil flatten it), ``warm`` its mean
+  red minus its mean blue (dusk and tunnel lamps tint it), ``dark`` the share of its
+  pixels under grey level 16 (what the low beams leave black).
 
 For each, the linear learner (``train --learner linear``'s fit: the probe with squares,
 policy iteration on the training sequences, its round picked on the validation ones) is
@@ -42,7 +46,8 @@ TRAIN = ",".join(f"policy-train-{i:03d}" for i in (*range(16, 32), *range(56, 80
 VAL = ",".join(f"policy-train-{i:03d}" for i in (*range(48, 56), *range(80, 88)))
 FROM_BOXES = ("conf", "top", "small", "height", "lowconf")
 FROM_TAGS = {"lag": "lidar_lag", "speed": "ego_speed", "accel": "ego_speed"}
-CANDIDATES = (*FROM_BOXES, *FROM_TAGS)
+FROM_IMAGE = ("contrast", "warm", "dark")
+CANDIDATES = (*FROM_BOXES, *FROM_TAGS, *FROM_IMAGE)
 SMALL_PX = 24.0  # a box under this many pixels tall counts as small
 
 
@@ -81,6 +86,35 @@ def frame_tags(data: Path, table: Any, tag: str) -> np.ndarray:
     return out
 
 
+def image_stats(data: Path, table: Any, sequences: list[str]) -> dict[str, np.ndarray]:
+    """Each :data:`FROM_IMAGE` candidate (0..255) at every row of ``table`` in
+    ``sequences``, from the RGB images of the data set the table was built from (0 on the
+    other rows, which no fit reads)."""
+    from edge_buffet.core.errors import InputError
+    from edge_buffet.data.coco import read_coco_dataset
+
+    dataset = read_coco_dataset(data / "annotations.json" if data.is_dir() else data)
+    out = {f: np.zeros(table.num_frames) for f in FROM_IMAGE}
+    grey_weights = np.array([0.299, 0.587, 0.114])
+    for q in table.sequences:
+        if q.name not in sequences:
+            continue
+        frames = {f.index: f for f in dataset.sequence(q.name).frames}
+        for r in range(q.start, q.start + q.length):
+            frame = frames.get(int(table.frame_index[r]))
+            if frame is None or "rgb" not in frame.modalities:
+                raise InputError(
+                    f"{data}: no RGB image for frame {int(table.frame_index[r])} of {q.name!r}"
+                )
+            img = frame.image("rgb").astype(np.float32)
+            grey = img @ grey_weights.astype(np.float32)
+            out["contrast"][r] = min(255.0, 4 * float(grey.std()))
+            warm = float(img[..., 0].mean() - img[..., 2].mean())
+            out["warm"][r] = float(np.clip(128 + 4 * warm, 0, 255))
+            out["dark"][r] = 255 * float((grey < 16).mean())
+    return out
+
+
 def candidate_values(
     feature: str, table: Any, data: Path | None, read: dict[str, np.ndarray] | None = None
 ) -> Any:
@@ -101,8 +135,13 @@ def candidate_values(
 
         return held
     if data is None:
-        raise InputError(f"candidate {feature!r} reads the frame tags: pass --data")
+        raise InputError(f"candidate {feature!r} reads the data set's frames: pass --data")
     read = {} if read is None else read
+    if feature in FROM_IMAGE:
+        if feature not in read:
+            raise InputError(f"candidate {feature!r}: the images were not read (image_stats)")
+        plane = read[feature]
+        return lambda key: float(plane[key[0]])
     tag = FROM_TAGS[feature]
     if tag not in read:
         read[tag] = frame_tags(data, table, tag)
@@ -180,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     train, val, _ = split_sequences(table, args.train.split(","), args.val.split(","))
     settings = args.settings.split(",") if args.settings else list(table.settings)
     read: dict[str, np.ndarray] = {}
+    if args.data is not None and any(f in FROM_IMAGE for f in args.features):
+        read |= image_stats(args.data, table, [*train, *val])
     values = {f: candidate_values(f, table, args.data, read) for f in args.features}
     slot = without_sharpness(table)
 
