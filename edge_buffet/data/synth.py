@@ -217,6 +217,12 @@ class SynthConfig:
     #: (0.38-1.83 m, 49 CFR 571.108 Table II). In the dark a far car shows little but its
     #: lamps, so where they sit says less about its box. Drawn from the sequence's own
     #: stream, so the world's other draws, the lidar and the ground truth do not change.
+    #: At 1 it is the first camera change of a clear night that a retrained model does
+    #: not shrug off: big RGB retrained on it lost 0.031 fresh frame AP@0.5:0.95 (0.056
+    #: at AP@0.7) at night in clear weather, small RGB nothing; but choosing by condition
+    #: then took 34 / 38 / 47 % of the gap on validation (33 / 36 / 42 % before), the
+    #: linear learner 29 / 31 / 36 % (35 / 28 / 41 %), so the demo preset leaves it off
+    #: (``examples/synthetic/HISTORY.md``)
     lamp_layout: float = 0.0
 
     def __post_init__(self) -> None:
