@@ -506,6 +506,36 @@ def test_contrast_pilot_scales_one_modality_in_one_condition_and_refuses_bad_sce
         assert bad in str(e.value) and "\n" not in str(e.value)
 
 
+def test_contrast_pilot_smooth_averages_each_frame_with_its_neighbours_in_its_sequence():
+    """--smooth K: every age's per-frame AP becomes the mean over the prediction frames
+    within K in the same sequence that are scored at that age; a sequence's edges take
+    the frames they have, ages past the sequence stay unscored, ages past the cache are
+    averaged the same way on demand, and the input is untouched."""
+    mod = _contrast_pilot()
+    table = _drive(("a", "b"), max_age=2)
+    before = table.ap_cache.copy()
+    assert mod["smoothed"](table, 0) is table
+    out = mod["smoothed"](table, 2)
+    assert np.array_equal(table.ap_cache, before, equal_nan=True)
+    s, fast, b = table.setting("AP@0.5"), table.detector("fast"), table.sequence("b").start
+    raw = before[s, fast, :, 2]  # two frames old, the fast box misses while the ego drives
+    assert list(raw[b + 8 : b + 13]) == pytest.approx([0, 0, 1, 1, 1])
+    assert out.ap_cache[s, fast, b + 10, 2] == pytest.approx(0.6)
+    assert out.ap_cache[s, fast, b + 1, 2] == pytest.approx(0)  # b, b+1, b+2, b+3: misses
+    # b's first frame never borrows a's last ones (a+21 is a hit at age 2)
+    assert raw[b - 3] == pytest.approx(1) and mod["smoothed"](table, 3).ap_cache[
+        s, fast, b, 2
+    ] == pytest.approx(0)
+    last = b + 23  # an age past the end of the sequence stays unscored
+    assert np.isnan(out.ap_cache[s, fast, last, 2]) and np.isnan(before[s, fast, last, 2])
+    assert out.ap_cache[s, fast, b + 21, 2] == pytest.approx(1)  # b+19..b+21 are scored
+    # age 4 is past the cache: scored on demand for each neighbour, then averaged
+    want = [table.ap("fast", r, r + 4, "AP@0.5") for r in range(b + 8, b + 13)]
+    assert want == pytest.approx([0, 0, 1, 1, 1])
+    assert out.ap("fast", b + 10, b + 14, "AP@0.5") == pytest.approx(0.6)
+    assert out.ap("fast", b + 18, b + 22, "AP@0.5") == pytest.approx(1)  # b+16..b+19 only
+
+
 def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_path, capsys):
     """On the hand-made drive (the fast detector in motion, the slow one at a stop), fitted
     on three drives and scored on two: known conditions take the gap they take in
@@ -535,8 +565,19 @@ def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_pa
         main_fn([*args[:-3], "--train", "tr-a,va-d", "--val", "va-d,va-e"])
     with pytest.raises(InputError, match="the linear learner reads features only"):
         main_fn([*args, "--observation", "rgb84+state"])
+    with pytest.raises(InputError, match=r"--smooth must be >= 0 frames, got -1"):
+        main_fn([*args, "--smooth", "-1"])
     assert main_fn([*args[:-1]]) == 0  # the text table
     assert "fitted on 3 training sequences, scored on 2 validation ones" in capsys.readouterr().out
+    # known conditions by chosen groups: motion alone is what tells these drives apart
+    assert main_fn([*args, "--groups", "motion", "--groups", "lighting"]) == 0
+    got = json.loads(capsys.readouterr().out)["scenarios"]["none"]["AP@0.5:0.95"]
+    assert "conditions" not in got
+    assert got["conditions: motion"] == pytest.approx(plain["conditions"])
+    assert got["conditions: lighting"] == pytest.approx(plain["best single"])
+    with pytest.raises(InputError, match=r"--groups 'motion,sky': the table has no condition "
+                       r"group 'sky'; it has glare, lighting, motion, weather"):  # fmt: skip
+        main_fn([*args, "--groups", "motion,sky"])
 
 
 def _feature_pilot():
@@ -590,6 +631,24 @@ def test_feature_pilot_candidates_read_the_held_boxes_and_the_frame_tags(tmp_pat
         mod["candidate_values"]("lag", table, tmp_path)
     with pytest.raises(InputError, match=r"unknown candidate 'spede'.*speed"):
         mod["main"](["spede", "--table", str(tmp_path / "none.npz")])
+
+
+def test_feature_pilot_true_condition_yardsticks_read_the_tables_tags():
+    """true-night and the like: 255 on the rows in that condition, 0 elsewhere, whatever
+    is held and with no data set; a table without that group is one line naming it."""
+    from edge_buffet.core.errors import InputError
+
+    mod = _feature_pilot()
+    table = _drive(("a", "b"))  # b drives at night
+    night = mod["candidate_values"]("true-night", table, None)
+    a, b = table.sequence("a").start, table.sequence("b").start
+    assert night((b + 3, 0, b + 1, 1)) == 255 and night((b + 3, -1, -1, 1)) == 255
+    assert night((a + 3, 0, a + 1, 0)) == 0
+    assert {mod["candidate_values"]("true-glare", table, None)((r, -1, -1, 0))
+            for r in range(table.num_frames)} == {0.0}  # fmt: skip
+    del table.conditions["weather"]
+    with pytest.raises(InputError, match="'true-rain': the table's frames carry no 'weather'"):
+        mod["candidate_values"]("true-rain", table, None)
 
 
 def test_feature_pilot_puts_the_candidate_in_the_sharp_slot():

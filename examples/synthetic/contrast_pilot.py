@@ -11,7 +11,8 @@ setting (paper accounting, hold, Jetson AGX Xavier profile):
 * the lighting heuristic (every lidar-when-dark / RGB-when-bright pair, its threshold
   and pair chosen on the training sequences; ``-`` without both modalities);
 * known conditions (a detector per true lighting x weather x glare x motion cell, fitted
-  on the training sequences);
+  on the training sequences; ``--groups motion --groups lighting,motion`` reports one
+  column per set of groups instead, to see which conditions carry what it takes);
 * the linear learner on ``--observation`` (default: the probe's features, ``none+state``
   on a table with images; ``train --learner linear``'s fit: policy
   iteration on the training sequences, its round picked on the validation ones, as
@@ -22,10 +23,18 @@ model of a sensor that degrades (a real one loses the far and small objects firs
 scenario says how far the world would have to move, not what a rebuilt world and buffet
 would score.
 
+``--smooth K`` then averages every detector's per-frame AP (every age) over the 2K+1
+prediction frames around it in its sequence: its frame-to-frame flicker goes, its trend by
+condition, motion and scene stays. What it takes from the oracle is the part of the gap
+that is hindsight on that flicker (a policy chooses before the detector runs, and its own
+AP hardly moves with K).
+
     python examples/synthetic/contrast_pilot.py --table build/demo-table.npz \\
         --scenario none --scenario rgb:night=0.6 \\
         --scenario rgb:night=0.5,rgb:glare=0.5,lidar:rain=0.5,lidar:fog=0.5
         # about 2 min a scenario on 2 cores
+    python examples/synthetic/contrast_pilot.py --smooth 2 --groups motion \\
+        --groups lighting,motion --groups lighting,weather,glare,motion
 
 The default split is ``run.sh``'s (40 training, 16 validation sequences).
 """
@@ -105,6 +114,48 @@ def scaled(table: Any, scenario: list[tuple[str, str, float]], modality_of: dict
     return out
 
 
+def smoothed(table: Any, k: int) -> Any:
+    """A copy of ``table`` whose per-frame AP, at every age, is the mean over the prediction
+    frames within ``k`` of it in the same sequence (where that age is still in the
+    sequence): each detector's frame-to-frame flicker averaged away, its trend by
+    condition, motion and scene kept, as if each frame held about 2k+1 times the objects
+    (an upper bound of that: neighbouring frames show the same objects). ``k`` 0 returns
+    ``table``; it is untouched."""
+    import copy
+
+    if k <= 0:
+        return table
+    seq_of = table.sequence_of_rows()
+    starts = np.array([s.start for s in table.sequences])[seq_of]
+    ends = np.array([s.start + s.length for s in table.sequences])[seq_of]
+    rows = np.arange(table.num_frames)
+    lo, hi = np.maximum(rows - k, starts), np.minimum(rows + k, ends - 1)
+    cache = table.ap_cache
+    have = np.isfinite(cache)
+    zero = np.zeros((*cache.shape[:2], 1, *cache.shape[3:]))
+    total = np.concatenate([zero, np.cumsum(np.where(have, cache, 0.0), axis=2)], axis=2)
+    count = np.concatenate([zero, np.cumsum(have, axis=2)], axis=2)
+    n = count[:, :, hi + 1] - count[:, :, lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (total[:, :, hi + 1] - total[:, :, lo]) / n
+    out = copy.copy(table)
+    out.ap_cache = np.where(have, mean, np.nan)  # an age past its sequence stays unscored
+    inner = table.ap
+
+    def ap(detector: Any, pred_row: int, eval_row: int, setting: Any = "AP@0.5:0.95") -> float:
+        age = eval_row - pred_row
+        if age <= table.max_age:
+            value = float(out.ap_cache[table.setting(setting), table.detector(detector),
+                                       pred_row, age])  # fmt: skip
+            if np.isfinite(value):
+                return value
+        near = [r for r in range(lo[pred_row], hi[pred_row] + 1) if r + age < ends[pred_row]]
+        return float(np.mean([inner(detector, r, r + age, setting) for r in near]))
+
+    out.ap = ap
+    return out
+
+
 def measure(
     table: Any,
     prof: Any,
@@ -113,11 +164,12 @@ def measure(
     val: list[str],
     pair_sets: tuple[list[int], list[int]],
     observation: str | None,
-    cells: Any,
+    cells: dict[str, Any],
 ) -> dict[str, float]:
     """The validation figures of one table at one setting (see the module docstring);
     ``pair_sets``: the detectors the lighting heuristic may use when dark, and when bright
-    (NaN when either is empty); ``cells``: each row's condition cell (known conditions)."""
+    (NaN when either is empty); ``cells``: each row's condition cell (known conditions),
+    by the name of the column it is reported in."""
     from edge_buffet.lab.env import BuffetEnv, play
     from edge_buffet.lab.evaluate import LIGHTING_THRESHOLDS
     from edge_buffet.lab.learn import fit_probe, probe_spec
@@ -143,14 +195,17 @@ def measure(
     if cands:
         _, d, b, th = max(cands)
         light = play(va, LightingPolicy(d, b, th).act)[0]
-    pol, _ = fit_condition_policy(tr, cells)
+    known = {}
+    for name, cell in cells.items():
+        pol, _ = fit_condition_policy(tr, cell)
+        known[name] = play(va, pol.act, pol.reset)[0]
     obs = observation or probe_spec(tr)
     _, history = fit_probe(env_of(train, obs), env_of(val, obs), squares=True, spec=obs)
     return {
         "best single": best,
         "oracle": orc,
         "lighting": light,
-        "conditions": play(va, pol.act, pol.reset)[0],
+        **known,
         "linear": max(r.val_ap for r in history),
     }
 
@@ -171,10 +226,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val", default=VAL)
     ap.add_argument("--profile", default="jetson-agx-xavier")
     ap.add_argument(
+        "--smooth",
+        type=int,
+        default=0,
+        metavar="K",
+        help="after each scenario, average every detector's per-frame AP over the 2K+1 "
+        "prediction frames around it in its sequence (default 0: as built)",
+    )
+    ap.add_argument(
         "--observation",
         default=None,
         help="the linear learner's, none+FEATURE... (default: the probe's, none+state on a "
         "table with images)",
+    )
+    ap.add_argument(
+        "--groups",
+        action="append",
+        default=None,
+        metavar="G,G",
+        help="the condition groups of a known-conditions column, e.g. motion or "
+        "lighting,motion (repeat for more columns; default: every group the table has, "
+        "the column 'conditions')",
     )
     ap.add_argument("--json", action="store_true", help="print JSON instead of text")
     args = ap.parse_args(argv)
@@ -187,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     from edge_buffet.lab.regime import CONDITION_CELLS, condition_cells
     from edge_buffet.stream.observe import parse_observation
 
+    if args.smooth < 0:
+        raise InputError(f"--smooth must be >= 0 frames, got {args.smooth}")
     if args.observation is not None and parse_observation(args.observation).base != "none":
         raise InputError(
             f"--observation {args.observation!r}: the linear learner reads features only "
@@ -197,9 +271,23 @@ def main(argv: list[str] | None = None) -> int:
     names = list(base.detector_names)
     modality_of = {d.name: d.modality for d in base.detectors}
     train, val, _ = split_sequences(base, args.train.split(","), args.val.split(","))
-    cells = condition_cells(base.conditions, CONDITION_CELLS)
-    if cells is None or "lighting" not in base.conditions:
+    if condition_cells(base.conditions, CONDITION_CELLS) is None or (
+        "lighting" not in base.conditions
+    ):
         raise InputError(f"{args.table}: its frames carry no condition tags")
+    cells = {}
+    for text in args.groups or [",".join(CONDITION_CELLS)]:
+        groups = [g for g in text.split(",") if g]
+        for g in groups:
+            if g not in base.conditions:
+                raise InputError(
+                    f"--groups {text!r}: the table has no condition group {g!r}; it has "
+                    f"{', '.join(sorted(base.conditions))}"
+                )
+        if not groups:
+            raise InputError("--groups: name at least one condition group")
+        name = "conditions" if args.groups is None else "conditions: " + "+".join(groups)
+        cells[name] = condition_cells(base.conditions, groups)
     has_images = bool(np.isfinite(base.mean_pixel).all())
     dark = [i for i, n in enumerate(names) if modality_of[n] == "lidar" and has_images]
     bright = [i for i, n in enumerate(names) if modality_of[n] == "rgb" and has_images]
@@ -210,14 +298,14 @@ def main(argv: list[str] | None = None) -> int:
         (t, parse_scenario(t, base.conditions, modalities)) for t in args.scenario or ["none"]
     ]
     for text, scenario in scenarios:  # every scenario parsed before the first is measured
-        table = scaled(base, scenario, modality_of)
+        table = smoothed(scaled(base, scenario, modality_of), args.smooth)
         for si, setting in enumerate(table.settings):
             got = measure(table, prof, setting, train, val, (dark, bright), args.observation, cells)
             res.setdefault(text, {})[setting] = got
             best, orc = got["best single"], got["oracle"]
             rows.append(
                 [text if si == 0 else "", setting, f"{best:.3f}", f"{orc:.3f}"]
-                + [_cell(got[k], best, orc) for k in ("lighting", "conditions", "linear")]
+                + [_cell(got[k], best, orc) for k in ("lighting", *cells, "linear")]
             )
     if args.json:
         clean = {k: {s: {n: (v if np.isfinite(v) else None) for n, v in d.items()}
@@ -230,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         format_rows(
-            ["scenario", "setting", "best single", "oracle", "lighting", "conditions", "linear"],
+            ["scenario", "setting", "best single", "oracle", "lighting", *cells, "linear"],
             rows,
         )
     )

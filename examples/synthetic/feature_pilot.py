@@ -13,7 +13,10 @@ Each candidate is one number per decision, read from what a robot has at that mo
 * from the frame's RGB image at full size (``--data``): ``contrast`` the standard
   deviation of its grey levels (fog and a low sun's veil flatten it), ``warm`` its mean
   red minus its mean blue (dusk and tunnel lamps tint it), ``dark`` the share of its
-  pixels under grey level 16 (what the low beams leave black).
+  pixels under grey level 16 (what the low beams leave black);
+* yardsticks a robot does not have, from the table's own condition tags (a perfect
+  sensor of the condition): ``true-glare``, ``true-rain``, ``true-fog`` and
+  ``true-night``, 255 on the frames in that condition and 0 elsewhere.
 
 For each, the linear learner (``train --learner linear``'s fit: the probe with squares,
 policy iteration on the training sequences, its round picked on the validation ones) is
@@ -47,7 +50,14 @@ VAL = ",".join(f"policy-train-{i:03d}" for i in (*range(48, 56), *range(80, 88))
 FROM_BOXES = ("conf", "top", "small", "height", "lowconf")
 FROM_TAGS = {"lag": "lidar_lag", "speed": "ego_speed", "accel": "ego_speed"}
 FROM_IMAGE = ("contrast", "warm", "dark")
-CANDIDATES = (*FROM_BOXES, *FROM_TAGS, *FROM_IMAGE)
+#: the privileged yardsticks: (condition group, value) of the table's tags
+FROM_CONDITIONS = {
+    "true-glare": ("glare", "glare"),
+    "true-rain": ("weather", "rain"),
+    "true-fog": ("weather", "fog"),
+    "true-night": ("lighting", "night"),
+}
+CANDIDATES = (*FROM_BOXES, *FROM_TAGS, *FROM_IMAGE, *FROM_CONDITIONS)
 SMALL_PX = 24.0  # a box under this many pixels tall counts as small
 
 
@@ -134,6 +144,14 @@ def candidate_values(
             return box_value(feature, r.fields["scores"][a:e], r.fields["xyxy"][a:e])
 
         return held
+    if feature in FROM_CONDITIONS:
+        group, value = FROM_CONDITIONS[feature]
+        if group not in table.conditions:
+            raise InputError(
+                f"candidate {feature!r}: the table's frames carry no {group!r} condition tags"
+            )
+        flag = np.where(table.conditions[group] == value, 255.0, 0.0)
+        return lambda key: float(flag[key[0]])
     if data is None:
         raise InputError(f"candidate {feature!r} reads the data set's frames: pass --data")
     read = {} if read is None else read
