@@ -511,6 +511,8 @@ def test_contrast_pilot_smooth_averages_each_frame_with_its_neighbours_in_its_se
     within K in the same sequence that are scored at that age; a sequence's edges take
     the frames they have, ages past the sequence stay unscored, ages past the cache are
     averaged the same way on demand, and the input is untouched."""
+    from edge_buffet.core.errors import InputError
+
     mod = _contrast_pilot()
     table = _drive(("a", "b"), max_age=2)
     before = table.ap_cache.copy()
@@ -534,6 +536,14 @@ def test_contrast_pilot_smooth_averages_each_frame_with_its_neighbours_in_its_se
     assert want == pytest.approx([0, 0, 1, 1, 1])
     assert out.ap("fast", b + 10, b + 14, "AP@0.5") == pytest.approx(0.6)
     assert out.ap("fast", b + 18, b + 22, "AP@0.5") == pytest.approx(1)  # b+16..b+19 only
+    with pytest.raises(InputError, match="different sequences"):  # as the table says it
+        out.ap("fast", b - 1, b + 3, "AP@0.5")
+    # the env reads the smoothed AP, from the cache and on demand
+    from edge_buffet.lab.env import BuffetEnv
+
+    env = BuffetEnv(out, _profile(), None, "AP@0.5", sequences=["b"], observation="none+prev")
+    assert env.credit_ap(fast, b + 10, -1, -1, b + 12) == pytest.approx(0.6)
+    assert env.credit_ap(fast, b + 10, -1, -1, b + 14) == pytest.approx(0.6)
 
 
 def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_path, capsys):
@@ -578,6 +588,14 @@ def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_pa
     with pytest.raises(InputError, match=r"--groups 'motion,sky': the table has no condition "
                        r"group 'sky'; it has glare, lighting, motion, weather"):  # fmt: skip
         main_fn([*args, "--groups", "motion,sky"])
+    with pytest.raises(InputError, match=r"--groups 'motion': given twice"):
+        main_fn([*args, "--groups", "motion", "--groups", "motion"])
+    del table.conditions["glare"]  # a table without a group: the default uses what it has
+    table.save(tmp_path / "t.npz")
+    assert main_fn(args) == 0
+    assert json.loads(capsys.readouterr().out)["scenarios"]["none"]["AP@0.5:0.95"][
+        "conditions"
+    ] == pytest.approx(plain["conditions"])
 
 
 def _feature_pilot():

@@ -119,8 +119,9 @@ def smoothed(table: Any, k: int) -> Any:
     frames within ``k`` of it in the same sequence (where that age is still in the
     sequence): each detector's frame-to-frame flicker averaged away, its trend by
     condition, motion and scene kept, as if each frame held about 2k+1 times the objects
-    (an upper bound of that: neighbouring frames show the same objects). ``k`` 0 returns
-    ``table``; it is untouched."""
+    (an upper bound of that: neighbouring frames show the same objects). It covers the AP
+    that hold credits (the pilot's extrapolation): constant velocity scores moved boxes
+    anew. ``k`` 0 returns ``table``; it is untouched."""
     import copy
 
     if k <= 0:
@@ -144,6 +145,8 @@ def smoothed(table: Any, k: int) -> Any:
 
     def ap(detector: Any, pred_row: int, eval_row: int, setting: Any = "AP@0.5:0.95") -> float:
         age = eval_row - pred_row
+        if age < 0 or eval_row >= ends[pred_row]:
+            return float(inner(detector, pred_row, eval_row, setting))  # its own error
         if age <= table.max_age:
             value = float(out.ap_cache[table.setting(setting), table.detector(detector),
                                        pred_row, age])  # fmt: skip
@@ -276,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     ):
         raise InputError(f"{args.table}: its frames carry no condition tags")
     cells = {}
-    for text in args.groups or [",".join(CONDITION_CELLS)]:
+    for text in args.groups or [",".join(g for g in CONDITION_CELLS if g in base.conditions)]:
         groups = [g for g in text.split(",") if g]
         for g in groups:
             if g not in base.conditions:
@@ -287,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
         if not groups:
             raise InputError("--groups: name at least one condition group")
         name = "conditions" if args.groups is None else "conditions: " + "+".join(groups)
+        if name in cells:
+            raise InputError(f"--groups {text!r}: given twice")
         cells[name] = condition_cells(base.conditions, groups)
     has_images = bool(np.isfinite(base.mean_pixel).all())
     dark = [i for i, n in enumerate(names) if modality_of[n] == "lidar" and has_images]
