@@ -946,7 +946,7 @@ class World:
         )
         self.things += tunnel_things
         if config.lamp_layout > 0:  # from the sequence's own stream (the rest unchanged)
-            lamp_rng = np.random.default_rng(_wet_stream(config.seed, index, 0, tag=0x1A4B))
+            lamp_rng = np.random.default_rng(_own_stream(config.seed, index, LAMP_STREAM, 0))
             for th in self.things:
                 side, up = lamp_rng.uniform((-0.1, -0.3), (0.1, 0.5))
                 if th.lights:
@@ -974,7 +974,9 @@ class World:
         #: where the wiper's cycle stands at frame 0, s (``SynthConfig.wet_glass``; from the
         #: sequence's own stream, so the world's other draws do not change)
         self.wipe_phase = float(
-            np.random.default_rng(_wet_stream(config.seed, index, 0)).uniform(0, WIPE_PERIOD)
+            np.random.default_rng(_own_stream(config.seed, index, WET_STREAM, 0)).uniform(
+                0, WIPE_PERIOD
+            )
         )
         self.veil: np.ndarray | None = None
         self._pixel_grid: np.ndarray | None = None  # (2, H, W) rows, columns: motion blur
@@ -1297,7 +1299,7 @@ class World:
         mean_area = math.pi * ((lo * lo + lo * hi + hi * hi) / 3 + 1 / 12)
         n_full = -math.log(1 - cfg.wet_glass) * cfg.width * cfg.height / mean_area
         n = min(math.ceil(n_full), math.floor(n_full * phase + 0.5))
-        rng = np.random.default_rng(_wet_stream(cfg.seed, self.index, 1 + int(sweep)))
+        rng = np.random.default_rng(_own_stream(cfg.seed, self.index, WET_STREAM, 1 + int(sweep)))
         low, high = (-0.5, -0.5, lo), (cfg.width - 0.5, cfg.height - 0.5, hi)  # the image's edges
         uvr: npt.NDArray[np.float64] = rng.uniform(low, high, (math.ceil(n_full), 3))
         return uvr[:n]
@@ -1587,11 +1589,16 @@ def _ground_colors(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     return out
 
 
-def _wet_stream(seed: int, index: int, k: int, tag: int = 0x57E7) -> tuple[int, ...]:
-    """The seed of sequence ``index``'s wet-glass stream ``k`` (0: the wiper's phase, 1 + n:
-    the drops of sweep n), or with another ``tag`` another stream of its own (0x1A4B: the
-    lamps' places): apart from the per-frame streams ``(seed, index, i)`` (NumPy pads a
-    shorter seed with zeros, so a nonzero fourth entry keeps them apart)."""
+#: the tags of a sequence's streams of its own (:func:`_own_stream`): the wet glass's (k 0:
+#: the wiper's phase, 1 + n: the drops of sweep n) and the lamps' places (k 0)
+WET_STREAM, LAMP_STREAM = 0x57E7, 0x1A4B
+
+
+def _own_stream(seed: int, index: int, tag: int, k: int) -> tuple[int, ...]:
+    """The seed of sequence ``index``'s stream ``k`` of the kind ``tag``
+    (:data:`WET_STREAM`, :data:`LAMP_STREAM`): apart from the per-frame streams
+    ``(seed, index, i)`` (NumPy pads a shorter seed with zeros, so a nonzero fourth entry
+    keeps them apart)."""
     return (seed, index, tag, 1, k)
 
 
