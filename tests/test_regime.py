@@ -945,3 +945,74 @@ def test_more_drives_appends_policy_training_drives_after_the_demo_presets():
         assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.lidar, b.lidar)
     with pytest.raises(InputError, match="--cycles must be >= 1, got 0"):
         more(0)
+
+
+def test_feature_pilot_own_values_hold_each_detectors_prediction_over_its_decision():
+    """own_values: each detector's prediction of a frame held over the frames a decision of
+    it covers (cut to the sequence); hindsight-all is 255 x that, recent-all its mean over
+    the recent frames whose whole decision ended before the row (the training rows' mean
+    where there is none, also on the table's first rows)."""
+    mod = _feature_pilot()
+    table = _drive(("a", "b"))
+    fast, slow = table.detector("fast"), table.detector("slow")
+    covered = [0, 0]
+    covered[fast], covered[slow] = 1, 3  # fast blocks nothing, slow two frames
+    a, b = table.sequence("a").start, table.sequence("b").start
+    assert a == 0
+    own = mod["own_values"](table, "AP@0.5", covered)
+    # AP@0.5: fast (3 px off) hits on every frame; slow's held box, moving 8 px a frame,
+    # hits, hits, misses; at the stop it stays exact; the last frame covers itself only
+    assert own[a + 2, fast] == pytest.approx(1) and own[a + 2, slow] == pytest.approx(2 / 3)
+    assert own[a + 14, slow] == pytest.approx(1) and own[b + 23, slow] == pytest.approx(1)
+    table.ap_cache[table.setting("AP@0.5"), slow, a + 22, 1] = 0.0  # its held box misses
+    own = mod["own_values"](table, "AP@0.5", covered)
+    assert own[a + 22, slow] == pytest.approx(0.5)  # over the last two frames
+    hind = mod["own_plane"]("hindsight-all", table, "AP@0.5", covered, np.arange(24))
+    assert np.allclose(hind, 255 * own)
+    fill_rows = np.arange(a, a + 24)
+    fill = own[fill_rows].mean(axis=0)
+    rec = mod["own_plane"]("recent-all", table, "AP@0.5", covered, fill_rows, 5)
+    # row a + 10: slow's decisions on a+5..a+7 ended before it (moving: 2/3 each), fast's
+    # on a+5..a+9
+    assert rec[a + 10, slow] == pytest.approx(255 * 2 / 3)
+    assert rec[a + 10, fast] == pytest.approx(255)
+    assert rec[a + 1, fast] == pytest.approx(255)  # the decision on a ended before a + 1
+    for r in (a, a + 1, a + 2, b, b + 1, b + 2):  # slow: none ended yet in its sequence
+        assert rec[r, slow] == pytest.approx(255 * fill[slow])
+    assert rec[b, fast] == pytest.approx(255 * fill[fast])
+    assert rec[a + 20, slow] == pytest.approx(255 * np.mean(own[a + 15 : a + 18, slow]))
+
+
+def test_fit_probe_extra_columns_reach_the_fit_and_the_policy(tmp_path):
+    """fit_probe's ``extra``: columns appended to the features at each key, in the fit and
+    in the ProbePolicy it scores validation with; a column that carries each frame's
+    outcome (feature_pilot's hindsight-all) lets a probe that sees only the previous
+    action choose by it."""
+    from edge_buffet.lab.env import BuffetEnv, play
+    from edge_buffet.lab.learn import ProbePolicy, design_rows, fit_probe
+
+    mod = _feature_pilot()
+    table = _drive(("tr-a", "tr-b", "tr-c", "va-d", "va-e"), max_age=0)
+    prof, spec, s = _profile(), "none+prev", "AP@0.5:0.95"
+
+    def env_of(seqs):
+        return BuffetEnv(table, prof, None, s, sequences=seqs, observation=spec)
+
+    tr, va = env_of(["tr-a", "tr-b", "tr-c"]), env_of(["va-d", "va-e"])
+    covered = [1 + tr.blocked(tr.names.index(n)) for n in table.detector_names]
+    cols = mod["own_plane"]("hindsight-all", table, s, covered, np.arange(72))
+    seen: list[int] = []
+
+    def extra(keys):
+        seen.extend(int(k) for k in keys[:, 0])
+        return cols[keys[:, 0]]
+
+    plain, hist0 = fit_probe(tr, va, spec=spec, rounds=2)
+    model, hist = fit_probe(tr, va, spec=spec, rounds=2, extra=extra)
+    n = len(tr.names)
+    assert plain.w.shape[0] == design_rows(spec, n)
+    assert model.w.shape[0] == design_rows(spec, n) + (n + 1) * n  # a weight per column
+    assert min(seen) < 72 <= max(seen)  # training rows and validation rows
+    with_extra = play(va, ProbePolicy(model, va, extra=extra).act)[0]
+    assert with_extra == pytest.approx(max(r.val_ap for r in hist))
+    assert with_extra > max(r.val_ap for r in hist0) + 0.05

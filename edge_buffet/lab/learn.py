@@ -43,6 +43,8 @@ from edge_buffet.stream.observe import (
 )
 
 F64 = npt.NDArray[np.float64]
+#: extra feature columns at observation keys (N, 4) -> (N, M), for :func:`fit_probe`
+Extra = Callable[[npt.NDArray[np.int64]], F64]
 TARGETS = ("rollout", "oracle")
 
 
@@ -345,13 +347,18 @@ def fit_linear(
 class ProbePolicy:
     """A fitted :class:`LinearModel` as a policy over its env's observation keys."""
 
-    def __init__(self, model: LinearModel, env: Any, name: str = "probe") -> None:
-        self.model, self.env, self.name = model, env, name
+    def __init__(
+        self, model: LinearModel, env: Any, name: str = "probe", extra: Extra | None = None
+    ) -> None:
+        self.model, self.env, self.name, self.extra = model, env, name, extra
         self.spec = parse_observation(model.spec)
 
     def act(self, observation: Any, info: dict[str, Any] | None = None) -> int:
-        st: DecisionState = self.env.decision_state(self.env.key())
+        key = self.env.key()
+        st: DecisionState = self.env.decision_state(key)
         raw = state_values(self.spec, st).astype(np.float64)[None]
+        if self.extra is not None:
+            raw = np.concatenate([raw, self.extra(np.asarray([key], np.int64))], axis=1)
         return int(np.argmax(self.model.scores(raw)[0]))
 
     def reset(self) -> None:
@@ -367,12 +374,16 @@ def fit_probe(
     squares: bool = False,
     spec: str | None = None,
     l2: float = 1e-3,
+    extra: Extra | None = None,
 ) -> tuple[LinearModel, list[Round]]:
     """The learnability probe: a policy linear in the decision-state features (and, with
     ``squares``, their squares), fitted by :func:`policy_iteration` on ``env``'s
     sequences, its round picked on ``val_env``'s. ``spec``: the observation whose features
     it reads (``none+FEATURE...``; default :func:`probe_spec`, all the table supports);
-    ``l2``: :func:`fit_linear`'s weight penalty."""
+    ``l2``: :func:`fit_linear`'s weight penalty; ``extra``: more feature columns at each
+    observation key (a research hook for values no observation carries, such as
+    ``examples/synthetic/feature_pilot.py``'s privileged yardsticks; the model then acts
+    only with the same columns, through ``ProbePolicy(..., extra=extra)``)."""
     spec = probe_spec(env) if spec is None else spec
     cache: dict[bytes, F64] = {}  # every round sees the same states: features once
 
@@ -380,7 +391,8 @@ def fit_probe(
         tag = keys.tobytes()
         if tag not in cache:
             cache.clear()
-            cache[tag] = features(env, spec, keys)
+            raw = features(env, spec, keys)
+            cache[tag] = raw if extra is None else np.concatenate([raw, extra(keys)], axis=1)
         return cache[tag]
 
     def fit(keys: Any, regret: F64, weights: F64, prev: Any) -> LinearModel:
@@ -395,7 +407,7 @@ def fit_probe(
         val_env,
         fit,
         act_keys,
-        lambda m: ProbePolicy(m, val_env),
+        lambda m: ProbePolicy(m, val_env, extra=extra),
         target=target,
         rounds=rounds,
         log=log,

@@ -24,7 +24,15 @@ Each candidate is one number per decision, read from what a robot has at that mo
   ``hindsight-gap`` the AP of A's prediction of the decision frame, held over the frames
   a decision of A covers, minus B's fresh AP on those frames (hindsight on the decision's
   own outcome: it shows what a feature that carries the answer gives this learner), both
-  as 128 + 255 x the difference, clipped.
+  as 128 + 255 x the difference, clipped;
+* yardsticks with one column per detector of the buffet, from the table's per-frame AP
+  at the setting being fitted: ``recent-all`` how each detector's prediction did over
+  the ``--recent`` frames before the decision (the mean, over the frames r in that window
+  whose whole decision would have ended before it, of the AP of its prediction of r held
+  over the frames a decision of it covers: ground truth a robot does not have, the most a
+  feature of how each detector has done lately could carry; with no such frame yet, its
+  mean on the training sequences), and ``hindsight-all`` that value at the decision frame
+  itself (foresight of every choice's own outcome), both as 255 x the AP.
 
 For each, the linear learner (``train --learner linear``'s fit: the probe with squares,
 policy iteration on the training sequences, its round picked on the validation ones) is
@@ -32,14 +40,16 @@ fitted on ``none+state`` plus the candidate and scored on the validation sequenc
 the test ones), beside ``none+state`` alone, at each IoU setting (paper accounting, hold,
 Jetson AGX Xavier profile).
 
-The candidate takes the slot of the ``sharp`` feature (the env's decision state carries
+A one-number candidate takes the slot of the ``sharp`` feature (the env's decision state carries
 it as the sharpness that draws that plane value), so the learner, its squares and its
 per-previous-action weights treat it as they would a real feature; no code of the
-package changes.
+package changes. The per-detector yardsticks are appended as columns instead
+(``fit_probe``'s ``extra``), which the learner treats the same way.
 
     python examples/synthetic/feature_pilot.py --table build/demo-table.npz \\
         --data build/demo-data conf top small height lowconf lag speed accel
         # about 20 s a feature and setting on 2 cores
+    python examples/synthetic/feature_pilot.py recent-all hindsight-all --recent 5  # 2 min
 
 The default split is ``run.sh``'s (40 training, 16 validation sequences).
 """
@@ -67,8 +77,10 @@ FROM_CONDITIONS = {
 }
 #: the yardsticks that read the table's per-frame AP of ``--pair``
 FROM_GAPS = ("recent-gap", "hindsight-gap")
+#: the yardsticks with a column per detector, from the table's per-frame AP
+FROM_OWN = ("recent-all", "hindsight-all")
 RECENT_FRAMES = 10
-CANDIDATES = (*FROM_BOXES, *FROM_TAGS, *FROM_IMAGE, *FROM_CONDITIONS, *FROM_GAPS)
+CANDIDATES = (*FROM_BOXES, *FROM_TAGS, *FROM_IMAGE, *FROM_CONDITIONS, *FROM_GAPS, *FROM_OWN)
 SMALL_PX = 24.0  # a box under this many pixels tall counts as small
 
 
@@ -116,6 +128,49 @@ def gap_plane(
             held = np.mean([table.ap(a, r, e, setting) for e in ahead])
             diff[r] = held - float(np.mean(fresh[b, ahead.start : ahead.stop]))
     return np.clip(128 + 255 * diff, 0, 255)
+
+
+def own_values(table: Any, setting: str, covered: list[int]) -> np.ndarray:
+    """(rows, detectors): at each row, the mean AP at ``setting`` of each detector's
+    prediction of that frame held over the ``covered[d]`` frames from it (1 + the frames
+    a decision of it blocks), cut to the row's sequence."""
+    import runpy
+
+    pilot = runpy.run_path(str(Path(__file__).with_name("contrast_pilot.py")))
+    out = np.zeros((table.num_frames, len(covered)))
+    for d, c in enumerate(covered):
+        _, last, _ = pilot["sequence_window"](table, 0, c - 1)
+        for r in range(table.num_frames):
+            out[r, d] = np.mean([table.ap(d, r, e, setting) for e in range(r, int(last[r]) + 1)])
+    return out
+
+
+def own_plane(
+    feature: str,
+    table: Any,
+    setting: str,
+    covered: list[int],
+    fill_rows: np.ndarray,
+    recent: int = RECENT_FRAMES,
+) -> np.ndarray:
+    """A :data:`FROM_OWN` yardstick (rows, detectors), 255 x the AP: ``hindsight-all``
+    :func:`own_values` at the row itself, ``recent-all`` their mean over the rows r' from
+    ``recent`` before the row whose covered frames all lie before it (r' + covered - 1 <
+    row); where there is none, the mean of :func:`own_values` over ``fill_rows`` (the
+    training sequences' rows)."""
+    import runpy
+
+    own = own_values(table, setting, covered)
+    if feature == "hindsight-all":
+        return 255 * own
+    pilot = runpy.run_path(str(Path(__file__).with_name("contrast_pilot.py")))
+    out = np.zeros_like(own)
+    for d, c in enumerate(covered):
+        lo, hi, _ = pilot["sequence_window"](table, recent, -c)
+        hi = np.maximum(hi, lo - 1)  # empty, and never before the table's first row
+        out[:, d] = pilot["window_mean"](own[:, d], lo, hi)
+    fill = own[fill_rows].mean(axis=0)
+    return 255 * np.where(np.isnan(out), fill[None, :], out)
 
 
 def frame_tags(data: Path, table: Any, tag: str) -> np.ndarray:
@@ -270,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=RECENT_FRAMES,
         metavar="N",
-        help=f"the frames before a decision that recent-gap averages (default {RECENT_FRAMES})",
+        help="the frames before a decision that recent-gap and recent-all average (default "
+        f"{RECENT_FRAMES})",
     )
     args = ap.parse_args(argv)
 
@@ -298,23 +354,28 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--pair {args.pair!r}: name two detectors of the table, A,B")
         for name in pair:
             table.detector(name)  # one line naming it, and the table's detectors
-        if args.recent < 1:
-            raise InputError(f"--recent must be >= 1 frame, got {args.recent}")
+    if any(f in (*FROM_GAPS, *FROM_OWN) for f in args.features) and args.recent < 1:
+        raise InputError(f"--recent must be >= 1 frame, got {args.recent}")
     read: dict[str, np.ndarray] = {}
     if args.data is not None and any(f in FROM_IMAGE for f in args.features):
         read |= image_stats(args.data, table, [*train, *val])
     values = {
-        f: candidate_values(f, table, args.data, read) for f in args.features if f not in FROM_GAPS
+        f: candidate_values(f, table, args.data, read)
+        for f in args.features
+        if f not in (*FROM_GAPS, *FROM_OWN)
     }
+    train_rows = np.concatenate(
+        [np.arange(q.start, q.start + q.length) for q in table.sequences if q.name in train]
+    )
     slot = without_sharpness(table)
 
-    def fit(setting: str, value: Any) -> float:
+    def fit(setting: str, value: Any, extra: Any = None) -> float:
         obs = "none+state" if value is None else "none+state+sharp"
 
         def env_of(seqs: list[str]) -> Any:
             return candidate_env(slot, prof, setting, seqs, obs, value)
 
-        _, history = fit_probe(env_of(train), env_of(val), squares=True, spec=obs)
+        _, history = fit_probe(env_of(train), env_of(val), squares=True, spec=obs, extra=extra)
         return max(r.val_ap for r in history)
 
     rows: list[list[object]] = []
@@ -329,6 +390,13 @@ def main(argv: list[str] | None = None) -> int:
                 covered = 1 + probe.blocked(table.detector(pair[0]))
                 plane = gap_plane(f, table, setting, (pair[0], pair[1]), covered, args.recent)
                 got = fit(setting, lambda key, plane=plane: float(plane[key[0]]))
+            elif f in FROM_OWN:
+                probe = BuffetEnv(
+                    table, prof, None, setting, sequences=train, observation="none+prev"
+                )
+                covered = [1 + probe.blocked(probe.names.index(n)) for n in table.detector_names]
+                cols = own_plane(f, table, setting, covered, train_rows, args.recent)
+                got = fit(setting, None, lambda keys, cols=cols: cols[keys[:, 0]])
             else:
                 got = fit(setting, values[f])
             rows.append(["", f"+ {f}", f"{got:.4f}", f"{got - base:+.4f}"])
