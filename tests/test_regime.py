@@ -1016,3 +1016,27 @@ def test_fit_probe_extra_columns_reach_the_fit_and_the_policy(tmp_path):
     with_extra = play(va, ProbePolicy(model, va, extra=extra).act)[0]
     assert with_extra == pytest.approx(max(r.val_ap for r in hist))
     assert with_extra > max(r.val_ap for r in hist0) + 0.05
+
+
+def test_feature_pilot_true_sizes_counts_the_boxes_that_count_by_height():
+    """true-sizes: each frame's ground-truth boxes that are not ignore regions, by height
+    bin (under 12, 12-24, 24-48, over 48 px) and in all, 16 x the count clipped to 255."""
+    from edge_buffet.data.ragged import Ragged
+
+    mod = _feature_pilot()
+    table = _drive(("a", "b"))
+    sizes = mod["size_counts"](table)
+    assert sizes.shape == (48, 5)
+    assert (sizes == [0, 0, 16, 0, 16]).all()  # one 30 px box a frame
+    gt = table.gt_rows
+    xyxy = np.array([[0, 0, 5, 10], [0, 0, 5, 20], [0, 0, 5, 40], [0, 0, 5, 90], [0, 0, 5, 30]])
+    fields = {
+        "xyxy": np.concatenate([xyxy, gt.fields["xyxy"][1:]]).astype(np.float32),
+        "labels": np.zeros(len(gt.fields["labels"]) + 4, np.int64),
+        "ignore": np.r_[[False, False, False, False, True], gt.fields["ignore"][1:]],
+        "track": np.zeros(len(gt.fields["track"]) + 4, np.int64),
+    }
+    table.gt_rows = Ragged(np.r_[0, gt.offsets[1:] + 4], fields)
+    sizes = mod["size_counts"](table)
+    assert (sizes[0] == [16, 16, 16, 16, 64]).all()  # the fifth box is an ignore region
+    assert (sizes[1] == [0, 0, 16, 0, 16]).all()

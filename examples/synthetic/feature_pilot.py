@@ -32,7 +32,10 @@ Each candidate is one number per decision, read from what a robot has at that mo
   over the frames a decision of it covers: ground truth a robot does not have, the most a
   feature of how each detector has done lately could carry; with no such frame yet, its
   mean on the training sequences), and ``hindsight-all`` that value at the decision frame
-  itself (foresight of every choice's own outcome), both as 255 x the AP.
+  itself (foresight of every choice's own outcome), both as 255 x the AP;
+* ``true-sizes``, a yardstick from the table's ground truth: the frame's boxes that count
+  (not ignore regions) under 12, 12-24, 24-48 and over 48 px tall, and in all, 16 x each
+  count clipped to 255 (a perfect sensor of the scene's make-up by size).
 
 For each, the linear learner (``train --learner linear``'s fit: the probe with squares,
 policy iteration on the training sequences, its round picked on the validation ones) is
@@ -43,8 +46,8 @@ Jetson AGX Xavier profile).
 A one-number candidate takes the slot of the ``sharp`` feature (the env's decision state carries
 it as the sharpness that draws that plane value), so the learner, its squares and its
 per-previous-action weights treat it as they would a real feature; no code of the
-package changes. The per-detector yardsticks are appended as columns instead
-(``fit_probe``'s ``extra``), which the learner treats the same way.
+package changes. The per-detector yardsticks and ``true-sizes`` are appended as columns
+instead (``fit_probe``'s ``extra``), which the learner treats the same way.
 
     python examples/synthetic/feature_pilot.py --table build/demo-table.npz \\
         --data build/demo-data conf top small height lowconf lag speed accel
@@ -79,8 +82,12 @@ FROM_CONDITIONS = {
 FROM_GAPS = ("recent-gap", "hindsight-gap")
 #: the yardsticks with a column per detector, from the table's per-frame AP
 FROM_OWN = ("recent-all", "hindsight-all")
+#: the ground-truth yardstick's height bins in pixels (its columns: one per bin, and all)
+SIZE_BINS = (0.0, 12.0, 24.0, 48.0, float("inf"))
 RECENT_FRAMES = 10
-CANDIDATES = (*FROM_BOXES, *FROM_TAGS, *FROM_IMAGE, *FROM_CONDITIONS, *FROM_GAPS, *FROM_OWN)
+FROM_TRUTH = ("true-sizes",)
+COLUMNS = (*FROM_OWN, *FROM_TRUTH)  # the candidates given as extra columns
+CANDIDATES = (*FROM_BOXES, *FROM_TAGS, *FROM_IMAGE, *FROM_CONDITIONS, *FROM_GAPS, *COLUMNS)
 SMALL_PX = 24.0  # a box under this many pixels tall counts as small
 
 
@@ -171,6 +178,19 @@ def own_plane(
         out[:, d] = pilot["window_mean"](own[:, d], lo, hi)
     fill = own[fill_rows].mean(axis=0)
     return 255 * np.where(np.isnan(out), fill[None, :], out)
+
+
+def size_counts(table: Any) -> np.ndarray:
+    """``true-sizes`` (rows, bins + 1): each frame's ground-truth boxes that count, by
+    height in :data:`SIZE_BINS`, and in all; 16 x the count, clipped to 255."""
+    out = np.zeros((table.num_frames, len(SIZE_BINS)))
+    for r in range(table.num_frames):
+        gt = table.gt(r)
+        keep = ~np.asarray(gt.ignore, bool)
+        h = (gt.xyxy[:, 3] - gt.xyxy[:, 1])[keep]
+        out[r, :-1] = np.histogram(h, bins=SIZE_BINS)[0]
+        out[r, -1] = keep.sum()
+    return np.minimum(255.0, 16 * out)
 
 
 def frame_tags(data: Path, table: Any, tag: str) -> np.ndarray:
@@ -362,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     values = {
         f: candidate_values(f, table, args.data, read)
         for f in args.features
-        if f not in (*FROM_GAPS, *FROM_OWN)
+        if f not in (*FROM_GAPS, *COLUMNS)
     }
     train_rows = np.concatenate(
         [np.arange(q.start, q.start + q.length) for q in table.sequences if q.name in train]
@@ -397,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
                 covered = [1 + probe.blocked(probe.names.index(n)) for n in table.detector_names]
                 cols = own_plane(f, table, setting, covered, train_rows, args.recent)
                 got = fit(setting, None, lambda keys, cols=cols: cols[keys[:, 0]])
+            elif f in FROM_TRUTH:
+                sizes = size_counts(table)
+                got = fit(setting, None, lambda keys, cols=sizes: cols[keys[:, 0]])
             else:
                 got = fit(setting, values[f])
             rows.append(["", f"+ {f}", f"{got:.4f}", f"{got - base:+.4f}"])
