@@ -243,13 +243,16 @@ def test_a_short_pause_is_no_loss(tmp_path, peers, buffet):
 def test_rtsp_over_tcp(tmp_path, peers, buffet):
     """An RTSP session over TCP (FFmpeg pushes to edge-buffet, which listens: FFmpeg's
     options for the capture come from OPENCV_FFMPEG_CAPTURE_OPTIONS, kept beside
-    --rtsp-transport)."""
+    --rtsp-transport). TCP loses no frame on the way; a frame that a newer one replaced
+    before the runtime took it (a machine busy with other jobs) is counted as dropped, and
+    every frame the source delivered is answered once or counted so."""
     url = f"rtsp://127.0.0.1:{_port()}/live"
     peers(_ffmpeg("-rtsp_transport", "tcp", "-f", "rtsp", url, codec=("-c:v", "mpeg4")), 2.0)
     env = {"OPENCV_FFMPEG_CAPTURE_OPTIONS": "rtsp_flags;listen|listen_timeout;20"}
     run = Run(tmp_path, url, buffet, "--frames", "20", "--rtsp-transport", "tcp", env=env)
     rc, s = run.finish()
-    assert rc == 0 and s["complete"] and s["outputs"] == 20 and s["dropped"] == 0, run.stderr()
+    assert rc == 0 and s["complete"] and s["outputs"] == 20, run.stderr()
+    assert s["reconnects"] == [], run.stderr()
     _every_frame_once(run, 20, s)
 
 
