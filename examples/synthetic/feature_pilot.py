@@ -60,6 +60,7 @@ The default split is ``run.sh``'s (40 training, 16 validation sequences).
 from __future__ import annotations
 
 import argparse
+import functools
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -107,6 +108,27 @@ def box_value(feature: str, scores: np.ndarray, xyxy: np.ndarray) -> float:
     return min(255.0, 16 * float((scores < 0.5).sum()))  # lowconf
 
 
+@functools.cache
+def _pilot() -> dict[str, Any]:
+    """contrast_pilot.py's names (its sequence window and window mean), loaded once."""
+    import runpy
+
+    return runpy.run_path(str(Path(__file__).with_name("contrast_pilot.py")))
+
+
+def held_mean(table: Any, setting: str, detector: int, covered: int) -> np.ndarray:
+    """At each row, the mean AP at ``setting`` of ``detector``'s prediction of that frame
+    held over the ``covered`` frames from it (1 + the frames a decision of it blocks), cut
+    to the row's sequence."""
+    _, last, _ = _pilot()["sequence_window"](table, 0, covered - 1)
+    return np.array(
+        [
+            np.mean([table.ap(detector, r, e, setting) for e in range(r, int(last[r]) + 1)])
+            for r in range(table.num_frames)
+        ]
+    )
+
+
 def gap_plane(
     feature: str,
     table: Any,
@@ -119,21 +141,16 @@ def gap_plane(
     for the detectors ``pair`` (A, B); ``covered``: the frames a decision of A covers
     (1 + the frames it blocks); ``recent``: the frames before a decision that
     ``recent-gap`` averages. A sequence's first frame has no recent frames: 128."""
-    import runpy
-
-    pilot = runpy.run_path(str(Path(__file__).with_name("contrast_pilot.py")))
+    pilot = _pilot()
     a, b = table.detector(pair[0]), table.detector(pair[1])
     fresh = table.ap_cache[table.setting(setting), :, :, 0]
     if feature == "recent-gap":  # the window ends the row before: empty at a start
         lo, hi, _ = pilot["sequence_window"](table, recent, -1)
         diff = np.nan_to_num(pilot["window_mean"](fresh[a] - fresh[b], lo, hi), nan=0.0)
-    else:
+    else:  # A held over its decision's frames against B's fresh AP on the same frames
         _, last, _ = pilot["sequence_window"](table, 0, covered - 1)
-        diff = np.zeros(table.num_frames)
-        for r in range(table.num_frames):
-            ahead = range(r, int(last[r]) + 1)
-            held = np.mean([table.ap(a, r, e, setting) for e in ahead])
-            diff[r] = held - float(np.mean(fresh[b, ahead.start : ahead.stop]))
+        ahead = [float(np.mean(fresh[b, r : int(last[r]) + 1])) for r in range(table.num_frames)]
+        diff = held_mean(table, setting, a, covered) - np.array(ahead)
     return np.clip(128 + 255 * diff, 0, 255)
 
 
@@ -141,15 +158,7 @@ def own_values(table: Any, setting: str, covered: list[int]) -> np.ndarray:
     """(rows, detectors): at each row, the mean AP at ``setting`` of each detector's
     prediction of that frame held over the ``covered[d]`` frames from it (1 + the frames
     a decision of it blocks), cut to the row's sequence."""
-    import runpy
-
-    pilot = runpy.run_path(str(Path(__file__).with_name("contrast_pilot.py")))
-    out = np.zeros((table.num_frames, len(covered)))
-    for d, c in enumerate(covered):
-        _, last, _ = pilot["sequence_window"](table, 0, c - 1)
-        for r in range(table.num_frames):
-            out[r, d] = np.mean([table.ap(d, r, e, setting) for e in range(r, int(last[r]) + 1)])
-    return out
+    return np.stack([held_mean(table, setting, d, c) for d, c in enumerate(covered)], axis=1)
 
 
 def own_plane(
@@ -159,18 +168,17 @@ def own_plane(
     covered: list[int],
     fill_rows: np.ndarray,
     recent: int = RECENT_FRAMES,
+    own: np.ndarray | None = None,
 ) -> np.ndarray:
     """A :data:`FROM_OWN` yardstick (rows, detectors), 255 x the AP: ``hindsight-all``
     :func:`own_values` at the row itself, ``recent-all`` their mean over the rows r' from
     ``recent`` before the row whose covered frames all lie before it (r' + covered - 1 <
     row); where there is none, the mean of :func:`own_values` over ``fill_rows`` (the
-    training sequences' rows)."""
-    import runpy
-
-    own = own_values(table, setting, covered)
+    training sequences' rows). ``own``: those values if already computed."""
+    own = own_values(table, setting, covered) if own is None else own
     if feature == "hindsight-all":
         return 255 * own
-    pilot = runpy.run_path(str(Path(__file__).with_name("contrast_pilot.py")))
+    pilot = _pilot()
     out = np.zeros_like(own)
     for d, c in enumerate(covered):
         lo, hi, _ = pilot["sequence_window"](table, recent, -c)
@@ -398,27 +406,25 @@ def main(argv: list[str] | None = None) -> int:
         _, history = fit_probe(env_of(train), env_of(val), squares=True, spec=obs, extra=extra)
         return max(r.val_ap for r in history)
 
+    sizes = size_counts(table) if any(f in FROM_TRUTH for f in args.features) else None
     rows: list[list[object]] = []
     for setting in settings:
         base = fit(setting, None)
         rows.append([setting, "none+state", f"{base:.4f}", ""])
+        probe = BuffetEnv(table, prof, None, setting, sequences=train, observation="none+prev")
+        # the frames a decision of each table detector covers
+        covered = [1 + probe.blocked(probe.names.index(n)) for n in table.detector_names]
+        own = None  # own_values at this setting, once for both FROM_OWN yardsticks
         for f in args.features:
             if f in FROM_GAPS:
-                probe = BuffetEnv(
-                    table, prof, None, setting, sequences=train, observation="none+prev"
-                )
-                covered = 1 + probe.blocked(table.detector(pair[0]))
-                plane = gap_plane(f, table, setting, (pair[0], pair[1]), covered, args.recent)
+                a = covered[table.detector(pair[0])]
+                plane = gap_plane(f, table, setting, (pair[0], pair[1]), a, args.recent)
                 got = fit(setting, lambda key, plane=plane: float(plane[key[0]]))
             elif f in FROM_OWN:
-                probe = BuffetEnv(
-                    table, prof, None, setting, sequences=train, observation="none+prev"
-                )
-                covered = [1 + probe.blocked(probe.names.index(n)) for n in table.detector_names]
-                cols = own_plane(f, table, setting, covered, train_rows, args.recent)
+                own = own_values(table, setting, covered) if own is None else own
+                cols = own_plane(f, table, setting, covered, train_rows, args.recent, own)
                 got = fit(setting, None, lambda keys, cols=cols: cols[keys[:, 0]])
-            elif f in FROM_TRUTH:
-                sizes = size_counts(table)
+            elif sizes is not None and f in FROM_TRUTH:
                 got = fit(setting, None, lambda keys, cols=sizes: cols[keys[:, 0]])
             else:
                 got = fit(setting, values[f])
