@@ -945,6 +945,50 @@ def test_more_drives_appends_policy_training_drives_after_the_demo_presets():
         assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.lidar, b.lidar)
     with pytest.raises(InputError, match="--cycles must be >= 1, got 0"):
         more(0)
+    det = more(1, split="detector-train")  # drives whose conditions the seed draws
+    assert det.splits[base.sequences :] == ("detector-train",) * n
+    assert det.conditions[: base.sequences] == base.conditions
+    assert det.conditions[base.sequences :] == (None,) * n
+    with pytest.raises(InputError, match="--split must be one of policy-train, detector-train"):
+        more(1, split="test")
+
+
+def test_swap_detectors_replaces_one_detectors_columns_and_checks_the_frames():
+    """examples/synthetic/swap_detectors.py: a table of one detector, rebuilt on the same
+    frames, replaces that detector's predictions and AP in the full table; the other
+    detector stays as it was, and tables of other frames or names are refused."""
+    import runpy
+    from pathlib import Path
+
+    from edge_buffet.core.errors import InputError
+
+    script = Path(__file__).parents[1] / "examples" / "synthetic" / "swap_detectors.py"
+    swap = runpy.run_path(str(script))["swap"]
+    base, ds = _drive(("a", "b"), with_dataset=True)
+    exact = {
+        s.name: tuple(Detections(f.gt.xyxy, [0.9], [0]) for f in s.frames) for s in ds.sequences
+    }
+    new = PredictionTable.build(ds, [PredictionSet("fast", "rgb", exact)], max_age=3, images=False)
+    got = swap(base, new)
+    fast, slow = base.detector("fast"), base.detector("slow")
+    assert got.detector_names == base.detector_names
+    assert got.ap_cache[:, fast, :, 0] == pytest.approx(1)  # now exact on every fresh frame
+    assert base.ap_cache[:, fast, :, 0].max() < 1  # it was 3 px off
+    assert np.array_equal(got.ap_cache[:, slow], base.ap_cache[:, slow], equal_nan=True)
+    assert np.array_equal(got.pred_rows[fast].fields["xyxy"], new.pred_rows[0].fields["xyxy"])
+    # past the cached ages, from the swapped predictions (a stop's frames: the box stands)
+    assert base.ap("fast", 14, 20, "AP@0.7") == 0.0  # 3 px off a 30 px box: IoU 0.68
+    assert got.ap("fast", 14, 20, "AP@0.7") == pytest.approx(1)
+    with pytest.raises(InputError, match="the tables differ in sequences"):
+        swap(base, _drive(("a", "c")))
+    other = PredictionTable.build(ds, [PredictionSet("mid", "rgb", exact)], max_age=3, images=False)
+    with pytest.raises(InputError, match="detector 'mid' of the second table is not in the first"):
+        swap(base, other)
+    lidar = PredictionTable.build(
+        ds, [PredictionSet("fast", "lidar", exact)], max_age=3, images=False
+    )
+    with pytest.raises(InputError, match="detector 'fast' is lidar in the second table"):
+        swap(base, lidar)
 
 
 def test_feature_pilot_own_values_hold_each_detectors_prediction_over_its_decision():

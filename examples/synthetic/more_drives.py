@@ -16,6 +16,12 @@ apply, and the table of the new sequences merges with the demo table:
         --train "$(printf 'policy-train-%03d,' $(seq 16 31) $(seq 56 79) $(seq 88 127))"
 
 (the validation sequences stay ``run.sh``'s: 48-55 and 80-87; no test sequence changes).
+
+``--split detector-train`` appends detector-training drives instead (conditions drawn
+from the seed, as the preset's first 16), for detectors trained on more frames:
+
+    python examples/synthetic/more_drives.py --split detector-train --cycles 6 \\
+        --out build/det-data   # 48 more, 64 in all
 """
 
 from __future__ import annotations
@@ -24,23 +30,29 @@ import argparse
 from dataclasses import replace
 from typing import Any
 
+SPLITS = ("policy-train", "detector-train")
 
-def more_drives(cycles: int, seed: int = 0) -> Any:
-    """The demo preset's :class:`~edge_buffet.data.synth.SynthConfig` with ``cycles`` more
-    cycles of its planned mixes appended as ``policy-train`` sequences."""
+
+def more_drives(cycles: int, seed: int = 0, split: str = "policy-train") -> Any:
+    """The demo preset's :class:`~edge_buffet.data.synth.SynthConfig` with ``cycles`` x 8
+    more sequences appended: for ``policy-train`` cycles of its planned mixes, for
+    ``detector-train`` drives whose conditions the seed draws (as the preset's first 16)."""
     from edge_buffet.core.errors import InputError
     from edge_buffet.data import synth
 
     if cycles < 1:
         raise InputError(f"--cycles must be >= 1, got {cycles}")
+    if split not in SPLITS:
+        raise InputError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
     cfg = synth.preset("demo", seed)
     n = cycles * len(synth.DEMO_PLAN)
     assert cfg.conditions is not None  # the demo preset plans its mixes
+    added = synth.DEMO_PLAN * cycles if split == "policy-train" else (None,) * n
     return replace(
         cfg,
         sequences=cfg.sequences + n,
-        splits=cfg.splits + ("policy-train",) * n,
-        conditions=cfg.conditions + synth.DEMO_PLAN * cycles,
+        splits=cfg.splits + (split,) * n,
+        conditions=cfg.conditions + added,
     )
 
 
@@ -48,12 +60,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=5, help="cycles of 8 drives (default 5)")
     ap.add_argument("--seed", type=int, default=0, help="the preset's seed (default 0)")
+    ap.add_argument(
+        "--split", default="policy-train", help="the added drives' split (default policy-train)"
+    )
     ap.add_argument("--out", required=True, help="an empty folder for the data set")
     args = ap.parse_args(argv)
 
     from edge_buffet.data import synth
 
-    cfg = more_drives(args.cycles, args.seed)
+    cfg = more_drives(args.cycles, args.seed, args.split)
     synth.write_dataset(cfg, args.out)
     print(f"wrote {args.out}: {cfg.sequences} sequences of {cfg.frames} frames")
     return 0
