@@ -606,6 +606,10 @@ def test_contrast_pilot_reports_validation_shares_that_follow_the_scaling(tmp_pa
     assert json.loads(capsys.readouterr().out)["scenarios"]["none"]["AP@0.5:0.95"][
         "conditions"
     ] == pytest.approx(plain["conditions"])
+    table.conditions.clear()  # no condition tags at all
+    table.save(tmp_path / "t.npz")
+    with pytest.raises(InputError, match=r"t\.npz: its frames carry no condition tags"):
+        main_fn(args)
 
 
 def _feature_pilot():

@@ -397,9 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     names = list(base.detector_names)
     modality_of = {d.name: d.modality for d in base.detectors}
     train, val, _ = split_sequences(base, args.train.split(","), args.val.split(","))
-    if condition_cells(base.conditions, CONDITION_CELLS) is None or (
-        "lighting" not in base.conditions
-    ):
+    if "lighting" not in base.conditions:  # (then the default groups hold it at least)
         raise InputError(f"{args.table}: its frames carry no condition tags")
     cells = {}
     for text in args.groups or [",".join(g for g in CONDITION_CELLS if g in base.conditions)]:
