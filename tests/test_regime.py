@@ -976,6 +976,10 @@ def test_swap_detectors_replaces_one_detectors_columns_and_checks_the_frames():
     got = swap(base, new)
     fast, slow = base.detector("fast"), base.detector("slow")
     assert got.detector_names == base.detector_names
+    base.meta["source"], new.meta["source"] = "portfolio:all.yaml", "portfolio:fast.yaml"
+    got = swap(base, new)
+    assert got.meta["source"] == "portfolio:all.yaml; fast from portfolio:fast.yaml"
+    assert base.meta["source"] == "portfolio:all.yaml"  # the first table is left as it was
     assert got.ap_cache[:, fast, :, 0] == pytest.approx(1)  # now exact on every fresh frame
     assert base.ap_cache[:, fast, :, 0].max() < 1  # it was 3 px off
     assert np.array_equal(got.ap_cache[:, slow], base.ap_cache[:, slow], equal_nan=True)

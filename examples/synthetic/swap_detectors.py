@@ -11,7 +11,10 @@ just them, under the names they replace, then swap their columns into the full t
 
 Both tables must hold the same sequences, frames, ground truth, IoU settings and max
 age (checked); each detector of the second replaces the first's of the same name, and
-the rest stay as they are.
+the rest stay as they are; the table's source says which came from where. Built in
+halves this way, the demo buffet of 64 detector-training drives (README, *A buffet
+trained on four times the frames*) gave the same table as one build with its whole
+portfolio, array for array.
 """
 
 from __future__ import annotations
@@ -60,7 +63,16 @@ def swap(base: Any, new: Any) -> Any:
             )
         detectors[i], preds[i] = info, new.pred_rows[j]
         ap[:, i] = new.ap_cache[:, j]
-    return replace(base, detectors=tuple(detectors), pred_rows=tuple(preds), ap_cache=ap, _extra={})
+    swapped = ", ".join(d.name for d in new.detectors)
+    source = f"{base.meta.get('source', '?')}; {swapped} from {new.meta.get('source', '?')}"
+    return replace(
+        base,
+        detectors=tuple(detectors),
+        pred_rows=tuple(preds),
+        ap_cache=ap,
+        meta={**base.meta, "source": source},
+        _extra={},
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
