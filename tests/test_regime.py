@@ -962,6 +962,7 @@ def test_swap_detectors_replaces_one_detectors_columns_and_checks_the_frames():
     frames, replaces that detector's predictions and AP in the full table; the other
     detector stays as it was, and tables of other frames or names are refused."""
     import runpy
+    from dataclasses import replace
     from pathlib import Path
 
     from edge_buffet.core.errors import InputError
@@ -973,11 +974,10 @@ def test_swap_detectors_replaces_one_detectors_columns_and_checks_the_frames():
         s.name: tuple(Detections(f.gt.xyxy, [0.9], [0]) for f in s.frames) for s in ds.sequences
     }
     new = PredictionTable.build(ds, [PredictionSet("fast", "rgb", exact)], max_age=3, images=False)
+    base.meta["source"], new.meta["source"] = "portfolio:all.yaml", "portfolio:fast.yaml"
     got = swap(base, new)
     fast, slow = base.detector("fast"), base.detector("slow")
     assert got.detector_names == base.detector_names
-    base.meta["source"], new.meta["source"] = "portfolio:all.yaml", "portfolio:fast.yaml"
-    got = swap(base, new)
     assert got.meta["source"] == "portfolio:all.yaml; fast from portfolio:fast.yaml"
     assert base.meta["source"] == "portfolio:all.yaml"  # the first table is left as it was
     assert got.ap_cache[:, fast, :, 0] == pytest.approx(1)  # now exact on every fresh frame
@@ -989,6 +989,9 @@ def test_swap_detectors_replaces_one_detectors_columns_and_checks_the_frames():
     assert got.ap("fast", 14, 20, "AP@0.7") == pytest.approx(1)
     with pytest.raises(InputError, match="the tables differ in sequences"):
         swap(base, _drive(("a", "c")))
+    looser = replace(new, thresholds=tuple(t - 0.05 for t in new.thresholds))
+    with pytest.raises(InputError, match="the tables differ in IoU settings"):
+        swap(base, looser)  # the same names, other thresholds
     other = PredictionTable.build(ds, [PredictionSet("mid", "rgb", exact)], max_age=3, images=False)
     with pytest.raises(InputError, match="detector 'mid' of the second table is not in the first"):
         swap(base, other)

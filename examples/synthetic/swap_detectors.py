@@ -37,7 +37,11 @@ def swap(base: Any, new: Any) -> Any:
 
     same("sequences", [s.name for s in base.sequences], [s.name for s in new.sequences])
     same("classes", list(base.classes.names), list(new.classes.names))
-    same("IoU settings", base.settings, new.settings)
+    same(
+        "IoU settings",
+        [(n, t.tolist()) for n, t in zip(base.settings, base.thresholds, strict=True)],
+        [(n, t.tolist()) for n, t in zip(new.settings, new.thresholds, strict=True)],
+    )
     same("max age", base.max_age, new.max_age)
     same("frame indices", base.frame_index.tolist(), new.frame_index.tolist())
     same("ground-truth rows", base.gt_rows.offsets.tolist(), new.gt_rows.offsets.tolist())
