@@ -922,7 +922,7 @@ def test_flicker_is_each_frames_ap_minus_its_neighbours_mean_by_motion(tmp_path,
 
 def test_more_drives_appends_policy_training_drives_after_the_demo_presets():
     """examples/synthetic/more_drives.py: N more cycles of the planned mixes, as
-    policy-train sequences after the preset's 88; the preset's own sequences keep their
+    policy-train sequences after the preset's 136; the preset's own sequences keep their
     splits and mixes, and each sequence's first frame renders as the preset renders it."""
     import runpy
     from dataclasses import replace
@@ -935,7 +935,7 @@ def test_more_drives_appends_policy_training_drives_after_the_demo_presets():
     more = runpy.run_path(str(script))["more_drives"]
     base, cfg = synth.preset("demo"), more(2)
     n = len(synth.DEMO_PLAN)
-    assert cfg.sequences == base.sequences + 2 * n == 104
+    assert cfg.sequences == base.sequences + 2 * n == 152
     assert cfg.splits[: base.sequences] == base.splits
     assert cfg.splits[base.sequences :] == ("policy-train",) * 2 * n
     assert cfg.conditions[: base.sequences] == base.conditions
@@ -944,7 +944,7 @@ def test_more_drives_appends_policy_training_drives_after_the_demo_presets():
     old = [f for f in synth.generate(replace(base, **small)) if f.index == 0]
     new = [f for f in synth.generate(replace(cfg, **small)) if f.index == 0]
     assert [f.sequence for f in new[: len(old)]] == [f.sequence for f in old]
-    assert new[90].sequence == "policy-train-090"
+    assert new[140].sequence == "policy-train-140"
     for a, b in zip(old[::29], new[::29], strict=False):
         assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.lidar, b.lidar)
     with pytest.raises(InputError, match="--cycles must be >= 1, got 0"):

@@ -201,11 +201,12 @@ def test_demo_preset_splits_hold_every_light():
         assert {c.weather for c in conds if c} == {"clear", "fog", "rain"}
         assert any(c.glare for c in conds if c) and any(c.tunnels for c in conds if c)
     train = [c for c, s in zip(cfg.conditions, cfg.splits, strict=True) if s == "detector-train"]
-    assert train == [None] * 16  # drawn from the seed
+    assert train == [None] * 64  # drawn from the seed: 16 first, 48 appended last
+    assert cfg.splits[:16] + cfg.splits[88:] == ("detector-train",) * 64
     # the 40 policy-train sequences appended after the test ones hold each planned mix
     # five times, once in every block of 8 (the synthetic example trains on 16-31 and
     # 56-79 and validates on 48-55 and 80-87)
-    assert cfg.splits[48:] == ("policy-train",) * 40 and len(cfg.splits) == 88
+    assert cfg.splits[48:88] == ("policy-train",) * 40 and len(cfg.splits) == 136
     for block in range(48, 88, 8):
         assert cfg.conditions[block : block + 8] == cfg.conditions[16:24]
 

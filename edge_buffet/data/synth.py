@@ -324,19 +324,23 @@ def preset(name: str, seed: int = 0) -> SynthConfig:
         # policy-training sequences, one per mix (48-55: examples/synthetic validates on
         # them, so validation holds every mix), then 32 more, four per mix (56-87: with
         # 24 sequences the learned policies won on validation and lost on test, so they
-        # get more drives to learn from and to be validated on); each block appended
-        # leaves the sequences before it byte for byte as they were. An 8-beam lidar (a
-        # low-cost 8-layer sensor; with 16 beams the big lidar model matched big RGB by
-        # day and beat it overall, where the camera leads in the paper's Table I: see the
-        # README); RGB as JPEG keeps the 10,560 frames near 650 MB.
+        # get more drives to learn from and to be validated on), then 48 more
+        # detector-training sequences with drawn conditions (88-135: with detectors
+        # trained on 16 drives the linear learner closed 28-41 % of the best-single-to-
+        # oracle gap on validation, on 64 drives 33-48 %; examples/synthetic/README.md);
+        # each block appended leaves the sequences before it byte for byte as they were.
+        # An 8-beam lidar (a low-cost 8-layer sensor; with 16 beams the big lidar model
+        # matched big RGB by day and beat it overall, where the camera leads in the
+        # paper's Table I: see the README); RGB as JPEG keeps the 16,320 frames near 1.1 GB.
         n_plan = len(DEMO_PLAN)
         splits = (
             ("detector-train",) * 16
             + ("policy-train",) * 2 * n_plan
             + ("test",) * 2 * n_plan
             + ("policy-train",) * 5 * n_plan
+            + ("detector-train",) * 6 * n_plan
         )
-        plan: tuple[Conditions | None, ...] = (None,) * 16 + DEMO_PLAN * 9
+        plan: tuple[Conditions | None, ...] = (None,) * 16 + DEMO_PLAN * 9 + (None,) * 6 * n_plan
         return SynthConfig(
             len(splits),
             120,

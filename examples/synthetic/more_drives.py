@@ -1,27 +1,27 @@
 """Would more training drives help the policies? The demo data with more of them.
 
 Writes the demo preset's data set (``dataset synth --preset demo``) with N more cycles of
-its 8 planned condition mixes appended as ``policy-train`` sequences (88 onwards): every
+its 8 planned condition mixes appended as ``policy-train`` sequences (136 onwards): every
 sequence before them is byte for byte as the preset writes it (each sequence draws from
 its own seed), so the committed buffet's detectors, trained on ``detector-train``, still
 apply, and the table of the new sequences merges with the demo table:
 
     python examples/synthetic/more_drives.py --cycles 5 --out build/more-data   # ~7 min
-    SEQS=$(printf 'policy-train-%03d,' $(seq 88 127)); SEQS=${SEQS%,}
+    SEQS=$(printf 'policy-train-%03d,' $(seq 136 175)); SEQS=${SEQS%,}
     edge-buffet table build --portfolio edge_buffet/assets/demo/portfolio.yaml \\
         --data build/more-data --sequences "$SEQS" --out build/more-table.npz   # ~10 min
     edge-buffet table merge build/demo-table.npz build/more-table.npz \\
         --out build/demo-table-more.npz
     python examples/synthetic/contrast_pilot.py --table build/demo-table-more.npz \\
-        --train "$(printf 'policy-train-%03d,' $(seq 16 31) $(seq 56 79) $(seq 88 127))"
+        --train "$(printf 'policy-train-%03d,' $(seq 16 31) $(seq 56 79) $(seq 136 175))"
 
 (the validation sequences stay ``run.sh``'s: 48-55 and 80-87; no test sequence changes).
 
 ``--split detector-train`` appends detector-training drives instead (conditions drawn
-from the seed, as the preset's first 16), for detectors trained on more frames:
+from the seed, as the preset's 64), for detectors trained on more frames:
 
     python examples/synthetic/more_drives.py --split detector-train --cycles 6 \\
-        --out build/det-data   # 48 more, 64 in all
+        --out build/det-data   # 48 more, 112 in all
 """
 
 from __future__ import annotations
