@@ -49,9 +49,9 @@ evaluate: $(VENV)/.runtime-installed
 	    --policy examples/kitti/policy-0.7.onnx --out $(OUT)/kitti-evaluate
 
 # Rebuild the bundled demo buffet from scratch: synthetic data, four detectors, ONNX
-# export with parity, the demo table and the model card: about 110 min alone on the 2-core
-# AMD EPYC VM (2026-12-18: data 6, four trainings 85, exports 1, the 72-sequence table
-# about 18; see the model card).
+# export with parity, the demo table and the model card: about 85 min on the 2-core AMD
+# EPYC VM (2026-12-25: data 5, four trainings 59, exports 1, the 72-sequence table 18;
+# see the model card).
 demo-assets: $(VENV)/.dev-installed
 	bash export/demo_assets.sh
 	bash export/demo_card.sh

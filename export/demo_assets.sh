@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Rebuild the bundled demo buffet from scratch: data, four detectors, ONNX export with
-# parity, and the model card. `make demo-assets` runs this. Alone on the 2-core AMD EPYC VM
-# (2026-12-18) it took about 110 min: the data 6, the four trainings 85 (big RGB 43, big
-# lidar 19, small RGB 18, small lidar 5), the exports 1, the table about 18 (15 of its 72
-# sequences timed alone at 14.7 s each, the rest beside a CI run). The committed
-# buffet's trainings took 173 min beside other jobs (see the model card). The big
+# parity, and the model card. `make demo-assets` runs this. On the 2-core AMD EPYC VM
+# (2026-12-25, the committed buffet) it took about 85 min: the data 5 (136 sequences), the
+# four trainings 59 on the 64 detector-train sequences (big RGB 27, big lidar 13, small
+# RGB 14, small lidar 5), the exports 1, the table of the 72 policy-train and test
+# sequences 18 (export/demo_card.sh). The big
 # models are ResNet-18 at 3/8 width (resnet18-fpn-narrow), the small ones at 1/4 width
 # (resnet18-fpn-slim; the FBNet-C x0.5 of the zoo learned about three times slower here)
 # on frames they shrink to 0.4 of their size first
