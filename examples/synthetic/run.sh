@@ -22,12 +22,13 @@
 #   LEARNERS=guided-rollout TRAIN_ONLY=1 bash examples/synthetic/run.sh; wait   # then select
 #   bash examples/synthetic/run.sh                  # and evaluate (finished runs are skipped)
 # The lighting heuristic's pair (big lidar when dark, small RGB when bright) was chosen on
-# the 56 training and validation sequences of the wet-glass world (2026-12-24; the same
-# pair won on the dry world, 2026-12-18), each pair's threshold tuned there: AP@0.7 / 0.5 /
-# 0.5:0.95 0.177 / 0.340 / 0.159, against 0.176 / 0.335 / 0.158 for the big pair, 0.173 /
-# 0.308 / 0.151 for the small pair and 0.175 / 0.307 / 0.151 for small lidar when dark and
-# big RGB when bright; the best single there is big RGB at AP@0.7 and AP@0.5:0.95 (0.175,
-# 0.151; small RGB 0.151 too) and big lidar at AP@0.5 (0.334) (`evaluate --sequences
+# the 56 training and validation sequences of the buffet trained on 64 drives (2026-12-25;
+# the same pair won for the buffets before it, 2026-12-18 and -24), each pair's threshold
+# tuned there: AP@0.7 / 0.5 / 0.5:0.95 0.232 / 0.375 / 0.197, against 0.222 / 0.370 /
+# 0.191 for the big pair, 0.223 / 0.356 / 0.190 for the small pair (its tuned threshold
+# never switches: small RGB alone) and 0.203 / 0.350 / 0.179 for small lidar when dark and
+# big RGB when bright; the best single there is small RGB at AP@0.7 and AP@0.5:0.95
+# (0.223, 0.190) and small RGB and big lidar at AP@0.5 (0.356 each) (`evaluate --sequences
 # "$TRAIN,$VAL" --probe-train "$TRAIN,$VAL" --no-probe --lighting DARK,BRIGHT`). The
 # ablation has one pair.
 # GUIDED_ROUNDS sets the guided learners' rounds (DAgger or policy iteration; default 3),
