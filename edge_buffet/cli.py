@@ -348,6 +348,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         probe_train=probe,
         probe_squares=args.probe_squares,
         lighting_train=rest,
+        bootstrap=args.bootstrap,
     )
     if manifest is not None:
         res["sweep"] = ev.sweep_rows(manifest, res)

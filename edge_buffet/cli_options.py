@@ -819,6 +819,15 @@ def evaluate(p: Args) -> None:
         "the probe also weighs each feature's square, so one feature can send both its ends "
         "to one detector (the darkest frames and a low sun's glare both to lidar)",
     )
+    p.add_argument(
+        "--bootstrap",
+        type=int,
+        default=10_000,
+        metavar="N",
+        help="draws of a paired bootstrap over the evaluated sequences of each learned "
+        "policy's and the lighting heuristic's lead over the best single detector: a 90 %% "
+        "interval of the lead and of its share of the gap (default 10000; 0: none)",
+    )
 
 
 group("dataset", "convert datasets", "Convert datasets between layouts.")

@@ -135,18 +135,6 @@ def test_the_difference_to_the_best_single_and_its_bootstrap(world: World) -> No
     assert orc["policy"] == orc["oracle"] and orc["diff"] > 0
 
 
-def test_the_bootstrap_weighs_sequences_by_their_frames() -> None:
-    boot = runpy.run_path(str(SCRIPT))["bootstrap"]
-    frames = np.array([10.0, 30.0, 60.0])
-    same = boot(0.05 * frames, 0.1 * frames, frames, draws=500, seed=1)
-    assert same["diff"] == pytest.approx([0.05, 0.05])  # one per-frame difference: no spread
-    assert same["share"] == pytest.approx([0.5, 0.5]) and same["above_zero"] == 1
-    varied = boot(np.array([-1.0, 3.0, 6.0]), None, frames, draws=4000, seed=1)
-    assert varied["share"] is None
-    lo, hi = varied["diff"]
-    assert lo < 8 / 100 < hi  # the observed frame-weighted mean
-
-
 def test_main_prints_the_table_and_checks_it_against_results_json(
     world: World, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -72,6 +72,9 @@ class _Buffet:
     accounting: str
     extrapolation: str
     sequences: Sequence[str] | None
+    #: draws of the sequence bootstrap of each policy's lead (0: none; :mod:`.spread`)
+    draws: int = 0
+    seed: int = 0
 
     def env(self, setting: str, observation: str = "raster84") -> BuffetEnv:
         """The evaluated sequences at IoU ``setting``, seen as ``observation``."""
@@ -105,6 +108,7 @@ def evaluate(
     probe_train: Sequence[str] | str | None = None,
     probe_squares: bool = False,
     lighting_train: Sequence[str] | str | None = None,
+    bootstrap: int = 0,
 ) -> dict[str, Any]:
     """Results per policy and setting; ``lighting`` = (dark detector, bright detector).
 
@@ -117,9 +121,14 @@ def evaluate(
     are not evaluated, None for no probe row; ``probe_squares``: the probe also weighs each
     feature's square (:func:`edge_buffet.lab.learn.fit_probe`); ``lighting_train``: the
     sequences the lighting heuristic's threshold is tuned on, like ``probe_train`` (default:
-    ``probe_train``'s; with none that are not evaluated, the evaluated ones)."""
+    ``probe_train``'s; with none that are not evaluated, the evaluated ones);
+    ``bootstrap``: draws of a paired bootstrap over the evaluated sequences of the lead of
+    each learned policy and of the lighting heuristic over the best single detector
+    (:mod:`edge_buffet.lab.spread`; ``spread`` in the results, 0 for none)."""
+    if bootstrap < 0:
+        raise InputError(f"--bootstrap must be >= 0 draws, got {bootstrap}")
     names = list(detectors) if detectors else list(table.detector_names)
-    buffet = _Buffet(table, profile, names, accounting, extrapolation, sequences)
+    buffet = _Buffet(table, profile, names, accounting, extrapolation, sequences, bootstrap, seed)
     has_images = bool(np.isfinite(table.mean_pixel).all())
     regime = bool(table.conditions)
     out: dict[str, Any] = {
@@ -140,9 +149,11 @@ def evaluate(
             label, value = _lighting_row(buffet, env, lighting, pf, out, schedules, tune)
             res[label] = value
         res.update(_fitted_rows(buffet, env, probe_train, pf, out, regime, probe_squares))
-        res[ORACLE_ROW] = _oracle_row(env, pf, schedules, regime)
+        res[ORACLE_ROW] = _oracle_row(env, pf, schedules, regime or bootstrap > 0)
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
+        if bootstrap and "lighting" in pf["others"]:
+            _spread(buffet, env, out, f"lighting heuristic ({s})", pf, pf["others"]["lighting"])
     if probe_train is not None and "probe" not in out:
         out.setdefault("notes", []).append(
             "no probe row: it needs at least 2 training sequences that are not evaluated "
@@ -235,7 +246,7 @@ def _oracle_row(
     env: BuffetEnv, pf: dict[str, dict[str, np.ndarray]], schedules: Schedules, regime: bool
 ) -> float:
     """The hindsight oracle's mean per-frame AP on ``env``; records its schedule (and, with
-    ``regime``, its per-frame AP)."""
+    ``regime``, its per-frame AP: for the condition breakdown or the bootstrap)."""
     from edge_buffet.lab.regime import schedule_scores
 
     totals = [oracle(env, q) for q in range(len(env.seqs))]
@@ -314,6 +325,34 @@ def _learned_row(
         "usage": {n: float(c / max(1, counts.sum())) for n, c in zip(names, counts, strict=True)},
         "gap_closed": _gap_closed(out, s, float(value)),
     }
+    if buffet.draws:
+        _spread(buffet, env, out, label, per_frame[s], pf_learned)
+
+
+def _spread(
+    buffet: _Buffet,
+    env: BuffetEnv,
+    out: dict[str, Any],
+    label: str,
+    pf: dict[str, dict[str, np.ndarray]],
+    policy: np.ndarray,
+) -> None:
+    """``out["spread"][label]``: the lead of per-frame AP ``policy`` over the best single
+    at ``env``'s setting (the first of the buffet with the highest mean, as ``best_single``)
+    with its bootstrap over ``env``'s sequences (:func:`edge_buffet.lab.spread.lead_spread`)."""
+    from edge_buffet.lab.spread import lead_spread
+
+    s = env.setting_name
+    best = max(buffet.names, key=lambda n: out["rows"][n][s])
+    info = lead_spread(
+        policy,
+        pf["singles"][best],
+        pf["others"].get("oracle"),
+        [(q.start, q.length) for q in env.seqs],
+        buffet.draws,
+        buffet.seed,
+    )
+    out.setdefault("spread", {})[label] = {"setting": s, "best_single": best, **info}
 
 
 def _gap_closed(out: dict[str, Any], s: str, value: float) -> float:
@@ -557,6 +596,7 @@ def format_results(res: dict[str, Any]) -> str:
     for label, info in res.get("learned", {}).items():
         usage = ", ".join(f"{n} {100 * u:.0f}%" for n, u in info["usage"].items())
         text += f"\n{label}: usage {usage}; closes {100 * info['gap_closed']:.0f}% of the best-single-to-oracle gap"
+    text += spread_lines(res)
     line = conditions_line(res)
     if line:
         text += "\n" + line
@@ -569,6 +609,14 @@ def format_results(res: dict[str, Any]) -> str:
     if "sweep" in res:
         text += "\n\n" + format_sweep(res["sweep"])
     return text
+
+
+def spread_lines(res: dict[str, Any]) -> str:
+    """A line per policy with a bootstrap of its lead (``res["spread"]``), "" without."""
+    from edge_buffet.lab.spread import spread_text
+
+    spread = res.get("spread", {})
+    return "".join(f"\n{label}: {spread_text(info)}" for label, info in spread.items())
 
 
 def write_results(res: dict[str, Any], out: str | Path) -> list[Path]:
@@ -632,6 +680,38 @@ def markdown_results(res: dict[str, Any]) -> str:
         text += (
             "\nGap closed: (learned - best single detector) / (oracle - best single detector), "
             "at the policy's own IoU setting.\n"
+        )
+    spread = res.get("spread", {})
+    if spread:
+        first = next(iter(spread.values()))
+        text += (
+            "\nLead over the best single detector, with a paired bootstrap over the "
+            f"{first['sequences']} evaluated sequences ({first['draws']:,} draws: 90 % "
+            "intervals)\n\n"
+        )
+        text += markdown_table(
+            [
+                "policy",
+                "best single",
+                "lead",
+                "90 % interval",
+                "share of the gap, 90 %",
+                "ahead on",
+            ],
+            [
+                [
+                    label,
+                    info["best_single"],
+                    f"{info['lead']:+.3f}",
+                    "{:+.3f} to {:+.3f}".format(*info["diff"]),
+                    "-"
+                    if info["share"] is None
+                    else "{:.0f} to {:.0f} %".format(*(100 * v for v in info["share"])),
+                    f"{info['wins']} of {info['sequences']}"
+                    + (f" ({info['ties']} tied)" if info["ties"] else ""),
+                ]
+                for label, info in spread.items()
+            ],
         )
     line = conditions_line(res)
     if line:

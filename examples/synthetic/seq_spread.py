@@ -133,49 +133,6 @@ def check_rows(env: Any, sequence: int, rows: Any, where: str) -> list[int]:
     return actions
 
 
-def sequence_sums(env: Any, frame_ap: np.ndarray) -> np.ndarray:
-    """Per sequence of ``env``, the sum of ``frame_ap`` (one entry per table row) over its
-    frames."""
-    return np.array([float(np.sum(frame_ap[s.start : s.start + s.length])) for s in env.seqs])
-
-
-def bootstrap(
-    diff: np.ndarray,
-    gap: np.ndarray | None,
-    frames: np.ndarray,
-    draws: int = 10_000,
-    seed: int = 0,
-) -> dict[str, Any]:
-    """Paired bootstrap over sequences of the frame-weighted mean difference: ``diff`` holds
-    each sequence's summed per-frame difference (policy - best single), ``gap`` its summed
-    oracle - best single (None: no oracle), ``frames`` its frame count. Each draw takes
-    the sequences with replacement; returns the 5 and 95 % quantiles of the mean difference
-    and of its share of the gap (draws without a gap left out), and the share of draws with
-    a difference above 0."""
-    rng = np.random.default_rng(seed)
-    n = len(frames)
-    picks = rng.integers(0, n, size=(draws, n))
-    counts = np.zeros((draws, n))
-    np.add.at(counts, (np.arange(draws)[:, None], picks), 1.0)
-    d = counts @ diff / (counts @ frames)
-    out: dict[str, Any] = {
-        "draws": draws,
-        "seed": seed,
-        "diff": [float(v) for v in np.quantile(d, [0.05, 0.95])],
-        "above_zero": float(np.mean(d > 0)),
-        "share": None,
-        "no_gap_draws": 0,
-    }
-    if gap is not None:
-        g = counts @ gap
-        ok = g > 0
-        out["no_gap_draws"] = int(draws - ok.sum())
-        if ok.any():
-            share = (counts @ diff)[ok] / g[ok]
-            out["share"] = [float(v) for v in np.quantile(share, [0.05, 0.95])]
-    return out
-
-
 def spread(
     table: Any,
     profile: Any,
@@ -198,6 +155,7 @@ def spread(
     from edge_buffet.lab.env import BuffetEnv
     from edge_buffet.lab.oracle import run_policy
     from edge_buffet.lab.regime import schedule_scores
+    from edge_buffet.lab.spread import bootstrap, sequence_sums
     from edge_buffet.stream.policies import SinglePolicy
 
     check_label(schedules, label, where)
@@ -223,21 +181,22 @@ def spread(
         extrapolation=extrapolation,
         sequences=order,
     )
-    frames = np.array([float(s.length) for s in env.seqs])
+    spans = [(s.start, s.length) for s in env.seqs]
+    frames = np.array([float(n) for _, n in spans])
 
     def replayed(lab: str) -> np.ndarray:
         plans = [
             check_rows(env, i, schedules[lab].get(q), f"{where}: {lab!r}, sequence {q!r}")
             for i, q in enumerate(order)
         ]
-        return sequence_sums(env, schedule_scores(env, plans))
+        return sequence_sums(schedule_scores(env, plans), spans)
 
     policy = replayed(label)
     singles = {}
     for i, n in enumerate(names):
         pf = np.full(table.num_frames, np.nan)
         run_policy(env, SinglePolicy(i, n), pf)
-        singles[n] = sequence_sums(env, pf)
+        singles[n] = sequence_sums(pf, spans)
     oracle_label = f"oracle ({setting})"
     oracle = None
     if oracle_label in schedules and all(q in schedules[oracle_label] for q in order):
