@@ -821,7 +821,7 @@ def evaluate(p: Args) -> None:
     )
     p.add_argument(
         "--bootstrap",
-        type=int,
+        type=bounded(int, 0, 1_000_000, "--bootstrap"),
         default=10_000,
         metavar="N",
         help="draws of a paired bootstrap over the evaluated sequences of each learned "

@@ -131,5 +131,7 @@ def test_cli_evaluate_bootstraps_by_default(
     assert "lead " in capsys.readouterr().out
     assert cli_main([*args, "--bootstrap", "0"]) == 0
     assert "over the best single, 90 %" not in capsys.readouterr().out
-    assert cli_main([*args, "--bootstrap", "-3"]) == 2
-    assert "--bootstrap must be >= 0 draws, got -3" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:  # argparse's range check, one line
+        cli_main([*args, "--bootstrap", "-3"])
+    assert stop.value.code == 2
+    assert "--bootstrap must lie in [0, 1e+06], got '-3'" in capsys.readouterr().err
