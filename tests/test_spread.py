@@ -30,6 +30,21 @@ def test_the_bootstrap_weighs_sequences_by_their_frames() -> None:
         spread.bootstrap(np.array([]), None, np.array([]))
 
 
+def test_the_bootstrap_weighs_each_sequence_by_its_frames() -> None:
+    """10 frames 0.2 ahead, then two drives of 45 frames 0.1 behind: frame-weighted, a draw
+    is ahead only when it takes the short drive three times (1 in 27); a mean of the
+    sequences' means would be ahead whenever it takes it twice or more (7 in 27)."""
+    frames = np.array([10.0, 45.0, 45.0])
+    per_frame = np.array([0.2, -0.1, -0.1])
+    got = spread.bootstrap(per_frame * frames, None, frames, draws=20_000, seed=4)
+    assert got["above_zero"] == pytest.approx(1 / 27, abs=0.005)
+    assert got["diff"][0] == pytest.approx(-0.1)  # the two long drives alone
+    info = spread.lead_spread(
+        np.repeat(per_frame, [10, 45, 45]), np.zeros(100), None, [(0, 10), (10, 45), (55, 45)]
+    )
+    assert info["lead"] == pytest.approx((2 - 9) / 100) and info["wins"] == 1
+
+
 def test_the_draws_do_not_depend_on_how_they_are_chunked(monkeypatch: pytest.MonkeyPatch) -> None:
     rng = np.random.default_rng(5)
     diff, gap, frames = rng.normal(size=7), rng.uniform(1, 2, 7), rng.integers(50, 150, 7)
@@ -45,10 +60,17 @@ def test_the_lead_on_known_per_frame_ap_and_evaluate_with_nothing_to_bootstrap()
     'fast' one on the third."""
     table = _drives({"te-a": 6, "te-b": 6, "te-c": 21, "tr-d": 12})
     test = ["te-a", "te-b", "te-c"]
-    res = evaluate(table, _profile(), sequences=test, bootstrap=2000)
-    assert "spread" not in res  # no learned policy and no lighting heuristic to bootstrap
-    res = evaluate(table, _profile(), sequences=test, bootstrap=0)
-    assert "spread" not in res
+    # the lighting heuristic (slow when dark, fast when bright), tuned on these drives:
+    # slow on every frame, the best single, so it leads by exactly 0 on each drive
+    table.mean_pixel[:] = 200.0
+    table.mean_pixel[list(table.sequence("te-b").rows)] = 30.0
+    res = evaluate(table, _profile(), sequences=test, lighting=("slow", "fast"), bootstrap=500)
+    heur = res["spread"][f"lighting heuristic ({COCO})"]
+    assert heur["best_single"] == "slow" and heur["lead"] == 0 and heur["ties"] == 3
+    assert heur["diff"] == [0, 0] and heur["share"] == [0, 0] and heur["draws"] == 500
+    assert set(res["spread"]) == {f"lighting heuristic ({s})" for s in table.settings}
+    off = evaluate(table, _profile(), sequences=test, lighting=("slow", "fast"), bootstrap=0)
+    assert "spread" not in off and off["rows"] == res["rows"]
     with pytest.raises(InputError, match="--bootstrap must be >= 0 draws, got -1"):
         evaluate(table, _profile(), sequences=test, bootstrap=-1)
 
@@ -119,7 +141,30 @@ def test_evaluate_bootstraps_a_learned_policy(learned: Path) -> None:
     write_results(res, learned / "eval")
     assert '"spread"' in (learned / "eval" / "results.json").read_text()
     off = evaluate(table, _profile(), sequences=test, policies=[learned / "lin.onnx"])
-    assert "spread" not in off and "lead" not in format_results(off)  # the API's default
+    assert "spread" not in off and "over the best single, 90 %" not in format_results(off)
+
+
+def test_a_policy_named_as_evaluates_own_columns_gets_its_own(learned: Path) -> None:
+    """A policy saved as oracle.onnx neither takes the oracle's per-frame AP (the share of
+    the gap of every policy after it) nor another policy's of the same name."""
+    import shutil
+
+    from edge_buffet.data.table import PredictionTable
+
+    table = PredictionTable.load(learned / "t.npz")
+    (learned / "b").mkdir(exist_ok=True)
+    shutil.copy(learned / "lin.onnx", learned / "oracle.onnx")
+    shutil.copy(learned / "lin.onnx", learned / "b" / "lin.onnx")
+    pols = [learned / "oracle.onnx", learned / "lin.onnx", learned / "b" / "lin.onnx"]
+    res = evaluate(
+        table, _profile(), sequences=["te-a", "te-b", "te-c"], policies=pols, bootstrap=1000
+    )
+    want = [f"learned {n} ({COCO})" for n in ("oracle #2", "lin", "lin #2")]
+    assert list(res["learned"]) == want
+    one, *rest = (res["spread"][k] for k in want)
+    assert all(r == one for r in rest)  # the same policy: the same lead, interval, share
+    assert len({res["rows"][k][COCO] for k in want}) == 1
+    assert res["rows"]["oracle (hindsight bound)"][COCO] > res["rows"][want[0]][COCO]
 
 
 def test_cli_evaluate_bootstraps_by_default(
@@ -128,7 +173,7 @@ def test_cli_evaluate_bootstraps_by_default(
     args = ["evaluate", "--table", str(learned / "t.npz"), "--profile", str(learned / "p.yaml")]
     args += ["--sequences", "te-*", "--policy", str(learned / "lin.onnx"), "--no-probe"]
     assert cli_main(args) == 0
-    assert "lead " in capsys.readouterr().out
+    assert "over the best single, 90 % over 3 sequences" in capsys.readouterr().out
     assert cli_main([*args, "--bootstrap", "0"]) == 0
     assert "over the best single, 90 %" not in capsys.readouterr().out
     with pytest.raises(SystemExit) as stop:  # argparse's range check, one line

@@ -56,6 +56,9 @@ ORACLE_ROW = "oracle (hindsight bound)"
 #: the privileged condition policy's row starts so (then: the cells' groups, the training)
 CONDITION_ROW = "known conditions"
 
+#: evaluate's own per-frame columns beside the learned policies' (the by-condition tables'
+#: columns, the bootstrap's oracle)
+OWN_COLUMNS = ("lighting", "probe", "conditions", "oracle")
 #: per IoU setting: each frame's credited AP under the singles, patterns and other policies
 PerFrame = dict[str, dict[str, dict[str, np.ndarray]]]
 #: per policy and sequence: [frame, action, frames covered] of every decision
@@ -316,7 +319,14 @@ def _learned_row(
     pf_learned = buffet.frames()
     value, counts, plan = run_policy(env, pol, pf_learned)
     label = f"learned {pol.name} ({s})"
-    per_frame[s]["others"][pol.name] = pf_learned
+    # its per-frame column, named as the file; a name evaluate's own columns take (a policy
+    # saved as oracle.onnx), or another policy's at this setting, gets a number
+    others, column, k = per_frame[s]["others"], pol.name, 2
+    while column in others or column in OWN_COLUMNS:
+        column, k = f"{pol.name} #{k}", k + 1
+    if column != pol.name:
+        label = f"learned {column} ({s})"
+    others[column] = pf_learned
     schedules[label] = _schedules(env, plan)
     out["rows"].setdefault(label, {})[s] = float(value)
     out.setdefault("learned", {})[label] = {

@@ -4,8 +4,10 @@ A split of a few drives can show a lead of 0.005 AP that the next split reverses
 frames of one drive are not independent draws. :func:`bootstrap` resamples whole
 sequences (a paired bootstrap: the same draw for the policy, the best single and the
 oracle) and gives the interval of the frame-weighted mean lead and of its share of the
-best-single-to-oracle gap. ``edge-buffet evaluate`` reports it for every learned policy
-and the lighting heuristic; ``examples/synthetic/seq_spread.py`` prints it per sequence.
+best-single-to-oracle gap. The best single is the one of the whole evaluated split, the
+same in every draw (the interval leaves out the chance that another single would lead on
+other drives). ``edge-buffet evaluate`` reports it for every learned policy and the
+lighting heuristic; ``examples/synthetic/seq_spread.py`` prints it per sequence.
 """
 
 from __future__ import annotations

@@ -6,8 +6,9 @@ action an index into evaluate's buffet) on the prediction table, with evaluate's
 (paper accounting and hold extrapolation by default, the Jetson AGX Xavier profile), and
 prints per sequence the mean per-frame AP of the policy, of every single detector (blocking
 counted, as evaluate plays them) and of the hindsight oracle of the policy's IoU setting
-(where the file holds its schedule). Then, over the whole split: the policy minus the best
-single detector (the best chosen on the whole split, as evaluate chooses it), a paired
+(where the file holds its schedule). Then, over the sequences taken (every one of the
+schedule, or ``--sequences``): the policy minus the best single detector (the best chosen
+on those sequences, as evaluate chooses it on the ones it evaluates), a paired
 bootstrap over the sequences (the sequences drawn with replacement, the same draw for the
 policy, the single and the oracle; frame-weighted means) with the 90 % interval of that
 difference and of the share of the best-single-to-oracle gap, the share of draws where the
