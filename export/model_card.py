@@ -251,7 +251,7 @@ def main() -> None:
         "full resolution the slim ResNet was as accurate as the big one (0.279 validation frame",
         "AP@0.5:0.95 after 1920 iterations against 0.291 at the end): the resolution is what",
         "makes it the small model, as small, far objects are what a fast detector misses. At",
-        "half resolution the small models of the previous buffet kept 0.58 (RGB) and 0.71",
+        "half resolution the small models of an earlier buffet kept 0.58 (RGB) and 0.71",
         "(lidar) of the big ones' per-frame AP@0.5:0.95, where the paper's FBNets keep 0.52",
         "and 0.66 of ResNet-50-FPN's (its Table I): so close to the big ones that a big model",
         "never paid for the frames it blocks.",
