@@ -152,7 +152,10 @@ def evaluate(
             label, value = _lighting_row(buffet, env, lighting, pf, out, schedules, tune)
             res[label] = value
         res.update(_fitted_rows(buffet, env, probe_train, pf, out, regime, probe_squares))
-        res[ORACLE_ROW] = _oracle_row(env, pf, schedules, regime or bootstrap > 0)
+        # the oracle's per-frame AP: for the condition breakdown, or the share of the gap
+        # in the bootstrap of a learned policy or the lighting heuristic
+        keep_oracle = regime or (bootstrap > 0 and bool(policies or lighting))
+        res[ORACLE_ROW] = _oracle_row(env, pf, schedules, keep_oracle)
         for policy, value in res.items():
             out["rows"].setdefault(policy, {})[s] = float(value)
         if bootstrap and "lighting" in pf["others"]:

@@ -47,6 +47,7 @@ def bootstrap(
     left out and counted in ``no_gap_draws``), and the share of draws with a difference
     above 0 (``above_zero``)."""
     diff, frames = np.asarray(diff, float), np.asarray(frames, float)
+    gap = None if gap is None else np.asarray(gap, float)
     n = len(frames)
     if n == 0 or draws < 1:
         raise ValueError("bootstrap needs at least one sequence and one draw")
@@ -63,7 +64,7 @@ def bootstrap(
         lead.append(counts @ diff)
         total.append(counts @ frames)
         if gap is not None:
-            g_all.append(counts @ np.asarray(gap, float))
+            g_all.append(counts @ gap)
     summed, weight = np.concatenate(lead), np.concatenate(total)
     mean = summed / weight
     out: dict[str, Any] = {

@@ -150,13 +150,14 @@ def spread(
 ) -> dict[str, Any]:
     """Per-sequence and overall mean per-frame AP of the policy ``label`` of ``schedules``,
     of every single of ``names`` and of its setting's oracle (where ``schedules`` has it),
-    the policy's difference to the best single and its bootstrap (:func:`bootstrap`).
+    the policy's difference to the best single and its bootstrap
+    (:func:`edge_buffet.lab.spread.lead_spread`).
     ``sequences``: the schedule's sequences to take (default all of them)."""
     from edge_buffet.core.errors import InputError
     from edge_buffet.lab.env import BuffetEnv
     from edge_buffet.lab.oracle import run_policy
     from edge_buffet.lab.regime import schedule_scores
-    from edge_buffet.lab.spread import bootstrap, sequence_sums
+    from edge_buffet.lab.spread import lead_spread, sequence_sums
     from edge_buffet.stream.policies import SinglePolicy
 
     check_label(schedules, label, where)
@@ -185,29 +186,30 @@ def spread(
     spans = [(s.start, s.length) for s in env.seqs]
     frames = np.array([float(n) for _, n in spans])
 
-    def replayed(lab: str) -> np.ndarray:
+    def replayed(lab: str) -> np.ndarray:  # per-frame AP, one entry per table row
         plans = [
             check_rows(env, i, schedules[lab].get(q), f"{where}: {lab!r}, sequence {q!r}")
             for i, q in enumerate(order)
         ]
-        return sequence_sums(schedule_scores(env, plans), spans)
+        return schedule_scores(env, plans)
 
-    policy = replayed(label)
-    singles = {}
+    policy_pf = replayed(label)
+    singles_pf = {}
     for i, n in enumerate(names):
-        pf = np.full(table.num_frames, np.nan)
-        run_policy(env, SinglePolicy(i, n), pf)
-        singles[n] = sequence_sums(pf, spans)
+        singles_pf[n] = np.full(table.num_frames, np.nan)
+        run_policy(env, SinglePolicy(i, n), singles_pf[n])
     oracle_label = f"oracle ({setting})"
-    oracle = None
+    oracle_pf = None
     if oracle_label in schedules and all(q in schedules[oracle_label] for q in order):
-        oracle = replayed(oracle_label)
+        oracle_pf = replayed(oracle_label)
+    policy = sequence_sums(policy_pf, spans)
+    singles = {n: sequence_sums(pf, spans) for n, pf in singles_pf.items()}
+    oracle = None if oracle_pf is None else sequence_sums(oracle_pf, spans)
     total = float(frames.sum())
     means = {n: float(v.sum() / total) for n, v in singles.items()}
     best = max(names, key=lambda n: means[n])  # evaluate's max: the first of equal ones
-    diff = policy - singles[best]
+    info = lead_spread(policy_pf, singles_pf[best], oracle_pf, spans, draws, seed)
     gap = None if oracle is None else oracle - singles[best]
-    per_seq = diff / frames
     return {
         "label": label,
         "setting": setting,
@@ -222,11 +224,13 @@ def spread(
             **({} if oracle is None else {"oracle": float(oracle.sum() / total)}),
         },
         "best_single": best,
-        "diff": float(diff.sum() / total),
-        "share": (float(diff.sum() / gap.sum()) if gap is not None and gap.sum() > 0 else None),
-        "wins": int(np.sum(per_seq > 0)),
-        "ties": int(np.sum(per_seq == 0)),
-        "bootstrap": bootstrap(diff, gap, frames, draws, seed),
+        "diff": info["lead"],
+        "share": (
+            info["lead"] * total / float(gap.sum()) if gap is not None and gap.sum() > 0 else None
+        ),
+        "wins": info["wins"],
+        "ties": info["ties"],
+        "bootstrap": {k: v for k, v in info.items() if k not in ("lead", "wins", "ties")},
     }
 
 
